@@ -1,0 +1,9 @@
+use serde::de::DeserializeOwned;
+
+/// Parses a plugin's config table (TOML text from [`crate::PluginContext`]).
+///
+/// Use `#[serde(deny_unknown_fields)]` on `T` so a misspelt key is an error; the
+/// message names the key and what was expected, and the host adds the file and table.
+pub fn parse_plugin_config<T: DeserializeOwned>(toml_text: &str) -> Result<T, String> {
+    toml::from_str(toml_text).map_err(|e| e.message().trim().to_string())
+}

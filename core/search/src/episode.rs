@@ -1,0 +1,173 @@
+//! The receding-horizon loop on the "real" world: search (or ask the VLA),
+//! execute, repeat until success or the step limit.
+
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use vlaps_plugin_api::{ChunkDistanceBox, SelectionRuleBox, VlaBox, WorldModelBox};
+
+use crate::components::{Policy, SearchError, Sim};
+use crate::library::ChunkLibrary;
+use crate::rng::Rng;
+use crate::search::{search, SearchParts, SearchSettings};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// Tree search with the world model.
+    Vlaps,
+    /// The VLA alone, as usually deployed.
+    VlaOnly,
+}
+
+impl Mode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Vlaps => "vlaps",
+            Mode::VlaOnly => "vla_only",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSettings {
+    /// Control steps after the wait steps.
+    pub max_steps: u32,
+    /// Actions of `wait_action` applied first, to let objects settle (LIBERO uses 10).
+    pub wait_steps: u32,
+    /// Defaults to all zeros.
+    pub wait_action: Option<Vec<f32>>,
+    /// Execute at most this many actions of a plan before searching again.
+    pub replan_steps: Option<u32>,
+    /// Wall-clock limit per episode (the paper: 600 s per task).
+    pub time_limit: Option<Duration>,
+}
+
+impl Default for EpisodeSettings {
+    fn default() -> Self {
+        EpisodeSettings {
+            max_steps: 300,
+            wait_steps: 0,
+            wait_action: None,
+            replan_steps: None,
+            time_limit: Some(Duration::from_secs(600)),
+        }
+    }
+}
+
+/// The plugins an episode runs on: a real world, a separate world to search in,
+/// and the rest shared.
+pub struct EpisodeParts<'a> {
+    pub real: &'a mut WorldModelBox,
+    pub sim: &'a mut WorldModelBox,
+    pub vla: &'a mut VlaBox,
+    pub distance: &'a ChunkDistanceBox,
+    pub selection: &'a SelectionRuleBox,
+    pub library: &'a ChunkLibrary,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeOutcome {
+    pub success: bool,
+    /// Control steps executed on the real world (wait steps excluded).
+    pub steps: u32,
+    pub wall_time_s: f64,
+    pub search_time_s: f64,
+    pub decisions: u32,
+    /// Decisions whose search found a simulated success.
+    pub solved_decisions: u32,
+    pub vla_calls: u64,
+    /// Actions simulated in the search world.
+    pub sim_steps: u64,
+    pub nodes: u64,
+    pub max_depth: u32,
+    /// Why the episode ended without success, when it was not the step limit.
+    pub failure: Option<String>,
+}
+
+pub fn run_episode(
+    mode: Mode,
+    parts: EpisodeParts<'_>,
+    search_settings: &SearchSettings,
+    settings: &EpisodeSettings,
+    task: u32,
+    init_state: u32,
+    seed: u64,
+) -> Result<EpisodeOutcome, SearchError> {
+    let start = Instant::now();
+    let deadline = settings.time_limit.map(|t| start + t);
+    let mut rng = Rng::new(seed);
+    let mut result = EpisodeOutcome::default();
+
+    parts.real.reset(task, init_state).into_result().map_err(|e| SearchError::World(e.into_string()))?;
+    let mut real = Sim::new(parts.real);
+    let mut sim = Sim::new(parts.sim);
+    let mut policy = Policy::new(parts.vla);
+    let a = real.action_dim;
+    let instruction = real.instruction();
+
+    if settings.wait_steps > 0 {
+        let action = settings.wait_action.clone().unwrap_or_else(|| vec![0.0; a]);
+        let waits: Vec<f32> = action.iter().copied().cycle().take(a * settings.wait_steps as usize).collect();
+        let outcome = real.step(&waits)?;
+        if outcome.terminal {
+            result.failure = outcome.failure.into_option().map(|f| f.into_string());
+            result.success = outcome.success;
+            result.wall_time_s = start.elapsed().as_secs_f64();
+            return Ok(result);
+        }
+    }
+
+    while result.steps < settings.max_steps {
+        if deadline.is_some_and(|d| Instant::now() >= d) {
+            result.failure = Some("episode time limit reached".into());
+            break;
+        }
+        let mut plan = match mode {
+            Mode::VlaOnly => {
+                let observation = real.observe(&policy.images)?;
+                let chunk = policy.chunks(&[observation], &instruction, rng.next_u64())?.remove(0);
+                chunk[..(search_settings.chunk_steps as usize * a).min(chunk.len())].to_vec()
+            }
+            Mode::Vlaps => {
+                let parts = SearchParts {
+                    sim: &mut sim,
+                    policy: &mut policy,
+                    distance: parts.distance,
+                    selection: parts.selection,
+                    library: parts.library,
+                };
+                let decision = search(parts, search_settings, real.save()?, &mut rng, deadline)?;
+                result.search_time_s += decision.stats.elapsed_s;
+                result.solved_decisions += decision.solved as u32;
+                result.nodes += decision.stats.nodes as u64;
+                result.max_depth = result.max_depth.max(decision.stats.max_depth);
+                decision.actions
+            }
+        };
+        result.decisions += 1;
+        let mut limit = (settings.max_steps - result.steps) as usize;
+        if let Some(replan) = settings.replan_steps {
+            limit = limit.min(replan as usize);
+        }
+        plan.truncate(limit * a);
+        let outcome = real.step(&plan)?;
+        result.steps += outcome.steps_executed;
+        if outcome.success {
+            result.success = true;
+            break;
+        }
+        if outcome.terminal {
+            result.failure = outcome.failure.into_option().map(|f| f.into_string());
+            break;
+        }
+        if outcome.steps_executed == 0 {
+            result.failure = Some("the world executed no action of the plan".into());
+            break;
+        }
+    }
+    result.vla_calls = policy.calls;
+    result.sim_steps = sim.steps;
+    result.wall_time_s = start.elapsed().as_secs_f64();
+    Ok(result)
+}

@@ -1,0 +1,18 @@
+//! The VLAPS search core (paper sections IV and V): beta/psi sampling over a
+//! chunk library, a PUCT-style tree with world-model states in its nodes,
+//! rollouts, backup, and the receding-horizon episode loop.
+//!
+//! It drives plugins only through the `vlaps-plugin-api` traits and knows
+//! nothing of any particular simulator or network.
+
+mod components;
+mod episode;
+mod library;
+pub mod rng;
+pub mod sampling;
+mod search;
+
+pub use components::{Policy, SearchError, Sim};
+pub use episode::{run_episode, EpisodeOutcome, EpisodeParts, EpisodeSettings, Mode};
+pub use library::{ChunkLibrary, Normalization};
+pub use search::{search, Decision, Prior, Proposal, RolloutPolicy, SearchParts, SearchSettings, SearchStats};

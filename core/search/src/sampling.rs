@@ -1,0 +1,124 @@
+//! The two distributions of VLAPS (paper section IV): the proposal beta over the
+//! library and the prior psi over a node's candidates.
+
+use crate::rng::Rng;
+
+/// `softmax(-alpha * d)`, computed stably.
+pub fn softmax_neg(distances: &[f64], alpha: f64) -> Vec<f64> {
+    let min = distances.iter().cloned().fold(f64::INFINITY, f64::min);
+    let weights: Vec<f64> = distances.iter().map(|d| (-alpha * (d - min)).exp()).collect();
+    let total: f64 = weights.iter().sum();
+    weights.into_iter().map(|w| w / total).collect()
+}
+
+/// `(1 - eps) softmax(-alpha * d) + eps / n`: the paper's eq. (1).
+pub fn epsilon_softmax(distances: &[f64], alpha: f64, epsilon: f64) -> Vec<f64> {
+    let n = distances.len() as f64;
+    softmax_neg(distances, alpha).into_iter().map(|p| (1.0 - epsilon) * p + epsilon / n).collect()
+}
+
+pub fn uniform(n: usize) -> Vec<f64> {
+    vec![1.0 / n as f64; n]
+}
+
+/// Draws `k` distinct indices with probabilities proportional to `weights`
+/// (successive sampling without replacement), by Efraimidis-Spirakis keys
+/// `ln(u) / w`: one pass and one sort instead of k renormalisations.
+pub fn sample_without_replacement(weights: &[f64], k: usize, rng: &mut Rng) -> Vec<usize> {
+    let mut keyed: Vec<(f64, usize)> = weights
+        .iter()
+        .enumerate()
+        .map(|(i, &w)| {
+            let key = if w > 0.0 { rng.next_f64().ln() / w } else { f64::NEG_INFINITY };
+            (key, i)
+        })
+        .collect();
+    let k = k.min(keyed.len());
+    // Larger key first; equal keys (only zero weights) by index, for determinism.
+    keyed.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+    keyed.truncate(k);
+    keyed.into_iter().map(|(_, i)| i).collect()
+}
+
+/// Samples an index with probability proportional to `weights`.
+pub fn sample_index(weights: &[f64], rng: &mut Rng) -> usize {
+    let total: f64 = weights.iter().sum();
+    let mut target = rng.next_f64() * total;
+    for (i, w) in weights.iter().enumerate() {
+        if target < *w {
+            return i;
+        }
+        target -= w;
+    }
+    weights.iter().rposition(|w| *w > 0.0).unwrap_or(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: &[f64], b: &[f64]) {
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() < 1e-12, "{a:?} vs {b:?}");
+        }
+    }
+
+    #[test]
+    fn beta_matches_hand_computation() {
+        // d = [0, 1, 2], alpha = 1, eps = 0.1:
+        // softmax = [1, e^-1, e^-2] / (1 + e^-1 + e^-2) = [0.665241, 0.244728, 0.090031]
+        // beta = 0.9 * softmax + 0.1 / 3
+        let beta = epsilon_softmax(&[0.0, 1.0, 2.0], 1.0, 0.1);
+        let z = 1.0 + (-1f64).exp() + (-2f64).exp();
+        close(
+            &beta,
+            &[0.9 / z + 0.1 / 3.0, 0.9 * (-1f64).exp() / z + 0.1 / 3.0, 0.9 * (-2f64).exp() / z + 0.1 / 3.0],
+        );
+        assert!((beta[0] - 0.632050).abs() < 1e-6);
+        assert!((beta[2] - 0.114361).abs() < 1e-6);
+        assert!((beta.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn psi_with_paper_alpha_matches_hand_computation() {
+        // alpha_psi = 5, d = [0, 0.2]: softmax = [1, e^-1] / (1 + e^-1) = [0.731059, 0.268941]
+        let psi = softmax_neg(&[0.0, 0.2], 5.0);
+        assert!((psi[0] - 0.731_058_578_6).abs() < 1e-9);
+        assert!((psi[1] - 0.268_941_421_4).abs() < 1e-9);
+    }
+
+    #[test]
+    fn softmax_survives_large_distances() {
+        let p = softmax_neg(&[1000.0, 1001.0], 10.0);
+        assert!(p.iter().all(|x| x.is_finite()));
+        assert!((p[0] - 1.0 / (1.0 + (-10f64).exp())).abs() < 1e-12);
+    }
+
+    #[test]
+    fn sampling_without_replacement_is_distinct_and_follows_weights() {
+        let mut rng = Rng::new(1);
+        let weights = [0.7, 0.1, 0.1, 0.05, 0.05];
+        let mut first = [0usize; 5];
+        for _ in 0..20_000 {
+            let drawn = sample_without_replacement(&weights, 3, &mut rng);
+            assert_eq!(drawn.len(), 3);
+            let mut sorted = drawn.clone();
+            sorted.sort();
+            sorted.dedup();
+            assert_eq!(sorted.len(), 3, "indices repeat: {drawn:?}");
+            first[drawn[0]] += 1;
+        }
+        // The first draw of successive sampling follows the weights themselves.
+        let share = first[0] as f64 / 20_000.0;
+        assert!((share - 0.7).abs() < 0.02, "share of index 0 first: {share}");
+        assert_eq!(sample_without_replacement(&weights, 10, &mut rng).len(), 5);
+    }
+
+    #[test]
+    fn zero_weights_come_last() {
+        let mut rng = Rng::new(2);
+        let drawn = sample_without_replacement(&[0.0, 1.0, 0.0], 2, &mut rng);
+        assert_eq!(drawn, vec![1, 0]);
+    }
+}

@@ -1,0 +1,409 @@
+//! `toy-world` — a TEST FIXTURE, not a simulator of anything real.
+//!
+//! A point in the unit square moves by `step_size * clip(action, -1, 1)` per
+//! action. Walls block motion along each axis separately (so the point slides
+//! along them); pits end the episode as a failure; reaching the goal disc is a
+//! sparse success with reward 1. A goal-seeking policy that ignores the walls
+//! gets stuck, which is what makes search worth testing here, in microseconds
+//! per step and without MuJoCo.
+
+use abi_stable::sabi_trait::TD_Opaque;
+use abi_stable::std_types::{RResult, RSlice, RString, RVec};
+use serde::Deserialize;
+use vlaps_plugin_api::{
+    export_plugin, parse_plugin_config, Image, NamedVector, Observation, PluginContext, PluginInstance,
+    PluginKind, StepOutcome, TaskInfo, WorldInfo, WorldModel, WorldModelBox, WorldModel_TO,
+};
+use vlaps_search::rng::Rng;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Rect {
+    pub x: [f64; 2],
+    pub y: [f64; 2],
+}
+
+impl Rect {
+    const fn new(x0: f64, x1: f64, y0: f64, y1: f64) -> Self {
+        Rect { x: [x0, x1], y: [y0, y1] }
+    }
+
+    fn contains(&self, p: [f64; 2]) -> bool {
+        p[0] >= self.x[0] && p[0] <= self.x[1] && p[1] >= self.y[0] && p[1] <= self.y[1]
+    }
+
+    fn sample(&self, rng: &mut Rng) -> [f64; 2] {
+        [
+            self.x[0] + rng.next_f64() * (self.x[1] - self.x[0]),
+            self.y[0] + rng.next_f64() * (self.y[1] - self.y[0]),
+        ]
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Layout {
+    pub name: &'static str,
+    pub instruction: &'static str,
+    pub walls: &'static [Rect],
+    pub pits: &'static [Rect],
+    pub starts: Rect,
+    pub goals: Rect,
+}
+
+/// The built-in tasks. In `corridor` and `pit` the straight line to the goal is
+/// safe but passes close to pits, so a noisy policy often falls in; in `wall`
+/// it runs into a wall whose only gap is at the top.
+pub const LAYOUTS: &[Layout] = &[
+    Layout {
+        name: "corridor",
+        instruction: "walk down the corridor to the goal",
+        walls: &[],
+        pits: &[Rect::new(0.25, 0.75, 0.0, 0.43), Rect::new(0.25, 0.75, 0.57, 1.0)],
+        starts: Rect::new(0.05, 0.15, 0.45, 0.55),
+        goals: Rect::new(0.85, 0.95, 0.45, 0.55),
+    },
+    Layout {
+        name: "pit",
+        instruction: "reach the goal without falling into the pit",
+        walls: &[],
+        pits: &[Rect::new(0.3, 0.7, 0.2, 0.55)],
+        starts: Rect::new(0.05, 0.2, 0.58, 0.68),
+        goals: Rect::new(0.8, 0.95, 0.58, 0.68),
+    },
+    Layout {
+        name: "wall",
+        instruction: "go around the wall to the goal",
+        walls: &[Rect::new(0.45, 0.55, 0.0, 0.72)],
+        pits: &[],
+        starts: Rect::new(0.05, 0.3, 0.05, 0.95),
+        goals: Rect::new(0.7, 0.95, 0.05, 0.65),
+    },
+];
+
+const GOAL_RADIUS: f64 = 0.05;
+const CAMERA: &str = "top";
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Task names to offer, from `corridor`, `pit` and `wall`; all by default.
+    pub tasks: Option<Vec<String>>,
+    #[serde(default = "default_init_states")]
+    pub init_states: u32,
+    #[serde(default = "default_step_size")]
+    pub step_size: f64,
+    /// Side of the square `top` camera image.
+    #[serde(default = "default_image_size")]
+    pub image_size: u32,
+    /// Fault injection for tests: the simulation "goes unstable" at this step of an episode.
+    pub unstable_at_step: Option<u32>,
+}
+
+fn default_init_states() -> u32 {
+    20
+}
+fn default_step_size() -> f64 {
+    0.03
+}
+fn default_image_size() -> u32 {
+    32
+}
+
+/// Everything that changes during an episode; `save_state` writes it as bytes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct State {
+    task: u32,
+    position: [f64; 2],
+    goal: [f64; 2],
+    steps: u32,
+}
+
+const STATE_BYTES: usize = 4 + 4 * 8 + 4;
+
+impl State {
+    fn to_bytes(self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(STATE_BYTES);
+        out.extend_from_slice(&self.task.to_le_bytes());
+        for v in self.position.iter().chain(&self.goal) {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(&self.steps.to_le_bytes());
+        out
+    }
+
+    fn from_bytes(bytes: &[u8]) -> Option<Self> {
+        if bytes.len() != STATE_BYTES {
+            return None;
+        }
+        let f = |i: usize| f64::from_le_bytes(bytes[4 + 8 * i..12 + 8 * i].try_into().unwrap());
+        Some(State {
+            task: u32::from_le_bytes(bytes[0..4].try_into().unwrap()),
+            position: [f(0), f(1)],
+            goal: [f(2), f(3)],
+            steps: u32::from_le_bytes(bytes[36..40].try_into().unwrap()),
+        })
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct ToyWorld {
+    config: Config,
+    layouts: Vec<&'static Layout>,
+    state: State,
+}
+
+impl ToyWorld {
+    pub fn new(config: Config) -> Result<Self, String> {
+        let layouts = match &config.tasks {
+            None => LAYOUTS.iter().collect(),
+            Some(names) => names
+                .iter()
+                .map(|name| {
+                    LAYOUTS.iter().find(|l| l.name == name).ok_or_else(|| {
+                        let known: Vec<_> = LAYOUTS.iter().map(|l| l.name).collect();
+                        format!("unknown task '{name}' (toy-world has: {})", known.join(", "))
+                    })
+                })
+                .collect::<Result<_, _>>()?,
+        };
+        if !(config.step_size > 0.0 && config.step_size < 1.0) {
+            return Err(format!("step_size must be in (0, 1), found {}", config.step_size));
+        }
+        let state = State { task: 0, position: [0.0; 2], goal: [1.0; 2], steps: 0 };
+        let mut world = ToyWorld { config, layouts, state };
+        world.reset_to(0, 0)?;
+        Ok(world)
+    }
+
+    fn layout(&self) -> &'static Layout {
+        self.layouts[self.state.task as usize]
+    }
+
+    fn reset_to(&mut self, task: u32, init_state: u32) -> Result<(), String> {
+        let layout = *self.layouts.get(task as usize).ok_or_else(|| {
+            format!("task index {task} out of range (toy-world has {} tasks)", self.layouts.len())
+        })?;
+        if init_state >= self.config.init_states {
+            return Err(format!(
+                "initial state {init_state} out of range (task '{}' has {})",
+                layout.name, self.config.init_states
+            ));
+        }
+        let mut rng = Rng::derive(init_state as u64, task as u64 + 1);
+        let position = layout.starts.sample(&mut rng);
+        let goal = layout.goals.sample(&mut rng);
+        self.state = State { task, position, goal, steps: 0 };
+        Ok(())
+    }
+
+    fn blocked(&self, p: [f64; 2]) -> bool {
+        !(0.0..=1.0).contains(&p[0]) || !(0.0..=1.0).contains(&p[1]) || self.layout().walls.iter().any(|w| w.contains(p))
+    }
+
+    /// Moves by one action, one axis at a time so that walls are slid along.
+    fn apply(&mut self, action: &[f32]) {
+        for axis in 0..2 {
+            let mut next = self.state.position;
+            next[axis] += self.config.step_size * (action[axis] as f64).clamp(-1.0, 1.0);
+            if !self.blocked(next) {
+                self.state.position = next;
+            }
+        }
+        self.state.steps += 1;
+    }
+
+    fn render(&self) -> Image {
+        let size = self.config.image_size as usize;
+        let mut pixels = vec![255u8; size * size * 3];
+        let layout = self.layout();
+        for row in 0..size {
+            for col in 0..size {
+                let p = [(col as f64 + 0.5) / size as f64, 1.0 - (row as f64 + 0.5) / size as f64];
+                let dist = |q: [f64; 2]| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt();
+                let rgb = if dist(self.state.position) < 1.5 / size as f64 {
+                    [220, 30, 30]
+                } else if dist(self.state.goal) < GOAL_RADIUS {
+                    [30, 180, 60]
+                } else if layout.walls.iter().any(|w| w.contains(p)) {
+                    [110, 110, 110]
+                } else if layout.pits.iter().any(|w| w.contains(p)) {
+                    [0, 0, 0]
+                } else {
+                    continue;
+                };
+                pixels[(row * size + col) * 3..][..3].copy_from_slice(&rgb);
+            }
+        }
+        Image { name: CAMERA.into(), height: size as u32, width: size as u32, pixels: pixels.into() }
+    }
+}
+
+impl WorldModel for ToyWorld {
+    fn info(&self) -> WorldInfo {
+        WorldInfo {
+            action_dim: 2,
+            tasks: self
+                .layouts
+                .iter()
+                .map(|l| TaskInfo {
+                    name: l.name.into(),
+                    instruction: l.instruction.into(),
+                    num_init_states: self.config.init_states,
+                })
+                .collect(),
+        }
+    }
+
+    fn reset(&mut self, task: u32, init_state: u32) -> RResult<(), RString> {
+        self.reset_to(task, init_state).map_err(RString::from).into()
+    }
+
+    fn save_state(&self) -> RResult<RVec<u8>, RString> {
+        RResult::ROk(self.state.to_bytes().into())
+    }
+
+    fn restore_state(&mut self, state: RSlice<'_, u8>) -> RResult<(), RString> {
+        match State::from_bytes(&state) {
+            Some(s) if (s.task as usize) < self.layouts.len() => {
+                self.state = s;
+                RResult::ROk(())
+            }
+            _ => RResult::RErr(format!("not a toy-world state ({} bytes, expected {STATE_BYTES})", state.len()).into()),
+        }
+    }
+
+    fn step(&mut self, actions: RSlice<'_, f32>) -> RResult<StepOutcome, RString> {
+        if actions.len() % 2 != 0 {
+            return RResult::RErr(format!("{} values is not a whole number of 2-D actions", actions.len()).into());
+        }
+        let mut executed = 0;
+        for action in actions.chunks_exact(2) {
+            if self.config.unstable_at_step == Some(self.state.steps) {
+                return RResult::ROk(StepOutcome::failed(
+                    format!("simulation unstable: position became NaN at step {}", self.state.steps),
+                    executed,
+                ));
+            }
+            self.apply(action);
+            executed += 1;
+            let p = self.state.position;
+            if self.layout().pits.iter().any(|pit| pit.contains(p)) {
+                return RResult::ROk(StepOutcome::failed("fell into a pit", executed));
+            }
+            let to_goal = ((p[0] - self.state.goal[0]).powi(2) + (p[1] - self.state.goal[1]).powi(2)).sqrt();
+            if to_goal < GOAL_RADIUS {
+                return RResult::ROk(StepOutcome {
+                    reward: 1.0,
+                    success: true,
+                    terminal: true,
+                    steps_executed: executed,
+                    failure: None.into(),
+                });
+            }
+        }
+        RResult::ROk(StepOutcome { reward: 0.0, success: false, terminal: false, steps_executed: executed, failure: None.into() })
+    }
+
+    fn observe(&mut self, images: RSlice<'_, RString>) -> RResult<Observation, RString> {
+        let mut observation = Observation {
+            images: RVec::new(),
+            vectors: vec![
+                NamedVector { name: "agent_pos".into(), values: self.state.position.map(|v| v as f32).to_vec().into() },
+                NamedVector { name: "goal_pos".into(), values: self.state.goal.map(|v| v as f32).to_vec().into() },
+            ]
+            .into(),
+        };
+        for name in images.iter() {
+            if name != CAMERA {
+                return RResult::RErr(format!("toy-world has no camera '{name}' (it has: {CAMERA})").into());
+            }
+            observation.images.push(self.render());
+        }
+        RResult::ROk(observation)
+    }
+
+    fn instruction(&self) -> RString {
+        self.layout().instruction.into()
+    }
+
+    fn fork(&self) -> RResult<WorldModelBox, RString> {
+        RResult::ROk(WorldModel_TO::from_value(self.clone(), TD_Opaque))
+    }
+}
+
+fn create(context: &PluginContext) -> Result<PluginInstance, String> {
+    let config: Config = parse_plugin_config(&context.config_toml)?;
+    Ok(PluginInstance::WorldModel(WorldModel_TO::from_value(ToyWorld::new(config)?, TD_Opaque)))
+}
+
+export_plugin!(PluginKind::WorldModel, create);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn world(extra: &str) -> ToyWorld {
+        ToyWorld::new(parse_plugin_config(extra).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn walls_block_and_are_slid_along() {
+        let mut w = world("tasks = [\"wall\"]");
+        w.state.position = [0.43, 0.3];
+        w.step(RSlice::from_slice(&[1.0, 1.0])).unwrap();
+        // x is blocked by the wall at 0.45; y still moves.
+        assert_eq!(w.state.position[0], 0.43);
+        assert!((w.state.position[1] - 0.33).abs() < 1e-12);
+    }
+
+    #[test]
+    fn save_restore_replays_exactly_and_resets_are_deterministic() {
+        let mut w = world("");
+        w.reset_to(1, 3).unwrap();
+        let saved = w.save_state().unwrap();
+        let actions = [0.3f32, -0.2, 0.9, 0.1, -0.4, 0.8];
+        w.step(RSlice::from_slice(&actions)).unwrap();
+        let after = w.state;
+        w.restore_state(saved.as_rslice()).unwrap();
+        w.step(RSlice::from_slice(&actions)).unwrap();
+        assert_eq!(w.state, after);
+        let mut other = world("");
+        other.reset_to(1, 3).unwrap();
+        assert_eq!(other.save_state().unwrap(), saved);
+    }
+
+    #[test]
+    fn pit_fails_goal_succeeds_fault_reports() {
+        let mut w = world("tasks = [\"pit\"]");
+        w.state.position = [0.29, 0.5];
+        let outcome = w.step(RSlice::from_slice(&[1.0, 0.0, 1.0, 0.0])).unwrap();
+        assert!(outcome.terminal && !outcome.success && outcome.steps_executed == 1);
+        assert_eq!(outcome.failure.into_option().unwrap(), "fell into a pit");
+
+        w.state.position = [w.state.goal[0] - 0.06, w.state.goal[1]];
+        let outcome = w.step(RSlice::from_slice(&[1.0, 0.0, 1.0, 0.0])).unwrap();
+        assert!(outcome.success && outcome.reward == 1.0 && outcome.steps_executed == 1);
+
+        let mut w = world("unstable_at_step = 2");
+        let outcome = w.step(RSlice::from_slice(&[0.0; 8])).unwrap();
+        assert_eq!(outcome.steps_executed, 2);
+        assert!(outcome.failure.into_option().unwrap().contains("unstable"));
+    }
+
+    #[test]
+    fn renders_only_known_cameras() {
+        let mut w = world("image_size = 16");
+        let obs = w.observe(RSlice::from_slice(&["top".into()])).unwrap();
+        assert_eq!(obs.images[0].pixels.len(), 16 * 16 * 3);
+        assert_eq!(obs.vector("agent_pos").unwrap().len(), 2);
+        let err = w.observe(RSlice::from_slice(&["wrist".into()])).unwrap_err();
+        assert!(err.contains("no camera 'wrist'"));
+    }
+
+    #[test]
+    fn bad_config_is_reported() {
+        let err = ToyWorld::new(parse_plugin_config("tasks = [\"maze\"]").unwrap()).unwrap_err();
+        assert!(err.contains("unknown task 'maze'"), "{err}");
+        let err = parse_plugin_config::<Config>("step = 1").unwrap_err();
+        assert!(err.contains("unknown field `step`"), "{err}");
+    }
+}
