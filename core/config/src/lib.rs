@@ -1,1 +1,147 @@
-pub fn x(){}
+//! The experiment config of `vlaps-host`, parsed in two stages (as Arti's
+//! `tor_config` does): each TOML file into plain optional values ([`raw`]),
+//! checked for shape with file and line; then the layers (`extends`), the
+//! `--set` overrides and each `[sweep]` variant are merged and validated into an
+//! [`ExperimentConfig`] the rest of the program uses.
+
+mod layers;
+pub mod raw;
+mod validate;
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+use vlaps_search::{EpisodeSettings, Mode, SearchSettings};
+
+pub use layers::set_dotted;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ErrorKind {
+    /// The file cannot be read.
+    Io,
+    /// Not valid TOML.
+    Syntax,
+    /// Valid TOML, not as expected: an unknown key or a value of the wrong type.
+    Schema,
+    /// As expected, but semantically wrong: a value out of range, a missing section.
+    Invalid,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConfigError {
+    pub path: PathBuf,
+    pub kind: ErrorKind,
+    pub message: String,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}: {}", self.path.display(), self.message)
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+/// A plugin reference and the table handed to it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PluginSpec {
+    /// A built-in name (`euclidean`) or an absolute path to a plugin library.
+    pub plugin: String,
+    pub config: toml::Table,
+    /// Directory of the config file that set this section; the plugin resolves
+    /// relative paths in its table against it.
+    pub base_dir: PathBuf,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LibrarySpec {
+    pub path: PathBuf,
+    pub stats: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InitStates {
+    /// Every initial state each task offers.
+    All,
+    List(Vec<u32>),
+}
+
+/// A validated experiment: everything one run of one variant needs.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ExperimentConfig {
+    pub name: String,
+    pub modes: Vec<Mode>,
+    pub seeds: Vec<u64>,
+    /// Task names to run; `None` runs every task the world offers.
+    pub tasks: Option<Vec<String>>,
+    pub init_states: InitStates,
+    pub workers: usize,
+    pub out: Option<PathBuf>,
+    pub world: PluginSpec,
+    pub vla: PluginSpec,
+    /// Needed by mode `vlaps` only.
+    pub distance: Option<PluginSpec>,
+    pub selection: Option<PluginSpec>,
+    pub library: Option<LibrarySpec>,
+    pub search: SearchSettings,
+    pub episode: EpisodeSettings,
+}
+
+/// One point of the `[sweep]` grid (the whole experiment when there is no sweep).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Variant {
+    /// `key=value, ...`; empty without a sweep.
+    pub name: String,
+    pub config: ExperimentConfig,
+    /// The merged TOML this variant was validated from, as recorded with results.
+    pub resolved: toml::Table,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Experiment {
+    pub source: PathBuf,
+    pub variants: Vec<Variant>,
+}
+
+/// Loads `path` with its `extends` chain, applies `overrides` (`key=value`,
+/// TOML values; bare words are strings), expands `[sweep]` and validates each variant.
+pub fn load(path: &Path, overrides: &[String]) -> Result<Experiment, ConfigError> {
+    let mut layered = layers::load_layers(path)?;
+    let cwd = std::env::current_dir().unwrap_or_else(|_| PathBuf::from("."));
+    for assignment in overrides {
+        let (key, value) = layers::parse_override(assignment)
+            .map_err(|message| ConfigError { path: path.to_path_buf(), kind: ErrorKind::Invalid, message })?;
+        layers::assign(&mut layered, &key, value, &cwd)
+            .map_err(|message| ConfigError { path: path.to_path_buf(), kind: ErrorKind::Invalid, message })?;
+    }
+    let grid = layers::sweep_grid(&mut layered.table)
+        .map_err(|message| ConfigError { path: path.to_path_buf(), kind: ErrorKind::Invalid, message })?;
+    let top_dir = layers::parent_dir(path);
+    let mut variants = Vec::with_capacity(grid.len());
+    for assignments in grid {
+        let mut variant = layered.clone();
+        let mut names = Vec::new();
+        for (key, value) in &assignments {
+            names.push(format!("{key}={}", layers::display_value(value)));
+            layers::assign(&mut variant, key, value.clone(), &top_dir).map_err(|message| ConfigError {
+                path: path.to_path_buf(),
+                kind: ErrorKind::Invalid,
+                message: format!("sweep: {message}"),
+            })?;
+        }
+        let name = names.join(", ");
+        let config = validate::validate(&variant, path).map_err(|mut e| {
+            if !name.is_empty() {
+                e.message = format!("in sweep variant [{name}]: {}", e.message);
+            }
+            e
+        })?;
+        variants.push(Variant { name, config, resolved: variant.table });
+    }
+    Ok(Experiment { source: path.to_path_buf(), variants })
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,177 @@
+//! Reading config files, `extends` chains, overrides and the sweep grid, all on
+//! TOML tables. Each file is also checked against the raw schema on its own, so
+//! its errors carry its name and line.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use crate::raw::RawConfig;
+use crate::{ConfigError, ErrorKind};
+
+/// Sections whose tables go to a plugin, with the directory its paths are relative to.
+pub const PLUGIN_SECTIONS: [&str; 4] = ["world", "vla", "distance", "selection"];
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Layered {
+    pub table: toml::Table,
+    /// For each plugin section: the directory of the last file that set it.
+    pub section_dirs: BTreeMap<String, PathBuf>,
+}
+
+pub fn parent_dir(path: &Path) -> PathBuf {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::path::absolute(dir).unwrap_or_else(|_| dir.to_path_buf())
+}
+
+pub fn load_layers(path: &Path) -> Result<Layered, ConfigError> {
+    load_layer(path, &mut Vec::new())
+}
+
+fn load_layer(path: &Path, chain: &mut Vec<PathBuf>) -> Result<Layered, ConfigError> {
+    let error = |kind, message: String| ConfigError { path: path.to_path_buf(), kind, message };
+    let text = std::fs::read_to_string(path).map_err(|e| error(ErrorKind::Io, format!("cannot read config: {e}")))?;
+    let canonical = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
+    if chain.contains(&canonical) {
+        let cycle: Vec<String> = chain.iter().chain([&canonical]).map(|p| p.display().to_string()).collect();
+        return Err(error(ErrorKind::Invalid, format!("`extends` forms a cycle: {}", cycle.join(" -> "))));
+    }
+    chain.push(canonical);
+
+    let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| error(ErrorKind::Syntax, e.to_string()))?;
+    toml::from_str::<RawConfig>(&text).map_err(|e| error(ErrorKind::Schema, e.to_string()))?;
+
+    let dir = parent_dir(path);
+    absolutize_paths(&mut table, &dir);
+    let mut layered = match table.remove("extends") {
+        Some(toml::Value::String(base)) => load_layer(&dir.join(base), chain)?,
+        _ => Layered { table: toml::Table::new(), section_dirs: BTreeMap::new() },
+    };
+    for section in PLUGIN_SECTIONS {
+        if table.contains_key(section) {
+            layered.section_dirs.insert(section.to_string(), dir.clone());
+        }
+    }
+    merge(&mut layered.table, table);
+    chain.pop();
+    Ok(layered)
+}
+
+/// Deep merge: tables merge key by key, anything else in `top` replaces `base`.
+fn merge(base: &mut toml::Table, top: toml::Table) {
+    for (key, value) in top {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => merge(b, t),
+            (_, value) => {
+                base.insert(key, value);
+            }
+        }
+    }
+}
+
+/// Keys whose values are file paths, relative to the file that sets them.
+fn is_path_key(dotted: &str, value: &str) -> bool {
+    match dotted {
+        "library.path" | "library.stats" => true,
+        // A plugin given as a path rather than a built-in name.
+        _ => dotted.ends_with(".plugin") && (value.contains('/') || value.ends_with(".so")),
+    }
+}
+
+fn absolutize(dotted: &str, value: &mut toml::Value, dir: &Path) {
+    if let toml::Value::String(s) = value {
+        if is_path_key(dotted, s) && Path::new(s.as_str()).is_relative() {
+            *s = dir.join(s.as_str()).display().to_string();
+        }
+    }
+}
+
+fn absolutize_paths(table: &mut toml::Table, dir: &Path) {
+    for (section, value) in table.iter_mut() {
+        if let toml::Value::Table(inner) = value {
+            for (key, value) in inner.iter_mut() {
+                absolutize(&format!("{section}.{key}"), value, dir);
+            }
+        }
+    }
+}
+
+/// Splits `key=value` and reads the value as TOML (a bare word is a string).
+pub fn parse_override(assignment: &str) -> Result<(String, toml::Value), String> {
+    let (key, value) = assignment
+        .split_once('=')
+        .ok_or_else(|| format!("--set {assignment}: expected key=value, e.g. search.iterations=50"))?;
+    let key = key.trim().to_string();
+    if key.is_empty() || key.split('.').any(str::is_empty) {
+        return Err(format!("--set {assignment}: `{key}` is not a dotted key like search.iterations"));
+    }
+    let value = value.trim();
+    let parsed = format!("v = {value}")
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.to_string()));
+    Ok((key, parsed))
+}
+
+/// Sets `dotted` in `table`, creating tables on the way.
+pub fn set_dotted(table: &mut toml::Table, dotted: &str, value: toml::Value) -> Result<(), String> {
+    let mut parts: Vec<&str> = dotted.split('.').collect();
+    let last = parts.pop().expect("split yields at least one part");
+    let mut current = table;
+    let mut walked = String::new();
+    for part in parts {
+        walked = if walked.is_empty() { part.to_string() } else { format!("{walked}.{part}") };
+        current = match current.entry(part).or_insert_with(|| toml::Value::Table(toml::Table::new())) {
+            toml::Value::Table(t) => t,
+            _ => return Err(format!("cannot set `{dotted}`: `{walked}` is not a table")),
+        };
+    }
+    current.insert(last.to_string(), value);
+    Ok(())
+}
+
+/// An override or sweep assignment; path values are relative to `dir`.
+pub fn assign(layered: &mut Layered, dotted: &str, mut value: toml::Value, dir: &Path) -> Result<(), String> {
+    absolutize(dotted, &mut value, dir);
+    set_dotted(&mut layered.table, dotted, value)
+}
+
+/// Removes `[sweep]` and returns every combination of its values, in key order
+/// (the last key varies fastest). No sweep gives one empty combination.
+pub fn sweep_grid(table: &mut toml::Table) -> Result<Vec<Vec<(String, toml::Value)>>, String> {
+    let Some(toml::Value::Table(sweep)) = table.remove("sweep") else {
+        return Ok(vec![Vec::new()]);
+    };
+    let mut grid: Vec<Vec<(String, toml::Value)>> = vec![Vec::new()];
+    for (key, values) in sweep {
+        let values = match values {
+            toml::Value::Array(values) if !values.is_empty() => values,
+            other => return Err(format!("sweep.\"{key}\" must be a non-empty list of values, found {other}")),
+        };
+        if key == "sweep" || key.starts_with("sweep.") || key == "extends" {
+            return Err(format!("sweep.\"{key}\": `{key}` cannot be swept"));
+        }
+        grid = grid
+            .into_iter()
+            .flat_map(|combination| {
+                let key = &key;
+                values.iter().map(move |v| {
+                    let mut next = combination.clone();
+                    next.push((key.clone(), v.clone()));
+                    next
+                })
+            })
+            .collect();
+    }
+    Ok(grid)
+}
+
+/// A value as it appears in a variant's name: strings without quotes.
+pub fn display_value(value: &toml::Value) -> String {
+    match value {
+        toml::Value::String(s) => Path::new(s).file_name().map_or(s.clone(), |f| {
+            if s.contains('/') { f.to_string_lossy().into_owned() } else { s.clone() }
+        }),
+        other => other.to_string(),
+    }
+}

@@ -1,0 +1,196 @@
+use std::path::PathBuf;
+
+use super::*;
+
+struct Dir(PathBuf);
+
+impl Dir {
+    fn new(name: &str) -> Self {
+        let dir = std::env::temp_dir().join(format!("vlaps-config-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        Dir(dir)
+    }
+
+    fn file(&self, name: &str, text: &str) -> PathBuf {
+        let path = self.0.join(name);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(&path, text).unwrap();
+        path
+    }
+}
+
+impl Drop for Dir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+const MINIMAL: &str = r#"
+[world]
+plugin = "toy-world"
+[vla]
+plugin = "toy-vla"
+[distance]
+plugin = "euclidean"
+[selection]
+plugin = "puct-prior"
+[library]
+path = "lib.npy"
+"#;
+
+#[test]
+fn defaults_are_the_papers() {
+    let dir = Dir::new("defaults");
+    let path = dir.file("exp.toml", MINIMAL);
+    let experiment = load(&path, &[]).unwrap();
+    assert_eq!(experiment.variants.len(), 1);
+    let config = &experiment.variants[0].config;
+    assert_eq!(config.search, SearchSettings::default());
+    assert_eq!(config.search.iterations, 300);
+    assert_eq!(config.search.candidates, 10);
+    assert_eq!(config.search.alpha_beta, 10.0);
+    assert_eq!(config.search.alpha_psi, 5.0);
+    assert_eq!(config.episode.time_limit, Some(std::time::Duration::from_secs(600)));
+    assert_eq!(config.modes, vec![Mode::Vlaps, Mode::VlaOnly]);
+    assert_eq!(config.name, "exp");
+    assert_eq!(config.library.as_ref().unwrap().path, dir.0.join("lib.npy"));
+}
+
+#[test]
+fn malformed_toml_names_file_and_line() {
+    let dir = Dir::new("syntax");
+    let path = dir.file("bad.toml", "[search]\niterations = = 3\n");
+    let err = load(&path, &[]).unwrap_err();
+    assert_eq!(err.kind, ErrorKind::Syntax);
+    let text = err.to_string();
+    assert!(text.contains("bad.toml") && text.contains("line 2"), "{text}");
+}
+
+#[test]
+fn unknown_key_names_file_line_and_expected_keys() {
+    let dir = Dir::new("unknown");
+    let path = dir.file("exp.toml", &format!("{MINIMAL}[search]\niterations = 5\nalpha_bta = 3.0\n"));
+    let err = load(&path, &[]).unwrap_err();
+    assert_eq!(err.kind, ErrorKind::Schema);
+    let text = err.to_string();
+    assert!(text.contains("exp.toml"), "{text}");
+    assert!(text.contains("line 14"), "{text}");
+    assert!(text.contains("unknown field `alpha_bta`") && text.contains("alpha_beta"), "{text}");
+}
+
+#[test]
+fn wrong_type_is_a_schema_error() {
+    let dir = Dir::new("type");
+    let path = dir.file("exp.toml", &format!("{MINIMAL}[search]\niterations = \"many\"\n"));
+    let err = load(&path, &[]).unwrap_err();
+    assert_eq!(err.kind, ErrorKind::Schema);
+    assert!(err.to_string().contains("line 13") && err.to_string().contains("expected u32"), "{err}");
+}
+
+#[test]
+fn semantic_errors_are_all_reported() {
+    let dir = Dir::new("invalid");
+    let path = dir.file(
+        "exp.toml",
+        &format!("{MINIMAL}[search]\nepsilon = 1.5\ncandidates = 0\nproposal = \"greedy\"\n[experiment]\nmodes = [\"fast\"]\n"),
+    );
+    let err = load(&path, &[]).unwrap_err();
+    assert_eq!(err.kind, ErrorKind::Invalid);
+    let text = err.to_string();
+    for needle in ["search.epsilon must be in [0, 1], found 1.5", "search.candidates must be at least 1", "\"greedy\"", "\"fast\""] {
+        assert!(text.contains(needle), "missing {needle:?} in {text}");
+    }
+}
+
+#[test]
+fn missing_sections_are_named() {
+    let dir = Dir::new("missing");
+    let path = dir.file("exp.toml", "[world]\nplugin = \"toy-world\"\n");
+    let text = load(&path, &[]).unwrap_err().to_string();
+    assert!(text.contains("[vla] needs `plugin"), "{text}");
+    assert!(text.contains("[library] needs `path`"), "{text}");
+    // vla_only needs no library, distance or selection.
+    let path = dir.file("only.toml", "[experiment]\nmodes = [\"vla_only\"]\n[world]\nplugin = \"w\"\n[vla]\nplugin = \"v\"\n");
+    assert!(load(&path, &[]).is_ok());
+}
+
+#[test]
+fn extends_layers_and_paths_stay_relative_to_their_file() {
+    let dir = Dir::new("extends");
+    dir.file("base/base.toml", &format!("{MINIMAL}[search]\niterations = 7\ncandidates = 4\n[world.config]\ntasks = [\"pit\"]\n"));
+    let path = dir.file("exp.toml", "extends = \"base/base.toml\"\n[search]\niterations = 9\n[world.config]\ninit_states = 3\n");
+    let config = load(&path, &[]).unwrap().variants.remove(0).config;
+    assert_eq!(config.search.iterations, 9);
+    assert_eq!(config.search.candidates, 4);
+    assert_eq!(config.library.unwrap().path, dir.0.join("base").join("lib.npy"));
+    assert_eq!(config.world.config.get("tasks").unwrap().as_array().unwrap().len(), 1);
+    assert_eq!(config.world.config.get("init_states").unwrap().as_integer(), Some(3));
+    // The world section was last set by exp.toml; the vla section only by the base.
+    assert_eq!(config.world.base_dir, dir.0);
+    assert_eq!(config.vla.base_dir, dir.0.join("base"));
+}
+
+#[test]
+fn extends_cycle_is_reported() {
+    let dir = Dir::new("cycle");
+    dir.file("a.toml", "extends = \"b.toml\"\n");
+    let path = dir.file("b.toml", "extends = \"a.toml\"\n");
+    let err = load(&path, &[]).unwrap_err();
+    assert!(err.message.contains("cycle"), "{err}");
+}
+
+#[test]
+fn set_overrides_and_rejects_unknown_keys() {
+    let dir = Dir::new("set");
+    let path = dir.file("exp.toml", MINIMAL);
+    let overrides = ["search.iterations=42".to_string(), "distance.plugin=dtw".into(), "vla.config.noise=0.1".into()];
+    let config = load(&path, &overrides).unwrap().variants.remove(0).config;
+    assert_eq!(config.search.iterations, 42);
+    assert_eq!(config.distance.unwrap().plugin, "dtw");
+    assert_eq!(config.vla.config.get("noise").unwrap().as_float(), Some(0.1));
+
+    let err = load(&path, &["search.iterashuns=3".to_string()]).unwrap_err();
+    assert!(err.message.contains("iterashuns"), "{err}");
+    let err = load(&path, &["search".to_string()]).unwrap_err();
+    assert!(err.message.contains("key=value"), "{err}");
+}
+
+#[test]
+fn sweep_expands_a_grid_of_named_variants() {
+    let dir = Dir::new("sweep");
+    let path = dir.file(
+        "exp.toml",
+        &format!("{MINIMAL}[sweep]\n\"distance.plugin\" = [\"euclidean\", \"dtw\"]\n\"search.candidates\" = [5, 10]\n"),
+    );
+    let experiment = load(&path, &[]).unwrap();
+    let names: Vec<&str> = experiment.variants.iter().map(|v| v.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "distance.plugin=euclidean, search.candidates=5",
+            "distance.plugin=euclidean, search.candidates=10",
+            "distance.plugin=dtw, search.candidates=5",
+            "distance.plugin=dtw, search.candidates=10",
+        ]
+    );
+    let last = &experiment.variants[3].config;
+    assert_eq!(last.distance.as_ref().unwrap().plugin, "dtw");
+    assert_eq!(last.search.candidates, 10);
+    assert!(experiment.variants[3].resolved.get("sweep").is_none());
+
+    let path = dir.file("bad.toml", &format!("{MINIMAL}[sweep]\n\"search.candidates\" = [5, 0]\n"));
+    let err = load(&path, &[]).unwrap_err();
+    assert!(err.message.contains("sweep variant [search.candidates=0]"), "{err}");
+    let path = dir.file("empty.toml", &format!("{MINIMAL}[sweep]\n\"search.candidates\" = []\n"));
+    assert!(load(&path, &[]).unwrap_err().message.contains("non-empty list"));
+}
+
+#[test]
+fn init_state_forms() {
+    let dir = Dir::new("init");
+    let path = dir.file("exp.toml", &format!("{MINIMAL}[experiment]\ninit_states = \"2..5\"\n"));
+    assert_eq!(load(&path, &[]).unwrap().variants[0].config.init_states, InitStates::List(vec![2, 3, 4]));
+    let path = dir.file("bad.toml", &format!("{MINIMAL}[experiment]\ninit_states = \"five\"\n"));
+    assert!(load(&path, &[]).unwrap_err().message.contains("range like"));
+}

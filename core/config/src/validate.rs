@@ -1,0 +1,223 @@
+//! Stage two: the merged raw config, checked for meaning and completed with
+//! the defaults (the paper's values for the search).
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use vlaps_search::{EpisodeSettings, Mode, Prior, Proposal, RolloutPolicy, SearchSettings};
+
+use crate::layers::{parent_dir, Layered};
+use crate::raw::{RawConfig, RawInitStates, RawPlugin};
+use crate::{ConfigError, ErrorKind, ExperimentConfig, InitStates, LibrarySpec, PluginSpec};
+
+/// Collects every semantic problem, so one run of `check` reports them all.
+struct Problems(Vec<String>);
+
+impl Problems {
+    fn require(&mut self, ok: bool, key: &str, expected: &str, found: impl std::fmt::Display) {
+        if !ok {
+            self.0.push(format!("{key} must be {expected}, found {found}"));
+        }
+    }
+}
+
+pub fn validate(layered: &Layered, source: &Path) -> Result<ExperimentConfig, ConfigError> {
+    let raw: RawConfig = layered.table.clone().try_into().map_err(|e: toml::de::Error| ConfigError {
+        path: source.to_path_buf(),
+        kind: ErrorKind::Schema,
+        message: format!("after merging extends and overrides: {}", e.message().trim()),
+    })?;
+    let mut problems = Problems(Vec::new());
+    let config = build(raw, layered, source, &mut problems);
+    match (config, problems.0.is_empty()) {
+        (Some(config), true) => Ok(config),
+        _ => Err(ConfigError {
+            path: source.to_path_buf(),
+            kind: ErrorKind::Invalid,
+            message: problems.0.join("; "),
+        }),
+    }
+}
+
+fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Problems) -> Option<ExperimentConfig> {
+    let experiment = raw.experiment.unwrap_or_default();
+    let default_name = source.file_stem().map_or("experiment".into(), |s| s.to_string_lossy().into_owned());
+
+    let modes: Vec<Mode> = experiment
+        .modes
+        .unwrap_or_else(|| vec!["vlaps".into(), "vla_only".into()])
+        .iter()
+        .filter_map(|m| match m.as_str() {
+            "vlaps" => Some(Mode::Vlaps),
+            "vla_only" => Some(Mode::VlaOnly),
+            other => {
+                problems.0.push(format!("experiment.modes: unknown mode \"{other}\" (expected \"vlaps\" or \"vla_only\")"));
+                None
+            }
+        })
+        .collect();
+    problems.require(!modes.is_empty(), "experiment.modes", "a non-empty list", "[]");
+    let seeds = experiment.seeds.unwrap_or_else(|| vec![0]);
+    problems.require(!seeds.is_empty(), "experiment.seeds", "a non-empty list", "[]");
+    let workers = experiment.workers.unwrap_or(1);
+    problems.require(workers >= 1, "experiment.workers", "at least 1", workers);
+    let init_states = match experiment.init_states {
+        None => InitStates::All,
+        Some(RawInitStates::List(list)) => {
+            problems.require(!list.is_empty(), "experiment.init_states", "a non-empty list", "[]");
+            InitStates::List(list)
+        }
+        Some(RawInitStates::Text(text)) => parse_init_states(&text).unwrap_or_else(|| {
+            problems.0.push(format!(
+                "experiment.init_states must be a list of indices, \"all\" or a range like \"0..20\", found \"{text}\""
+            ));
+            InitStates::All
+        }),
+    };
+
+    let vlaps = modes.contains(&Mode::Vlaps);
+    let plugin = |name: &str, raw: Option<RawPlugin>, problems: &mut Problems, needed: bool| {
+        let raw = raw.unwrap_or_default();
+        match raw.plugin {
+            Some(plugin) => Some(PluginSpec {
+                plugin,
+                config: raw.config.unwrap_or_default(),
+                base_dir: layered.section_dirs.get(name).cloned().unwrap_or_else(|| parent_dir(source)),
+            }),
+            None => {
+                if needed {
+                    problems.0.push(format!("[{name}] needs `plugin = \"<built-in name or path>\"`"));
+                }
+                None
+            }
+        }
+    };
+    let world = plugin("world", raw.world, problems, true);
+    let vla = plugin("vla", raw.vla, problems, true);
+    let distance = plugin("distance", raw.distance, problems, vlaps);
+    let selection = plugin("selection", raw.selection, problems, vlaps);
+    let library = match raw.library.and_then(|l| l.path.map(|path| (path, l.stats))) {
+        Some((path, stats)) => Some(LibrarySpec { path: PathBuf::from(path), stats: stats.map(PathBuf::from) }),
+        None => {
+            if vlaps {
+                problems.0.push("[library] needs `path` to the chunk library (.npy) for mode \"vlaps\"".into());
+            }
+            None
+        }
+    };
+
+    let search = search_settings(raw.search.unwrap_or_default(), problems);
+    let episode = episode_settings(raw.episode.unwrap_or_default(), problems);
+
+    Some(ExperimentConfig {
+        name: experiment.name.unwrap_or(default_name),
+        modes,
+        seeds,
+        tasks: experiment.tasks,
+        init_states,
+        workers,
+        out: experiment.out.map(PathBuf::from),
+        world: world?,
+        vla: vla?,
+        distance,
+        selection,
+        library,
+        search,
+        episode,
+    })
+}
+
+fn parse_init_states(text: &str) -> Option<InitStates> {
+    if text == "all" {
+        return Some(InitStates::All);
+    }
+    let (start, end) = text.split_once("..")?;
+    let (start, end): (u32, u32) = (start.trim().parse().ok()?, end.trim().parse().ok()?);
+    (start < end).then(|| InitStates::List((start..end).collect()))
+}
+
+fn choice<T: Copy>(key: &str, value: Option<String>, default: T, options: &[(&str, T)], problems: &mut Problems) -> T {
+    let Some(value) = value else { return default };
+    match options.iter().find(|(name, _)| *name == value) {
+        Some((_, v)) => *v,
+        None => {
+            let names: Vec<String> = options.iter().map(|(n, _)| format!("\"{n}\"")).collect();
+            problems.0.push(format!("{key} must be one of {}, found \"{value}\"", names.join(", ")));
+            default
+        }
+    }
+}
+
+fn seconds(key: &str, value: Option<f64>, default: Option<Duration>, problems: &mut Problems) -> Option<Duration> {
+    match value {
+        None => default,
+        Some(s) if s.is_infinite() && s > 0.0 => None,
+        Some(s) => {
+            problems.require(s > 0.0, key, "a positive number of seconds (inf for no limit)", s);
+            Duration::try_from_secs_f64(s).ok()
+        }
+    }
+}
+
+fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> SearchSettings {
+    let d = SearchSettings::default();
+    let s = SearchSettings {
+        iterations: raw.iterations.unwrap_or(d.iterations),
+        candidates: raw.candidates.unwrap_or(d.candidates),
+        max_depth: raw.max_depth.unwrap_or(d.max_depth),
+        max_rollout_steps: raw.max_rollout_steps.unwrap_or(d.max_rollout_steps),
+        chunk_steps: raw.chunk_steps.unwrap_or(d.chunk_steps),
+        expansions_per_iteration: raw.expansions_per_iteration.unwrap_or(d.expansions_per_iteration),
+        alpha_beta: raw.alpha_beta.unwrap_or(d.alpha_beta),
+        alpha_psi: raw.alpha_psi.unwrap_or(d.alpha_psi),
+        epsilon: raw.epsilon.unwrap_or(d.epsilon),
+        prior_epsilon: raw.prior_epsilon.unwrap_or(d.prior_epsilon),
+        include_vla_chunk: raw.include_vla_chunk.unwrap_or(d.include_vla_chunk),
+        proposal: choice(
+            "search.proposal",
+            raw.proposal,
+            d.proposal,
+            &[("softmax", Proposal::Softmax), ("uniform", Proposal::Uniform)],
+            problems,
+        ),
+        prior: choice("search.prior", raw.prior, d.prior, &[("softmax", Prior::Softmax), ("uniform", Prior::Uniform)], problems),
+        rollout: choice(
+            "search.rollout",
+            raw.rollout,
+            d.rollout,
+            &[("vla", RolloutPolicy::Vla), ("uniform", RolloutPolicy::Uniform), ("none", RolloutPolicy::None)],
+            problems,
+        ),
+        gamma: raw.gamma.unwrap_or(d.gamma),
+        stop_on_success: raw.stop_on_success.unwrap_or(d.stop_on_success),
+        temperature: raw.temperature.unwrap_or(d.temperature),
+        decision_time: seconds("search.decision_time_s", raw.decision_time_s, d.decision_time, problems),
+    };
+    problems.require(s.candidates >= 1, "search.candidates", "at least 1", s.candidates);
+    problems.require(s.chunk_steps >= 1, "search.chunk_steps", "at least 1", s.chunk_steps);
+    problems.require(s.expansions_per_iteration >= 1, "search.expansions_per_iteration", "at least 1", s.expansions_per_iteration);
+    for (key, value) in [("search.alpha_beta", s.alpha_beta), ("search.alpha_psi", s.alpha_psi), ("search.temperature", s.temperature)] {
+        problems.require(value.is_finite() && value >= 0.0, key, "a finite number >= 0", value);
+    }
+    for (key, value) in [("search.epsilon", s.epsilon), ("search.prior_epsilon", s.prior_epsilon)] {
+        problems.require((0.0..=1.0).contains(&value), key, "in [0, 1]", value);
+    }
+    problems.require(s.gamma > 0.0 && s.gamma <= 1.0, "search.gamma", "in (0, 1]", s.gamma);
+    s
+}
+
+fn episode_settings(raw: crate::raw::RawEpisode, problems: &mut Problems) -> EpisodeSettings {
+    let d = EpisodeSettings::default();
+    let e = EpisodeSettings {
+        max_steps: raw.max_steps.unwrap_or(d.max_steps),
+        wait_steps: raw.wait_steps.unwrap_or(d.wait_steps),
+        wait_action: raw.wait_action.or(d.wait_action),
+        replan_steps: raw.replan_steps.or(d.replan_steps),
+        time_limit: seconds("episode.time_limit_s", raw.time_limit_s, d.time_limit, problems),
+    };
+    problems.require(e.max_steps >= 1, "episode.max_steps", "at least 1", e.max_steps);
+    if let Some(r) = e.replan_steps {
+        problems.require(r >= 1, "episode.replan_steps", "at least 1", r);
+    }
+    e
+}
