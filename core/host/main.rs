@@ -1,1 +1,138 @@
-fn main(){}
+//! `vlaps-host`: runs VLAPS experiments described by a TOML config.
+
+mod plugins;
+mod prepare;
+mod records;
+mod run;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+
+const USAGE: &str = "\
+vlaps-host: test-time search for VLA policies with a world model (VLAPS)
+
+USAGE:
+    vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet]
+    vlaps-host check --config FILE [--set KEY=VALUE]...
+
+COMMANDS:
+    run      run every episode of the experiment (the default)
+    check    validate the config, load every plugin and the library, run nothing
+
+OPTIONS:
+    --config FILE      the experiment (TOML)
+    --out DIR          where results go (default: experiment.out, else runs/<name>)
+    --set KEY=VALUE    override a config key, e.g. --set search.iterations=50
+    --quiet            no progress output
+    -h, --help         this text
+    -V, --version      the version and interface version
+
+An interrupted run resumes with the same command and --out.";
+
+#[derive(Debug, Default)]
+struct Args {
+    check: bool,
+    config: Option<PathBuf>,
+    out: Option<PathBuf>,
+    overrides: Vec<String>,
+    quiet: bool,
+}
+
+enum Parsed {
+    Run(Args),
+    Exit(&'static str),
+}
+
+fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
+    let mut args = Args::default();
+    let mut first = true;
+    while let Some(arg) = raw.next() {
+        let mut value = |name: &str| raw.next().with_context(|| format!("{name} needs a value"));
+        match arg.as_str() {
+            "run" if first => {}
+            "check" if first => args.check = true,
+            "--config" | "-c" => args.config = Some(PathBuf::from(value("--config")?)),
+            "--out" | "-o" => args.out = Some(PathBuf::from(value("--out")?)),
+            "--set" => args.overrides.push(value("--set")?),
+            "--quiet" | "-q" => args.quiet = true,
+            "-h" | "--help" => return Ok(Parsed::Exit(USAGE)),
+            "-V" | "--version" => return Ok(Parsed::Exit(concat!(
+                "vlaps-host ", env!("CARGO_PKG_VERSION"), " (git ", env!("VLAPS_GIT_REVISION"), ")"
+            ))),
+            other => bail!("unexpected argument `{other}`\n\n{USAGE}"),
+        }
+        first = false;
+    }
+    Ok(Parsed::Run(args))
+}
+
+/// Exit codes: 0 done, 1 a run failed (finished episodes are kept), 2 bad input.
+fn main() -> ExitCode {
+    let args = match parse_args(std::env::args().skip(1)) {
+        Ok(Parsed::Run(args)) => args,
+        Ok(Parsed::Exit(text)) => {
+            println!("{text}");
+            return ExitCode::SUCCESS;
+        }
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            return ExitCode::from(2);
+        }
+    };
+    match execute(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(failure) => {
+            eprintln!("error: {:#}", failure.error);
+            ExitCode::from(failure.code)
+        }
+    }
+}
+
+struct Failure {
+    code: u8,
+    error: anyhow::Error,
+}
+
+fn bad_input(error: impl Into<anyhow::Error>) -> Failure {
+    Failure { code: 2, error: error.into() }
+}
+
+fn execute(args: Args) -> Result<(), Failure> {
+    let config_path = args.config.ok_or_else(|| bad_input(anyhow::anyhow!("--config FILE is required\n\n{USAGE}")))?;
+    let experiment = vlaps_config::load(&config_path, &args.overrides).map_err(bad_input)?;
+    let prepared = experiment
+        .variants
+        .iter()
+        .map(prepare::prepare)
+        .collect::<Result<Vec<_>>>()
+        .map_err(bad_input)?;
+    let planned = run::plan(&prepared).len();
+    if args.check {
+        let names: Vec<String> = prepared
+            .iter()
+            .flat_map(|p| p.plugin_records())
+            .map(|r| format!("{} {} {}", r.kind, r.name, r.version))
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        println!(
+            "{}: ok: {} variant(s), {planned} episodes; plugins: {}",
+            config_path.display(),
+            prepared.len(),
+            names.join(", ")
+        );
+        return Ok(());
+    }
+    let first = &prepared[0].config;
+    let out_dir = args
+        .out
+        .or_else(|| first.out.clone())
+        .unwrap_or_else(|| PathBuf::from("runs").join(&first.name));
+    let options = run::RunOptions { config_path: &config_path, out_dir: out_dir.clone(), quiet: args.quiet };
+    let summary = run::run(&prepared, &options).map_err(|error| Failure { code: 1, error })?;
+    print!("{}", records::table(&summary));
+    println!("results: {}", out_dir.display());
+    Ok(())
+}

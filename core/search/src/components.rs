@@ -12,6 +12,8 @@ pub enum SearchError {
     World(String),
     Vla(String),
     Selection(String),
+    /// The parts handed to the search do not fit together.
+    Setup(String),
 }
 
 impl fmt::Display for SearchError {
@@ -20,6 +22,7 @@ impl fmt::Display for SearchError {
             SearchError::World(m) => write!(f, "world model: {m}"),
             SearchError::Vla(m) => write!(f, "VLA: {m}"),
             SearchError::Selection(m) => write!(f, "selection rule: {m}"),
+            SearchError::Setup(m) => write!(f, "setup: {m}"),
         }
     }
 }

@@ -55,15 +55,15 @@ impl Default for EpisodeSettings {
     }
 }
 
-/// The plugins an episode runs on: a real world, a separate world to search in,
-/// and the rest shared.
+/// The plugins an episode runs on. The search runs in a fork of `real`, made
+/// after the reset, so the real world is only ever stepped by executed plans.
 pub struct EpisodeParts<'a> {
     pub real: &'a mut WorldModelBox,
-    pub sim: &'a mut WorldModelBox,
     pub vla: &'a mut VlaBox,
-    pub distance: &'a ChunkDistanceBox,
-    pub selection: &'a SelectionRuleBox,
-    pub library: &'a ChunkLibrary,
+    /// The search's parts, needed in mode `vlaps` only.
+    pub distance: Option<&'a ChunkDistanceBox>,
+    pub selection: Option<&'a SelectionRuleBox>,
+    pub library: Option<&'a ChunkLibrary>,
 }
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -99,9 +99,11 @@ pub fn run_episode(
     let mut rng = Rng::new(seed);
     let mut result = EpisodeOutcome::default();
 
-    parts.real.reset(task, init_state).into_result().map_err(|e| SearchError::World(e.into_string()))?;
+    let world_error = |e: vlaps_plugin_api::abi_stable::std_types::RString| SearchError::World(e.into_string());
+    parts.real.reset(task, init_state).into_result().map_err(world_error)?;
+    let mut sim_world = parts.real.fork().into_result().map_err(world_error)?;
     let mut real = Sim::new(parts.real);
-    let mut sim = Sim::new(parts.sim);
+    let mut sim = Sim::new(&mut sim_world);
     let mut policy = Policy::new(parts.vla);
     let a = real.action_dim;
     let instruction = real.instruction();
@@ -130,13 +132,11 @@ pub fn run_episode(
                 chunk[..(search_settings.chunk_steps as usize * a).min(chunk.len())].to_vec()
             }
             Mode::Vlaps => {
-                let parts = SearchParts {
-                    sim: &mut sim,
-                    policy: &mut policy,
-                    distance: parts.distance,
-                    selection: parts.selection,
-                    library: parts.library,
+                let (Some(distance), Some(selection), Some(library)) = (parts.distance, parts.selection, parts.library)
+                else {
+                    return Err(SearchError::Setup("mode vlaps needs a distance, a selection rule and a library".into()));
                 };
+                let parts = SearchParts { sim: &mut sim, policy: &mut policy, distance, selection, library };
                 let decision = search(parts, search_settings, real.save()?, &mut rng, deadline)?;
                 result.search_time_s += decision.stats.elapsed_s;
                 result.solved_decisions += decision.solved as u32;

@@ -1,0 +1,186 @@
+//! Finding, loading and instantiating plugin libraries.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use abi_stable::library::{lib_header_from_path, LibraryError};
+use anyhow::{anyhow, bail, Context, Result};
+use serde::Serialize;
+use vlaps_config::PluginSpec;
+use vlaps_plugin_api::{PluginContext, PluginInstance, PluginKind, VlapsPluginRef, API_VERSION};
+
+/// What is recorded of each plugin with the results.
+#[derive(Debug, Clone, Serialize)]
+pub struct PluginRecord {
+    pub section: String,
+    pub kind: &'static str,
+    pub name: String,
+    pub version: String,
+    pub path: PathBuf,
+}
+
+/// A loaded plugin library and the table its instances are created from.
+#[derive(Clone)]
+pub struct LoadedPlugin {
+    module: VlapsPluginRef,
+    context: PluginContext,
+    pub record: PluginRecord,
+}
+
+impl LoadedPlugin {
+    /// A fresh instance; each worker thread makes its own.
+    pub fn instantiate(&self) -> Result<PluginInstance> {
+        let instance = (self.module.create())(&self.context)
+            .into_result()
+            .map_err(|e| anyhow!("[{}] plugin {} ({}): {e}", self.record.section, self.record.name, self.record.path.display()))?;
+        let expected = self.module.kind();
+        if instance.kind() != expected {
+            bail!(
+                "[{}] plugin {} declared kind {} but created a {} instance",
+                self.record.section,
+                self.record.name,
+                expected.describe(),
+                instance.kind().describe()
+            );
+        }
+        Ok(instance)
+    }
+}
+
+/// Where built-in plugins are looked for: `$VLAPS_PLUGIN_DIR` (colon-separated),
+/// then the host's own directory and its `deps/` (where `cargo test` leaves them).
+pub fn search_dirs() -> Vec<PathBuf> {
+    let mut dirs: Vec<PathBuf> = std::env::var_os("VLAPS_PLUGIN_DIR")
+        .map(|v| std::env::split_paths(&v).collect())
+        .unwrap_or_default();
+    if let Some(exe_dir) = std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf)) {
+        dirs.push(exe_dir.join("deps"));
+        dirs.push(exe_dir);
+    }
+    dirs
+}
+
+pub fn library_file_name(builtin: &str) -> String {
+    format!("libvlaps_plugin_{}.so", builtin.replace('-', "_"))
+}
+
+fn is_path(plugin: &str) -> bool {
+    plugin.contains('/') || plugin.ends_with(".so")
+}
+
+/// The library file for a `plugin = "..."` value.
+pub fn locate(plugin: &str, section: &str) -> Result<PathBuf> {
+    if is_path(plugin) {
+        let path = PathBuf::from(plugin);
+        if !path.is_file() {
+            bail!("[{section}] plugin library not found: {} (no such file)", path.display());
+        }
+        return Ok(path);
+    }
+    let file = library_file_name(plugin);
+    let dirs = search_dirs();
+    if let Some(explicit) = std::env::var_os("VLAPS_PLUGIN_DIR") {
+        for dir in std::env::split_paths(&explicit) {
+            if dir.join(&file).is_file() {
+                return Ok(dir.join(&file));
+            }
+        }
+    }
+    // Of the host's directory and deps/, the newer copy: `cargo build` and
+    // `cargo test` refresh different ones.
+    let newest = dirs
+        .iter()
+        .map(|d| d.join(&file))
+        .filter_map(|p| p.metadata().and_then(|m| m.modified()).ok().map(|t| (t, p)))
+        .max_by_key(|(t, _)| *t);
+    if let Some((_, path)) = newest {
+        return Ok(path);
+    }
+    let mut known: Vec<String> = dirs
+        .iter()
+        .filter_map(|d| std::fs::read_dir(d).ok())
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.strip_prefix("libvlaps_plugin_")?.strip_suffix(".so").map(|s| s.replace('_', "-"))
+        })
+        .collect();
+    known.sort();
+    known.dedup();
+    let searched: Vec<String> = dirs.iter().map(|d| d.display().to_string()).collect();
+    bail!(
+        "[{section}] unknown plugin \"{plugin}\": no {file} in {}; built-in plugins found: {}. \
+         Give a built-in name or a path to a plugin library (.so).",
+        searched.join(", "),
+        if known.is_empty() { "none (run `cargo build --workspace`)".into() } else { known.join(", ") }
+    )
+}
+
+static LOADED: Mutex<Option<HashMap<PathBuf, VlapsPluginRef>>> = Mutex::new(None);
+
+/// Loads a plugin library once per process (abi_stable never unloads them) and
+/// checks its interface version and layout against this host's.
+pub fn load_module(path: &Path) -> Result<VlapsPluginRef> {
+    let key = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
+    let mut loaded = LOADED.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some(module) = loaded.get_or_insert_with(HashMap::new).get(&key) {
+        return Ok(*module);
+    }
+    let module = lib_header_from_path(path)
+        .and_then(|header| header.init_root_module::<VlapsPluginRef>())
+        .map_err(|e| describe_load_error(path, e))?;
+    loaded.get_or_insert_with(HashMap::new).insert(key, module);
+    Ok(module)
+}
+
+fn describe_load_error(path: &Path, error: LibraryError) -> anyhow::Error {
+    let path = path.display();
+    match error {
+        LibraryError::OpenError { err, .. } => anyhow!("cannot load plugin library {path}: {err}"),
+        LibraryError::GetSymbolError { .. } => {
+            anyhow!("{path} is not a vlaps plugin: it exports no abi_stable root module (use vlaps_plugin_api::export_plugin!)")
+        }
+        LibraryError::IncompatibleVersionNumber { expected_version, actual_version, .. } => anyhow!(
+            "{path}: plugin built against vlaps-plugin-api {actual_version}, this host has {expected_version}: \
+             rebuild the plugin against vlaps-plugin-api {API_VERSION}"
+        ),
+        LibraryError::AbiInstability(detail) => anyhow!(
+            "{path}: the plugin's interface types differ from this host's (vlaps-plugin-api {API_VERSION}): \
+             rebuild the plugin against this version.\n\ndetail:\n{detail}"
+        ),
+        LibraryError::InvalidAbiHeader(_) => {
+            anyhow!("{path} was built with an incompatible abi_stable release: rebuild it against vlaps-plugin-api {API_VERSION}")
+        }
+        other => anyhow!("cannot load plugin {path}: {other}"),
+    }
+}
+
+/// Locates and loads the plugin of `[section]`, which must be of `kind`.
+pub fn load(section: &str, spec: &PluginSpec, kind: PluginKind) -> Result<LoadedPlugin> {
+    let path = locate(&spec.plugin, section)?;
+    let module = load_module(&path)?;
+    let found = module.kind();
+    if found != kind {
+        bail!(
+            "[{section}] {} is a {} plugin ({}), but [{section}] needs a {} plugin",
+            path.display(),
+            found.describe(),
+            module.name(),
+            kind.describe()
+        );
+    }
+    let config_toml = toml::to_string(&spec.config).context("re-encoding a plugin table as TOML")?;
+    Ok(LoadedPlugin {
+        module,
+        context: PluginContext { config_toml: config_toml.into(), base_dir: spec.base_dir.display().to_string().into() },
+        record: PluginRecord {
+            section: section.to_string(),
+            kind: kind.describe(),
+            name: module.name().to_string(),
+            version: module.version().to_string(),
+            path,
+        },
+    })
+}

@@ -1,0 +1,163 @@
+//! Turning a validated variant into loaded plugins, a library and a list of
+//! episodes, checking everything that can be checked before the first step.
+
+use anyhow::{bail, Context, Result};
+use vlaps_config::{ExperimentConfig, InitStates, Variant};
+use vlaps_plugin_api::{
+    ChunkDistanceBox, ChunkShape, PluginInstance, PluginKind, SelectionRuleBox, TaskInfo, VlaBox, WorldModelBox,
+};
+use vlaps_search::{ChunkLibrary, Mode};
+
+use crate::plugins::{self, LoadedPlugin, PluginRecord};
+
+/// One variant, ready to run.
+pub struct Prepared {
+    pub name: String,
+    pub config: ExperimentConfig,
+    pub resolved: toml::Table,
+    pub world: LoadedPlugin,
+    pub vla: LoadedPlugin,
+    pub distance: Option<LoadedPlugin>,
+    pub selection: Option<LoadedPlugin>,
+    pub library: Option<ChunkLibrary>,
+    /// Selected tasks with their index in the world's task list.
+    pub tasks: Vec<(u32, TaskInfo)>,
+    pub chunk_shape: ChunkShape,
+}
+
+impl Prepared {
+    pub fn plugin_records(&self) -> Vec<PluginRecord> {
+        [Some(&self.world), Some(&self.vla), self.distance.as_ref(), self.selection.as_ref()]
+            .into_iter()
+            .flatten()
+            .map(|p| p.record.clone())
+            .collect()
+    }
+
+    /// The initial states to run for a task.
+    pub fn init_states(&self, task: &TaskInfo) -> Vec<u32> {
+        match &self.config.init_states {
+            InitStates::All => (0..task.num_init_states).collect(),
+            InitStates::List(list) => list.clone(),
+        }
+    }
+
+    pub fn instances(&self) -> Result<Instances> {
+        let world = match self.world.instantiate()? {
+            PluginInstance::WorldModel(w) => w,
+            _ => unreachable!("instantiate checks the kind"),
+        };
+        let vla = match self.vla.instantiate()? {
+            PluginInstance::Vla(v) => v,
+            _ => unreachable!("instantiate checks the kind"),
+        };
+        let distance = match self.distance.as_ref().map(LoadedPlugin::instantiate).transpose()? {
+            Some(PluginInstance::Distance(d)) => Some(d),
+            _ => None,
+        };
+        let selection = match self.selection.as_ref().map(LoadedPlugin::instantiate).transpose()? {
+            Some(PluginInstance::Selection(s)) => Some(s),
+            _ => None,
+        };
+        Ok(Instances { world, vla, distance, selection })
+    }
+}
+
+/// One worker's plugin objects for one variant.
+pub struct Instances {
+    pub world: WorldModelBox,
+    pub vla: VlaBox,
+    pub distance: Option<ChunkDistanceBox>,
+    pub selection: Option<SelectionRuleBox>,
+}
+
+pub fn prepare(variant: &Variant) -> Result<Prepared> {
+    let config = &variant.config;
+    let in_variant = |e: anyhow::Error| {
+        if variant.name.is_empty() { e } else { e.context(format!("in sweep variant [{}]", variant.name)) }
+    };
+    prepare_inner(variant, config).map_err(in_variant)
+}
+
+fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepared> {
+    let world = plugins::load("world", &config.world, PluginKind::WorldModel)?;
+    let vla = plugins::load("vla", &config.vla, PluginKind::Vla)?;
+    let distance = config.distance.as_ref().map(|s| plugins::load("distance", s, PluginKind::Distance)).transpose()?;
+    let selection =
+        config.selection.as_ref().map(|s| plugins::load("selection", s, PluginKind::Selection)).transpose()?;
+
+    let mut prepared = Prepared {
+        name: variant.name.clone(),
+        config: config.clone(),
+        resolved: variant.resolved.clone(),
+        world,
+        vla,
+        distance,
+        selection,
+        library: None,
+        tasks: Vec::new(),
+        chunk_shape: ChunkShape { steps: 0, action_dim: 0 },
+    };
+    // One instance of each, to check that they start and fit together.
+    let instances = prepared.instances()?;
+    let info = instances.world.info();
+    let spec = instances.vla.spec();
+    prepared.chunk_shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
+    if spec.action_dim != info.action_dim {
+        bail!(
+            "the VLA ({}) produces {}-D actions but the world model ({}) takes {}-D actions",
+            prepared.vla.record.name,
+            spec.action_dim,
+            prepared.world.record.name,
+            info.action_dim
+        );
+    }
+    if config.search.chunk_steps > spec.chunk_len {
+        bail!(
+            "search.chunk_steps = {} is longer than the VLA's chunks ({} steps)",
+            config.search.chunk_steps,
+            spec.chunk_len
+        );
+    }
+    if let Some(wait) = &config.episode.wait_action {
+        if wait.len() != info.action_dim as usize {
+            bail!("episode.wait_action has {} values but actions have {}", wait.len(), info.action_dim);
+        }
+    }
+    if config.modes.contains(&Mode::Vlaps) {
+        let spec = config.library.as_ref().expect("validation requires a library for vlaps");
+        let library = ChunkLibrary::load(&spec.path, spec.stats.as_deref())
+            .map_err(anyhow::Error::msg)
+            .context("[library]")?;
+        library.check_matches(prepared.chunk_shape).map_err(anyhow::Error::msg).context("[library]")?;
+        prepared.library = Some(library);
+    }
+
+    prepared.tasks = match &config.tasks {
+        None => info.tasks.iter().cloned().enumerate().map(|(i, t)| (i as u32, t)).collect(),
+        Some(names) => names
+            .iter()
+            .map(|name| {
+                info.tasks.iter().position(|t| t.name == name.as_str()).map(|i| (i as u32, info.tasks[i].clone())).with_context(
+                    || {
+                        let known: Vec<&str> = info.tasks.iter().map(|t| t.name.as_str()).collect();
+                        format!("experiment.tasks: the world has no task \"{name}\" (it has: {})", known.join(", "))
+                    },
+                )
+            })
+            .collect::<Result<_>>()?,
+    };
+    if prepared.tasks.is_empty() {
+        bail!("the world model offers no tasks to run");
+    }
+    for (_, task) in &prepared.tasks {
+        if let Some(bad) = prepared.init_states(task).into_iter().find(|&i| i >= task.num_init_states) {
+            bail!(
+                "experiment.init_states: task \"{}\" has {} initial states, so {bad} is out of range",
+                task.name,
+                task.num_init_states
+            );
+        }
+    }
+    Ok(prepared)
+}

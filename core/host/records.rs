@@ -1,0 +1,199 @@
+//! What a run writes: one JSON line per episode, the summary, and the table.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+use vlaps_search::EpisodeOutcome;
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// Identifies the episode within the experiment: variant, mode, task, init state, seed.
+    pub key: String,
+    /// Hash of everything the outcome depends on; equal fingerprints are run once.
+    pub fingerprint: String,
+    pub variant: String,
+    pub mode: String,
+    pub task: String,
+    pub init_state: u32,
+    pub seed: u64,
+    /// Copied from an identical episode of another variant instead of run again.
+    #[serde(default)]
+    pub reused: bool,
+    #[serde(flatten)]
+    pub outcome: EpisodeOutcome,
+}
+
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct ModeSummary {
+    pub episodes: usize,
+    pub successes: usize,
+    pub success_rate: f64,
+    /// Mean wall time of the successful episodes (the paper's runtime column).
+    pub mean_runtime_s_success: Option<f64>,
+    pub mean_steps: f64,
+    pub mean_vla_calls: f64,
+    pub mean_search_time_s: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct Summary {
+    /// Per mode, over every variant.
+    pub modes: BTreeMap<String, ModeSummary>,
+    /// Per sweep variant, per mode (absent without a sweep).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub variants: BTreeMap<String, VariantSummary>,
+}
+
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct VariantSummary {
+    pub modes: BTreeMap<String, ModeSummary>,
+}
+
+fn summarize_mode<'a>(records: impl Iterator<Item = &'a EpisodeRecord>) -> ModeSummary {
+    let records: Vec<&EpisodeRecord> = records.collect();
+    let n = records.len();
+    let successes: Vec<&&EpisodeRecord> = records.iter().filter(|r| r.outcome.success).collect();
+    let mean = |f: &dyn Fn(&EpisodeRecord) -> f64| {
+        if n == 0 { 0.0 } else { records.iter().map(|r| f(r)).sum::<f64>() / n as f64 }
+    };
+    ModeSummary {
+        episodes: n,
+        successes: successes.len(),
+        success_rate: if n == 0 { 0.0 } else { successes.len() as f64 / n as f64 },
+        mean_runtime_s_success: (!successes.is_empty())
+            .then(|| successes.iter().map(|r| r.outcome.wall_time_s).sum::<f64>() / successes.len() as f64),
+        mean_steps: mean(&|r| r.outcome.steps as f64),
+        mean_vla_calls: mean(&|r| r.outcome.vla_calls as f64),
+        mean_search_time_s: mean(&|r| r.outcome.search_time_s),
+    }
+}
+
+fn by_mode<'a>(records: &[&'a EpisodeRecord]) -> BTreeMap<String, ModeSummary> {
+    let mut modes: Vec<&str> = records.iter().map(|r| r.mode.as_str()).collect();
+    modes.sort();
+    modes.dedup();
+    modes
+        .into_iter()
+        .map(|m| (m.to_string(), summarize_mode(records.iter().copied().filter(|r| r.mode == m))))
+        .collect()
+}
+
+pub fn summarize(records: &[EpisodeRecord], swept: bool) -> Summary {
+    let all: Vec<&EpisodeRecord> = records.iter().collect();
+    let mut summary = Summary { modes: by_mode(&all), variants: BTreeMap::new() };
+    if swept {
+        let mut names: Vec<&str> = records.iter().map(|r| r.variant.as_str()).collect();
+        names.dedup();
+        names.sort();
+        names.dedup();
+        for name in names {
+            let of_variant: Vec<&EpisodeRecord> = all.iter().copied().filter(|r| r.variant == name).collect();
+            summary.variants.insert(name.to_string(), VariantSummary { modes: by_mode(&of_variant) });
+        }
+    }
+    summary
+}
+
+/// The summary as a text table in the shape of the paper's Table I.
+pub fn table(summary: &Summary) -> String {
+    let mut rows: Vec<[String; 6]> = vec![[
+        "variant".into(),
+        "mode".into(),
+        "episodes".into(),
+        "success".into(),
+        "runtime (s, successes)".into(),
+        "VLA calls".into(),
+    ]];
+    let blocks: Vec<(&str, &BTreeMap<String, ModeSummary>)> = if summary.variants.is_empty() {
+        vec![("-", &summary.modes)]
+    } else {
+        summary.variants.iter().map(|(name, v)| (name.as_str(), &v.modes)).collect()
+    };
+    for (variant, modes) in blocks {
+        // VLA-only first, as the paper lists the baseline before VLAPS.
+        let mut ordered: Vec<(&String, &ModeSummary)> = modes.iter().collect();
+        ordered.sort_by_key(|(m, _)| *m != "vla_only");
+        for (mode, s) in ordered {
+            rows.push([
+                variant.to_string(),
+                mode.clone(),
+                s.episodes.to_string(),
+                format!("{:.1}% ({}/{})", 100.0 * s.success_rate, s.successes, s.episodes),
+                s.mean_runtime_s_success.map_or("-".into(), |t| format!("{t:.2}")),
+                format!("{:.1}", s.mean_vla_calls),
+            ]);
+        }
+    }
+    let widths: Vec<usize> = (0..6).map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0)).collect();
+    let mut out = String::new();
+    for (i, row) in rows.iter().enumerate() {
+        let cells: Vec<String> = row.iter().zip(&widths).map(|(cell, w)| format!("{cell:<w$}")).collect();
+        out.push_str(cells.join("  ").trim_end());
+        out.push('\n');
+        if i == 0 {
+            out.push_str(&widths.iter().map(|w| "-".repeat(*w)).collect::<Vec<_>>().join("  "));
+            out.push('\n');
+        }
+    }
+    out
+}
+
+/// A stable 64-bit FNV-1a hash as hex, for fingerprints that must not change
+/// between builds (std's hasher may).
+pub fn fingerprint(text: &str) -> String {
+    let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
+    for byte in text.bytes() {
+        hash ^= byte as u64;
+        hash = hash.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    format!("{hash:016x}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(variant: &str, mode: &str, success: bool, wall: f64) -> EpisodeRecord {
+        EpisodeRecord {
+            key: String::new(),
+            fingerprint: String::new(),
+            variant: variant.into(),
+            mode: mode.into(),
+            task: "t".into(),
+            init_state: 0,
+            seed: 0,
+            reused: false,
+            outcome: EpisodeOutcome { success, wall_time_s: wall, vla_calls: 4, ..Default::default() },
+        }
+    }
+
+    #[test]
+    fn success_rate_and_runtime_over_successes_only() {
+        let records = [record("", "vlaps", true, 2.0), record("", "vlaps", true, 4.0), record("", "vlaps", false, 100.0), record("", "vla_only", false, 1.0)];
+        let summary = summarize(&records, false);
+        let vlaps = &summary.modes["vlaps"];
+        assert_eq!((vlaps.episodes, vlaps.successes), (3, 2));
+        assert!((vlaps.success_rate - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(vlaps.mean_runtime_s_success, Some(3.0));
+        assert_eq!(summary.modes["vla_only"].mean_runtime_s_success, None);
+        assert!(summary.variants.is_empty());
+        let text = table(&summary);
+        assert!(text.contains("66.7% (2/3)") && text.contains("3.00"), "{text}");
+        assert!(text.find("vla_only").unwrap() < text.find("vlaps").unwrap());
+    }
+
+    #[test]
+    fn sweeps_get_one_block_per_variant() {
+        let records = [record("a=1", "vlaps", true, 1.0), record("a=2", "vlaps", false, 1.0)];
+        let summary = summarize(&records, true);
+        assert_eq!(summary.variants.len(), 2);
+        assert_eq!(summary.variants["a=1"].modes["vlaps"].successes, 1);
+        assert_eq!(summary.modes["vlaps"].episodes, 2);
+    }
+
+    #[test]
+    fn fingerprint_is_stable() {
+        assert_eq!(fingerprint(""), "cbf29ce484222325");
+        assert_eq!(fingerprint("a"), "af63dc4c8601ec8c");
+    }
+}
