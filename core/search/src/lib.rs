@@ -11,6 +11,7 @@ mod library;
 pub mod rng;
 pub mod sampling;
 mod search;
+pub mod testing;
 
 pub use components::{Policy, SearchError, Sim};
 pub use episode::{run_episode, EpisodeOutcome, EpisodeParts, EpisodeSettings, Mode};

@@ -35,8 +35,12 @@ pub fn sample_without_replacement(weights: &[f64], k: usize, rng: &mut Rng) -> V
         .collect();
     let k = k.min(keyed.len());
     // Larger key first; equal keys (only zero weights) by index, for determinism.
-    keyed.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+    let order = |a: &(f64, usize), b: &(f64, usize)| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1));
+    if k > 0 && k < keyed.len() {
+        keyed.select_nth_unstable_by(k - 1, order);
+    }
     keyed.truncate(k);
+    keyed.sort_by(order);
     keyed.into_iter().map(|(_, i)| i).collect()
 }
 

@@ -498,3 +498,185 @@ impl Tree<'_, '_, '_> {
         chunk[..take.min(chunk.len())].to_vec()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::library::Normalization;
+    use crate::testing::{l2, puct, ConstantVla, LineWorld};
+    use vlaps_plugin_api::ChunkShape;
+
+    const SHAPE: ChunkShape = ChunkShape { steps: 2, action_dim: 1 };
+
+    /// Library chunks move by 0.1, 0.2, ..., 0.8 per step.
+    fn library() -> ChunkLibrary {
+        let data: Vec<f32> = (1..=8).flat_map(|i| [i as f32 / 10.0; 2]).collect();
+        ChunkLibrary::new(SHAPE, data, Normalization::Identity, "test".into()).unwrap()
+    }
+
+    fn settings() -> SearchSettings {
+        SearchSettings {
+            iterations: 40,
+            candidates: 4,
+            max_depth: 5,
+            max_rollout_steps: 0,
+            chunk_steps: 2,
+            ..SearchSettings::default()
+        }
+    }
+
+    struct Fixture {
+        world: vlaps_plugin_api::WorldModelBox,
+        vla: vlaps_plugin_api::VlaBox,
+        distance: vlaps_plugin_api::ChunkDistanceBox,
+        selection: vlaps_plugin_api::SelectionRuleBox,
+        library: ChunkLibrary,
+    }
+
+    fn fixture(goal: Option<f64>) -> Fixture {
+        Fixture {
+            world: LineWorld::boxed(goal, 1),
+            vla: ConstantVla::boxed(vec![0.3, 0.3], SHAPE),
+            distance: l2(),
+            selection: puct(),
+            library: library(),
+        }
+    }
+
+    /// Runs `iterations` of a tree by hand and hands it to `inspect`.
+    fn with_tree(f: &mut Fixture, settings: &SearchSettings, iterations: u32, inspect: impl FnOnce(&mut Tree)) {
+        let mut sim = Sim::new(&mut f.world);
+        let mut policy = Policy::new(&mut f.vla);
+        let mut rng = Rng::new(9);
+        let parts = SearchParts { sim: &mut sim, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
+        let mut tree = Tree { parts, settings, rng: &mut rng, nodes: Vec::new(), solution: None, deadline: None };
+        let root_state = 0.0f64.to_le_bytes().to_vec();
+        tree.nodes.push(Node {
+            state: root_state, depth: 0, parent: None, edge_reward: 0.0, edge_steps: 0, terminal: false,
+            leaf_value: 0.0, visits: 0, value_sum: 0.0, vla_chunk: Vec::new(), candidates: Vec::new(),
+            expansion_order: Vec::new(), expanded: 0,
+        });
+        tree.set_candidates(0, vec![0.3, 0.3]);
+        for _ in 0..iterations {
+            tree.iterate("go right").unwrap();
+        }
+        inspect(&mut tree);
+    }
+
+    fn position(state: &[u8]) -> f64 {
+        f64::from_le_bytes(state.try_into().unwrap())
+    }
+
+    #[test]
+    fn candidates_include_the_vla_chunk_with_the_largest_prior() {
+        let mut f = fixture(None);
+        with_tree(&mut f, &settings(), 0, |tree| {
+            let root = &tree.nodes[0];
+            assert_eq!(root.candidates.len(), 4);
+            assert_eq!(root.candidates[0].actions, vec![0.3, 0.3]);
+            // psi = (1 - 0.1) softmax(-5 d) + 0.1 / 4 over the candidates' distances.
+            let distances: Vec<f64> = root
+                .candidates
+                .iter()
+                .map(|c| c.actions.iter().map(|a| ((a - 0.3) as f64).powi(2)).sum::<f64>().sqrt())
+                .collect();
+            let expected = sampling::epsilon_softmax(&distances, 5.0, 0.1);
+            for (c, p) in root.candidates.iter().zip(expected) {
+                assert!((c.prior - p).abs() < 1e-9, "{} vs {p}", c.prior);
+            }
+            assert_eq!(root.expansion_order[0], 0, "the VLA chunk (distance 0) expands first");
+            let mut drawn: Vec<_> = root.candidates.iter().map(|c| (c.actions[0] * 10.0).round() as i32).collect();
+            drawn.sort();
+            drawn.dedup();
+            assert_eq!(drawn.len(), 4, "candidates are distinct");
+        });
+    }
+
+    #[test]
+    fn each_child_belongs_to_its_candidate_index() {
+        let mut f = fixture(None);
+        let mut s = settings();
+        s.expansions_per_iteration = 3;
+        with_tree(&mut f, &s, 30, |tree| {
+            let mut checked = 0;
+            for (id, node) in tree.nodes.iter().enumerate() {
+                for (i, candidate) in node.candidates.iter().enumerate() {
+                    let Some(child) = candidate.child else { continue };
+                    assert_eq!(tree.nodes[child].parent, Some((id, i)));
+                    let moved = position(&tree.nodes[child].state) - position(&node.state);
+                    let expected: f32 = candidate.actions.iter().sum();
+                    assert!((moved - expected as f64).abs() < 1e-6, "child {child} of candidate {i}");
+                    checked += 1;
+                }
+                // Children were created in descending prior order.
+                let created: Vec<usize> = node.expansion_order[..node.expanded].to_vec();
+                let priors: Vec<f64> = created.iter().map(|&i| node.candidates[i].prior).collect();
+                assert!(priors.windows(2).all(|w| w[0] >= w[1]), "{priors:?}");
+            }
+            assert!(checked > 20);
+            // Visits add up: each iteration backs up one value per new child or leaf.
+            let root = &tree.nodes[0];
+            let child_visits: u32 = root.candidates.iter().filter_map(|c| c.child).map(|c| tree.nodes[c].visits).sum();
+            assert_eq!(child_visits, root.visits);
+        });
+    }
+
+    #[test]
+    fn backup_discounts_by_steps_per_edge() {
+        let mut f = fixture(None);
+        let mut s = settings();
+        s.gamma = 0.5;
+        with_tree(&mut f, &s, 0, |tree| {
+            // root -> a (reward 0.25, 2 steps) -> b (reward 1, 1 step)
+            for (parent, reward, steps) in [(0usize, 0.25, 2u32), (1, 1.0, 1)] {
+                let mut node = tree.nodes[parent].clone();
+                node.parent = Some((parent, 0));
+                node.edge_reward = reward;
+                node.edge_steps = steps;
+                tree.nodes.push(node);
+            }
+            tree.nodes[0].visits = 0;
+            tree.backup(2, 0.8);
+            // b: 1 + 0.5^1 * 0.8 = 1.4; a: 0.25 + 0.5^2 * 1.4 = 0.6; root: 0 + 1 * 0.6.
+            assert!((tree.nodes[2].value_sum - 1.4).abs() < 1e-12);
+            assert!((tree.nodes[1].value_sum - 0.6).abs() < 1e-12);
+            assert!((tree.nodes[0].value_sum - 0.6).abs() < 1e-12);
+            assert_eq!([tree.nodes[0].visits, tree.nodes[1].visits, tree.nodes[2].visits], [1, 1, 1]);
+        });
+    }
+
+    #[test]
+    fn a_simulated_success_returns_the_whole_plan() {
+        let mut f = fixture(Some(1.5));
+        let mut sim = Sim::new(&mut f.world);
+        let mut policy = Policy::new(&mut f.vla);
+        let parts = SearchParts { sim: &mut sim, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
+        let decision = search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), &mut Rng::new(1), None).unwrap();
+        assert!(decision.solved);
+        let reached: f32 = decision.actions.iter().sum();
+        assert!(reached as f64 >= 1.5, "plan reaches {reached}");
+        // Executing it in a fresh world succeeds on its last action.
+        let mut world = LineWorld::boxed(Some(1.5), 1);
+        let outcome = world.step(RSlice::from_slice(&decision.actions)).unwrap();
+        assert!(outcome.success);
+        assert_eq!(outcome.steps_executed as usize, decision.actions.len());
+    }
+
+    #[test]
+    fn without_success_the_most_visited_root_chunk_is_returned_and_runs_repeat() {
+        let run = |seed: u64| {
+            let mut f = fixture(None);
+            let mut sim = Sim::new(&mut f.world);
+            let mut policy = Policy::new(&mut f.vla);
+            let parts = SearchParts { sim: &mut sim, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
+            search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), &mut Rng::new(seed), None).unwrap()
+        };
+        let a = run(3);
+        assert!(!a.solved);
+        assert_eq!(a.stats.iterations, 40);
+        // With Q = 0, visits follow the prior, whose largest share is the VLA chunk's.
+        assert_eq!(a.actions, vec![0.3, 0.3]);
+        assert_eq!(a.actions, run(3).actions);
+        assert_eq!(a.stats.nodes, run(3).stats.nodes);
+    }
+}
