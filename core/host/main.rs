@@ -107,7 +107,7 @@ fn execute(args: Args) -> Result<(), Failure> {
         .iter()
         .map(prepare::prepare)
         .collect::<Result<Vec<_>>>()
-        .map_err(bad_input)?;
+        .map_err(|e| bad_input(e.context(config_path.display().to_string())))?;
     let planned = run::plan(&prepared).len();
     if args.check {
         let names: Vec<String> = prepared

@@ -188,11 +188,11 @@ pub fn run(prepared: &[Prepared], options: &RunOptions) -> Result<Summary> {
     });
     progress.done();
     if let Some(e) = first_error {
-        return Err(e.context(format!(
-            "run stopped; the {} finished episodes are kept in {} and the same command resumes",
+        return Err(anyhow!(
+            "{e:#}\nthe run stopped; its {} finished episodes are kept in {} and the same command resumes it",
             records.len(),
             episodes_path.display()
-        )));
+        ));
     }
 
     let order: HashMap<&str, usize> = planned.iter().enumerate().map(|(i, p)| (p.key.as_str(), i)).collect();

@@ -1,0 +1,152 @@
+//! Every kind of bad input ends in one clear error and a non-zero exit, never a panic.
+
+mod common;
+
+use std::path::Path;
+
+use common::{host, repo, scratch, toy_config};
+
+fn expect_error(args: &[&str], code: i32, needles: &[&str]) {
+    let result = host(args);
+    assert_eq!(result.code, code, "exit code for {args:?}\nstdout: {}\nstderr: {}", result.stdout, result.stderr);
+    for needle in needles {
+        assert!(result.stderr.contains(needle), "{args:?}: missing {needle:?} in:\n{}", result.stderr);
+    }
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> String {
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
+    path.display().to_string()
+}
+
+fn with_toy(dir: &Path, name: &str, extra: &str) -> String {
+    write(dir, name, &format!("extends = \"{}\"\n{extra}", toy_config()))
+}
+
+#[test]
+fn config_errors_name_the_file_line_and_key() {
+    let dir = scratch("errors-config");
+    let bad = write(&dir, "malformed.toml", "[search\niterations = 3\n");
+    expect_error(&["--config", &bad], 2, &["malformed.toml", "line 1"]);
+    let bad = with_toy(&dir, "unknown.toml", "[search]\nitrations = 3\n");
+    expect_error(&["--config", &bad], 2, &["unknown.toml", "line 3", "unknown field `itrations`", "iterations"]);
+    let bad = with_toy(&dir, "type.toml", "[episode]\nmax_steps = \"long\"\n");
+    expect_error(&["--config", &bad], 2, &["type.toml", "line 3", "invalid type"]);
+    let bad = with_toy(&dir, "value.toml", "[search]\nepsilon = -0.5\n");
+    expect_error(&["--config", &bad], 2, &["value.toml", "search.epsilon must be in [0, 1], found -0.5"]);
+    expect_error(&["--config", "no/such/file.toml"], 2, &["no/such/file.toml", "cannot read config"]);
+    expect_error(&["--config", &toy_config(), "--set", "search.alpha=1"], 2, &["unknown field `alpha`"]);
+    expect_error(&["--bogus"], 2, &["unexpected argument `--bogus`"]);
+    // A plugin's own table is checked by the plugin, and the host names the section.
+    expect_error(&["--config", &toy_config(), "--set", "world.config.speed=2"], 2, &["[world]", "unknown field `speed`"]);
+}
+
+#[test]
+fn plugin_errors_name_the_file_and_what_was_expected() {
+    let dir = scratch("errors-plugins");
+    let config = toy_config();
+    expect_error(
+        &["--config", &config, "--set", "distance.plugin=manhattan"],
+        2,
+        &["[distance] unknown plugin \"manhattan\"", "libvlaps_plugin_manhattan.so", "built-in plugins found:", "dtw", "euclidean"],
+    );
+    expect_error(
+        &["--config", &config, "--set", "world.plugin=./nowhere/libworld.so"],
+        2,
+        &["[world] plugin library not found", "nowhere/libworld.so"],
+    );
+    let junk = write(&dir, "libjunk.so", "not a shared library\n");
+    expect_error(&["--config", &config, "--set", &format!("vla.plugin={junk}")], 2, &["cannot load plugin library", "libjunk.so"]);
+    // A real shared library that is not a vlaps plugin.
+    let libm = ["/lib/x86_64-linux-gnu/libm.so.6", "/usr/lib/x86_64-linux-gnu/libm.so.6", "/lib64/libm.so.6"]
+        .into_iter()
+        .find(|p| Path::new(p).exists())
+        .expect("libm is installed");
+    expect_error(&["--config", &config, "--set", &format!("vla.plugin={libm}")], 2, &["is not a vlaps plugin", "libm.so.6"]);
+    expect_error(
+        &["--config", &config, "--set", "world.plugin=puct-prior"],
+        2,
+        &["is a selection-rule plugin", "[world] needs a world-model plugin"],
+    );
+}
+
+#[test]
+fn run_time_errors_stop_the_run_and_keep_finished_episodes() {
+    let out = scratch("errors-nan");
+    let config = toy_config();
+    expect_error(
+        &["--config", &config, "--out", out.to_str().unwrap(), "--set", "vla.config.emit_nan=true"],
+        1,
+        &["VLA: returned a non-finite action (NaN) in chunk 0, step 0, dimension 0", "vlaps-plugin-toy-vla", "the same command resumes it"],
+    );
+    assert!(out.join("episodes.jsonl").exists());
+}
+
+#[test]
+fn library_errors_name_the_file_and_the_shapes() {
+    let config = toy_config();
+    expect_error(
+        &["--config", &config, "--set", "vla.config.chunk_len=8", "--set", "search.chunk_steps=8"],
+        2,
+        &["library.npy", "library chunks are 4 steps x 2 action dims, but the VLA produces 8 x 2"],
+    );
+    expect_error(&["--config", &config, "--set", "library.path=missing.npy"], 2, &["missing.npy", "cannot read"]);
+    expect_error(
+        &["--config", &config, "--set", "search.chunk_steps=5"],
+        2,
+        &["search.chunk_steps = 5 is longer than the VLA's chunks (4 steps)"],
+    );
+    let dir = scratch("errors-library");
+    let not_npy = write(&dir, "lib.npy", "hello");
+    expect_error(&["--config", &config, "--set", &format!("library.path={not_npy}")], 2, &["lib.npy", "not a .npy file"]);
+}
+
+/// Builds a plugin against a copy of the interface crate with an older version
+/// number, as a plugin built against a previous release would be.
+#[test]
+fn a_plugin_built_against_another_interface_version_is_refused() {
+    let dir = scratch("errors-abi");
+    let api = dir.join("plugin-api");
+    std::fs::create_dir_all(api.join("src")).unwrap();
+    for file in ["lib.rs", "types.rs", "config.rs"] {
+        std::fs::copy(repo().join("core/plugin-api/src").join(file), api.join("src").join(file)).unwrap();
+    }
+    std::fs::write(
+        api.join("Cargo.toml"),
+        "[package]\nname = \"vlaps-plugin-api\"\nversion = \"0.0.9\"\nedition = \"2021\"\n\n[dependencies]\n\
+         abi_stable = \"0.11.3\"\nserde = { version = \"1\", features = [\"derive\"] }\ntoml = \"1.2\"\n",
+    )
+    .unwrap();
+    let plugin = dir.join("old-plugin");
+    std::fs::create_dir_all(plugin.join("src")).unwrap();
+    std::fs::write(
+        plugin.join("Cargo.toml"),
+        "[package]\nname = \"old-plugin\"\nversion = \"0.0.1\"\nedition = \"2021\"\n\n[lib]\ncrate-type = [\"cdylib\"]\n\n\
+         [dependencies]\nabi_stable = \"0.11.3\"\nvlaps-plugin-api = { path = \"../plugin-api\" }\n\n[workspace]\n",
+    )
+    .unwrap();
+    std::fs::copy(repo().join("plugins/euclidean/src/lib.rs"), plugin.join("src/lib.rs")).unwrap();
+    // Strip the unit tests and the serde config of the copied plugin: the fixture only needs to load.
+    let source = std::fs::read_to_string(plugin.join("src/lib.rs")).unwrap();
+    let source = source[..source.find("#[cfg(test)]").unwrap()]
+        .replace("use serde::Deserialize;\n", "")
+        .replace("#[derive(Deserialize)]\n#[serde(deny_unknown_fields)]\nstruct Config {}\n", "")
+        .replace("    let _: Config = parse_plugin_config(&context.config_toml)?;\n", "    let _ = context;\n")
+        .replace("parse_plugin_config, ", "");
+    std::fs::write(plugin.join("src/lib.rs"), source).unwrap();
+    let target = repo().join("target").join("abi-fixture");
+    let build = std::process::Command::new(env!("CARGO"))
+        .args(["build", "--offline", "--quiet", "--manifest-path"])
+        .arg(plugin.join("Cargo.toml"))
+        .env("CARGO_TARGET_DIR", &target)
+        .output()
+        .unwrap();
+    assert!(build.status.success(), "building the fixture failed:\n{}", String::from_utf8_lossy(&build.stderr));
+    let library = target.join("debug/libold_plugin.so");
+    expect_error(
+        &["--config", &toy_config(), "--set", &format!("distance.plugin={}", library.display())],
+        2,
+        &["libold_plugin.so", "plugin built against vlaps-plugin-api 0.0.9, this host has 0.1.0", "rebuild the plugin"],
+    );
+}

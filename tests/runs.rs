@@ -1,0 +1,161 @@
+//! End-to-end runs of `vlaps-host` on the toy fixtures.
+
+mod common;
+
+use common::{host, records, repo, scratch, summary, toy_config};
+
+#[test]
+fn toy_experiment_vlaps_beats_vla_only_by_30_points() {
+    let out = scratch("toy-default");
+    let result = host(&["--config", &toy_config(), "--out", out.to_str().unwrap()]);
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    let summary = summary(&out);
+    let vlaps = &summary["modes"]["vlaps"];
+    let vla_only = &summary["modes"]["vla_only"];
+    assert_eq!(vlaps["episodes"], 40);
+    assert_eq!(vla_only["episodes"], 40);
+    let gain = vlaps["success_rate"].as_f64().unwrap() - vla_only["success_rate"].as_f64().unwrap();
+    assert!(gain >= 0.30, "VLAPS gains only {:.0} points:\n{}", gain * 100.0, result.stdout);
+    // The table is printed, and run.json records what the results depend on.
+    assert!(result.stdout.contains("vla_only") && result.stdout.contains("vlaps"), "{}", result.stdout);
+    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    assert!(info["git_revision"].as_str().unwrap().len() >= 7);
+    let plugins = info["variants"][0]["plugins"].as_array().unwrap();
+    let names: Vec<&str> = plugins.iter().map(|p| p["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["vlaps-plugin-toy-world", "vlaps-plugin-toy-vla", "vlaps-plugin-euclidean", "vlaps-plugin-puct-prior"]);
+    assert!(plugins.iter().all(|p| p["version"] == "0.1.0"));
+    assert_eq!(info["variants"][0]["seeds"], serde_json::json!([0]));
+    assert_eq!(info["variants"][0]["config"]["search"]["iterations"], 100);
+    // Each record carries the per-episode measurements.
+    let first = &records(&out)[0];
+    for key in ["mode", "task", "init_state", "seed", "success", "steps", "vla_calls", "sim_steps", "nodes", "max_depth"] {
+        assert!(first.get(key).is_some(), "record lacks {key}: {first}");
+    }
+}
+
+#[test]
+fn same_config_and_seed_give_the_same_results_whatever_the_workers() {
+    let small = ["--set", "experiment.init_states=\"0..6\"", "--set", "search.iterations=40"];
+    let (a, b) = (scratch("determinism-a"), scratch("determinism-b"));
+    let config = toy_config();
+    let mut args_a = vec!["--config", config.as_str(), "--out", a.to_str().unwrap(), "--set", "experiment.workers=1"];
+    args_a.extend(small);
+    let mut args_b = vec!["--config", config.as_str(), "--out", b.to_str().unwrap(), "--set", "experiment.workers=2"];
+    args_b.extend(small);
+    assert_eq!(host(&args_a).code, 0);
+    assert_eq!(host(&args_b).code, 0);
+    let (ra, rb) = (records(&a), records(&b));
+    assert_eq!(ra.len(), 24);
+    assert_eq!(ra, rb);
+    // Another seed changes the episodes.
+    let c = scratch("determinism-c");
+    let mut args_c = vec!["--config", config.as_str(), "--out", c.to_str().unwrap(), "--set", "experiment.seeds=[1]"];
+    args_c.extend(small);
+    assert_eq!(host(&args_c).code, 0);
+    let steps = |r: &[serde_json::Value]| r.iter().map(|x| x["steps"].as_u64().unwrap()).collect::<Vec<_>>();
+    assert_ne!(steps(&ra), steps(&records(&c)));
+}
+
+#[test]
+fn an_interrupted_run_resumes_without_losing_or_repeating_episodes() {
+    let small = ["--set", "experiment.init_states=\"0..5\"", "--set", "search.iterations=40"];
+    let config = toy_config();
+    let full = scratch("resume-full");
+    let mut args = vec!["--config", config.as_str(), "--out", full.to_str().unwrap()];
+    args.extend(small);
+    assert_eq!(host(&args).code, 0);
+    let expected = records(&full);
+    assert_eq!(expected.len(), 20);
+
+    // Keep the first 7 lines and a torn eighth, as a killed run leaves them.
+    let cut = scratch("resume-cut");
+    std::fs::copy(full.join("run.json"), cut.join("run.json")).unwrap();
+    let text = std::fs::read_to_string(full.join("episodes.jsonl")).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    let torn = format!("{}\n{}", lines[..7].join("\n"), &lines[7][..lines[7].len() / 2]);
+    std::fs::write(cut.join("episodes.jsonl"), torn).unwrap();
+    let mut args = vec!["--config", config.as_str(), "--out", cut.to_str().unwrap()];
+    args.extend(small);
+    let resumed = host(&args);
+    assert_eq!(resumed.code, 0, "{}", resumed.stderr);
+    assert!(resumed.stderr.contains("resuming: 7 of 20"), "{}", resumed.stderr);
+    assert_eq!(records(&cut), expected);
+
+    // A different experiment in the same directory is refused, not mixed in.
+    let mut args = vec!["--config", config.as_str(), "--out", cut.to_str().unwrap(), "--set", "search.iterations=41"];
+    args.extend(&small[..2]);
+    let refused = host(&args);
+    assert_ne!(refused.code, 0);
+    assert!(refused.stderr.contains("different experiment"), "{}", refused.stderr);
+}
+
+#[test]
+fn a_sweep_runs_every_variant_and_tabulates_them() {
+    let out = scratch("sweep");
+    let config = out.join("sweep.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "extends = \"{}\"\n[experiment]\ninit_states = \"0..4\"\n[search]\niterations = 30\n\
+             [sweep]\n\"distance.plugin\" = [\"euclidean\", \"dtw\"]\n\"selection.plugin\" = [\"puct-prior\", \"puct-value\"]\n",
+            repo().join("configs/toy.toml").display()
+        ),
+    )
+    .unwrap();
+    let result = host(&["--config", config.to_str().unwrap(), "--out", out.join("run").to_str().unwrap()]);
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    let summary = summary(&out.join("run"));
+    let variants = summary["variants"].as_object().unwrap();
+    assert_eq!(variants.len(), 4);
+    for name in [
+        "distance.plugin=euclidean, selection.plugin=puct-prior",
+        "distance.plugin=dtw, selection.plugin=puct-value",
+    ] {
+        assert_eq!(variants[name]["modes"]["vlaps"]["episodes"], 8, "{name}");
+        assert_eq!(variants[name]["modes"]["vla_only"]["episodes"], 8, "{name}");
+        assert!(result.stdout.contains(name), "{}", result.stdout);
+    }
+    // VLA-only does not depend on the swept keys: it ran once and was reused.
+    let records = records(&out.join("run"));
+    let reused = records.iter().filter(|r| r["mode"] == "vla_only" && r["reused"] == true).count();
+    assert_eq!(reused, 3 * 8);
+    assert_eq!(summary["modes"]["vlaps"]["episodes"], 32);
+}
+
+#[test]
+fn an_unstable_simulation_fails_the_episode_and_the_run_goes_on() {
+    let out = scratch("unstable");
+    let result = host(&[
+        "--config", &toy_config(), "--out", out.to_str().unwrap(),
+        "--set", "experiment.init_states=[0, 1]", "--set", "world.config.unstable_at_step=6",
+    ]);
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    let records = records(&out);
+    assert_eq!(records.len(), 8);
+    for r in &records {
+        assert_eq!(r["success"], false);
+        assert!(r["failure"].as_str().unwrap().contains("unstable"), "{r}");
+    }
+}
+
+#[test]
+fn check_validates_without_running() {
+    let result = host(&["check", "--config", &toy_config()]);
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    assert!(result.stdout.contains("ok: 1 variant(s), 80 episodes"), "{}", result.stdout);
+    assert!(result.stdout.contains("world-model vlaps-plugin-toy-world 0.1.0"), "{}", result.stdout);
+}
+
+#[test]
+fn the_example_plugin_loads_as_a_third_party_distance() {
+    let out = scratch("example-plugin");
+    let result = host(&[
+        "--config", &toy_config(), "--out", out.to_str().unwrap(),
+        "--set", "distance.plugin=example-manhattan", "--set", "distance.config.weights=[1.0, 2.0]",
+        "--set", "experiment.init_states=[0, 1]", "--set", "experiment.modes=[\"vlaps\"]",
+    ]);
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["variants"][0]["plugins"][2]["name"], "vlaps-plugin-example-manhattan");
+    assert_eq!(summary(&out)["modes"]["vlaps"]["episodes"], 4);
+}
