@@ -1,0 +1,353 @@
+//! `mujoco`: the MuJoCo world model.
+//!
+//! A task is an MJCF scene, its initial states and a goal made of LIBERO's
+//! predicates. The state of a node is MuJoCo's `mjSTATE_FULLPHYSICS |
+//! mjSTATE_WARMSTART` plus the controller's own state (goals, gripper ramp), so
+//! restoring a state and replaying a chunk reproduces qpos bit for bit. Copies
+//! (`fork`) share the compiled `MjModel`.
+
+mod config;
+mod control;
+mod linalg;
+mod predicates;
+mod render;
+mod scene;
+
+use std::path::PathBuf;
+use std::sync::{Arc, OnceLock};
+
+use abi_stable::sabi_trait::TD_Opaque;
+use abi_stable::std_types::{RResult, RSlice, RString, RVec};
+use mujoco_rs::mujoco_c::mju_mat2Quat;
+use mujoco_rs::prelude::*;
+use vlaps_plugin_api::{
+    export_plugin, parse_plugin_config, Image, NamedVector, Observation, PluginContext, PluginInstance, PluginKind,
+    StepOutcome, TaskInfo, WorldInfo, WorldModel, WorldModelBox, WorldModel_TO,
+};
+
+pub use config::Config;
+use control::Controller;
+use scene::{InitStates, Scene};
+
+const STATE_SPEC: u32 = MjtState::mjSTATE_FULLPHYSICS as u32 | MjtState::mjSTATE_WARMSTART as u32;
+const STATE_MAGIC: u32 = 0x4a4d_4c56; // "VLMJ"
+
+type Data = MjData<Arc<MjModel>>;
+
+/// Everything all copies of the world share: the config and each task's scene,
+/// compiled on first use.
+struct Shared {
+    config: Config,
+    base_dir: PathBuf,
+    init_states: Vec<InitStates>,
+    scenes: Vec<OnceLock<Result<Arc<Scene>, String>>>,
+}
+
+impl Shared {
+    fn scene(&self, task: usize) -> Result<Arc<Scene>, String> {
+        self.scenes[task]
+            .get_or_init(|| {
+                Scene::load(&self.config, &self.config.tasks[task], &self.base_dir, self.init_states[task].clone()).map(Arc::new)
+            })
+            .clone()
+    }
+}
+
+/// The task being simulated.
+struct Active {
+    task: usize,
+    scene: Arc<Scene>,
+    data: Data,
+    controller: Controller,
+    /// Whether positions and contacts match the state (false after a restore).
+    derived_current: bool,
+    action: Vec<f64>,
+}
+
+pub struct MujocoWorld {
+    shared: Arc<Shared>,
+    active: Active,
+}
+
+impl MujocoWorld {
+    pub fn new(config: Config, base_dir: PathBuf) -> Result<Self, String> {
+        if config.tasks.is_empty() {
+            return Err("`tasks` needs at least one task".into());
+        }
+        let init_states = config.tasks.iter().map(|t| InitStates::read(t, &base_dir)).collect::<Result<Vec<_>, _>>()?;
+        for task in &config.tasks {
+            let scene = base_dir.join(&task.scene);
+            if !scene.is_file() {
+                return Err(format!("task '{}': scene file not found: {}", task.name, scene.display()));
+            }
+        }
+        let scenes = config.tasks.iter().map(|_| OnceLock::new()).collect();
+        let shared = Arc::new(Shared { config, base_dir, init_states, scenes });
+        let active = Self::activate(&shared, 0)?;
+        let mut world = MujocoWorld { shared, active };
+        world.reset_to(0, 0)?;
+        Ok(world)
+    }
+
+    fn activate(shared: &Arc<Shared>, task: usize) -> Result<Active, String> {
+        let scene = shared.scene(task)?;
+        let controller = Controller::new(&scene.model, &shared.config.controller)
+            .map_err(|e| format!("task '{}' controller: {e}", shared.config.tasks[task].name))?;
+        let data = MjData::new(scene.model.clone());
+        Ok(Active { task, scene, data, controller, derived_current: false, action: Vec::new() })
+    }
+
+    fn switch_to(&mut self, task: usize) -> Result<(), String> {
+        if task >= self.shared.config.tasks.len() {
+            return Err(format!("task index {task} out of range ({} tasks)", self.shared.config.tasks.len()));
+        }
+        if self.active.task != task {
+            self.active = Self::activate(&self.shared, task)?;
+        }
+        Ok(())
+    }
+
+    fn reset_to(&mut self, task: usize, init_state: usize) -> Result<(), String> {
+        self.switch_to(task)?;
+        let a = &mut self.active;
+        let count = a.scene.init_states.len();
+        if init_state >= count {
+            return Err(format!("initial state {init_state} out of range (task has {count})"));
+        }
+        let model = a.scene.model.clone();
+        let (nq, nv) = (model.ffi().nq as usize, model.ffi().nv as usize);
+        match &a.scene.init_states {
+            InitStates::Rows { width, rows, .. } => {
+                a.data.reset();
+                let row = &rows[init_state * width..(init_state + 1) * width];
+                // SAFETY: writing plain numbers into mjData's time field.
+                unsafe { a.data.ffi_mut().time = row[0] };
+                a.data.qpos_mut().copy_from_slice(&row[1..1 + nq]);
+                a.data.qvel_mut().copy_from_slice(&row[1 + nq..1 + nq + nv]);
+            }
+            InitStates::Keyframe(None) => a.data.reset(),
+            InitStates::Keyframe(Some(key)) => {
+                let id = model.name_to_id(MjtObjBase::mjOBJ_KEY, key).expect("checked at load");
+                a.data.reset_keyframe(id).map_err(|e| format!("keyframe '{key}': {e}"))?;
+            }
+        }
+        a.data.forward();
+        a.controller.reset(&a.data);
+        a.derived_current = true;
+        Ok(())
+    }
+
+    fn warnings(data: &Data) -> i32 {
+        let w = data.warning();
+        [MjtWarning::mjWARN_BADQACC, MjtWarning::mjWARN_BADQPOS, MjtWarning::mjWARN_BADQVEL]
+            .iter()
+            .map(|&k| w[k as usize].number)
+            .sum()
+    }
+
+    /// One control step: `substeps` physics steps under one action.
+    /// Returns why the simulation failed, if it did.
+    fn control_step(&mut self, action: &[f32]) -> Option<String> {
+        let a = &mut self.active;
+        a.action.clear();
+        a.action.extend(action.iter().map(|&x| x as f64));
+        for substep in 0..a.scene.substeps {
+            a.data.forward();
+            if substep == 0 {
+                a.controller.set_goal(&a.data, &a.action);
+            }
+            a.controller.apply(&mut a.data, &a.action);
+            let before = Self::warnings(&a.data);
+            a.data.step();
+            if Self::warnings(&a.data) > before || a.data.qpos().iter().any(|q| !q.is_finite()) {
+                return Some(format!(
+                    "simulation unstable at t = {:.3} s: MuJoCo reported bad accelerations or positions (the state was reset by MuJoCo)",
+                    a.data.time()
+                ));
+            }
+        }
+        a.derived_current = true;
+        None
+    }
+
+    fn ensure_derived(&mut self) {
+        if !self.active.derived_current {
+            self.active.data.forward();
+            self.active.derived_current = true;
+        }
+    }
+
+    fn observation(&mut self, images: &[RString]) -> Result<Observation, String> {
+        self.ensure_derived();
+        let a = &mut self.active;
+        let model = a.scene.model.clone();
+        let vector = |name: &str, values: Vec<f64>| NamedVector {
+            name: name.into(),
+            values: values.into_iter().map(|v| v as f32).collect(),
+        };
+        let mut vectors = Vec::new();
+        if let Some(site) = a.controller.site() {
+            let pos = a.data.site_xpos()[site];
+            let quat = mat_to_quat(&a.data.site_xmat()[site]);
+            vectors.push(vector("eef_pos", pos.to_vec()));
+            vectors.push(vector("eef_quat", wxyz_to_xyzw(quat).to_vec()));
+            vectors.push(vector("eef_axis_angle", axis_angle(quat).to_vec()));
+        }
+        if let Some(gripper) = &a.controller.gripper {
+            let qpos: Vec<f64> = gripper.joints(&model).iter().map(|&i| a.data.qpos()[i]).collect();
+            vectors.push(vector("gripper_qpos", qpos));
+        }
+        for (name, body) in &a.scene.objects {
+            vectors.push(vector(&format!("object_pos/{name}"), a.data.xpos()[*body].to_vec()));
+            vectors.push(vector(&format!("object_quat/{name}"), wxyz_to_xyzw(a.data.xquat()[*body]).to_vec()));
+        }
+        let mut rendered = Vec::new();
+        for name in images {
+            let camera = a.scene.cameras.iter().find(|c| c.name == name.as_str()).ok_or_else(|| {
+                let known: Vec<&str> = a.scene.cameras.iter().map(|c| c.name.as_str()).collect();
+                format!("camera '{name}' is not in observation.cameras (configured: {})", if known.is_empty() { "none".into() } else { known.join(", ") })
+            })?;
+            let pixels = render::render(&mut a.data, camera.id, camera.height, camera.width)?;
+            rendered.push(Image { name: name.clone(), height: camera.height, width: camera.width, pixels: pixels.into() });
+        }
+        Ok(Observation { images: rendered.into(), vectors: vectors.into() })
+    }
+
+    fn save(&self) -> Vec<u8> {
+        let a = &self.active;
+        let model = &a.scene.model;
+        let physics_len = model.state_size(STATE_SPEC);
+        let mut values = vec![0.0; physics_len];
+        a.data.read_state_into(STATE_SPEC, &mut values);
+        a.controller.save(&mut values);
+        let mut bytes = Vec::with_capacity(12 + values.len() * 8);
+        bytes.extend_from_slice(&STATE_MAGIC.to_le_bytes());
+        bytes.extend_from_slice(&(a.task as u32).to_le_bytes());
+        bytes.extend_from_slice(&(physics_len as u32).to_le_bytes());
+        for v in values {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+        bytes
+    }
+
+    fn restore(&mut self, bytes: &[u8]) -> Result<(), String> {
+        let word = |i: usize| bytes.get(i * 4..i * 4 + 4).map(|b| u32::from_le_bytes(b.try_into().unwrap()));
+        if word(0) != Some(STATE_MAGIC) {
+            return Err("not a state saved by the mujoco world model".into());
+        }
+        let (task, physics_len) = (word(1).unwrap_or(0) as usize, word(2).unwrap_or(0) as usize);
+        self.switch_to(task)?;
+        let a = &mut self.active;
+        let expected = a.scene.model.state_size(STATE_SPEC) + a.controller.state_len();
+        let values: Vec<f64> = bytes[12..].chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap())).collect();
+        if physics_len != a.scene.model.state_size(STATE_SPEC) || values.len() != expected {
+            return Err(format!("a saved state of {} values does not fit this scene ({expected} expected)", values.len()));
+        }
+        a.data.set_state(&values[..physics_len], STATE_SPEC).map_err(|e| format!("restoring the MuJoCo state: {e}"))?;
+        a.controller.load(&values[physics_len..]);
+        a.derived_current = false;
+        Ok(())
+    }
+}
+
+fn mat_to_quat(mat: &[f64; 9]) -> [f64; 4] {
+    let mut quat = [0.0; 4];
+    // SAFETY: mju_mat2Quat reads 9 and writes 4 numbers.
+    unsafe { mju_mat2Quat(&mut quat, mat) };
+    quat
+}
+
+/// robosuite reports quaternions as (x, y, z, w); MuJoCo stores (w, x, y, z).
+fn wxyz_to_xyzw(q: [f64; 4]) -> [f64; 4] {
+    [q[1], q[2], q[3], q[0]]
+}
+
+/// robosuite's `quat2axisangle`.
+fn axis_angle(wxyz: [f64; 4]) -> [f64; 3] {
+    let w = wxyz[0].clamp(-1.0, 1.0);
+    let den = (1.0 - w * w).sqrt();
+    if den < 1e-12 {
+        return [0.0; 3];
+    }
+    let scale = 2.0 * w.acos() / den;
+    [wxyz[1] * scale, wxyz[2] * scale, wxyz[3] * scale]
+}
+
+impl WorldModel for MujocoWorld {
+    fn info(&self) -> WorldInfo {
+        let action_dim = self.active.controller.action_dim() as u32;
+        let tasks = self
+            .shared
+            .config
+            .tasks
+            .iter()
+            .zip(&self.shared.init_states)
+            .map(|(t, s)| TaskInfo { name: t.name.as_str().into(), instruction: t.instruction.as_str().into(), num_init_states: s.len() as u32 })
+            .collect();
+        WorldInfo { action_dim, tasks }
+    }
+
+    fn reset(&mut self, task: u32, init_state: u32) -> RResult<(), RString> {
+        self.reset_to(task as usize, init_state as usize).map_err(RString::from).into()
+    }
+
+    fn save_state(&self) -> RResult<RVec<u8>, RString> {
+        RResult::ROk(self.save().into())
+    }
+
+    fn restore_state(&mut self, state: RSlice<'_, u8>) -> RResult<(), RString> {
+        self.restore(&state).map_err(RString::from).into()
+    }
+
+    fn step(&mut self, actions: RSlice<'_, f32>) -> RResult<StepOutcome, RString> {
+        let dim = self.active.controller.action_dim();
+        if actions.len() % dim != 0 {
+            return RResult::RErr(format!("{} values is not a whole number of {dim}-D actions", actions.len()).into());
+        }
+        if let Some(bad) = actions.iter().find(|x| !x.is_finite()) {
+            return RResult::RErr(format!("action value {bad} is not finite").into());
+        }
+        let mut executed = 0;
+        for action in actions.chunks_exact(dim) {
+            if let Some(reason) = self.control_step(action) {
+                return RResult::ROk(StepOutcome::failed(reason, executed));
+            }
+            executed += 1;
+            if self.active.scene.goal.holds(&self.active.data) {
+                return RResult::ROk(StepOutcome { reward: 1.0, success: true, terminal: true, steps_executed: executed, failure: None.into() });
+            }
+        }
+        RResult::ROk(StepOutcome { reward: 0.0, success: false, terminal: false, steps_executed: executed, failure: None.into() })
+    }
+
+    fn observe(&mut self, images: RSlice<'_, RString>) -> RResult<Observation, RString> {
+        self.observation(&images).map_err(RString::from).into()
+    }
+
+    fn instruction(&self) -> RString {
+        self.shared.config.tasks[self.active.task].instruction.as_str().into()
+    }
+
+    fn fork(&self) -> RResult<WorldModelBox, RString> {
+        let copy = MujocoWorld::activate(&self.shared, self.active.task).and_then(|active| {
+            let mut world = MujocoWorld { shared: self.shared.clone(), active };
+            world.restore(&self.save())?;
+            Ok(world)
+        });
+        match copy {
+            Ok(world) => RResult::ROk(WorldModel_TO::from_value(world, TD_Opaque)),
+            Err(e) => RResult::RErr(e.into()),
+        }
+    }
+}
+
+fn create(context: &PluginContext) -> Result<PluginInstance, String> {
+    let config: Config = parse_plugin_config(&context.config_toml)?;
+    let world = MujocoWorld::new(config, PathBuf::from(context.base_dir.as_str()))?;
+    Ok(PluginInstance::WorldModel(WorldModel_TO::from_value(world, TD_Opaque)))
+}
+
+export_plugin!(PluginKind::WorldModel, create);
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,183 @@
+//! Task predicates with LIBERO's semantics (LIBERO's `envs/predicates/` and
+//! `envs/object_states/base_object_states.py`), on MuJoCo ids.
+
+use mujoco_rs::prelude::*;
+
+use crate::config::PredicateConfig;
+use crate::control::find;
+
+type Data = MjData<std::sync::Arc<MjModel>>;
+
+/// The geoms of a body and all bodies below it: what "contact with an object" means.
+#[derive(Debug, Clone)]
+struct Subtree {
+    body: usize,
+    geoms: Vec<bool>,
+}
+
+impl Subtree {
+    fn new(model: &MjModel, body: usize) -> Self {
+        let parents = model.body_parentid();
+        let in_subtree = |mut b: usize| loop {
+            if b == body {
+                return true;
+            }
+            if b == 0 {
+                return false;
+            }
+            b = parents[b] as usize;
+        };
+        let geoms = model.geom_bodyid().iter().map(|&b| in_subtree(b as usize)).collect();
+        Subtree { body, geoms }
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Threshold {
+    Above(f64),
+    AtLeast(f64),
+    Below(f64),
+}
+
+impl Threshold {
+    fn holds(&self, q: f64) -> bool {
+        match *self {
+            Threshold::Above(t) => q > t,
+            Threshold::AtLeast(t) => q >= t,
+            Threshold::Below(t) => q < t,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Predicate {
+    OnObject { object: Subtree, target: Subtree },
+    OnRegion { object: Subtree, site: usize, fixture: Option<Subtree> },
+    In { object: Subtree, site: usize },
+    AnyJoint { qpos: Vec<usize>, threshold: Threshold },
+    AllJoints { qpos: Vec<usize>, threshold: Threshold },
+    Up { object: usize, height: f64 },
+}
+
+/// The goal of a task: all predicates hold.
+#[derive(Debug, Clone)]
+pub struct Goal(Vec<Predicate>);
+
+fn threshold(above: Option<f64>, below: Option<f64>, what: &str) -> Result<Threshold, String> {
+    match (above, below) {
+        (Some(a), None) => Ok(Threshold::Above(a)),
+        (None, Some(b)) => Ok(Threshold::Below(b)),
+        _ => Err(format!("{what} needs exactly one of `above` and `below`")),
+    }
+}
+
+impl Goal {
+    pub fn compile(model: &MjModel, specs: &[PredicateConfig]) -> Result<Self, String> {
+        let body = |name: &str| find(model, MjtObjBase::mjOBJ_BODY, name, "body");
+        let subtree = |name: &str| body(name).map(|b| Subtree::new(model, b));
+        let joints = |names: &[String]| {
+            names
+                .iter()
+                .map(|j| find(model, MjtObjBase::mjOBJ_JOINT, j, "joint").map(|id| model.jnt_qposadr()[id] as usize))
+                .collect::<Result<Vec<_>, _>>()
+        };
+        let predicates = specs
+            .iter()
+            .map(|spec| {
+                Ok(match spec {
+                    PredicateConfig::On { object, target } => {
+                        let object = subtree(object)?;
+                        match model.name_to_id(MjtObjBase::mjOBJ_BODY, target) {
+                            Some(b) => Predicate::OnObject { object, target: Subtree::new(model, b) },
+                            None => {
+                                let site = model.name_to_id(MjtObjBase::mjOBJ_SITE, target).ok_or_else(|| {
+                                    format!("On: the scene has no body or site named '{target}'")
+                                })?;
+                                let parent = model.site_bodyid()[site] as usize;
+                                let fixture = (parent != 0).then(|| Subtree::new(model, parent));
+                                Predicate::OnRegion { object, site, fixture }
+                            }
+                        }
+                    }
+                    PredicateConfig::In { object, region } => {
+                        Predicate::In { object: subtree(object)?, site: find(model, MjtObjBase::mjOBJ_SITE, region, "site")? }
+                    }
+                    PredicateConfig::Open { joints: j, above, below } => {
+                        Predicate::AnyJoint { qpos: joints(j)?, threshold: threshold(*above, *below, "open")? }
+                    }
+                    PredicateConfig::Close { joints: j, above, below } => {
+                        Predicate::AllJoints { qpos: joints(j)?, threshold: threshold(*above, *below, "close")? }
+                    }
+                    PredicateConfig::TurnOn { joints: j, threshold } => {
+                        Predicate::AnyJoint { qpos: joints(j)?, threshold: Threshold::AtLeast(*threshold) }
+                    }
+                    PredicateConfig::TurnOff { joints: j, threshold } => {
+                        Predicate::AllJoints { qpos: joints(j)?, threshold: Threshold::Below(*threshold) }
+                    }
+                    PredicateConfig::Up { object, height } => Predicate::Up { object: body(object)?, height: *height },
+                })
+            })
+            .collect::<Result<Vec<_>, String>>()?;
+        if predicates.is_empty() {
+            return Err("a task's goal needs at least one predicate".into());
+        }
+        Ok(Goal(predicates))
+    }
+
+    /// Whether every predicate holds in `data` (positions and contacts as last computed).
+    pub fn holds(&self, data: &Data) -> bool {
+        self.0.iter().all(|p| p.holds(data))
+    }
+}
+
+fn in_contact(data: &Data, a: &Subtree, b: &Subtree) -> bool {
+    data.contact().iter().any(|c| {
+        let (g1, g2) = (c.geom[0] as usize, c.geom[1] as usize);
+        (a.geoms[g1] && b.geoms[g2]) || (a.geoms[g2] && b.geoms[g1])
+    })
+}
+
+/// `R p` with R row-major: LIBERO rotates the offset by the site's xmat as stored.
+fn rotate(r: &[f64; 9], p: [f64; 3]) -> [f64; 3] {
+    [
+        r[0] * p[0] + r[1] * p[1] + r[2] * p[2],
+        r[3] * p[0] + r[4] * p[1] + r[5] * p[2],
+        r[6] * p[0] + r[7] * p[1] + r[8] * p[2],
+    ]
+}
+
+impl Predicate {
+    fn holds(&self, data: &Data) -> bool {
+        let model: &MjModel = data.model();
+        match self {
+            Predicate::OnObject { object, target } => {
+                let (a, b) = (data.xpos()[object.body], data.xpos()[target.body]);
+                b[2] <= a[2] && in_contact(data, target, object) && ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() < 0.03
+            }
+            Predicate::OnRegion { object, site, fixture } => {
+                let p = data.xpos()[object.body];
+                let s = data.site_xpos()[*site];
+                let size = model.site_size()[*site];
+                let d = rotate(&data.site_xmat()[*site], [p[0] - s[0], p[1] - s[1], p[2] - s[2]]);
+                let within = size[2] - 0.005 < d[2]
+                    && d[2] < size[2] + 0.10
+                    && d[0].abs() < size[0]
+                    && d[1].abs() < size[1];
+                within && fixture.as_ref().is_none_or(|f| in_contact(data, f, object))
+            }
+            Predicate::In { object, site } => {
+                let p = data.xpos()[object.body];
+                let s = data.site_xpos()[*site];
+                let size = model.site_size()[*site];
+                let extent = rotate(&data.site_xmat()[*site], size).map(f64::abs);
+                (0..3).all(|k| {
+                    let low = s[k] - extent[k] - if k == 2 { 0.01 } else { 0.0 };
+                    low < p[k] && p[k] < s[k] + extent[k]
+                })
+            }
+            Predicate::AnyJoint { qpos, threshold } => qpos.iter().any(|&a| threshold.holds(data.qpos()[a])),
+            Predicate::AllJoints { qpos, threshold } => qpos.iter().all(|&a| threshold.holds(data.qpos()[a])),
+            Predicate::Up { object, height } => data.xpos()[*object][2] >= *height,
+        }
+    }
+}

@@ -1,0 +1,113 @@
+//! A task's compiled scene: the shared `MjModel` and the ids the world needs.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use mujoco_rs::prelude::*;
+
+use crate::config::{Config, TaskConfig};
+use crate::control::find;
+use crate::predicates::Goal;
+
+#[derive(Debug, Clone)]
+pub struct Camera {
+    pub name: String,
+    pub id: usize,
+    pub height: u32,
+    pub width: u32,
+}
+
+/// What every copy of a task's world shares.
+pub struct Scene {
+    pub model: Arc<MjModel>,
+    pub init_states: InitStates,
+    pub goal: Goal,
+    pub cameras: Vec<Camera>,
+    pub objects: Vec<(String, usize)>,
+    pub substeps: u32,
+}
+
+/// A task's initial states, read when the plugin starts (they give `num_init_states`).
+#[derive(Debug, Clone)]
+pub enum InitStates {
+    /// Rows of `[time, qpos, qvel]`.
+    Rows { path: PathBuf, width: usize, rows: Vec<f64> },
+    /// One state: this keyframe, or the model's defaults.
+    Keyframe(Option<String>),
+}
+
+impl InitStates {
+    pub fn read(task: &TaskConfig, base_dir: &Path) -> Result<Self, String> {
+        match &task.init_states {
+            None => Ok(InitStates::Keyframe(task.keyframe.clone())),
+            Some(path) => {
+                let path = base_dir.join(path);
+                let array = vlaps_npy::read(&path).map_err(|e| e.to_string())?;
+                let [n, width] = array.shape[..] else {
+                    return Err(format!("{}: initial states must have shape (N, 1 + nq + nv), found {:?}", path.display(), array.shape));
+                };
+                if n == 0 {
+                    return Err(format!("{}: no initial states", path.display()));
+                }
+                Ok(InitStates::Rows { path, width, rows: array.data })
+            }
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        match self {
+            InitStates::Rows { width, rows, .. } => rows.len() / width,
+            InitStates::Keyframe(_) => 1,
+        }
+    }
+}
+
+impl Scene {
+    pub fn load(config: &Config, task: &TaskConfig, base_dir: &Path, init_states: InitStates) -> Result<Self, String> {
+        let path = base_dir.join(&task.scene);
+        if !path.is_file() {
+            return Err(format!("task '{}': scene file not found: {}", task.name, path.display()));
+        }
+        let mut model = MjModel::from_xml(&path).map_err(|e| format!("{}: MuJoCo cannot load this scene: {e}", path.display()))?;
+        let timestep = model.opt().timestep;
+        let substeps = config.substeps.unwrap_or_else(|| (config.control_period / timestep).round().max(1.0) as u32);
+
+        let mut cameras = Vec::new();
+        for (name, &[height, width]) in &config.observation.cameras {
+            let id = find(&model, MjtObjBase::mjOBJ_CAMERA, name, "camera")?;
+            cameras.push(Camera { name: name.clone(), id, height, width });
+        }
+        let global = &mut model.vis_mut().global;
+        global.offwidth = global.offwidth.max(cameras.iter().map(|c| c.width as i32).max().unwrap_or(0));
+        global.offheight = global.offheight.max(cameras.iter().map(|c| c.height as i32).max().unwrap_or(0));
+        if config.fast_render {
+            let quality = &mut model.vis_mut().quality;
+            quality.shadowsize = 0;
+            quality.offsamples = 0;
+        }
+
+        let (nq, nv) = (model.ffi().nq as usize, model.ffi().nv as usize);
+        match &init_states {
+            InitStates::Rows { path, width, .. } if *width != 1 + nq + nv => {
+                return Err(format!(
+                    "{}: rows have {width} values but the scene {} needs 1 + nq + nv = {} ([time, qpos, qvel])",
+                    path.display(),
+                    task.scene.display(),
+                    1 + nq + nv
+                ))
+            }
+            InitStates::Keyframe(Some(key)) => {
+                find(&model, MjtObjBase::mjOBJ_KEY, key, "keyframe")?;
+            }
+            _ => {}
+        }
+        let objects = config
+            .observation
+            .objects
+            .iter()
+            .map(|o| find(&model, MjtObjBase::mjOBJ_BODY, o, "body").map(|id| (o.clone(), id)))
+            .collect::<Result<_, _>>()?;
+        let goal = Goal::compile(&model, &task.goal).map_err(|e| format!("task '{}' goal: {e}", task.name))?;
+        Ok(Scene { model: Arc::new(model), init_states, goal, cameras, objects, substeps })
+    }
+}

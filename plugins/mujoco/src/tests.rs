@@ -1,0 +1,344 @@
+//! Behaviour of the MuJoCo world on the shipped Panda scene and small test models.
+
+use super::*;
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// The shipped pick-and-place task, with `extra` TOML appended to its config.
+fn panda(extra: &str) -> MujocoWorld {
+    let text = format!(
+        r#"
+[[tasks]]
+name = "pick-place"
+scene = "configs/panda/scene.xml"
+keyframe = "home"
+instruction = "put the red cube on the green plate"
+goal = [{{ predicate = "on", object = "cube", target = "plate" }}]
+{extra}
+"#
+    );
+    let config: Config = parse_plugin_config(&text).unwrap();
+    MujocoWorld::new(config, repo()).unwrap()
+}
+
+fn eef(world: &mut MujocoWorld) -> [f64; 3] {
+    let obs = world.observation(&[]).unwrap();
+    let p = obs.vector("eef_pos").unwrap();
+    [p[0] as f64, p[1] as f64, p[2] as f64]
+}
+
+fn eef_rotation(world: &mut MujocoWorld) -> [f64; 9] {
+    world.ensure_derived();
+    let site = world.active.controller.site().unwrap();
+    world.active.data.site_xmat()[site]
+}
+
+/// The axis-angle vector of `target * current^T` (world frame).
+fn rotation_error(target: &[f64; 9], current: &[f64; 9]) -> [f64; 3] {
+    let mut r = [0.0; 9];
+    for i in 0..3 {
+        for j in 0..3 {
+            r[i * 3 + j] = (0..3).map(|k| target[i * 3 + k] * current[j * 3 + k]).sum();
+        }
+    }
+    let angle = ((r[0] + r[4] + r[8] - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
+    if angle < 1e-9 {
+        return [0.0; 3];
+    }
+    let k = angle / (2.0 * angle.sin());
+    [(r[7] - r[5]) * k, (r[2] - r[6]) * k, (r[3] - r[1]) * k]
+}
+
+fn step(world: &mut MujocoWorld, action: &[f32]) -> StepOutcome {
+    world.step(RSlice::from_slice(action)).unwrap()
+}
+
+#[test]
+fn osc_reaches_a_target_pose_within_a_centimetre_and_holds_it() {
+    let mut world = panda("");
+    let start = eef(&mut world);
+    let target = [start[0] + 0.12, start[1] - 0.08, start[2] - 0.1];
+    let start_rotation = eef_rotation(&mut world);
+    // The target orientation: 30 degrees about the world z axis from the start.
+    let (c, s) = (30f64.to_radians().cos(), 30f64.to_radians().sin());
+    let rz = [c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0];
+    let mut target_rotation = [0.0; 9];
+    for i in 0..3 {
+        for j in 0..3 {
+            target_rotation[i * 3 + j] = (0..3).map(|k| rz[i * 3 + k] * start_rotation[k * 3 + j]).sum();
+        }
+    }
+    let mut distance = f64::INFINITY;
+    let mut angle = f64::INFINITY;
+    for t in 0..120 {
+        let p = eef(&mut world);
+        let e = rotation_error(&target_rotation, &eef_rotation(&mut world));
+        let mut action = [0f32; 7];
+        if t < 80 {
+            for k in 0..3 {
+                action[k] = ((target[k] - p[k]) / 0.05 * 0.5).clamp(-1.0, 1.0) as f32;
+                action[k + 3] = (e[k] / 0.5 * 0.5).clamp(-1.0, 1.0) as f32;
+            }
+        }
+        action[6] = -1.0;
+        assert!(!step(&mut world, &action).terminal);
+        if t == 79 || t == 119 {
+            let p = eef(&mut world);
+            distance = (0..3).map(|k| (p[k] - target[k]).powi(2)).sum::<f64>().sqrt();
+            let e = rotation_error(&target_rotation, &eef_rotation(&mut world));
+            angle = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt().to_degrees();
+            assert!(distance < 0.01, "after {} steps the end effector is {:.1} mm from the target", t + 1, distance * 1000.0);
+            assert!(angle < 2.0, "after {} steps the orientation is {angle:.2} degrees off", t + 1);
+        }
+    }
+    let end = eef(&mut world);
+    eprintln!("start {start:?} end {end:?} target {target:?}; held: {:.3} mm, {angle:.4} deg", distance * 1000.0);
+}
+
+fn random_actions(seed: u64, steps: usize) -> Vec<f32> {
+    // A small LCG is enough to make varied but repeatable actions here.
+    let mut state = seed;
+    (0..steps * 7)
+        .map(|i| {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let x = ((state >> 33) as f64 / (1u64 << 31) as f64) * 2.0 - 1.0;
+            if i % 7 == 6 { x.signum() as f32 } else { (x * 0.6) as f32 }
+        })
+        .collect()
+}
+
+fn qpos_bits(world: &MujocoWorld) -> Vec<u64> {
+    world.active.data.qpos().iter().map(|q| q.to_bits()).collect()
+}
+
+#[test]
+fn restore_and_replay_is_bit_identical_over_200_control_steps() {
+    let mut world = panda("");
+    step(&mut world, &random_actions(1, 30));
+    let saved = world.save();
+    let actions = random_actions(2, 200);
+    let mut first = Vec::new();
+    for action in actions.chunks(7) {
+        step(&mut world, action);
+        first.push(qpos_bits(&world));
+    }
+    // Again in this world, after a detour, and in a fork made from the saved state.
+    step(&mut world, &random_actions(3, 20));
+    world.restore(&saved).unwrap();
+    let mut fork = match world.fork() {
+        RResult::ROk(f) => f,
+        RResult::RErr(e) => panic!("{e}"),
+    };
+    for (i, action) in actions.chunks(7).enumerate() {
+        step(&mut world, action);
+        assert_eq!(qpos_bits(&world), first[i], "qpos differs at control step {i}");
+    }
+    fork.restore_state(RSlice::from_slice(&saved)).unwrap();
+    fork.step(RSlice::from_slice(&actions)).unwrap();
+    let forked = fork.save_state().unwrap();
+    assert_eq!(forked.as_slice(), world.save().as_slice(), "the fork ends in another state");
+    // A state is bytes, not a copy of mjData.
+    assert!(saved.len() < 1024, "{} bytes", saved.len());
+}
+
+#[test]
+fn bad_states_and_actions_are_errors() {
+    let mut world = panda("");
+    assert!(world.restore(&[1, 2, 3]).unwrap_err().contains("not a state"));
+    let mut wrong = world.save();
+    wrong.truncate(wrong.len() - 8);
+    assert!(world.restore(&wrong).unwrap_err().contains("does not fit"));
+    let err = world.step(RSlice::from_slice(&[0.0; 5])).unwrap_err();
+    assert!(err.contains("5 values") && err.contains("7-D"), "{err}");
+    let err = world.step(RSlice::from_slice(&[f32::NAN, 0., 0., 0., 0., 0., 0.])).unwrap_err();
+    assert!(err.contains("not finite"), "{err}");
+    assert!(world.reset_to(0, 1).unwrap_err().contains("out of range"));
+}
+
+#[test]
+fn missing_and_malformed_scenes_are_clear_errors() {
+    let dir = std::env::temp_dir().join(format!("vlaps-mujoco-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("broken.xml"), "<mujoco><worldbody><body><geom type='sphere'/></worldbody>").unwrap();
+    for (scene, needle) in [("nowhere.xml", "scene file not found"), ("broken.xml", "MuJoCo cannot load this scene")] {
+        let text = format!(
+            "[[tasks]]\nname = \"t\"\nscene = \"{scene}\"\ninstruction = \"\"\ngoal = [{{ predicate = \"up\", object = \"b\" }}]\n[controller]\ntype = \"ctrl\"\n"
+        );
+        let err = MujocoWorld::new(parse_plugin_config(&text).unwrap(), dir.clone()).err().unwrap();
+        assert!(err.contains(needle) && err.contains(scene), "{err}");
+    }
+    let err = parse_plugin_config::<Config>("[[tasks]]\nname = \"t\"\nscene = \"s\"\ninstruction = \"\"\ngoal = [{ predicate = \"beside\", object = \"b\" }]\n")
+        .unwrap_err();
+    assert!(err.contains("beside"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+const UNSTABLE: &str = r#"
+<mujoco>
+  <option timestep="0.05"/>
+  <worldbody>
+    <body name="b" pos="0 0 1">
+      <joint name="hinge" type="hinge" axis="0 1 0" stiffness="1e12"/>
+      <geom type="capsule" fromto="0 0 0 0.5 0 0" size="0.01" mass="1e-6"/>
+    </body>
+  </worldbody>
+  <actuator><motor joint="hinge" ctrlrange="-1e9 1e9"/></actuator>
+</mujoco>
+"#;
+
+#[test]
+fn an_unstable_simulation_is_reported_as_a_failed_step() {
+    let dir = std::env::temp_dir().join(format!("vlaps-unstable-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("unstable.xml"), UNSTABLE).unwrap();
+    let text = "[[tasks]]\nname = \"t\"\nscene = \"unstable.xml\"\ninstruction = \"\"\ngoal = [{ predicate = \"up\", object = \"b\", height = 5.0 }]\n[controller]\ntype = \"ctrl\"\n";
+    let mut world = MujocoWorld::new(parse_plugin_config(text).unwrap(), dir.clone()).unwrap();
+    let outcome = step(&mut world, &[1e9, -1e9, 1e9, -1e9]);
+    assert!(outcome.terminal && !outcome.success, "{outcome:?}");
+    let reason = outcome.failure.into_option().unwrap();
+    assert!(reason.contains("unstable"), "{reason}");
+    // The world is still usable.
+    world.reset_to(0, 0).unwrap();
+    assert!(!step(&mut world, &[0.0]).terminal);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+const PREDICATE_SCENE: &str = r#"
+<mujoco>
+  <worldbody>
+    <geom name="floor" type="plane" size="2 2 0.1"/>
+    <body name="cabinet" pos="1 0 0">
+      <geom type="box" size="0.2 0.2 0.1" pos="0 0 0.1"/>
+      <site name="cabinet_top" pos="0 0 0.2" size="0.1 0.1 0.01" type="box"/>
+      <body name="door" pos="0.2 0 0.1">
+        <joint name="door_hinge" type="hinge" axis="0 0 1" range="-2 0"/>
+        <geom type="box" size="0.01 0.1 0.1" pos="0 0.1 0"/>
+      </body>
+    </body>
+    <site name="basket" pos="-1 0 0.1" size="0.1 0.1 0.1" type="box"/>
+    <body name="block" pos="0 0 0.5">
+      <freejoint name="block_joint"/>
+      <geom type="box" size="0.02 0.02 0.02"/>
+    </body>
+    <body name="tray" pos="0 1 0.01">
+      <freejoint/>
+      <geom type="box" size="0.1 0.1 0.01"/>
+    </body>
+  </worldbody>
+</mujoco>
+"#;
+
+struct PredicateWorld {
+    data: Data,
+}
+
+impl PredicateWorld {
+    fn new(dir: &std::path::Path) -> Self {
+        std::fs::write(dir.join("predicates.xml"), PREDICATE_SCENE).unwrap();
+        let model = Arc::new(MjModel::from_xml(dir.join("predicates.xml")).unwrap());
+        PredicateWorld { data: MjData::new(model) }
+    }
+
+    fn holds(&mut self, spec: &str) -> bool {
+        let text = format!("goal = [{spec}]");
+        #[derive(serde::Deserialize)]
+        struct Specs {
+            goal: Vec<config::PredicateConfig>,
+        }
+        let specs: Specs = parse_plugin_config(&text).unwrap();
+        let goal = predicates::Goal::compile(self.data.model(), &specs.goal).unwrap();
+        self.data.forward();
+        goal.holds(&self.data)
+    }
+
+    fn qpos_address(&self, joint: &str) -> usize {
+        let model: &MjModel = self.data.model();
+        model.jnt_qposadr()[model.name_to_id(MjtObjBase::mjOBJ_JOINT, joint).unwrap()] as usize
+    }
+
+    fn place(&mut self, x: f64, y: f64, z: f64) {
+        let at = self.qpos_address("block_joint");
+        self.data.qpos_mut()[at..at + 7].copy_from_slice(&[x, y, z, 1.0, 0.0, 0.0, 0.0]);
+    }
+}
+
+#[test]
+fn each_predicate_true_and_false_on_constructed_states() {
+    let dir = std::env::temp_dir().join(format!("vlaps-predicates-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut w = PredicateWorld::new(&dir);
+
+    // On an object: above it, touching it, centred within 3 cm.
+    let on_tray = r#"{ predicate = "on", object = "block", target = "tray" }"#;
+    w.place(0.01, 1.0, 0.0399);
+    assert!(w.holds(on_tray));
+    w.place(0.05, 1.0, 0.0399);
+    assert!(!w.holds(on_tray), "4-5 cm off centre");
+    w.place(0.0, 1.0, 0.06);
+    assert!(!w.holds(on_tray), "hovering without contact");
+
+    // On a region site of a fixture: within the site, just above it, touching the fixture.
+    let on_top = r#"{ predicate = "on", object = "block", target = "cabinet_top" }"#;
+    w.place(1.0, 0.0, 0.2199);
+    assert!(w.holds(on_top));
+    w.place(1.0, 0.15, 0.2199);
+    assert!(!w.holds(on_top), "outside the region");
+    w.place(1.0, 0.0, 0.25);
+    assert!(!w.holds(on_top), "no contact with the cabinet");
+
+    // In a region: strictly inside its box (lowered by 1 cm).
+    let in_basket = r#"{ predicate = "in", object = "block", region = "basket" }"#;
+    w.place(-1.0, 0.05, 0.005);
+    assert!(w.holds(in_basket));
+    w.place(-1.0, 0.05, -0.015);
+    assert!(!w.holds(in_basket));
+    w.place(-0.85, 0.0, 0.1);
+    assert!(!w.holds(in_basket));
+
+    // Joints: open below -1.3, closed above -0.005; turned on at >= 0.5, off below 0.
+    let hinge = w.qpos_address("door_hinge");
+    for (q, open, close, on, off) in [(-1.5, true, false, false, true), (0.0, false, true, false, false), (-0.004, false, true, false, true)] {
+        w.data.qpos_mut()[hinge] = q;
+        assert_eq!(w.holds(r#"{ predicate = "open", joints = ["door_hinge"], below = -1.3 }"#), open, "open at {q}");
+        assert_eq!(w.holds(r#"{ predicate = "close", joints = ["door_hinge"], above = -0.005 }"#), close, "close at {q}");
+        assert_eq!(w.holds(r#"{ predicate = "turn_on", joints = ["door_hinge"] }"#), on, "on at {q}");
+        assert_eq!(w.holds(r#"{ predicate = "turn_off", joints = ["door_hinge"] }"#), off, "off at {q}");
+    }
+    w.data.qpos_mut()[hinge] = 0.5;
+    assert!(w.holds(r#"{ predicate = "turn_on", joints = ["door_hinge"] }"#));
+
+    // Up: at least 1 m high by default; And of several predicates.
+    w.place(0.0, 0.0, 1.2);
+    assert!(w.holds(r#"{ predicate = "up", object = "block" }"#));
+    assert!(!w.holds(r#"{ predicate = "up", object = "block" }, { predicate = "in", object = "block", region = "basket" }"#));
+    w.place(0.0, 0.0, 0.9);
+    assert!(!w.holds(r#"{ predicate = "up", object = "block" }"#));
+
+    // Names that do not exist are errors at compile time.
+    let specs: Vec<config::PredicateConfig> =
+        vec![config::PredicateConfig::On { object: "block".into(), target: "shelf".into() }];
+    let err = predicates::Goal::compile(w.data.model(), &specs).unwrap_err();
+    assert!(err.contains("'shelf'"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn renders_the_requested_cameras_only() {
+    let mut world = panda("[observation]\ncameras = { agentview = [64, 64], robot0_eye_in_hand = [32, 48] }\nobjects = [\"cube\"]\n");
+    let none = world.observation(&[]).unwrap();
+    assert!(none.images.is_empty());
+    assert_eq!(none.vector("object_pos/cube").unwrap().len(), 3);
+    assert_eq!(none.vector("gripper_qpos").unwrap().len(), 2);
+    let obs = world.observation(&["agentview".into(), "robot0_eye_in_hand".into()]).unwrap();
+    let (front, wrist) = (&obs.images[0], &obs.images[1]);
+    assert_eq!((front.height, front.width, front.pixels.len()), (64, 64, 64 * 64 * 3));
+    assert_eq!((wrist.height, wrist.width, wrist.pixels.len()), (32, 48, 32 * 48 * 3));
+    let distinct: std::collections::HashSet<&[u8]> = front.pixels.chunks(3).collect();
+    assert!(distinct.len() > 20, "a flat image: {} colours", distinct.len());
+    // The red cube is visible from the front camera.
+    assert!(front.pixels.chunks(3).any(|p| p[0] > 150 && p[1] < 80 && p[2] < 80), "no red pixel");
+    let err = world.observation(&["overhead".into()]).unwrap_err();
+    assert!(err.contains("'overhead'") && err.contains("agentview"), "{err}");
+}
