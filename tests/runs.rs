@@ -159,3 +159,21 @@ fn the_example_plugin_loads_as_a_third_party_distance() {
     assert_eq!(info["variants"][0]["plugins"][2]["name"], "vlaps-plugin-example-manhattan");
     assert_eq!(summary(&out)["modes"]["vlaps"]["episodes"], 4);
 }
+
+#[test]
+fn the_mujoco_world_and_scripted_policy_run_as_loaded_plugins() {
+    let out = scratch("mujoco-quickstart");
+    let config = repo().join("configs/quickstart.toml").display().to_string();
+    let result = host(&[
+        "--config", &config, "--out", out.to_str().unwrap(),
+        "--set", "experiment.init_states=[0, 1]", "--set", "search.iterations=5", "--set", "episode.max_steps=40",
+    ]);
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    let records = records(&out);
+    assert_eq!(records.len(), 4);
+    assert!(records.iter().all(|r| r["steps"].as_u64().unwrap() > 0));
+    let vlaps = records.iter().find(|r| r["mode"] == "vlaps").unwrap();
+    assert!(vlaps["sim_steps"].as_u64().unwrap() > 40, "{vlaps}");
+    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["variants"][0]["plugins"][0]["name"], "vlaps-plugin-mujoco");
+}
