@@ -123,18 +123,13 @@ fn a_plugin_built_against_another_interface_version_is_refused() {
     std::fs::write(
         plugin.join("Cargo.toml"),
         "[package]\nname = \"old-plugin\"\nversion = \"0.0.1\"\nedition = \"2021\"\n\n[lib]\ncrate-type = [\"cdylib\"]\n\n\
-         [dependencies]\nabi_stable = \"0.11.3\"\nvlaps-plugin-api = { path = \"../plugin-api\" }\n\n[workspace]\n",
+         [dependencies]\nabi_stable = \"0.11.3\"\nserde = { version = \"1\", features = [\"derive\"] }\n\
+         vlaps-plugin-api = { path = \"../plugin-api\" }\n\n[workspace]\n",
     )
     .unwrap();
-    std::fs::copy(repo().join("plugins/euclidean/src/lib.rs"), plugin.join("src/lib.rs")).unwrap();
-    // Strip the unit tests and the serde config of the copied plugin: the fixture only needs to load.
-    let source = std::fs::read_to_string(plugin.join("src/lib.rs")).unwrap();
-    let source = source[..source.find("#[cfg(test)]").unwrap()]
-        .replace("use serde::Deserialize;\n", "")
-        .replace("#[derive(Deserialize)]\n#[serde(deny_unknown_fields)]\nstruct Config {}\n", "")
-        .replace("    let _: Config = parse_plugin_config(&context.config_toml)?;\n", "    let _ = context;\n")
-        .replace("parse_plugin_config, ", "");
-    std::fs::write(plugin.join("src/lib.rs"), source).unwrap();
+    // The example plugin, as a third party would have copied it, minus its tests.
+    let source = std::fs::read_to_string(repo().join("plugins/example-manhattan/src/lib.rs")).unwrap();
+    std::fs::write(plugin.join("src/lib.rs"), &source[..source.find("#[cfg(test)]").unwrap()]).unwrap();
     let target = repo().join("target").join("abi-fixture");
     let build = std::process::Command::new(env!("CARGO"))
         .args(["build", "--offline", "--quiet", "--manifest-path"])

@@ -19,6 +19,9 @@ pub struct EpisodeRecord {
     /// Copied from an identical episode of another variant instead of run again.
     #[serde(default)]
     pub reused: bool,
+    /// The executed actions, `(steps, action_dim)` `.npy`, relative to the output directory.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actions_file: Option<String>,
     #[serde(flatten)]
     pub outcome: EpisodeOutcome,
 }
@@ -163,6 +166,7 @@ mod tests {
             init_state: 0,
             seed: 0,
             reused: false,
+            actions_file: None,
             outcome: EpisodeOutcome { success, wall_time_s: wall, vla_calls: 4, ..Default::default() },
         }
     }

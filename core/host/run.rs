@@ -171,7 +171,10 @@ pub fn run(prepared: &[Prepared], options: &RunOptions) -> Result<Summary> {
                 Ok(outcome) => {
                     for (i, p) in groups[g].iter().enumerate() {
                         let record = to_record(prepared, p, outcome.clone(), i > 0);
-                        if let Err(e) = append(&mut file, &record, &episodes_path) {
+                        let action_dim = prepared[p.variant].chunk_shape.action_dim as usize;
+                        let written = save_actions(&options.out_dir, &record, action_dim)
+                            .and_then(|()| append(&mut file, &record, &episodes_path));
+                        if let Err(e) = written {
                             first_error.get_or_insert(e);
                             abort.store(true, Ordering::Relaxed);
                         }
@@ -250,6 +253,8 @@ fn run_planned(prepared: &[Prepared], p: &Planned, cache: &mut HashMap<usize, In
 }
 
 fn to_record(prepared: &[Prepared], p: &Planned, outcome: EpisodeOutcome, reused: bool) -> EpisodeRecord {
+    let variant = &prepared[p.variant];
+    let actions_file = (variant.config.save_actions && !outcome.actions.is_empty()).then(|| format!("actions/{}.npy", p.fingerprint));
     EpisodeRecord {
         key: p.key.clone(),
         fingerprint: p.fingerprint.clone(),
@@ -259,8 +264,22 @@ fn to_record(prepared: &[Prepared], p: &Planned, outcome: EpisodeOutcome, reused
         init_state: p.init_state,
         seed: p.seed,
         reused,
+        actions_file,
         outcome,
     }
+}
+
+/// Writes an episode's executed actions where its record says.
+fn save_actions(out_dir: &Path, record: &EpisodeRecord, action_dim: usize) -> Result<()> {
+    let Some(file) = &record.actions_file else { return Ok(()) };
+    let path = out_dir.join(file);
+    if path.exists() {
+        return Ok(());
+    }
+    fs::create_dir_all(path.parent().expect("actions/ has a parent"))?;
+    let values: Vec<f64> = record.outcome.actions.iter().map(|&x| x as f64).collect();
+    vlaps_npy::write(&path, &[values.len() / action_dim, action_dim], &values, vlaps_npy::Dtype::F32)?;
+    Ok(())
 }
 
 fn append(file: &mut File, record: &EpisodeRecord, path: &Path) -> Result<()> {

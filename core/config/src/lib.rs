@@ -79,6 +79,8 @@ pub struct ExperimentConfig {
     pub init_states: InitStates,
     pub workers: usize,
     pub out: Option<PathBuf>,
+    /// Write each episode's executed actions to `<out>/actions/` (for building libraries).
+    pub save_actions: bool,
     pub world: PluginSpec,
     pub vla: PluginSpec,
     /// Needed by mode `vlaps` only.

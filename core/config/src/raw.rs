@@ -30,6 +30,7 @@ pub struct RawExperiment {
     pub init_states: Option<RawInitStates>,
     pub workers: Option<usize>,
     pub out: Option<String>,
+    pub save_actions: Option<bool>,
 }
 
 #[derive(Debug, Clone, Deserialize)]

@@ -117,6 +117,7 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
         init_states,
         workers,
         out: experiment.out.map(PathBuf::from),
+        save_actions: experiment.save_actions.unwrap_or(false),
         world: world?,
         vla: vla?,
         distance,

@@ -83,6 +83,9 @@ pub struct EpisodeOutcome {
     pub max_depth: u32,
     /// Why the episode ended without success, when it was not the step limit.
     pub failure: Option<String>,
+    /// Every action executed on the real world after the wait steps, row-major.
+    #[serde(skip)]
+    pub actions: Vec<f32>,
 }
 
 pub fn run_episode(
@@ -152,6 +155,7 @@ pub fn run_episode(
         }
         plan.truncate(limit * a);
         let outcome = real.step(&plan)?;
+        result.actions.extend_from_slice(&plan[..outcome.steps_executed as usize * a]);
         result.steps += outcome.steps_executed;
         if outcome.success {
             result.success = true;

@@ -90,15 +90,12 @@ impl Vla for ConstantVla {
     }
 }
 
-/// Flattened squared-free Euclidean distance.
+/// The flattened Euclidean distance, in process.
 pub struct L2;
 
 impl ChunkDistance for L2 {
     fn distances(&self, query: RSlice<'_, f32>, chunks: RSlice<'_, f32>, shape: ChunkShape) -> RVec<f64> {
-        chunks
-            .chunks_exact(shape.len())
-            .map(|c| c.iter().zip(query.iter()).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt())
-            .collect()
+        chunks.chunks_exact(shape.len()).map(|c| vlaps_distances::euclidean(&query, c)).collect()
     }
 }
 

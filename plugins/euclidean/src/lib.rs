@@ -3,15 +3,11 @@
 use abi_stable::std_types::{RSlice, RVec};
 use abi_stable::sabi_trait::TD_Opaque;
 use serde::Deserialize;
+use vlaps_distances::euclidean;
 use vlaps_plugin_api::{
     export_plugin, parse_plugin_config, ChunkDistance, ChunkDistance_TO, ChunkShape, PluginContext,
     PluginInstance, PluginKind,
 };
-
-/// Flattened Euclidean distance between two chunks of equal length.
-pub fn euclidean(a: &[f32], b: &[f32]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum::<f64>().sqrt()
-}
 
 pub struct Euclidean;
 

@@ -1,0 +1,323 @@
+//! `vlaps-library`: build, inspect and benchmark the chunk libraries VLAPS draws
+//! candidates from.
+
+mod chunks;
+mod cluster;
+mod plot;
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use serde_json::json;
+use vlaps_search::ChunkLibrary;
+
+use chunks::Source;
+use cluster::{Method, Metric, Scheme, Settings};
+
+const USAGE: &str = "\
+vlaps-library: action-chunk libraries for VLAPS
+
+USAGE:
+    vlaps-library build SOURCES --chunk-len H --out LIB.npy [OPTIONS]
+    vlaps-library inspect LIB.npy [SOURCES] [--png OUT.png]
+    vlaps-library bench [--sizes 10000,100000] [--k 2000] [--chunk-len 4] [--dim 7] [--sample 8000]
+
+SOURCES (repeatable):
+    --episodes DIR         a vlaps-host output run with experiment.save_actions = true
+                           (successful episodes; add --include-failures for all)
+    --actions FILE.npy     (T, A) actions of one episode, or (N, H, A) chunks
+    --synthetic N          N random-walk chunks (for benchmarks; --dim sets A, default 7)
+
+BUILD OPTIONS:
+    --k K                  prototypes (default 2000, the paper's)
+    --stride S             actions between consecutive windows of an episode (default 1)
+    --normalize SCHEME     percentile (1st/99th to [-1, 1], default), z_score or none
+    --metric NAME          euclidean (default) or dtw [--band W]
+    --method NAME          fasterpam (default) or alternating
+    --sample N             chunks per CLARA subset (default 8000); all chunks when fewer
+    --repeats R            CLARA subsets to try (default 3)
+    --max-iter I           iterations of the k-medoids method (default 100)
+    --seed S               (default 0)
+
+OUTPUT (build): LIB.npy (K x H x A float32, in the NORMALIZED space), LIB.norm.json
+(the normalization, which vlaps-host reads beside the library), LIB.meta.json
+(sources, settings, losses, time, peak memory).";
+
+fn main() -> ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let result = match args.first().map(String::as_str) {
+        Some("build") => build(&args[1..]),
+        Some("inspect") => inspect(&args[1..]),
+        Some("bench") => bench(&args[1..]),
+        Some("-h" | "--help") | None => {
+            println!("{USAGE}");
+            Ok(())
+        }
+        Some(other) => Err(anyhow::anyhow!("unknown command `{other}`\n\n{USAGE}")),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+/// Flags as `--name value` pairs, plus bare flags.
+struct Flags {
+    pairs: Vec<(String, String)>,
+    switches: Vec<String>,
+    positional: Vec<String>,
+}
+
+const SWITCHES: [&str; 1] = ["--include-failures"];
+
+impl Flags {
+    fn parse(args: &[String], known: &[&str]) -> Result<Self> {
+        let mut flags = Flags { pairs: Vec::new(), switches: Vec::new(), positional: Vec::new() };
+        let mut iter = args.iter();
+        while let Some(arg) = iter.next() {
+            if SWITCHES.contains(&arg.as_str()) {
+                flags.switches.push(arg.clone());
+            } else if arg.starts_with("--") {
+                if !known.contains(&arg.as_str()) {
+                    bail!("unknown option `{arg}`\n\n{USAGE}");
+                }
+                let value = iter.next().with_context(|| format!("{arg} needs a value"))?;
+                flags.pairs.push((arg.clone(), value.clone()));
+            } else {
+                flags.positional.push(arg.clone());
+            }
+        }
+        Ok(flags)
+    }
+
+    fn get(&self, name: &str) -> Option<&str> {
+        self.pairs.iter().rev().find(|(n, _)| n == name).map(|(_, v)| v.as_str())
+    }
+
+    fn number<T: std::str::FromStr>(&self, name: &str, default: T) -> Result<T> {
+        match self.get(name) {
+            None => Ok(default),
+            Some(v) => v.parse().map_err(|_| anyhow::anyhow!("{name} expects a number, found `{v}`")),
+        }
+    }
+
+    fn sources(&self) -> Result<Vec<Source>> {
+        let include_failures = self.switches.iter().any(|s| s == "--include-failures");
+        let seed = self.number("--seed", 0u64)?;
+        self.pairs
+            .iter()
+            .filter_map(|(name, value)| match name.as_str() {
+                "--episodes" => Some(Ok(Source::Episodes { dir: PathBuf::from(value), include_failures })),
+                "--actions" => Some(Ok(Source::Array(PathBuf::from(value)))),
+                "--synthetic" => Some(
+                    value
+                        .parse()
+                        .map(|count| Source::Synthetic { count, seed })
+                        .map_err(|_| anyhow::anyhow!("--synthetic expects a count, found `{value}`")),
+                ),
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn metric(&self) -> Result<Metric> {
+        let band = self.get("--band").map(|b| b.parse()).transpose().map_err(|_| anyhow::anyhow!("--band expects a number of steps"))?;
+        match self.get("--metric").unwrap_or("euclidean") {
+            "euclidean" => Ok(Metric::Euclidean),
+            "dtw" => Ok(Metric::Dtw { band }),
+            other => bail!("--metric must be euclidean or dtw, found `{other}`"),
+        }
+    }
+}
+
+const SOURCE_FLAGS: [&str; 5] = ["--episodes", "--actions", "--synthetic", "--dim", "--seed"];
+
+/// Peak resident memory of this process so far, in MiB (Linux's VmHWM).
+fn peak_memory_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+fn sidecar(library: &Path, suffix: &str) -> PathBuf {
+    library.with_extension(suffix)
+}
+
+fn build(args: &[String]) -> Result<()> {
+    let known: Vec<&str> = SOURCE_FLAGS
+        .iter()
+        .copied()
+        .chain(["--chunk-len", "--out", "--k", "--stride", "--normalize", "--metric", "--band", "--method", "--sample", "--repeats", "--max-iter"])
+        .collect();
+    let flags = Flags::parse(args, &known)?;
+    if let Some(extra) = flags.positional.first() {
+        bail!("unexpected argument `{extra}`\n\n{USAGE}");
+    }
+    let out = PathBuf::from(flags.get("--out").context("--out LIB.npy is required")?);
+    let steps: usize = flags.number("--chunk-len", 0)?;
+    if steps == 0 {
+        bail!("--chunk-len H is required (the VLA's chunk length)");
+    }
+    let scheme = match flags.get("--normalize").unwrap_or("percentile") {
+        "percentile" => Scheme::Percentile,
+        "z_score" => Scheme::ZScore,
+        "none" => Scheme::None,
+        other => bail!("--normalize must be percentile, z_score or none, found `{other}`"),
+    };
+    let method = match flags.get("--method").unwrap_or("fasterpam") {
+        "fasterpam" => Method::FasterPam,
+        "alternating" => Method::Alternating,
+        other => bail!("--method must be fasterpam or alternating, found `{other}`"),
+    };
+    let settings = Settings {
+        k: flags.number("--k", 2000)?,
+        metric: flags.metric()?,
+        method,
+        sample: flags.number("--sample", 8000)?,
+        repeats: flags.number("--repeats", 3)?,
+        max_iter: flags.number("--max-iter", 100)?,
+        seed: flags.number("--seed", 0)?,
+    };
+    let sources = flags.sources()?;
+    let chunks = chunks::collect(&sources, steps, flags.number("--stride", 1)?, flags.number("--dim", 7)?)?;
+    let normalization = cluster::fit_normalization(&chunks, scheme);
+    let normalized = cluster::normalize(&chunks, &normalization);
+    eprintln!(
+        "clustering {} chunks of {} x {} into {} prototypes ({:?}, {:?})",
+        chunks.len(),
+        steps,
+        chunks.action_dim,
+        settings.k,
+        settings.method,
+        settings.metric
+    );
+    let result = cluster::cluster(&normalized, &settings)?;
+
+    let prototypes: Vec<f64> = result.medoids.iter().flat_map(|&m| normalized.chunk(m).iter().map(|&x| x as f64)).collect();
+    vlaps_npy::write(&out, &[settings.k, steps, chunks.action_dim], &prototypes, vlaps_npy::Dtype::F32)?;
+    let norm_path = sidecar(&out, "norm.json");
+    std::fs::write(&norm_path, serde_json::to_string_pretty(&normalization)? + "\n")
+        .with_context(|| format!("writing {}", norm_path.display()))?;
+    let peak = peak_memory_mib();
+    let meta = json!({
+        "space": "normalized: execute de-normalized with the .norm.json beside it",
+        "chunks": chunks.len(),
+        "chunk_len": steps,
+        "action_dim": chunks.action_dim,
+        "normalization": scheme,
+        "settings": settings,
+        "sources": sources.iter().map(|s| format!("{s:?}")).collect::<Vec<_>>(),
+        "mean_loss": result.mean_loss,
+        "random_mean_loss": result.random_mean_loss,
+        "clara_subset_size": result.subset_size,
+        "clara_subsets": result.subsets,
+        "medoid_indices": result.medoids,
+        "seconds": result.seconds,
+        "peak_memory_mib": peak,
+    });
+    let meta_path = sidecar(&out, "meta.json");
+    std::fs::write(&meta_path, serde_json::to_string_pretty(&meta)? + "\n").with_context(|| format!("writing {}", meta_path.display()))?;
+    println!(
+        "{}: {} prototypes; mean distance to the nearest prototype {:.4} (K random chunks: {:.4}); {:.1} s, peak memory {:.0} MiB",
+        out.display(),
+        settings.k,
+        result.mean_loss,
+        result.random_mean_loss,
+        result.seconds,
+        peak.unwrap_or(f64::NAN)
+    );
+    Ok(())
+}
+
+fn inspect(args: &[String]) -> Result<()> {
+    let known: Vec<&str> = SOURCE_FLAGS.iter().copied().chain(["--png", "--metric", "--band", "--stride"]).collect();
+    let flags = Flags::parse(args, &known)?;
+    let [path] = &flags.positional[..] else { bail!("inspect takes one library file\n\n{USAGE}") };
+    let path = PathBuf::from(path);
+    let library = ChunkLibrary::load(&path, None).map_err(anyhow::Error::msg)?;
+    let (h, a) = (library.shape.steps as usize, library.shape.action_dim as usize);
+    println!("{}: {} chunks of {h} steps x {a} action dims", path.display(), library.len());
+    println!("normalization: {}", serde_json::to_string(&library.normalization)?);
+    let meta: Option<serde_json::Value> = std::fs::read_to_string(sidecar(&path, "meta.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+    if let Some(meta) = &meta {
+        println!(
+            "built from {} chunks; mean loss {:.4} (K random chunks {:.4})",
+            meta["chunks"], meta["mean_loss"].as_f64().unwrap_or(f64::NAN), meta["random_mean_loss"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
+    println!("{:>4}  {:>22}  {:>22}", "dim", "normalized [min, max]", "actions [min, max]");
+    let actions: Vec<f32> = (0..library.len()).flat_map(|i| library.actions(i).to_vec()).collect();
+    for d in 0..a {
+        let range = |v: &[f32]| v.iter().skip(d).step_by(a).fold((f32::INFINITY, f32::NEG_INFINITY), |(l, u), &x| (l.min(x), u.max(x)));
+        let (nl, nu) = range(library.normalized());
+        let (al, au) = range(&actions);
+        println!("{d:>4}  [{nl:>9.3}, {nu:>9.3}]  [{al:>9.3}, {au:>9.3}]");
+    }
+
+    let sources = flags.sources()?;
+    let data = if sources.is_empty() {
+        None
+    } else {
+        let chunks = chunks::collect(&sources, h, flags.number("--stride", 1)?, a)?;
+        Some(cluster::normalize(&chunks, &library.normalization))
+    };
+    if let Some(data) = &data {
+        let metric = flags.metric()?;
+        let prototypes: Vec<&[f32]> = (0..library.len()).map(|i| library.normalized_chunk(i)).collect();
+        let loss = cluster::mean_nearest_distance(data, &prototypes, metric);
+        println!("mean distance of {} data chunks to the nearest prototype ({metric:?}): {loss:.4}", data.len());
+    }
+    if let Some(png) = flags.get("--png") {
+        let empty = Vec::new();
+        let points = data.as_ref().map_or(&empty, |d| &d.data);
+        plot::write(Path::new(png), if points.is_empty() { library.normalized() } else { points }, library.normalized(), h * a, a)?;
+        println!(
+            "{png}: histograms of each normalized action dimension (data grey, prototypes red), then data (grey) and \
+             prototypes (red) on the data's first two principal components"
+        );
+    }
+    Ok(())
+}
+
+fn bench(args: &[String]) -> Result<()> {
+    let flags = Flags::parse(args, &["--sizes", "--k", "--chunk-len", "--dim", "--sample", "--metric"])?;
+    let sizes: Vec<usize> = flags
+        .get("--sizes")
+        .unwrap_or("10000,100000")
+        .split(',')
+        .map(|s| s.trim().parse().map_err(|_| anyhow::anyhow!("--sizes expects numbers, found `{s}`")))
+        .collect::<Result<_>>()?;
+    let dir = std::env::temp_dir().join(format!("vlaps-library-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let exe = std::env::current_exe()?;
+    println!("{:>8}  {:>6}  {:>8}  {:>10}  {:>10}  {:>12}", "chunks", "k", "subset", "seconds", "peak MiB", "loss/random");
+    for n in sizes {
+        let out = dir.join(format!("lib_{n}.npy"));
+        let k = flags.get("--k").unwrap_or("2000");
+        let status = std::process::Command::new(&exe)
+            .args(["build", "--synthetic", &n.to_string(), "--k", k, "--out"])
+            .arg(&out)
+            .args(["--chunk-len", flags.get("--chunk-len").unwrap_or("4"), "--dim", flags.get("--dim").unwrap_or("7")])
+            .args(["--sample", flags.get("--sample").unwrap_or("8000"), "--metric", flags.get("--metric").unwrap_or("euclidean")])
+            .stdout(std::process::Stdio::null())
+            .status()?;
+        if !status.success() {
+            bail!("building the {n}-chunk library failed");
+        }
+        let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(sidecar(&out, "meta.json"))?)?;
+        println!(
+            "{n:>8}  {k:>6}  {:>8}  {:>10.1}  {:>10.0}  {:>12.3}",
+            meta["clara_subset_size"],
+            meta["seconds"].as_f64().unwrap_or(f64::NAN),
+            meta["peak_memory_mib"].as_f64().unwrap_or(f64::NAN),
+            meta["mean_loss"].as_f64().unwrap_or(f64::NAN) / meta["random_mean_loss"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
+    std::fs::remove_dir_all(&dir)?;
+    Ok(())
+}
