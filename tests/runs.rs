@@ -177,3 +177,50 @@ fn the_mujoco_world_and_scripted_policy_run_as_loaded_plugins() {
     let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
     assert_eq!(info["variants"][0]["plugins"][0]["name"], "vlaps-plugin-mujoco");
 }
+
+#[test]
+fn a_library_built_from_recorded_successes_drives_vlaps() {
+    use vlaps_library::chunks::Source;
+    use vlaps_library::cluster::{Method, Metric, Scheme, Settings};
+
+    let dir = scratch("library-from-runs");
+    let record = dir.join("record");
+    let result = host(&[
+        "--config", &toy_config(), "--out", record.to_str().unwrap(),
+        "--set", "experiment.modes=[\"vla_only\"]", "--set", "experiment.save_actions=true",
+        "--set", "vla.config.noise=0.3", "--set", "experiment.init_states=\"0..10\"",
+    ]);
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    let recorded = records(&record);
+    let success = recorded.iter().find(|r| r["success"] == true).expect("some successes to learn from");
+    let actions = vlaps_npy::read(&record.join(success["actions_file"].as_str().unwrap())).unwrap();
+    assert_eq!(actions.shape, vec![success["steps"].as_u64().unwrap() as usize, 2]);
+
+    let library = dir.join("library.npy");
+    let report = vlaps_library::build(&vlaps_library::BuildRequest {
+        sources: vec![Source::Episodes { dir: record.clone(), include_failures: false }],
+        chunk_len: 4,
+        stride: 1,
+        synthetic_dim: 2,
+        scheme: Scheme::Percentile,
+        settings: Settings { k: 24, metric: Metric::Euclidean, method: Method::FasterPam, sample: 8000, repeats: 1, max_iter: 100, seed: 0 },
+        out: library.clone(),
+    })
+    .unwrap();
+    assert!(report.clustering.mean_loss < report.clustering.random_mean_loss);
+
+    let out = dir.join("vlaps");
+    let result = host(&[
+        "--config", &toy_config(), "--out", out.to_str().unwrap(),
+        "--set", &format!("library.path={}", library.display()), "--set", "experiment.init_states=\"10..16\"",
+    ]);
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["variants"][0]["library"]["chunks"], 24);
+    assert_eq!(info["variants"][0]["library"]["normalization"]["scheme"], "bounds");
+    let summary = summary(&out);
+    assert!(
+        summary["modes"]["vlaps"]["success_rate"].as_f64().unwrap() > summary["modes"]["vla_only"]["success_rate"].as_f64().unwrap(),
+        "{summary}"
+    );
+}

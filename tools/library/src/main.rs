@@ -1,19 +1,15 @@
 //! `vlaps-library`: build, inspect and benchmark the chunk libraries VLAPS draws
 //! candidates from.
 
-mod chunks;
-mod cluster;
-mod plot;
-
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
-use serde_json::json;
 use vlaps_search::ChunkLibrary;
 
-use chunks::Source;
-use cluster::{Method, Metric, Scheme, Settings};
+use vlaps_library::chunks::{self, Source};
+use vlaps_library::cluster::{self, Method, Metric, Scheme, Settings};
+use vlaps_library::{plot, sidecar, BuildRequest};
 
 const USAGE: &str = "\
 vlaps-library: action-chunk libraries for VLAPS
@@ -136,18 +132,6 @@ impl Flags {
 
 const SOURCE_FLAGS: [&str; 5] = ["--episodes", "--actions", "--synthetic", "--dim", "--seed"];
 
-/// Peak resident memory of this process so far, in MiB (Linux's VmHWM).
-fn peak_memory_mib() -> Option<f64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib / 1024.0)
-}
-
-fn sidecar(library: &Path, suffix: &str) -> PathBuf {
-    library.with_extension(suffix)
-}
-
 fn build(args: &[String]) -> Result<()> {
     let known: Vec<&str> = SOURCE_FLAGS
         .iter()
@@ -183,53 +167,24 @@ fn build(args: &[String]) -> Result<()> {
         max_iter: flags.number("--max-iter", 100)?,
         seed: flags.number("--seed", 0)?,
     };
-    let sources = flags.sources()?;
-    let chunks = chunks::collect(&sources, steps, flags.number("--stride", 1)?, flags.number("--dim", 7)?)?;
-    let normalization = cluster::fit_normalization(&chunks, scheme);
-    let normalized = cluster::normalize(&chunks, &normalization);
-    eprintln!(
-        "clustering {} chunks of {} x {} into {} prototypes ({:?}, {:?})",
-        chunks.len(),
-        steps,
-        chunks.action_dim,
-        settings.k,
-        settings.method,
-        settings.metric
-    );
-    let result = cluster::cluster(&normalized, &settings)?;
-
-    let prototypes: Vec<f64> = result.medoids.iter().flat_map(|&m| normalized.chunk(m).iter().map(|&x| x as f64)).collect();
-    vlaps_npy::write(&out, &[settings.k, steps, chunks.action_dim], &prototypes, vlaps_npy::Dtype::F32)?;
-    let norm_path = sidecar(&out, "norm.json");
-    std::fs::write(&norm_path, serde_json::to_string_pretty(&normalization)? + "\n")
-        .with_context(|| format!("writing {}", norm_path.display()))?;
-    let peak = peak_memory_mib();
-    let meta = json!({
-        "space": "normalized: execute de-normalized with the .norm.json beside it",
-        "chunks": chunks.len(),
-        "chunk_len": steps,
-        "action_dim": chunks.action_dim,
-        "normalization": scheme,
-        "settings": settings,
-        "sources": sources.iter().map(|s| format!("{s:?}")).collect::<Vec<_>>(),
-        "mean_loss": result.mean_loss,
-        "random_mean_loss": result.random_mean_loss,
-        "clara_subset_size": result.subset_size,
-        "clara_subsets": result.subsets,
-        "medoid_indices": result.medoids,
-        "seconds": result.seconds,
-        "peak_memory_mib": peak,
-    });
-    let meta_path = sidecar(&out, "meta.json");
-    std::fs::write(&meta_path, serde_json::to_string_pretty(&meta)? + "\n").with_context(|| format!("writing {}", meta_path.display()))?;
+    let request = BuildRequest {
+        sources: flags.sources()?,
+        chunk_len: steps,
+        stride: flags.number("--stride", 1)?,
+        synthetic_dim: flags.number("--dim", 7)?,
+        scheme,
+        settings,
+        out,
+    };
+    let report = vlaps_library::build(&request)?;
     println!(
         "{}: {} prototypes; mean distance to the nearest prototype {:.4} (K random chunks: {:.4}); {:.1} s, peak memory {:.0} MiB",
-        out.display(),
-        settings.k,
-        result.mean_loss,
-        result.random_mean_loss,
-        result.seconds,
-        peak.unwrap_or(f64::NAN)
+        request.out.display(),
+        request.settings.k,
+        report.clustering.mean_loss,
+        report.clustering.random_mean_loss,
+        report.clustering.seconds,
+        report.peak_memory_mib.unwrap_or(f64::NAN)
     );
     Ok(())
 }
