@@ -2,6 +2,7 @@
 
 mod plugins;
 mod prepare;
+mod record;
 mod records;
 mod run;
 
@@ -16,24 +17,39 @@ vlaps-host: test-time search for VLA policies with a world model (VLAPS)
 USAGE:
     vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet]
     vlaps-host check --config FILE [--set KEY=VALUE]...
+    vlaps-host record --config FILE --out DEMOS.hdf5 [--cameras A,B] [--all] [--set KEY=VALUE]...
 
 COMMANDS:
     run      run every episode of the experiment (the default)
     check    validate the config, load every plugin and the library, run nothing
+    record   run the VLA alone (e.g. a scripted expert) and write its successful
+             episodes as robomimic-style HDF5 demonstrations
 
 OPTIONS:
     --config FILE      the experiment (TOML)
     --out DIR          where results go (default: experiment.out, else runs/<name>)
     --set KEY=VALUE    override a config key, e.g. --set search.iterations=50
+    --cameras A,B      (record) cameras to store with every step
+    --all              (record) keep failed episodes too
     --quiet            no progress output
     -h, --help         this text
     -V, --version      the version and interface version
 
 An interrupted run resumes with the same command and --out.";
 
+#[derive(Debug, Default, PartialEq)]
+enum Command {
+    #[default]
+    Run,
+    Check,
+    Record,
+}
+
 #[derive(Debug, Default)]
 struct Args {
-    check: bool,
+    command: Command,
+    cameras: Vec<String>,
+    all: bool,
     config: Option<PathBuf>,
     out: Option<PathBuf>,
     overrides: Vec<String>,
@@ -52,7 +68,10 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
         let mut value = |name: &str| raw.next().with_context(|| format!("{name} needs a value"));
         match arg.as_str() {
             "run" if first => {}
-            "check" if first => args.check = true,
+            "check" if first => args.command = Command::Check,
+            "record" if first => args.command = Command::Record,
+            "--cameras" => args.cameras = value("--cameras")?.split(',').map(|c| c.trim().to_string()).filter(|c| !c.is_empty()).collect(),
+            "--all" => args.all = true,
             "--config" | "-c" => args.config = Some(PathBuf::from(value("--config")?)),
             "--out" | "-o" => args.out = Some(PathBuf::from(value("--out")?)),
             "--set" => args.overrides.push(value("--set")?),
@@ -109,7 +128,14 @@ fn execute(args: Args) -> Result<(), Failure> {
         .collect::<Result<Vec<_>>>()
         .map_err(|e| bad_input(e.context(config_path.display().to_string())))?;
     let planned = run::plan(&prepared).len();
-    if args.check {
+    if args.command == Command::Record {
+        let out = args.out.ok_or_else(|| bad_input(anyhow::anyhow!("record needs --out DEMOS.hdf5")))?;
+        let options = record::RecordOptions { out: &out, cameras: args.cameras, all: args.all, quiet: args.quiet };
+        let (kept, tried) = record::record(&prepared[0], &options).map_err(|error| Failure { code: 1, error })?;
+        println!("{}: {kept} demonstrations of {tried} episodes", out.display());
+        return Ok(());
+    }
+    if args.command == Command::Check {
         let names: Vec<String> = prepared
             .iter()
             .flat_map(|p| p.plugin_records())

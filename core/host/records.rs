@@ -36,6 +36,9 @@ pub struct ModeSummary {
     pub mean_steps: f64,
     pub mean_vla_calls: f64,
     pub mean_search_time_s: f64,
+    /// Sums of the VLA plugin's counters over the episodes (cache hits and misses, ...).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub vla_counters: BTreeMap<String, u64>,
 }
 
 #[derive(Debug, Clone, Default, Serialize, PartialEq)]
@@ -68,6 +71,12 @@ fn summarize_mode<'a>(records: impl Iterator<Item = &'a EpisodeRecord>) -> ModeS
         mean_steps: mean(&|r| r.outcome.steps as f64),
         mean_vla_calls: mean(&|r| r.outcome.vla_calls as f64),
         mean_search_time_s: mean(&|r| r.outcome.search_time_s),
+        vla_counters: records.iter().fold(BTreeMap::new(), |mut sums, r| {
+            for (name, value) in &r.outcome.vla_counters {
+                *sums.entry(name.clone()).or_insert(0) += value;
+            }
+            sums
+        }),
     }
 }
 

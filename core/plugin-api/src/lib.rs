@@ -67,6 +67,12 @@ pub trait Vla: Send {
     /// Chunk shape and the cameras it reads.
     fn spec(&self) -> VlaSpec;
 
+    /// Running totals the plugin wants recorded with each episode (cache hits,
+    /// forward passes); the host records their change over the episode.
+    fn counters(&self) -> RVec<Counter> {
+        RVec::new()
+    }
+
     /// One chunk per observation, row-major `[batch, chunk_len, action_dim]`.
     /// `seed` makes a stochastic policy reproducible.
     #[sabi(last_prefix_field)]

@@ -174,3 +174,11 @@ pub fn argmax(scores: impl Iterator<Item = f64>) -> u32 {
     }
     best.0
 }
+
+/// A named running total reported by a plugin.
+#[repr(C)]
+#[derive(StableAbi, Debug, Clone, PartialEq)]
+pub struct Counter {
+    pub name: RString,
+    pub value: u64,
+}

@@ -2,6 +2,7 @@
 //! turn plugin errors into [`SearchError`], validate what comes back, and count
 //! the work done.
 
+use std::collections::BTreeMap;
 use std::fmt;
 
 use vlaps_plugin_api::abi_stable::std_types::{RSlice, RStr, RString};
@@ -82,6 +83,11 @@ impl<'a> Policy<'a> {
         let spec = vla.spec();
         let shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
         Policy { vla, shape, images: spec.images.into_vec(), calls: 0 }
+    }
+
+    /// The plugin's running totals (cache hits and the like).
+    pub fn counters(&self) -> BTreeMap<String, u64> {
+        self.vla.counters().into_iter().map(|c| (c.name.into_string(), c.value)).collect()
     }
 
     /// One chunk per observation, in the world's action space.

@@ -1,6 +1,7 @@
 //! The receding-horizon loop on the "real" world: search (or ask the VLA),
 //! execute, repeat until success or the step limit.
 
+use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
@@ -83,6 +84,9 @@ pub struct EpisodeOutcome {
     pub max_depth: u32,
     /// Why the episode ended without success, when it was not the step limit.
     pub failure: Option<String>,
+    /// How much the VLA plugin's counters (cache hits, forward passes) grew.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub vla_counters: BTreeMap<String, u64>,
     /// Every action executed on the real world after the wait steps, row-major.
     #[serde(skip)]
     pub actions: Vec<f32>,
@@ -108,6 +112,7 @@ pub fn run_episode(
     let mut real = Sim::new(parts.real);
     let mut sim = Sim::new(&mut sim_world);
     let mut policy = Policy::new(parts.vla);
+    let counters_before = policy.counters();
     let a = real.action_dim;
     let instruction = real.instruction();
 
@@ -171,7 +176,82 @@ pub fn run_episode(
         }
     }
     result.vla_calls = policy.calls;
+    result.vla_counters = policy
+        .counters()
+        .into_iter()
+        .map(|(name, value)| {
+            let before = counters_before.get(&name).copied().unwrap_or(0);
+            (name, value.saturating_sub(before))
+        })
+        .collect();
     result.sim_steps = sim.steps;
     result.wall_time_s = start.elapsed().as_secs_f64();
     Ok(result)
+}
+
+/// One episode of the VLA alone, observed after every action: a demonstration.
+#[derive(Debug, Clone, Default)]
+pub struct Recording {
+    /// `observations[t]` is what was seen before `actions[t]`.
+    pub observations: Vec<vlaps_plugin_api::Observation>,
+    /// Row-major `[steps, action_dim]`.
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f64>,
+    pub success: bool,
+}
+
+/// Runs the VLA alone as `run_episode` does in mode `vla_only`, but one action at
+/// a time, recording the observation (with `cameras` rendered) before each.
+pub fn record_episode(
+    real: &mut WorldModelBox,
+    vla: &mut VlaBox,
+    search_settings: &SearchSettings,
+    settings: &EpisodeSettings,
+    task: u32,
+    init_state: u32,
+    seed: u64,
+    cameras: &[String],
+) -> Result<Recording, SearchError> {
+    let world_error = |e: vlaps_plugin_api::abi_stable::std_types::RString| SearchError::World(e.into_string());
+    real.reset(task, init_state).into_result().map_err(world_error)?;
+    let mut rng = Rng::new(seed);
+    let mut real = Sim::new(real);
+    let mut policy = Policy::new(vla);
+    let a = real.action_dim;
+    let instruction = real.instruction();
+    let mut images = policy.images.clone();
+    for camera in cameras {
+        if !images.iter().any(|i| i.as_str() == camera) {
+            images.push(camera.as_str().into());
+        }
+    }
+    if settings.wait_steps > 0 {
+        let action = settings.wait_action.clone().unwrap_or_else(|| vec![0.0; a]);
+        let waits: Vec<f32> = action.iter().copied().cycle().take(a * settings.wait_steps as usize).collect();
+        if real.step(&waits)?.terminal {
+            return Ok(Recording::default());
+        }
+    }
+    let mut recording = Recording::default();
+    let mut plan: Vec<f32> = Vec::new();
+    while recording.rewards.len() < settings.max_steps as usize {
+        let observation = real.observe(&images)?;
+        if plan.is_empty() {
+            let chunk = policy.chunks(std::slice::from_ref(&observation), &instruction, rng.next_u64())?.remove(0);
+            plan = chunk[..(search_settings.chunk_steps as usize * a).min(chunk.len())].to_vec();
+        }
+        let action: Vec<f32> = plan.drain(..a).collect();
+        let outcome = real.step(&action)?;
+        recording.observations.push(observation);
+        recording.actions.extend_from_slice(&action);
+        recording.rewards.push(outcome.reward);
+        if outcome.success {
+            recording.success = true;
+            break;
+        }
+        if outcome.terminal {
+            break;
+        }
+    }
+    Ok(recording)
 }

@@ -1,0 +1,323 @@
+//! `torchscript`: a VLA exported with `torch.jit.script` or `torch.jit.trace`,
+//! run by libtorch on CPU.
+//!
+//! The model file `policy.pt` comes with `policy.json`, its contract:
+//!
+//! ```json
+//! {"format": "vlaps-torchscript-v1",
+//!  "cameras": [{"name": "agentview", "height": 64, "width": 64}],
+//!  "state": [{"name": "eef_pos", "dim": 3}, {"name": "gripper_qpos", "dim": 2}],
+//!  "chunk_len": 4, "action_dim": 7,
+//!  "action_normalization": {"scheme": "bounds", "low": [..], "high": [..]},
+//!  "stochastic": false}
+//! ```
+//!
+//! and `forward(images: List[Tensor], state: Tensor, instruction: List[str])`
+//! with one `uint8 [B, 3, H, W]` tensor per camera in the listed order, the
+//! listed state vectors concatenated as `float32 [B, S]`, and one instruction per
+//! row; it returns `float32 [B, chunk_len, action_dim]` actions in the normalized
+//! space (or a dict holding them under `"actions"`), which the plugin maps back
+//! to the world's action space with `action_normalization`.
+
+use std::collections::hash_map::DefaultHasher;
+use std::collections::HashMap;
+use std::hash::{Hash, Hasher};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use abi_stable::sabi_trait::TD_Opaque;
+use abi_stable::std_types::{RResult, RSlice, RStr, RString, RVec};
+use serde::Deserialize;
+use tch::{CModule, IValue, Kind, Tensor};
+use vlaps_plugin_api::{
+    export_plugin, parse_plugin_config, Counter, Observation, PluginContext, PluginInstance, PluginKind, Vla,
+    VlaSpec, Vla_TO,
+};
+use vlaps_search::Normalization;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// The TorchScript file; its contract `<name>.json` sits beside it.
+    pub model: PathBuf,
+    /// libtorch intra-op threads.
+    #[serde(default = "default_threads")]
+    pub threads: i32,
+    /// Reuse chunks for observations seen before (deterministic models only).
+    #[serde(default = "default_true")]
+    pub cache: bool,
+    #[serde(default = "default_cache_size")]
+    pub cache_size: usize,
+}
+
+fn default_threads() -> i32 {
+    1
+}
+fn default_true() -> bool {
+    true
+}
+fn default_cache_size() -> usize {
+    200_000
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct Camera {
+    pub name: String,
+    pub height: u32,
+    pub width: u32,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct StateInput {
+    pub name: String,
+    pub dim: usize,
+}
+
+/// `<model>.json`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Contract {
+    pub format: String,
+    pub cameras: Vec<Camera>,
+    pub state: Vec<StateInput>,
+    pub chunk_len: u32,
+    pub action_dim: u32,
+    pub action_normalization: Option<Normalization>,
+    #[serde(default)]
+    pub stochastic: bool,
+    /// Anything the exporter wants to keep (training config, step): not read.
+    #[serde(default)]
+    pub training: Option<serde_json::Value>,
+}
+
+pub const FORMAT: &str = "vlaps-torchscript-v1";
+
+/// libtorch's default generator is process-wide: seeding and running a
+/// stochastic model is one critical section, so runs repeat with several workers.
+static SEEDED_FORWARD: Mutex<()> = Mutex::new(());
+
+pub struct TorchVla {
+    module: CModule,
+    contract: Contract,
+    model_path: PathBuf,
+    cache: Option<HashMap<u64, Vec<f32>>>,
+    cache_size: usize,
+    hits: u64,
+    misses: u64,
+    forwards: u64,
+}
+
+impl TorchVla {
+    pub fn load(config: &Config, base_dir: &Path) -> Result<Self, String> {
+        let model_path = base_dir.join(&config.model);
+        if !model_path.is_file() {
+            return Err(format!("model file not found: {}", model_path.display()));
+        }
+        let contract_path = model_path.with_extension("json");
+        let text = std::fs::read_to_string(&contract_path)
+            .map_err(|e| format!("{}: cannot read the model's contract: {e}", contract_path.display()))?;
+        let contract: Contract = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", contract_path.display()))?;
+        if contract.format != FORMAT {
+            return Err(format!("{}: format \"{}\", expected \"{FORMAT}\"", contract_path.display(), contract.format));
+        }
+        tch::set_num_threads(config.threads.max(1));
+        let module = CModule::load(&model_path)
+            .map_err(|e| format!("{}: not a loadable TorchScript model: {}", model_path.display(), first_line(&e.to_string())))?;
+        let mut vla = TorchVla {
+            module,
+            cache: (config.cache && !contract.stochastic).then(HashMap::new),
+            cache_size: config.cache_size,
+            contract,
+            model_path,
+            hits: 0,
+            misses: 0,
+            forwards: 0,
+        };
+        vla.probe()?;
+        Ok(vla)
+    }
+
+    /// One forward on a zero batch, to check inputs and output shape at start-up.
+    fn probe(&mut self) -> Result<(), String> {
+        let images: Vec<Tensor> = self
+            .contract
+            .cameras
+            .iter()
+            .map(|c| Tensor::zeros([2, 3, c.height as i64, c.width as i64], (Kind::Uint8, tch::Device::Cpu)))
+            .collect();
+        let state_dim: usize = self.contract.state.iter().map(|s| s.dim).sum();
+        let state = Tensor::zeros([2, state_dim as i64], (Kind::Float, tch::Device::Cpu));
+        let out = self.forward(images, state, vec![String::new(); 2]).map_err(|e| {
+            format!(
+                "{}: the model rejected a probe batch shaped by its contract \
+                 (images {:?}, state [B, {state_dim}], instruction List[str]): {e}",
+                self.model_path.display(),
+                self.contract.cameras.iter().map(|c| format!("u8 [B, 3, {}, {}]", c.height, c.width)).collect::<Vec<_>>()
+            )
+        })?;
+        let expected = [2, self.contract.chunk_len as i64, self.contract.action_dim as i64];
+        if out.size() != expected {
+            return Err(format!(
+                "{}: the model returns shape {:?} for a batch of 2, its contract says {:?}",
+                self.model_path.display(),
+                out.size(),
+                expected
+            ));
+        }
+        Ok(())
+    }
+
+    fn forward(&mut self, images: Vec<Tensor>, state: Tensor, instructions: Vec<String>) -> Result<Tensor, String> {
+        self.forwards += 1;
+        let inputs = [IValue::TensorList(images), IValue::Tensor(state), IValue::StringList(instructions)];
+        let output = tch::no_grad(|| self.module.forward_is(&inputs)).map_err(|e| first_line(&e.to_string()))?;
+        match output {
+            IValue::Tensor(t) => Ok(t),
+            IValue::GenericDict(entries) => entries
+                .into_iter()
+                .find_map(|(k, v)| match (k, v) {
+                    (IValue::String(k), IValue::Tensor(t)) if k == "actions" => Some(t),
+                    _ => None,
+                })
+                .ok_or_else(|| "the model returned a dict without an \"actions\" tensor".to_string()),
+            other => Err(format!("the model returned {other:?}, expected a tensor or a dict with \"actions\"")),
+        }
+    }
+
+    fn key(observation: &Observation, instruction: &str) -> u64 {
+        let mut hasher = DefaultHasher::new();
+        instruction.hash(&mut hasher);
+        for image in observation.images.iter() {
+            image.name.as_str().hash(&mut hasher);
+            image.pixels.as_slice().hash(&mut hasher);
+        }
+        for v in observation.vectors.iter() {
+            v.name.as_str().hash(&mut hasher);
+            for x in v.values.iter() {
+                x.to_bits().hash(&mut hasher);
+            }
+        }
+        hasher.finish()
+    }
+
+    fn inputs(&self, batch: &[&Observation]) -> Result<(Vec<Tensor>, Tensor), String> {
+        let mut images = Vec::new();
+        for camera in &self.contract.cameras {
+            let mut pixels = Vec::with_capacity(batch.len() * (camera.height * camera.width * 3) as usize);
+            for observation in batch {
+                let image = observation.image(&camera.name).ok_or_else(|| {
+                    format!("the model reads camera '{}', which the observation does not have", camera.name)
+                })?;
+                if (image.height, image.width) != (camera.height, camera.width) {
+                    return Err(format!(
+                        "camera '{}' is {}x{}, the model expects {}x{}",
+                        camera.name, image.height, image.width, camera.height, camera.width
+                    ));
+                }
+                pixels.extend_from_slice(&image.pixels);
+            }
+            let hwc = Tensor::from_slice(&pixels).view([batch.len() as i64, camera.height as i64, camera.width as i64, 3]);
+            images.push(hwc.permute([0, 3, 1, 2]).contiguous());
+        }
+        let mut state = Vec::new();
+        for observation in batch {
+            for input in &self.contract.state {
+                let v = observation.vector(&input.name).ok_or_else(|| {
+                    format!("the model reads the state vector '{}', which the observation does not have", input.name)
+                })?;
+                if v.len() != input.dim {
+                    return Err(format!("state vector '{}' has {} values, the model expects {}", input.name, v.len(), input.dim));
+                }
+                state.extend_from_slice(v);
+            }
+        }
+        let state_dim: usize = self.contract.state.iter().map(|s| s.dim).sum();
+        Ok((images, Tensor::from_slice(&state).view([batch.len() as i64, state_dim as i64])))
+    }
+
+    /// Chunks for `batch`, in the world's action space, one forward for all of it.
+    fn run(&mut self, batch: &[&Observation], instruction: &str, seed: u64) -> Result<Vec<f32>, String> {
+        let (images, state) = self.inputs(batch)?;
+        let output = if self.contract.stochastic {
+            let _guard = SEEDED_FORWARD.lock().unwrap_or_else(|e| e.into_inner());
+            tch::manual_seed(seed as i64);
+            self.forward(images, state, vec![instruction.to_string(); batch.len()])?
+        } else {
+            self.forward(images, state, vec![instruction.to_string(); batch.len()])?
+        };
+        let expected = [batch.len() as i64, self.contract.chunk_len as i64, self.contract.action_dim as i64];
+        if output.size() != expected {
+            return Err(format!("the model returned shape {:?}, expected {expected:?}", output.size()));
+        }
+        let flat: Vec<f32> = Vec::<f32>::try_from(output.to_kind(Kind::Float).flatten(0, -1))
+            .map_err(|e| format!("reading the model's output: {e}"))?;
+        Ok(match &self.contract.action_normalization {
+            Some(n) => n.denormalize(&flat, self.contract.action_dim as usize),
+            None => flat,
+        })
+    }
+}
+
+fn first_line(text: &str) -> String {
+    text.lines().find(|l| !l.trim().is_empty()).unwrap_or(text).trim().to_string()
+}
+
+impl Vla for TorchVla {
+    fn spec(&self) -> VlaSpec {
+        VlaSpec {
+            chunk_len: self.contract.chunk_len,
+            action_dim: self.contract.action_dim,
+            images: self.contract.cameras.iter().map(|c| RString::from(c.name.as_str())).collect(),
+        }
+    }
+
+    fn counters(&self) -> RVec<Counter> {
+        [("cache_hits", self.hits), ("cache_misses", self.misses), ("forward_calls", self.forwards)]
+            .into_iter()
+            .map(|(name, value)| Counter { name: name.into(), value })
+            .collect()
+    }
+
+    fn predict(&mut self, observations: RSlice<'_, Observation>, instruction: RStr<'_>, seed: u64) -> RResult<RVec<f32>, RString> {
+        let chunk = (self.contract.chunk_len * self.contract.action_dim) as usize;
+        let keys: Vec<u64> = observations.iter().map(|o| Self::key(o, instruction.as_str())).collect();
+        let mut out = vec![0.0f32; observations.len() * chunk];
+        let mut missing = Vec::new();
+        for (i, key) in keys.iter().enumerate() {
+            match self.cache.as_ref().and_then(|c| c.get(key)) {
+                Some(cached) => {
+                    out[i * chunk..(i + 1) * chunk].copy_from_slice(cached);
+                    self.hits += 1;
+                }
+                None => missing.push(i),
+            }
+        }
+        if !missing.is_empty() {
+            self.misses += missing.len() as u64;
+            let batch: Vec<&Observation> = missing.iter().map(|&i| &observations[i]).collect();
+            let computed = match self.run(&batch, instruction.as_str(), seed) {
+                Ok(c) => c,
+                Err(e) => return RResult::RErr(format!("{}: {e}", self.model_path.display()).into()),
+            };
+            for (j, &i) in missing.iter().enumerate() {
+                let values = &computed[j * chunk..(j + 1) * chunk];
+                out[i * chunk..(i + 1) * chunk].copy_from_slice(values);
+                if let Some(cache) = &mut self.cache {
+                    if cache.len() >= self.cache_size {
+                        cache.clear();
+                    }
+                    cache.insert(keys[i], values.to_vec());
+                }
+            }
+        }
+        RResult::ROk(out.into())
+    }
+}
+
+fn create(context: &PluginContext) -> Result<PluginInstance, String> {
+    let config: Config = parse_plugin_config(&context.config_toml)?;
+    let vla = TorchVla::load(&config, Path::new(context.base_dir.as_str()))?;
+    Ok(PluginInstance::Vla(Vla_TO::from_value(vla, TD_Opaque)))
+}
+
+export_plugin!(PluginKind::Vla, create);
