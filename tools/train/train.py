@@ -45,7 +45,7 @@ class Policy(nn.Module):
     action_dim: int
 
     def __init__(self, cameras: int, state_dim: int, vocab: Dict[str, int], chunk_len: int, action_dim: int,
-                 state_mean: np.ndarray, state_std: np.ndarray):
+                 state_mean: np.ndarray, state_std: np.ndarray, varying: np.ndarray):
         super().__init__()
         self.encoders = nn.ModuleList([Encoder() for _ in range(cameras)])
         self.words = nn.EmbeddingBag(len(vocab) + 1, 32, mode="mean")
@@ -54,6 +54,9 @@ class Policy(nn.Module):
         self.action_dim = action_dim
         self.register_buffer("state_mean", torch.tensor(state_mean, dtype=torch.float32))
         self.register_buffer("state_std", torch.tensor(state_std, dtype=torch.float32))
+        # Action dimensions the demonstrations never vary (rotation, say) are held at
+        # their value exactly: a small learned offset would integrate into drift.
+        self.register_buffer("varying", torch.tensor(varying, dtype=torch.float32))
         self.head = nn.Sequential(
             nn.Linear(64 * cameras + state_dim + 32, 256), nn.ReLU(),
             nn.Linear(256, 256), nn.ReLU(),
@@ -77,7 +80,8 @@ class Policy(nn.Module):
         ids, offsets = self.tokens(instruction)
         features.append((state - self.state_mean) / self.state_std)
         features.append(self.words(ids, offsets))
-        return torch.tanh(self.head(torch.cat(features, dim=1))).view(-1, self.chunk_len, self.action_dim)
+        actions = torch.tanh(self.head(torch.cat(features, dim=1))).view(-1, self.chunk_len, self.action_dim)
+        return actions * self.varying
 
 
 def load(path: str, cameras: List[str], state_keys: List[str], chunk_len: int):
@@ -143,7 +147,8 @@ def main():
     state_mean, state_std = states.mean(0), np.maximum(states.std(0), 1e-3)
     vocab = {w: i + 1 for i, w in enumerate(sorted({w for s in instructions for w in s.lower().split()}))}
 
-    model = Policy(len(cameras), states.shape[1], vocab, args.chunk_len, action_dim, state_mean, state_std)
+    model = Policy(len(cameras), states.shape[1], vocab, args.chunk_len, action_dim, state_mean, state_std,
+                   (~constant).astype(np.float32))
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
     checkpoints = sorted({int(s) for s in args.checkpoints.split(",") if s} | {args.steps})
     image_tensors = [torch.from_numpy(images[c]).permute(0, 3, 1, 2).contiguous() for c in cameras]

@@ -51,9 +51,24 @@ fn load_layer(path: &Path, chain: &mut Vec<PathBuf>) -> Result<Layered, ConfigEr
             layered.section_dirs.insert(section.to_string(), dir.clone());
         }
     }
+    for section in PLUGIN_SECTIONS {
+        if let Some(plugin) = table.get(section).and_then(|s| s.get("plugin")).cloned() {
+            forget_other_plugins_config(&mut layered.table, section, &plugin);
+        }
+    }
     merge(&mut layered.table, table);
     chain.pop();
     Ok(layered)
+}
+
+/// A plugin's table belongs to that plugin: naming another plugin for a section
+/// drops the config given for the one it replaces.
+fn forget_other_plugins_config(table: &mut toml::Table, section: &str, plugin: &toml::Value) {
+    if let Some(toml::Value::Table(current)) = table.get_mut(section) {
+        if current.get("plugin").is_some_and(|p| p != plugin) {
+            current.remove("config");
+        }
+    }
 }
 
 /// Deep merge: tables merge key by key, anything else in `top` replaces `base`.
@@ -133,6 +148,9 @@ pub fn set_dotted(table: &mut toml::Table, dotted: &str, value: toml::Value) -> 
 /// An override or sweep assignment; path values are relative to `dir`.
 pub fn assign(layered: &mut Layered, dotted: &str, mut value: toml::Value, dir: &Path) -> Result<(), String> {
     absolutize(dotted, &mut value, dir);
+    if let Some(section) = dotted.strip_suffix(".plugin").filter(|s| PLUGIN_SECTIONS.contains(s)) {
+        forget_other_plugins_config(&mut layered.table, section, &value);
+    }
     set_dotted(&mut layered.table, dotted, value)
 }
 

@@ -194,3 +194,17 @@ fn init_state_forms() {
     let path = dir.file("bad.toml", &format!("{MINIMAL}[experiment]\ninit_states = \"five\"\n"));
     assert!(load(&path, &[]).unwrap_err().message.contains("range like"));
 }
+
+#[test]
+fn naming_another_plugin_drops_the_old_plugins_config() {
+    let dir = Dir::new("replace");
+    dir.file("base.toml", &format!("{MINIMAL}[distance.config]\nband = 2\n[vla.config]\nnoise = 0.5\n"));
+    let path = dir.file("exp.toml", "extends = \"base.toml\"\n[vla]\nplugin = \"torchscript\"\n[vla.config]\nmodel = \"m.pt\"\n");
+    let config = load(&path, &["distance.plugin=dtw".into()]).unwrap().variants.remove(0).config;
+    assert_eq!(config.vla.config.len(), 1, "{:?}", config.vla.config);
+    assert!(config.vla.config.contains_key("model"));
+    assert!(config.distance.unwrap().config.is_empty());
+    // The same plugin keeps its config.
+    let config = load(&path, &["vla.plugin=torchscript".into()]).unwrap().variants.remove(0).config;
+    assert!(config.vla.config.contains_key("model"));
+}
