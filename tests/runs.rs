@@ -162,8 +162,8 @@ fn the_example_plugin_loads_as_a_third_party_distance() {
 
 #[test]
 fn the_mujoco_world_and_scripted_policy_run_as_loaded_plugins() {
-    let out = scratch("mujoco-quickstart");
-    let config = repo().join("configs/quickstart.toml").display().to_string();
+    let out = scratch("mujoco-scripted");
+    let config = repo().join("configs/panda-scripted.toml").display().to_string();
     let result = host(&[
         "--config", &config, "--out", out.to_str().unwrap(),
         "--set", "experiment.init_states=[0, 1]", "--set", "search.iterations=5", "--set", "episode.max_steps=40",
@@ -223,4 +223,25 @@ fn a_library_built_from_recorded_successes_drives_vlaps() {
         summary["modes"]["vlaps"]["success_rate"].as_f64().unwrap() > summary["modes"]["vla_only"]["success_rate"].as_f64().unwrap(),
         "{summary}"
     );
+}
+
+#[test]
+fn the_default_experiment_runs_the_trained_torchscript_policy() {
+    let out = scratch("quickstart-torchscript");
+    let config = repo().join("configs/quickstart.toml").display().to_string();
+    let result = host(&[
+        "--config", &config, "--out", out.to_str().unwrap(),
+        "--set", "experiment.init_states=[0]", "--set", "search.iterations=4", "--set", "episode.max_steps=24",
+    ]);
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    assert_eq!(info["variants"][0]["plugins"][1]["name"], "vlaps-plugin-torchscript");
+    let summary = summary(&out);
+    let counters = &summary["modes"]["vlaps"]["vla_counters"];
+    let (hits, misses) = (counters["cache_hits"].as_u64().unwrap(), counters["cache_misses"].as_u64().unwrap());
+    assert!(misses > 0, "{summary}");
+    // Every chunk the search asked for was either computed or found in the cache.
+    let vla_calls = summary["modes"]["vlaps"]["mean_vla_calls"].as_f64().unwrap();
+    assert!((hits + misses) as f64 >= vla_calls, "{summary}");
+    assert!(counters["forward_calls"].as_u64().unwrap() <= misses, "{summary}");
 }
