@@ -156,11 +156,11 @@ pub fn assign(layered: &mut Layered, dotted: &str, mut value: toml::Value, dir: 
 
 /// Removes `[sweep]` and returns every combination of its values, in key order
 /// (the last key varies fastest). No sweep gives one empty combination.
-pub fn sweep_grid(table: &mut toml::Table) -> Result<Vec<Vec<(String, toml::Value)>>, String> {
+pub fn sweep_grid(table: &mut toml::Table) -> Result<Vec<Vec<(String, toml::Value, String)>>, String> {
     let Some(toml::Value::Table(sweep)) = table.remove("sweep") else {
         return Ok(vec![Vec::new()]);
     };
-    let mut grid: Vec<Vec<(String, toml::Value)>> = vec![Vec::new()];
+    let mut grid: Vec<Vec<(String, toml::Value, String)>> = vec![Vec::new()];
     for (key, values) in sweep {
         let values = match values {
             toml::Value::Array(values) if !values.is_empty() => values,
@@ -169,13 +169,14 @@ pub fn sweep_grid(table: &mut toml::Table) -> Result<Vec<Vec<(String, toml::Valu
         if key == "sweep" || key.starts_with("sweep.") || key == "extends" {
             return Err(format!("sweep.\"{key}\": `{key}` cannot be swept"));
         }
+        let names = display_names(&values);
         grid = grid
             .into_iter()
             .flat_map(|combination| {
-                let key = &key;
-                values.iter().map(move |v| {
+                let (key, names) = (&key, &names);
+                values.iter().zip(names).map(move |(v, name)| {
                     let mut next = combination.clone();
-                    next.push((key.clone(), v.clone()));
+                    next.push((key.clone(), v.clone(), name.clone()));
                     next
                 })
             })
@@ -184,12 +185,32 @@ pub fn sweep_grid(table: &mut toml::Table) -> Result<Vec<Vec<(String, toml::Valu
     Ok(grid)
 }
 
-/// A value as it appears in a variant's name: strings without quotes.
-pub fn display_value(value: &toml::Value) -> String {
-    match value {
-        toml::Value::String(s) => Path::new(s).file_name().map_or(s.clone(), |f| {
-            if s.contains('/') { f.to_string_lossy().into_owned() } else { s.clone() }
-        }),
-        other => other.to_string(),
+/// How each swept value appears in variant names: strings without quotes, and a
+/// path by as many trailing components as tell it apart from the other values of
+/// its key (`step_500/policy.pt`, not the whole absolute path).
+pub fn display_names(values: &[toml::Value]) -> Vec<String> {
+    let full: Vec<String> = values
+        .iter()
+        .map(|v| match v {
+            toml::Value::String(s) => s.clone(),
+            other => other.to_string(),
+        })
+        .collect();
+    let max_parts = full.iter().map(|s| s.split('/').count()).max().unwrap_or(1);
+    for parts in 1..=max_parts {
+        let short: Vec<String> = full
+            .iter()
+            .map(|s| {
+                let pieces: Vec<&str> = s.split('/').collect();
+                pieces[pieces.len().saturating_sub(parts)..].join("/")
+            })
+            .collect();
+        let mut unique = short.clone();
+        unique.sort();
+        unique.dedup();
+        if unique.len() == short.len() {
+            return short;
+        }
     }
+    full
 }

@@ -4,7 +4,7 @@
 //! `--set` overrides and each `[sweep]` variant are merged and validated into an
 //! [`ExperimentConfig`] the rest of the program uses.
 
-mod layers;
+pub(crate) mod layers;
 pub mod raw;
 mod validate;
 
@@ -125,8 +125,8 @@ pub fn load(path: &Path, overrides: &[String]) -> Result<Experiment, ConfigError
     for assignments in grid {
         let mut variant = layered.clone();
         let mut names = Vec::new();
-        for (key, value) in &assignments {
-            names.push(format!("{key}={}", layers::display_value(value)));
+        for (key, value, shown) in &assignments {
+            names.push(format!("{key}={shown}"));
             layers::assign(&mut variant, key, value.clone(), &top_dir).map_err(|message| ConfigError {
                 path: path.to_path_buf(),
                 kind: ErrorKind::Invalid,

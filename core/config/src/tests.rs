@@ -208,3 +208,12 @@ fn naming_another_plugin_drops_the_old_plugins_config() {
     let config = load(&path, &["vla.plugin=torchscript".into()]).unwrap().variants.remove(0).config;
     assert!(config.vla.config.contains_key("model"));
 }
+
+#[test]
+fn swept_paths_are_named_by_what_tells_them_apart() {
+    let values: Vec<toml::Value> = ["/a/step_1/policy.pt", "/a/step_2/policy.pt"].iter().map(|s| toml::Value::String(s.to_string())).collect();
+    assert_eq!(layers::display_names(&values), ["step_1/policy.pt", "step_2/policy.pt"]);
+    let values: Vec<toml::Value> = ["/x/lib.npy", "/x/other.npy"].iter().map(|s| toml::Value::String(s.to_string())).collect();
+    assert_eq!(layers::display_names(&values), ["lib.npy", "other.npy"]);
+    assert_eq!(layers::display_names(&[toml::Value::Integer(5), toml::Value::Integer(10)]), ["5", "10"]);
+}

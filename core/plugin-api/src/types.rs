@@ -153,6 +153,16 @@ impl ChildStats {
 }
 
 impl StepOutcome {
+    /// The goal was reached on the last of `steps_executed` actions (reward 1).
+    pub fn succeeded(steps_executed: u32) -> Self {
+        StepOutcome { reward: 1.0, success: true, terminal: true, steps_executed, failure: ROption::RNone }
+    }
+
+    /// The actions ran out with the episode still going.
+    pub fn ongoing(steps_executed: u32) -> Self {
+        StepOutcome { reward: 0.0, success: false, terminal: false, steps_executed, failure: ROption::RNone }
+    }
+
     pub fn failed(reason: impl Into<String>, steps_executed: u32) -> Self {
         StepOutcome {
             reward: 0.0,

@@ -46,16 +46,10 @@ impl WorldModel for LineWorld {
             self.position += action[0] as f64;
             executed += 1;
             if self.goal.is_some_and(|g| self.position >= g) {
-                return RResult::ROk(StepOutcome {
-                    reward: 1.0,
-                    success: true,
-                    terminal: true,
-                    steps_executed: executed,
-                    failure: None.into(),
-                });
+                return RResult::ROk(StepOutcome::succeeded(executed));
             }
         }
-        RResult::ROk(StepOutcome { reward: 0.0, success: false, terminal: false, steps_executed: executed, failure: None.into() })
+        RResult::ROk(StepOutcome::ongoing(executed))
     }
     fn observe(&mut self, _images: RSlice<'_, RString>) -> RResult<Observation, RString> {
         let position = NamedVector { name: "position".into(), values: vec![self.position as f32].into() };

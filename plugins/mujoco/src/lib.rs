@@ -314,10 +314,10 @@ impl WorldModel for MujocoWorld {
             }
             executed += 1;
             if self.active.scene.goal.holds(&self.active.data) {
-                return RResult::ROk(StepOutcome { reward: 1.0, success: true, terminal: true, steps_executed: executed, failure: None.into() });
+                return RResult::ROk(StepOutcome::succeeded(executed));
             }
         }
-        RResult::ROk(StepOutcome { reward: 0.0, success: false, terminal: false, steps_executed: executed, failure: None.into() })
+        RResult::ROk(StepOutcome::ongoing(executed))
     }
 
     fn observe(&mut self, images: RSlice<'_, RString>) -> RResult<Observation, RString> {

@@ -291,16 +291,10 @@ impl WorldModel for ToyWorld {
             }
             let to_goal = ((p[0] - self.state.goal[0]).powi(2) + (p[1] - self.state.goal[1]).powi(2)).sqrt();
             if to_goal < GOAL_RADIUS {
-                return RResult::ROk(StepOutcome {
-                    reward: 1.0,
-                    success: true,
-                    terminal: true,
-                    steps_executed: executed,
-                    failure: None.into(),
-                });
+                return RResult::ROk(StepOutcome::succeeded(executed));
             }
         }
-        RResult::ROk(StepOutcome { reward: 0.0, success: false, terminal: false, steps_executed: executed, failure: None.into() })
+        RResult::ROk(StepOutcome::ongoing(executed))
     }
 
     fn observe(&mut self, images: RSlice<'_, RString>) -> RResult<Observation, RString> {
