@@ -129,7 +129,7 @@ pub fn parse_override(assignment: &str) -> Result<(String, toml::Value), String>
 }
 
 /// Sets `dotted` in `table`, creating tables on the way.
-pub fn set_dotted(table: &mut toml::Table, dotted: &str, value: toml::Value) -> Result<(), String> {
+fn set_dotted(table: &mut toml::Table, dotted: &str, value: toml::Value) -> Result<(), String> {
     let mut parts: Vec<&str> = dotted.split('.').collect();
     let last = parts.pop().expect("split yields at least one part");
     let mut current = table;

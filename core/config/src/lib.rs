@@ -14,7 +14,6 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 use vlaps_search::{EpisodeSettings, Mode, SearchSettings};
 
-pub use layers::set_dotted;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ErrorKind {

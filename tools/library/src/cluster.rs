@@ -11,13 +11,13 @@ use std::time::Instant;
 
 use anyhow::{bail, Result};
 use kmedoids::arrayadapter::LowerTriangle;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use vlaps_search::rng::Rng;
 use vlaps_search::Normalization;
 
 use crate::chunks::Chunks;
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Metric {
     Euclidean,

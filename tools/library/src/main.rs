@@ -222,7 +222,12 @@ fn inspect(args: &[String]) -> Result<()> {
         Some(cluster::normalize(&chunks, &library.normalization))
     };
     if let Some(data) = &data {
-        let metric = flags.metric()?;
+        // The metric the library was built with, unless --metric says otherwise.
+        let built_with = meta.as_ref().and_then(|m| serde_json::from_value::<Metric>(m["settings"]["metric"].clone()).ok());
+        let metric = match (flags.get("--metric"), built_with) {
+            (None, Some(metric)) => metric,
+            _ => flags.metric()?,
+        };
         let prototypes: Vec<&[f32]> = (0..library.len()).map(|i| library.normalized_chunk(i)).collect();
         let loss = cluster::mean_nearest_distance(data, &prototypes, metric);
         println!("mean distance of {} data chunks to the nearest prototype ({metric:?}): {loss:.4}", data.len());
