@@ -213,6 +213,4 @@ pub struct ObservationConfig {
     /// (privileged state, for scripted policies and analysis).
     #[serde(default)]
     pub objects: Vec<String>,
-    /// Joints reported as `gripper_qpos` (default: the gripper actuators' joints).
-    pub gripper_joints: Option<Vec<String>>,
 }
