@@ -38,6 +38,8 @@ fn config_errors_name_the_file_line_and_key() {
     expect_error(&["--config", "no/such/file.toml"], 2, &["no/such/file.toml", "cannot read config"]);
     expect_error(&["--config", &toy_config(), "--set", "search.alpha=1"], 2, &["unknown field `alpha`"]);
     expect_error(&["--bogus"], 2, &["unexpected argument `--bogus`"]);
+    let world_only = write(&dir, "world-only.toml", "[experiment]\nmodes = [\"vla_only\"]\n[world]\nplugin = \"toy-world\"\n");
+    expect_error(&["--config", &world_only], 2, &["world-only.toml", "[vla] needs `plugin", "only `replay`"]);
     // A plugin's own table is checked by the plugin, and the host names the section.
     expect_error(&["--config", &toy_config(), "--set", "world.config.speed=2"], 2, &["[world]", "unknown field `speed`"]);
 }
@@ -142,6 +144,6 @@ fn a_plugin_built_against_another_interface_version_is_refused() {
     expect_error(
         &["--config", &toy_config(), "--set", &format!("distance.plugin={}", library.display())],
         2,
-        &["libold_plugin.so", "plugin built against vlaps-plugin-api 0.0.9, this host has 0.1.0", "rebuild the plugin"],
+        &["libold_plugin.so", "plugin built against vlaps-plugin-api 0.0.9, this host has 0.2.0", "rebuild the plugin"],
     );
 }

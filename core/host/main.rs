@@ -4,6 +4,7 @@ mod plugins;
 mod prepare;
 mod record;
 mod records;
+mod replay;
 mod run;
 
 use std::path::PathBuf;
@@ -18,18 +19,25 @@ USAGE:
     vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet]
     vlaps-host check --config FILE [--set KEY=VALUE]...
     vlaps-host record --config FILE --out DEMOS.hdf5 [--cameras A,B] [--all] [--set KEY=VALUE]...
+    vlaps-host replay --config FILE --actions A.npy --out TRACE.jsonl [--task NAME] [--init-state N]
+                      [--cameras A,B] [--set KEY=VALUE]...
 
 COMMANDS:
     run      run every episode of the experiment (the default)
     check    validate the config, load every plugin and the library, run nothing
     record   run the VLA alone (e.g. a scripted expert) and write its successful
              episodes as robomimic-style HDF5 demonstrations
+    replay   step the world model (no VLA needed) through the actions of a .npy file
+             and write what it observes after each step, with timings, as JSON lines
 
 OPTIONS:
     --config FILE      the experiment (TOML)
     --out DIR          where results go (default: experiment.out, else runs/<name>)
     --set KEY=VALUE    override a config key, e.g. --set search.iterations=50
-    --cameras A,B      (record) cameras to store with every step
+    --cameras A,B      (record) cameras to store with every step; (replay) to render
+    --actions A.npy    (replay) float actions, shape (T, action_dim)
+    --task NAME        (replay) default: experiment.tasks' first, else the world's first
+    --init-state N     (replay) default 0
     --all              (record) keep failed episodes too
     --quiet            no progress output
     -h, --help         this text
@@ -43,6 +51,7 @@ enum Command {
     Run,
     Check,
     Record,
+    Replay,
 }
 
 #[derive(Debug, Default)]
@@ -50,6 +59,9 @@ struct Args {
     command: Command,
     cameras: Vec<String>,
     all: bool,
+    actions: Option<PathBuf>,
+    task: Option<String>,
+    init_state: u32,
     config: Option<PathBuf>,
     out: Option<PathBuf>,
     overrides: Vec<String>,
@@ -70,6 +82,13 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             "run" if first => {}
             "check" if first => args.command = Command::Check,
             "record" if first => args.command = Command::Record,
+            "replay" if first => args.command = Command::Replay,
+            "--actions" => args.actions = Some(PathBuf::from(value("--actions")?)),
+            "--task" => args.task = Some(value("--task")?),
+            "--init-state" => {
+                let text = value("--init-state")?;
+                args.init_state = text.parse().with_context(|| format!("--init-state: '{text}' is not a state index"))?;
+            }
             "--cameras" => args.cameras = value("--cameras")?.split(',').map(|c| c.trim().to_string()).filter(|c| !c.is_empty()).collect(),
             "--all" => args.all = true,
             "--config" | "-c" => args.config = Some(PathBuf::from(value("--config")?)),
@@ -121,6 +140,27 @@ fn bad_input(error: impl Into<anyhow::Error>) -> Failure {
 fn execute(args: Args) -> Result<(), Failure> {
     let config_path = args.config.ok_or_else(|| bad_input(anyhow::anyhow!("--config FILE is required\n\n{USAGE}")))?;
     let experiment = vlaps_config::load(&config_path, &args.overrides).map_err(bad_input)?;
+    if args.command == Command::Replay {
+        let usage = || bad_input(anyhow::anyhow!("replay needs --actions A.npy and --out TRACE.jsonl\n\n{USAGE}"));
+        let options = replay::ReplayOptions {
+            task: args.task,
+            init_state: args.init_state,
+            actions: args.actions.ok_or_else(usage)?,
+            out: args.out.ok_or_else(usage)?,
+            cameras: args.cameras,
+        };
+        let summary = replay::replay(&experiment.variants[0].config, &options).map_err(|error| Failure { code: 1, error })?;
+        let per_step = |total: f64| 1e3 * total / summary.steps.max(1) as f64;
+        println!(
+            "{}: {} steps, first success at {}, {:.3} ms per control step, {:.3} ms per observation",
+            options.out.display(),
+            summary.steps,
+            summary.first_success.map_or("none".to_string(), |s| format!("step {s}")),
+            per_step(summary.step_s),
+            per_step(summary.observe_s)
+        );
+        return Ok(());
+    }
     let prepared = experiment
         .variants
         .iter()

@@ -81,7 +81,8 @@ pub fn prepare(variant: &Variant) -> Result<Prepared> {
 
 fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepared> {
     let world = plugins::load("world", &config.world, PluginKind::WorldModel)?;
-    let vla = plugins::load("vla", &config.vla, PluginKind::Vla)?;
+    let vla_spec = config.vla.as_ref().context("[vla] needs `plugin = \"<built-in name or path>\"` (only `replay` runs without a VLA)")?;
+    let vla = plugins::load("vla", vla_spec, PluginKind::Vla)?;
     let distance = config.distance.as_ref().map(|s| plugins::load("distance", s, PluginKind::Distance)).transpose()?;
     let selection =
         config.selection.as_ref().map(|s| plugins::load("selection", s, PluginKind::Selection)).transpose()?;
@@ -119,11 +120,6 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
             spec.chunk_len
         );
     }
-    if let Some(wait) = &config.episode.wait_action {
-        if wait.len() != info.action_dim as usize {
-            bail!("episode.wait_action has {} values but actions have {}", wait.len(), info.action_dim);
-        }
-    }
     if config.modes.contains(&Mode::Vlaps) {
         let spec = config.library.as_ref().expect("validation requires a library for vlaps");
         let library = ChunkLibrary::load(&spec.path, spec.stats.as_deref())
@@ -151,6 +147,14 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         bail!("the world model offers no tasks to run");
     }
     for (_, task) in &prepared.tasks {
+        let limits = config.episode.limits(&task.defaults, info.action_dim as usize);
+        if limits.wait_action.len() != info.action_dim as usize {
+            let whose = if config.episode.wait_action.is_some() { "episode.wait_action".to_string() } else { format!("task \"{}\"'s wait action", task.name) };
+            bail!("{whose} has {} values but actions have {}", limits.wait_action.len(), info.action_dim);
+        }
+        if limits.max_steps == 0 {
+            bail!("task \"{}\": max_steps is 0; set episode.max_steps", task.name);
+        }
         if let Some(bad) = prepared.init_states(task).into_iter().find(|&i| i >= task.num_init_states) {
             bail!(
                 "experiment.init_states: task \"{}\" has {} initial states, so {bad} is out of range",

@@ -81,7 +81,8 @@ pub struct ExperimentConfig {
     /// Write each episode's executed actions to `<out>/actions/` (for building libraries).
     pub save_actions: bool,
     pub world: PluginSpec,
-    pub vla: PluginSpec,
+    /// Needed to run episodes; `vlaps-host replay` uses the world alone.
+    pub vla: Option<PluginSpec>,
     /// Needed by mode `vlaps` only.
     pub distance: Option<PluginSpec>,
     pub selection: Option<PluginSpec>,

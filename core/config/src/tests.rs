@@ -108,8 +108,10 @@ fn missing_sections_are_named() {
     let dir = Dir::new("missing");
     let path = dir.file("exp.toml", "[world]\nplugin = \"toy-world\"\n");
     let text = load(&path, &[]).unwrap_err().to_string();
-    assert!(text.contains("[vla] needs `plugin"), "{text}");
     assert!(text.contains("[library] needs `path`"), "{text}");
+    // A world alone is a valid config (for `replay`); running episodes asks for the VLA.
+    let path = dir.file("world.toml", "[experiment]\nmodes = [\"vla_only\"]\n[world]\nplugin = \"w\"\n");
+    assert!(load(&path, &[]).unwrap().variants[0].config.vla.is_none());
     // vla_only needs no library, distance or selection.
     let path = dir.file("only.toml", "[experiment]\nmodes = [\"vla_only\"]\n[world]\nplugin = \"w\"\n[vla]\nplugin = \"v\"\n");
     assert!(load(&path, &[]).is_ok());
@@ -128,7 +130,7 @@ fn extends_layers_and_paths_stay_relative_to_their_file() {
     assert_eq!(config.world.config.get("init_states").unwrap().as_integer(), Some(3));
     // The world section was last set by exp.toml; the vla section only by the base.
     assert_eq!(config.world.base_dir, dir.0);
-    assert_eq!(config.vla.base_dir, dir.0.join("base"));
+    assert_eq!(config.vla.as_ref().unwrap().base_dir, dir.0.join("base"));
 }
 
 #[test]
@@ -148,7 +150,7 @@ fn set_overrides_and_rejects_unknown_keys() {
     let config = load(&path, &overrides).unwrap().variants.remove(0).config;
     assert_eq!(config.search.iterations, 42);
     assert_eq!(config.distance.unwrap().plugin, "dtw");
-    assert_eq!(config.vla.config.get("noise").unwrap().as_float(), Some(0.1));
+    assert_eq!(config.vla.as_ref().unwrap().config.get("noise").unwrap().as_float(), Some(0.1));
 
     let err = load(&path, &["search.iterashuns=3".to_string()]).unwrap_err();
     assert!(err.message.contains("iterashuns"), "{err}");
@@ -201,12 +203,12 @@ fn naming_another_plugin_drops_the_old_plugins_config() {
     dir.file("base.toml", &format!("{MINIMAL}[distance.config]\nband = 2\n[vla.config]\nnoise = 0.5\n"));
     let path = dir.file("exp.toml", "extends = \"base.toml\"\n[vla]\nplugin = \"torchscript\"\n[vla.config]\nmodel = \"m.pt\"\n");
     let config = load(&path, &["distance.plugin=dtw".into()]).unwrap().variants.remove(0).config;
-    assert_eq!(config.vla.config.len(), 1, "{:?}", config.vla.config);
-    assert!(config.vla.config.contains_key("model"));
+    assert_eq!(config.vla.as_ref().unwrap().config.len(), 1, "{:?}", config.vla.as_ref().unwrap().config);
+    assert!(config.vla.as_ref().unwrap().config.contains_key("model"));
     assert!(config.distance.unwrap().config.is_empty());
     // The same plugin keeps its config.
     let config = load(&path, &["vla.plugin=torchscript".into()]).unwrap().variants.remove(0).config;
-    assert!(config.vla.config.contains_key("model"));
+    assert!(config.vla.as_ref().unwrap().config.contains_key("model"));
 }
 
 #[test]

@@ -93,7 +93,7 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
         }
     };
     let world = plugin("world", raw.world, problems, true);
-    let vla = plugin("vla", raw.vla, problems, true);
+    let vla = plugin("vla", raw.vla, problems, false);
     let distance = plugin("distance", raw.distance, problems, vlaps);
     let selection = plugin("selection", raw.selection, problems, vlaps);
     let library = match raw.library.and_then(|l| l.path.map(|path| (path, l.stats))) {
@@ -119,7 +119,7 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
         out: experiment.out.map(PathBuf::from),
         save_actions: experiment.save_actions.unwrap_or(false),
         world: world?,
-        vla: vla?,
+        vla,
         distance,
         selection,
         library,
@@ -210,13 +210,15 @@ fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> Searc
 fn episode_settings(raw: crate::raw::RawEpisode, problems: &mut Problems) -> EpisodeSettings {
     let d = EpisodeSettings::default();
     let e = EpisodeSettings {
-        max_steps: raw.max_steps.unwrap_or(d.max_steps),
-        wait_steps: raw.wait_steps.unwrap_or(d.wait_steps),
+        max_steps: raw.max_steps.or(d.max_steps),
+        wait_steps: raw.wait_steps.or(d.wait_steps),
         wait_action: raw.wait_action.or(d.wait_action),
         replan_steps: raw.replan_steps.or(d.replan_steps),
         time_limit: seconds("episode.time_limit_s", raw.time_limit_s, d.time_limit, problems),
     };
-    problems.require(e.max_steps >= 1, "episode.max_steps", "at least 1", e.max_steps);
+    if let Some(m) = e.max_steps {
+        problems.require(m >= 1, "episode.max_steps", "at least 1", m);
+    }
     if let Some(r) = e.replan_steps {
         problems.require(r >= 1, "episode.replan_steps", "at least 1", r);
     }

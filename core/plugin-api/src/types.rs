@@ -41,6 +41,18 @@ pub struct TaskInfo {
     pub name: RString,
     pub instruction: RString,
     pub num_init_states: u32,
+    /// How the task's benchmark runs an episode; the experiment's `[episode]` overrides each.
+    pub defaults: EpisodeDefaults,
+}
+
+/// A benchmark's episode conventions, e.g. LIBERO's per-suite step limits and
+/// its 10 settling steps of `[0, 0, 0, 0, 0, 0, -1]`.
+#[repr(C)]
+#[derive(StableAbi, Debug, Clone, Default, PartialEq)]
+pub struct EpisodeDefaults {
+    pub max_steps: ROption<u32>,
+    pub wait_steps: ROption<u32>,
+    pub wait_action: ROption<RVec<f32>>,
 }
 
 #[repr(C)]

@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::fmt;
 
 use vlaps_plugin_api::abi_stable::std_types::{RSlice, RStr, RString};
-use vlaps_plugin_api::{ChunkShape, Observation, StepOutcome, VlaBox, WorldModelBox};
+use vlaps_plugin_api::{ChunkShape, EpisodeDefaults, Observation, StepOutcome, VlaBox, WorldModelBox};
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum SearchError {
@@ -63,6 +63,13 @@ impl<'a> Sim<'a> {
 
     pub fn instruction(&self) -> String {
         self.world.instruction().into_string()
+    }
+
+    pub fn task_defaults(&self, task: u32) -> Result<EpisodeDefaults, SearchError> {
+        let info = self.world.info();
+        info.tasks.get(task as usize).map(|t| t.defaults.clone()).ok_or_else(|| {
+            SearchError::World(format!("task index {task} out of range ({} tasks)", info.tasks.len()))
+        })
     }
 }
 

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
-use vlaps_plugin_api::{ChunkDistanceBox, SelectionRuleBox, VlaBox, WorldModelBox};
+use vlaps_plugin_api::{ChunkDistanceBox, EpisodeDefaults, SelectionRuleBox, StepOutcome, VlaBox, WorldModelBox};
 
 use crate::components::{Policy, SearchError, Sim};
 use crate::library::ChunkLibrary;
@@ -32,10 +32,11 @@ impl Mode {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeSettings {
-    /// Control steps after the wait steps.
-    pub max_steps: u32,
+    /// Control steps after the wait steps. `None`, like the two below: the task's
+    /// own default (LIBERO's per-suite limits), else `DEFAULT_MAX_STEPS`.
+    pub max_steps: Option<u32>,
     /// Actions of `wait_action` applied first, to let objects settle (LIBERO uses 10).
-    pub wait_steps: u32,
+    pub wait_steps: Option<u32>,
     /// Defaults to all zeros.
     pub wait_action: Option<Vec<f32>>,
     /// Execute at most this many actions of a plan before searching again.
@@ -44,14 +45,39 @@ pub struct EpisodeSettings {
     pub time_limit: Option<Duration>,
 }
 
+pub const DEFAULT_MAX_STEPS: u32 = 300;
+
 impl Default for EpisodeSettings {
     fn default() -> Self {
         EpisodeSettings {
-            max_steps: 300,
-            wait_steps: 0,
+            max_steps: None,
+            wait_steps: None,
             wait_action: None,
             replan_steps: None,
             time_limit: Some(Duration::from_secs(600)),
+        }
+    }
+}
+
+/// What an episode of one task runs under: the experiment's settings where it
+/// gives them, else the task's defaults.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeLimits {
+    pub max_steps: u32,
+    pub wait_steps: u32,
+    pub wait_action: Vec<f32>,
+}
+
+impl EpisodeSettings {
+    pub fn limits(&self, task: &EpisodeDefaults, action_dim: usize) -> EpisodeLimits {
+        EpisodeLimits {
+            max_steps: self.max_steps.or(task.max_steps.into_option()).unwrap_or(DEFAULT_MAX_STEPS),
+            wait_steps: self.wait_steps.or(task.wait_steps.into_option()).unwrap_or(0),
+            wait_action: self
+                .wait_action
+                .clone()
+                .or(task.wait_action.clone().into_option().map(|a| a.into_vec()))
+                .unwrap_or_else(|| vec![0.0; action_dim]),
         }
     }
 }
@@ -116,19 +142,15 @@ pub fn run_episode(
     let a = real.action_dim;
     let instruction = real.instruction();
 
-    if settings.wait_steps > 0 {
-        let action = settings.wait_action.clone().unwrap_or_else(|| vec![0.0; a]);
-        let waits: Vec<f32> = action.iter().copied().cycle().take(a * settings.wait_steps as usize).collect();
-        let outcome = real.step(&waits)?;
-        if outcome.terminal {
-            result.failure = outcome.failure.into_option().map(|f| f.into_string());
-            result.success = outcome.success;
-            result.wall_time_s = start.elapsed().as_secs_f64();
-            return Ok(result);
-        }
+    let limits = settings.limits(&real.task_defaults(task)?, a);
+    if let Some(outcome) = settle(&mut real, &limits)? {
+        result.failure = outcome.failure.into_option().map(|f| f.into_string());
+        result.success = outcome.success;
+        result.wall_time_s = start.elapsed().as_secs_f64();
+        return Ok(result);
     }
 
-    while result.steps < settings.max_steps {
+    while result.steps < limits.max_steps {
         if deadline.is_some_and(|d| Instant::now() >= d) {
             result.failure = Some("episode time limit reached".into());
             break;
@@ -154,7 +176,7 @@ pub fn run_episode(
             }
         };
         result.decisions += 1;
-        let mut limit = (settings.max_steps - result.steps) as usize;
+        let mut limit = (limits.max_steps - result.steps) as usize;
         if let Some(replan) = settings.replan_steps {
             limit = limit.min(replan as usize);
         }
@@ -225,16 +247,13 @@ pub fn record_episode(
             images.push(camera.as_str().into());
         }
     }
-    if settings.wait_steps > 0 {
-        let action = settings.wait_action.clone().unwrap_or_else(|| vec![0.0; a]);
-        let waits: Vec<f32> = action.iter().copied().cycle().take(a * settings.wait_steps as usize).collect();
-        if real.step(&waits)?.terminal {
-            return Ok(Recording::default());
-        }
+    let limits = settings.limits(&real.task_defaults(task)?, a);
+    if settle(&mut real, &limits)?.is_some() {
+        return Ok(Recording::default());
     }
     let mut recording = Recording::default();
     let mut plan: Vec<f32> = Vec::new();
-    while recording.rewards.len() < settings.max_steps as usize {
+    while recording.rewards.len() < limits.max_steps as usize {
         let observation = real.observe(&images)?;
         if plan.is_empty() {
             let chunk = policy.chunks(std::slice::from_ref(&observation), &instruction, rng.next_u64())?.remove(0);
@@ -254,4 +273,14 @@ pub fn record_episode(
         }
     }
     Ok(recording)
+}
+
+/// The wait steps; the outcome if the episode ended during them.
+fn settle(real: &mut Sim<'_>, limits: &EpisodeLimits) -> Result<Option<StepOutcome>, SearchError> {
+    if limits.wait_steps == 0 {
+        return Ok(None);
+    }
+    let waits: Vec<f32> = limits.wait_action.iter().copied().cycle().take(limits.wait_action.len() * limits.wait_steps as usize).collect();
+    let outcome = real.step(&waits)?;
+    Ok(outcome.terminal.then_some(outcome))
 }

@@ -9,9 +9,16 @@ use serde::Deserialize;
 #[serde(deny_unknown_fields)]
 pub struct Config {
     /// One entry per task; each may have its own scene.
-    pub tasks: Vec<TaskConfig>,
     #[serde(default)]
-    pub controller: ControllerConfig,
+    pub tasks: Vec<TaskConfig>,
+    /// LIBERO tasks exported by tools/libero/export.py, appended to `tasks`:
+    /// `"libero_object/0"`, `"libero_spatial/*"`, or a list of these.
+    pub libero: Option<LiberoSelection>,
+    /// Where the LIBERO bundles are; default `$VLAPS_LIBERO_DIR`, else
+    /// `.deps/libero` in the experiment config's folder or a folder above it.
+    pub libero_dir: Option<PathBuf>,
+    /// Default: LIBERO's robot when `libero` is given, else robosuite's Panda OSC_POSE.
+    pub controller: Option<ControllerConfig>,
     #[serde(default)]
     pub observation: ObservationConfig,
     /// Physics steps per control step (robosuite: control period 0.05 s / timestep).
@@ -44,16 +51,43 @@ pub struct TaskConfig {
     pub instruction: String,
     /// All of these must hold for success.
     pub goal: Vec<PredicateConfig>,
+    /// The benchmark's episode conventions, used where `[episode]` does not set them.
+    pub max_steps: Option<u32>,
+    pub wait_steps: Option<u32>,
+    pub wait_action: Option<Vec<f32>>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub enum LiberoSelection {
+    One(String),
+    Many(Vec<String>),
+}
+
+impl LiberoSelection {
+    pub fn patterns(&self) -> &[String] {
+        match self {
+            LiberoSelection::One(p) => std::slice::from_ref(p),
+            LiberoSelection::Many(ps) => ps,
+        }
+    }
 }
 
 /// LIBERO's predicates (`envs/predicates/` of LIBERO).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(tag = "predicate", rename_all = "snake_case", deny_unknown_fields)]
 pub enum PredicateConfig {
-    /// `object` rests on `target`, a body or a region site.
-    On { object: String, target: String },
-    /// `object` is inside the region site `region`.
-    In { object: String, region: String },
+    /// `object` rests on `target`, a body or a region site. For a site: `size`
+    /// replaces the site's half-extents, and the object must touch `support`
+    /// (LIBERO: the fixture the region belongs to) if given.
+    On {
+        object: String,
+        target: String,
+        size: Option<[f64; 3]>,
+        support: Option<String>,
+    },
+    /// `object` is inside the region site `region` (`size`: as for `On`).
+    In { object: String, region: String, size: Option<[f64; 3]> },
     /// Any of `joints` is past the threshold (`above` or `below`).
     Open { joints: Vec<String>, above: Option<f64>, below: Option<f64> },
     /// All of `joints` are past the threshold.
@@ -106,6 +140,10 @@ pub enum ControllerConfig {
         /// Posture the nullspace term pulls towards (robosuite: the robot's init_qpos).
         #[serde(default = "default_rest_qpos")]
         rest_qpos: Vec<f64>,
+        /// Reproduce robosuite's stale controller cache on the first control step
+        /// after a reset (LIBERO's bundles turn it on; see control.rs).
+        #[serde(default)]
+        robosuite_reset_cache: bool,
         #[serde(default)]
         gripper: Option<GripperConfig>,
     },
@@ -136,6 +174,7 @@ impl Default for ControllerConfig {
             output_max: default_osc_output_max(),
             nullspace_kp: default_nullspace_kp(),
             rest_qpos: default_rest_qpos(),
+            robosuite_reset_cache: false,
             gripper: Some(GripperConfig::default()),
         }
     }
@@ -213,4 +252,9 @@ pub struct ObservationConfig {
     /// (privileged state, for scripted policies and analysis).
     #[serde(default)]
     pub objects: Vec<String>,
+    /// Also observe `qpos` and `qvel` (for replays and fidelity checks).
+    #[serde(default)]
+    pub joints: bool,
+    /// Geom groups not drawn (robosuite hides group 0, the collision geoms).
+    pub hidden_geom_groups: Option<Vec<usize>>,
 }

@@ -5,6 +5,11 @@
 //! control step from a scaled delta; every substep computes the operational-space
 //! wrench with uncoupled position and orientation inertia, adds bias forces and a
 //! nullspace posture term, and clips to the actuators' ranges.
+//!
+//! With `robosuite_reset_cache`, the first control step after a reset also
+//! reproduces robosuite's stale controller cache: LIBERO sets its initial state
+//! after the controller was built at the robot's rest pose, so the goals and the
+//! first substep's kinematics come from that pose, not from the initial state.
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
@@ -100,14 +105,25 @@ impl Gripper {
     }
 }
 
+/// What one OSC solve reads of the robot: its pose, Jacobian, inertia and joints.
+#[derive(Clone)]
+struct ArmState {
+    ee_pos: [f64; 3],
+    /// Row-major rotation matrix.
+    ee_ori: [f64; 9],
+    jacobian: Mat<f64>,
+    mass: Mat<f64>,
+    q: Vec<f64>,
+    qd: Vec<f64>,
+}
+
 /// Buffers for one operational-space solve; allocated once.
 struct OscWorkspace {
+    arm: ArmState,
     jacp: Vec<f64>,
     jacr: Vec<f64>,
     full_mass: Vec<f64>,
-    mass: Mat<f64>,
     mass_inv: Mat<f64>,
-    jacobian: Mat<f64>,
     j_minv: Mat<f64>,
     lambda_inv: Mat<f64>,
     lambda: Mat<f64>,
@@ -124,12 +140,18 @@ struct OscWorkspace {
 impl OscWorkspace {
     fn new(n: usize, nv: usize) -> Self {
         OscWorkspace {
+            arm: ArmState {
+                ee_pos: [0.0; 3],
+                ee_ori: [0.0; 9],
+                jacobian: Mat::zeros(6, n),
+                mass: Mat::zeros(n, n),
+                q: vec![0.0; n],
+                qd: vec![0.0; n],
+            },
             jacp: vec![0.0; 3 * nv],
             jacr: vec![0.0; 3 * nv],
             full_mass: vec![0.0; nv * nv],
-            mass: Mat::zeros(n, n),
             mass_inv: Mat::zeros(n, n),
-            jacobian: Mat::zeros(6, n),
             j_minv: Mat::zeros(6, n),
             lambda_inv: Mat::zeros(6, 6),
             lambda: Mat::zeros(6, 6),
@@ -157,6 +179,10 @@ pub struct Osc {
     goal_pos: [f64; 3],
     /// Row-major rotation matrix.
     goal_ori: [f64; 9],
+    /// The arm at `rest_qpos` at rest, if robosuite's reset cache is reproduced.
+    rest: Option<ArmState>,
+    /// The next control step still sees the cache from the rest pose.
+    stale: bool,
     ws: OscWorkspace,
 }
 
@@ -184,18 +210,27 @@ pub struct Controller {
 }
 
 impl Controller {
-    pub fn new(model: &MjModel, config: &ControllerConfig) -> Result<Self, String> {
+    pub fn new(model: &std::sync::Arc<MjModel>, config: &ControllerConfig) -> Result<Self, String> {
         let nv = model.ffi().nv as usize;
         let gripper = |g: &Option<GripperConfig>| g.as_ref().map(|g| Gripper::new(model, g)).transpose();
         Ok(match config {
-            ControllerConfig::OscPose { site, arm_joints, kp, damping_ratio, output_max, nullspace_kp, rest_qpos, gripper: g } => {
+            ControllerConfig::OscPose {
+                site,
+                arm_joints,
+                kp,
+                damping_ratio,
+                output_max,
+                nullspace_kp,
+                rest_qpos,
+                robosuite_reset_cache,
+                gripper: g,
+            } => {
                 let arm = Arm::find(model, arm_joints)?;
                 if rest_qpos.len() != arm.len() {
                     return Err(format!("controller.rest_qpos has {} values for {} arm joints", rest_qpos.len(), arm.len()));
                 }
                 let n = arm.len();
-                Controller {
-                    law: Law::Osc(Box::new(Osc {
+                let mut osc = Osc {
                         site: find(model, MjtObjBase::mjOBJ_SITE, site, "site")?,
                         kp: *kp,
                         kd: 2.0 * kp.sqrt() * damping_ratio,
@@ -205,12 +240,22 @@ impl Controller {
                         rest_qpos: rest_qpos.clone(),
                         goal_pos: [0.0; 3],
                         goal_ori: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                        rest: None,
+                        stale: false,
                         ws: OscWorkspace::new(n, nv),
                         arm,
-                    })),
-                    gripper: gripper(g)?,
-                    ctrl: Vec::new(),
+                };
+                if *robosuite_reset_cache {
+                    // robosuite builds the controller on a fresh model with the arm at its rest pose.
+                    let mut data = MjData::new(model.clone());
+                    for (&a, &q) in osc.arm.qpos.iter().zip(rest_qpos) {
+                        data.qpos_mut()[a] = q;
+                    }
+                    data.forward();
+                    osc.gather(&data);
+                    osc.rest = Some(osc.ws.arm.clone());
                 }
+                Controller { law: Law::Osc(Box::new(osc)), gripper: gripper(g)?, ctrl: Vec::new() }
             }
             ControllerConfig::JointPosition { arm_joints, kp, damping_ratio, output_max, gripper: g } => {
                 let arm = Arm::find(model, arm_joints)?;
@@ -254,10 +299,17 @@ impl Controller {
     /// Needs forward kinematics to be current.
     pub fn reset(&mut self, data: &Data) {
         match &mut self.law {
-            Law::Osc(osc) => {
-                osc.goal_pos = data.site_xpos()[osc.site];
-                osc.goal_ori = data.site_xmat()[osc.site];
-            }
+            Law::Osc(osc) => match &osc.rest {
+                Some(rest) => {
+                    osc.goal_pos = rest.ee_pos;
+                    osc.goal_ori = rest.ee_ori;
+                    osc.stale = true;
+                }
+                None => {
+                    osc.goal_pos = data.site_xpos()[osc.site];
+                    osc.goal_ori = data.site_xmat()[osc.site];
+                }
+            },
             Law::JointPosition(j) => {
                 for (g, &a) in j.goal.iter_mut().zip(&j.arm.qpos) {
                     *g = data.qpos()[a];
@@ -276,6 +328,7 @@ impl Controller {
             Law::Osc(o) => {
                 out.extend_from_slice(&o.goal_pos);
                 out.extend_from_slice(&o.goal_ori);
+                out.push(o.stale as u8 as f64);
             }
             Law::JointPosition(j) => out.extend_from_slice(&j.goal),
             Law::Ctrl { .. } => {}
@@ -287,7 +340,7 @@ impl Controller {
 
     pub fn state_len(&self) -> usize {
         let law = match &self.law {
-            Law::Osc(_) => 12,
+            Law::Osc(_) => 13,
             Law::JointPosition(j) => j.goal.len(),
             Law::Ctrl { .. } => 0,
         };
@@ -300,7 +353,8 @@ impl Controller {
             Law::Osc(o) => {
                 o.goal_pos.copy_from_slice(&rest[..3]);
                 o.goal_ori.copy_from_slice(&rest[3..12]);
-                rest = &rest[12..];
+                o.stale = rest[12] != 0.0;
+                rest = &rest[13..];
             }
             Law::JointPosition(j) => {
                 let n = j.goal.len();
@@ -387,24 +441,16 @@ fn mat3_mul(a: &[f64; 9], b: &[f64; 9]) -> [f64; 9] {
 }
 
 impl Osc {
-    fn set_goal(&mut self, data: &Data, action: &[f64]) {
-        let mut scaled = [0.0; 6];
-        for i in 0..6 {
-            scaled[i] = action[i].clamp(-1.0, 1.0) * self.output_max[i];
-        }
-        let ee_pos = data.site_xpos()[self.site];
-        let ee_ori = data.site_xmat()[self.site];
-        // The orientation goal moves only with a non-zero rotation (osc.py's math.isclose test).
-        if scaled[3..6].iter().any(|&x| x != 0.0) {
-            self.goal_ori = mat3_mul(&rotation_from_axis_angle([scaled[3], scaled[4], scaled[5]]), &ee_ori);
-        }
-        for i in 0..3 {
-            self.goal_pos[i] = ee_pos[i] + scaled[i];
+    /// The arm state this substep's solve reads: the live one, or the rest-pose
+    /// cache on the first substep after a reset (robosuite_reset_cache).
+    fn current(&mut self, data: &Data) {
+        match (&self.rest, self.stale) {
+            (Some(rest), true) => self.ws.arm.clone_from(rest),
+            _ => self.gather(data),
         }
     }
 
-    fn apply(&mut self, data: &Data, ctrl: &mut [f64]) {
-        let n = self.arm.len();
+    fn gather(&mut self, data: &Data) {
         let model: &MjModel = data.model();
         let nv = model.ffi().nv as usize;
         let ws = &mut self.ws;
@@ -419,36 +465,64 @@ impl Osc {
             );
         }
         data.full_m(&mut ws.full_mass).expect("full_m buffer is nv x nv");
-        let (qpos, qvel, bias) = (data.qpos(), data.qvel(), data.qfrc_bias());
+        let arm = &mut ws.arm;
         for (r, &di) in self.arm.dofs.iter().enumerate() {
             for (c, &dj) in self.arm.dofs.iter().enumerate() {
-                ws.mass[(r, c)] = ws.full_mass[di * nv + dj];
+                arm.mass[(r, c)] = ws.full_mass[di * nv + dj];
             }
             for k in 0..3 {
-                ws.jacobian[(k, r)] = ws.jacp[k * nv + di];
-                ws.jacobian[(k + 3, r)] = ws.jacr[k * nv + di];
+                arm.jacobian[(k, r)] = ws.jacp[k * nv + di];
+                arm.jacobian[(k + 3, r)] = ws.jacr[k * nv + di];
             }
+            arm.q[r] = data.qpos()[self.arm.qpos[r]];
+            arm.qd[r] = data.qvel()[di];
         }
+        arm.ee_pos = data.site_xpos()[self.site];
+        arm.ee_ori = data.site_xmat()[self.site];
+    }
+
+    fn set_goal(&mut self, data: &Data, action: &[f64]) {
+        self.current(data);
+        let mut scaled = [0.0; 6];
+        for i in 0..6 {
+            scaled[i] = action[i].clamp(-1.0, 1.0) * self.output_max[i];
+        }
+        let (ee_pos, ee_ori) = (self.ws.arm.ee_pos, self.ws.arm.ee_ori);
+        // The orientation goal moves only with a non-zero rotation (osc.py's math.isclose test).
+        if scaled[3..6].iter().any(|&x| x != 0.0) {
+            self.goal_ori = mat3_mul(&rotation_from_axis_angle([scaled[3], scaled[4], scaled[5]]), &ee_ori);
+        }
+        for i in 0..3 {
+            self.goal_pos[i] = ee_pos[i] + scaled[i];
+        }
+    }
+
+    fn apply(&mut self, data: &Data, ctrl: &mut [f64]) {
+        self.current(data);
+        self.stale = false;
+        let n = self.arm.len();
+        let bias = data.qfrc_bias();
+        let ws = &mut self.ws;
+        let arm = &ws.arm;
 
         // Operational-space inertia (robosuite's opspace_matrices).
-        ws.pinv_arm.compute(ws.mass.as_ref(), ws.mass_inv.as_mut());
-        matmul(ws.j_minv.as_mut(), Accum::Replace, ws.jacobian.as_ref(), ws.mass_inv.as_ref(), 1.0, Par::Seq);
-        matmul(ws.lambda_inv.as_mut(), Accum::Replace, ws.j_minv.as_ref(), ws.jacobian.transpose(), 1.0, Par::Seq);
+        ws.pinv_arm.compute(arm.mass.as_ref(), ws.mass_inv.as_mut());
+        matmul(ws.j_minv.as_mut(), Accum::Replace, arm.jacobian.as_ref(), ws.mass_inv.as_ref(), 1.0, Par::Seq);
+        matmul(ws.lambda_inv.as_mut(), Accum::Replace, ws.j_minv.as_ref(), arm.jacobian.transpose(), 1.0, Par::Seq);
         ws.pinv_6.compute(ws.lambda_inv.as_ref(), ws.lambda.as_mut());
         ws.pinv_3.compute(ws.lambda_inv.as_ref().submatrix(0, 0, 3, 3), ws.lambda_pos.as_mut());
         ws.pinv_3.compute(ws.lambda_inv.as_ref().submatrix(3, 3, 3, 3), ws.lambda_ori.as_mut());
         // Jbar = M^-1 J^T Lambda; N = I - Jbar J.
         matmul(ws.jbar.as_mut(), Accum::Replace, ws.j_minv.transpose(), ws.lambda.as_ref(), 1.0, Par::Seq);
-        matmul(ws.nullspace.as_mut(), Accum::Replace, ws.jbar.as_ref(), ws.jacobian.as_ref(), -1.0, Par::Seq);
+        matmul(ws.nullspace.as_mut(), Accum::Replace, ws.jbar.as_ref(), arm.jacobian.as_ref(), -1.0, Par::Seq);
         for i in 0..n {
             ws.nullspace[(i, i)] += 1.0;
         }
 
-        let ee_pos = data.site_xpos()[self.site];
-        let ee_ori = data.site_xmat()[self.site];
+        let (ee_pos, ee_ori) = (arm.ee_pos, arm.ee_ori);
         let mut velocity = [0.0; 6];
         for (k, v) in velocity.iter_mut().enumerate() {
-            *v = (0..n).map(|c| ws.jacobian[(k, c)] * qvel[self.arm.dofs[c]]).sum();
+            *v = (0..n).map(|c| arm.jacobian[(k, c)] * arm.qd[c]).sum();
         }
         // e_o = 0.5 * sum_i (current column i) x (goal column i).
         let mut ori_error = [0.0; 3];
@@ -474,16 +548,13 @@ impl Osc {
         let posture = &mut ws.posture;
         for r in 0..n {
             posture[r] = (0..n)
-                .map(|c| {
-                    let q = qpos[self.arm.qpos[c]];
-                    let qd = qvel[self.arm.dofs[c]];
-                    ws.mass[(r, c)] * (self.nullspace_kp * (self.rest_qpos[c] - q) - self.nullspace_kd * qd)
-                })
+                .map(|c| arm.mass[(r, c)] * (self.nullspace_kp * (self.rest_qpos[c] - arm.q[c]) - self.nullspace_kd * arm.qd[c]))
                 .sum();
         }
         for r in 0..n {
-            let task: f64 = (0..6).map(|k| ws.jacobian[(k, r)] * wrench[k]).sum();
+            let task: f64 = (0..6).map(|k| arm.jacobian[(k, r)] * wrench[k]).sum();
             let null: f64 = (0..n).map(|c| ws.nullspace[(c, r)] * posture[c]).sum();
+            // Bias forces are always the live ones (robosuite reads qfrc_bias as a property).
             let torque = task + bias[self.arm.dofs[r]] + null;
             let [low, high] = self.arm.ctrl_range[r];
             ctrl[self.arm.actuators[r]] = torque.clamp(low, high);

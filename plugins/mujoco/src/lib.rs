@@ -8,6 +8,7 @@
 
 mod config;
 mod control;
+mod libero;
 mod linalg;
 mod predicates;
 mod render;
@@ -21,7 +22,7 @@ use abi_stable::std_types::{RResult, RSlice, RString, RVec};
 use mujoco_rs::mujoco_c::mju_mat2Quat;
 use mujoco_rs::prelude::*;
 use vlaps_plugin_api::{
-    export_plugin, parse_plugin_config, Image, NamedVector, Observation, PluginContext, PluginInstance, PluginKind,
+    export_plugin, parse_plugin_config, EpisodeDefaults, Image, NamedVector, Observation, PluginContext, PluginInstance, PluginKind,
     StepOutcome, TaskInfo, WorldInfo, WorldModel, WorldModelBox, WorldModel_TO,
 };
 
@@ -38,6 +39,7 @@ type Data = MjData<Arc<MjModel>>;
 /// compiled on first use.
 struct Shared {
     config: Config,
+    controller: config::ControllerConfig,
     base_dir: PathBuf,
     init_states: Vec<InitStates>,
     scenes: Vec<OnceLock<Result<Arc<Scene>, String>>>,
@@ -70,9 +72,10 @@ pub struct MujocoWorld {
 }
 
 impl MujocoWorld {
-    pub fn new(config: Config, base_dir: PathBuf) -> Result<Self, String> {
+    pub fn new(mut config: Config, base_dir: PathBuf) -> Result<Self, String> {
+        libero::expand(&mut config, &base_dir)?;
         if config.tasks.is_empty() {
-            return Err("`tasks` needs at least one task".into());
+            return Err("no tasks: give `tasks` or `libero`".into());
         }
         let init_states = config.tasks.iter().map(|t| InitStates::read(t, &base_dir)).collect::<Result<Vec<_>, _>>()?;
         for task in &config.tasks {
@@ -82,7 +85,8 @@ impl MujocoWorld {
             }
         }
         let scenes = config.tasks.iter().map(|_| OnceLock::new()).collect();
-        let shared = Arc::new(Shared { config, base_dir, init_states, scenes });
+        let controller = config.controller.clone().unwrap_or_default();
+        let shared = Arc::new(Shared { config, controller, base_dir, init_states, scenes });
         let active = Self::activate(&shared, 0)?;
         let mut world = MujocoWorld { shared, active };
         world.reset_to(0, 0)?;
@@ -91,7 +95,7 @@ impl MujocoWorld {
 
     fn activate(shared: &Arc<Shared>, task: usize) -> Result<Active, String> {
         let scene = shared.scene(task)?;
-        let controller = Controller::new(&scene.model, &shared.config.controller)
+        let controller = Controller::new(&scene.model, &shared.controller)
             .map_err(|e| format!("task '{}' controller: {e}", shared.config.tasks[task].name))?;
         let data = MjData::new(scene.model.clone());
         Ok(Active { task, scene, data, controller, derived_current: false, action: Vec::new() })
@@ -197,6 +201,10 @@ impl MujocoWorld {
             let qpos: Vec<f64> = gripper.joints(&model).iter().map(|&i| a.data.qpos()[i]).collect();
             vectors.push(vector("gripper_qpos", qpos));
         }
+        if self.shared.config.observation.joints {
+            vectors.push(vector("qpos", a.data.qpos().to_vec()));
+            vectors.push(vector("qvel", a.data.qvel().to_vec()));
+        }
         for (name, body) in &a.scene.objects {
             vectors.push(vector(&format!("object_pos/{name}"), a.data.xpos()[*body].to_vec()));
             vectors.push(vector(&format!("object_quat/{name}"), wxyz_to_xyzw(a.data.xquat()[*body]).to_vec()));
@@ -207,7 +215,7 @@ impl MujocoWorld {
                 let known: Vec<&str> = a.scene.cameras.iter().map(|c| c.name.as_str()).collect();
                 format!("camera '{name}' is not in observation.cameras (configured: {})", if known.is_empty() { "none".into() } else { known.join(", ") })
             })?;
-            let pixels = render::render(&mut a.data, camera.id, camera.height, camera.width)?;
+            let pixels = render::render(&mut a.data, camera, &a.scene.hidden_geom_groups)?;
             rendered.push(Image { name: name.clone(), height: camera.height, width: camera.width, pixels: pixels.into() });
         }
         Ok(Observation { images: rendered.into(), vectors: vectors.into() })
@@ -282,7 +290,16 @@ impl WorldModel for MujocoWorld {
             .tasks
             .iter()
             .zip(&self.shared.init_states)
-            .map(|(t, s)| TaskInfo { name: t.name.as_str().into(), instruction: t.instruction.as_str().into(), num_init_states: s.len() as u32 })
+            .map(|(t, s)| TaskInfo {
+                name: t.name.as_str().into(),
+                instruction: t.instruction.as_str().into(),
+                num_init_states: s.len() as u32,
+                defaults: EpisodeDefaults {
+                    max_steps: t.max_steps.into(),
+                    wait_steps: t.wait_steps.into(),
+                    wait_action: t.wait_action.clone().map(RVec::from).into(),
+                },
+            })
             .collect();
         WorldInfo { action_dim, tasks }
     }

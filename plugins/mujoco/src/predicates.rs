@@ -52,11 +52,18 @@ impl Threshold {
 #[derive(Debug, Clone)]
 enum Predicate {
     OnObject { object: Subtree, target: Subtree },
-    OnRegion { object: Subtree, site: usize, fixture: Option<Subtree> },
-    In { object: Subtree, site: usize },
+    OnRegion { object: Subtree, site: Region, support: Option<Subtree> },
+    In { object: Subtree, site: Region },
     AnyJoint { qpos: Vec<usize>, threshold: Threshold },
     AllJoints { qpos: Vec<usize>, threshold: Threshold },
     Up { object: usize, height: f64 },
+}
+
+/// A region site and its half-extents (LIBERO keeps its own copy of the size).
+#[derive(Debug, Clone)]
+struct Region {
+    site: usize,
+    size: [f64; 3],
 }
 
 /// The goal of a task: all predicates hold.
@@ -81,26 +88,32 @@ impl Goal {
                 .map(|j| find(model, MjtObjBase::mjOBJ_JOINT, j, "joint").map(|id| model.jnt_qposadr()[id] as usize))
                 .collect::<Result<Vec<_>, _>>()
         };
+        let region = |name: &str, size: &Option<[f64; 3]>| {
+            find(model, MjtObjBase::mjOBJ_SITE, name, "site").map(|site| Region { site, size: size.unwrap_or(model.site_size()[site]) })
+        };
         let predicates = specs
             .iter()
             .map(|spec| {
                 Ok(match spec {
-                    PredicateConfig::On { object, target } => {
+                    PredicateConfig::On { object, target, size, support } => {
                         let object = subtree(object)?;
                         match model.name_to_id(MjtObjBase::mjOBJ_BODY, target) {
-                            Some(b) => Predicate::OnObject { object, target: Subtree::new(model, b) },
-                            None => {
-                                let site = model.name_to_id(MjtObjBase::mjOBJ_SITE, target).ok_or_else(|| {
-                                    format!("On: the scene has no body or site named '{target}'")
-                                })?;
-                                let parent = model.site_bodyid()[site] as usize;
-                                let fixture = (parent != 0).then(|| Subtree::new(model, parent));
-                                Predicate::OnRegion { object, site, fixture }
+                            Some(b) if size.is_none() && support.is_none() => {
+                                Predicate::OnObject { object, target: Subtree::new(model, b) }
                             }
+                            Some(_) => return Err(format!("On: '{target}' is a body; `size` and `support` apply to region sites only")),
+                            None if model.name_to_id(MjtObjBase::mjOBJ_SITE, target).is_none() => {
+                                return Err(format!("On: the scene has no body or site named '{target}'"))
+                            }
+                            None => Predicate::OnRegion {
+                                object,
+                                site: region(target, size)?,
+                                support: support.as_deref().map(subtree).transpose()?,
+                            },
                         }
                     }
-                    PredicateConfig::In { object, region } => {
-                        Predicate::In { object: subtree(object)?, site: find(model, MjtObjBase::mjOBJ_SITE, region, "site")? }
+                    PredicateConfig::In { object, region: site, size } => {
+                        Predicate::In { object: subtree(object)?, site: region(site, size)? }
                     }
                     PredicateConfig::Open { joints: j, above, below } => {
                         Predicate::AnyJoint { qpos: joints(j)?, threshold: threshold(*above, *below, "open")? }
@@ -148,28 +161,25 @@ fn rotate(r: &[f64; 9], p: [f64; 3]) -> [f64; 3] {
 
 impl Predicate {
     fn holds(&self, data: &Data) -> bool {
-        let model: &MjModel = data.model();
         match self {
             Predicate::OnObject { object, target } => {
                 let (a, b) = (data.xpos()[object.body], data.xpos()[target.body]);
                 b[2] <= a[2] && in_contact(data, target, object) && ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() < 0.03
             }
-            Predicate::OnRegion { object, site, fixture } => {
+            Predicate::OnRegion { object, site: Region { site, size }, support } => {
                 let p = data.xpos()[object.body];
                 let s = data.site_xpos()[*site];
-                let size = model.site_size()[*site];
                 let d = rotate(&data.site_xmat()[*site], [p[0] - s[0], p[1] - s[1], p[2] - s[2]]);
                 let within = size[2] - 0.005 < d[2]
                     && d[2] < size[2] + 0.10
                     && d[0].abs() < size[0]
                     && d[1].abs() < size[1];
-                within && fixture.as_ref().is_none_or(|f| in_contact(data, f, object))
+                within && support.as_ref().is_none_or(|f| in_contact(data, f, object))
             }
-            Predicate::In { object, site } => {
+            Predicate::In { object, site: Region { site, size } } => {
                 let p = data.xpos()[object.body];
                 let s = data.site_xpos()[*site];
-                let size = model.site_size()[*site];
-                let extent = rotate(&data.site_xmat()[*site], size).map(f64::abs);
+                let extent = rotate(&data.site_xmat()[*site], *size).map(f64::abs);
                 (0..3).all(|k| {
                     let low = s[k] - extent[k] - if k == 2 { 0.01 } else { 0.0 };
                     low < p[k] && p[k] < s[k] + extent[k]

@@ -24,6 +24,7 @@ pub struct Scene {
     pub goal: Goal,
     pub cameras: Vec<Camera>,
     pub objects: Vec<(String, usize)>,
+    pub hidden_geom_groups: Vec<usize>,
     pub substeps: u32,
 }
 
@@ -108,6 +109,10 @@ impl Scene {
             .map(|o| find(&model, MjtObjBase::mjOBJ_BODY, o, "body").map(|id| (o.clone(), id)))
             .collect::<Result<_, _>>()?;
         let goal = Goal::compile(&model, &task.goal).map_err(|e| format!("task '{}' goal: {e}", task.name))?;
-        Ok(Scene { model: Arc::new(model), init_states, goal, cameras, objects, substeps })
+        let hidden_geom_groups = config.observation.hidden_geom_groups.clone().unwrap_or_default();
+        if let Some(bad) = hidden_geom_groups.iter().find(|&&g| g >= mujoco_rs::mujoco_c::mjNGROUP as usize) {
+            return Err(format!("observation.hidden_geom_groups: {bad} is not a geom group (0..{})", mujoco_rs::mujoco_c::mjNGROUP));
+        }
+        Ok(Scene { model: Arc::new(model), init_states, goal, cameras, objects, hidden_geom_groups, substeps })
     }
 }

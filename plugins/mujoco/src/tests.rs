@@ -280,7 +280,7 @@ fn each_predicate_true_and_false_on_constructed_states() {
     assert!(!w.holds(on_tray), "hovering without contact");
 
     // On a region site of a fixture: within the site, just above it, touching the fixture.
-    let on_top = r#"{ predicate = "on", object = "block", target = "cabinet_top" }"#;
+    let on_top = r#"{ predicate = "on", object = "block", target = "cabinet_top", support = "cabinet" }"#;
     w.place(1.0, 0.0, 0.2199);
     assert!(w.holds(on_top));
     w.place(1.0, 0.15, 0.2199);
@@ -318,7 +318,7 @@ fn each_predicate_true_and_false_on_constructed_states() {
 
     // Names that do not exist are errors at compile time.
     let specs: Vec<config::PredicateConfig> =
-        vec![config::PredicateConfig::On { object: "block".into(), target: "shelf".into() }];
+        vec![config::PredicateConfig::On { object: "block".into(), target: "shelf".into(), size: None, support: None }];
     let err = predicates::Goal::compile(w.data.model(), &specs).unwrap_err();
     assert!(err.contains("'shelf'"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();

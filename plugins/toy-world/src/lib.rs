@@ -248,6 +248,7 @@ impl WorldModel for ToyWorld {
                     name: l.name.into(),
                     instruction: l.instruction.into(),
                     num_init_states: self.config.init_states,
+                    defaults: Default::default(),
                 })
                 .collect(),
         }

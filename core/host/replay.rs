@@ -1,0 +1,92 @@
+//! `vlaps-host replay`: a sequence of actions (`.npy`, shape `(T, action_dim)`)
+//! through the world model alone, one control step at a time, from an initial
+//! state, as given (no wait steps are added). Writes one JSON line per step
+//! with what the world observes after it, its success flag and timings: the
+//! Rust half of the LIBERO fidelity check and speed comparison.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{anyhow, bail, Context, Result};
+use vlaps_config::ExperimentConfig;
+use vlaps_plugin_api::abi_stable::std_types::{RSlice, RString};
+use vlaps_plugin_api::{PluginInstance, PluginKind};
+
+use crate::plugins;
+
+pub struct ReplayOptions {
+    pub task: Option<String>,
+    pub init_state: u32,
+    pub actions: PathBuf,
+    pub out: PathBuf,
+    pub cameras: Vec<String>,
+}
+
+#[derive(Debug, Default)]
+pub struct ReplaySummary {
+    pub steps: usize,
+    pub first_success: Option<usize>,
+    pub step_s: f64,
+    pub observe_s: f64,
+}
+
+/// A step's line: the observation's vectors, the success flag, and how long
+/// the control step and the observation (with rendering) took.
+fn line(step: usize, success: bool, observation: &vlaps_plugin_api::Observation, step_s: f64, observe_s: f64) -> serde_json::Value {
+    let vectors: serde_json::Map<String, serde_json::Value> =
+        observation.vectors.iter().map(|v| (v.name.to_string(), serde_json::json!(v.values.as_slice()))).collect();
+    serde_json::json!({ "step": step, "success": success, "step_s": step_s, "observe_s": observe_s, "vectors": vectors })
+}
+
+pub fn replay(config: &ExperimentConfig, options: &ReplayOptions) -> Result<ReplaySummary> {
+    let loaded = plugins::load("world", &config.world, PluginKind::WorldModel)?;
+    let PluginInstance::WorldModel(mut world) = loaded.instantiate()? else { unreachable!("instantiate checks the kind") };
+    let info = world.info();
+    let wanted = options.task.as_deref().or(config.tasks.as_ref().and_then(|t| t.first()).map(String::as_str));
+    let task = match wanted {
+        None => 0,
+        Some(name) => info.tasks.iter().position(|t| t.name == name).with_context(|| {
+            let known: Vec<&str> = info.tasks.iter().map(|t| t.name.as_str()).collect();
+            format!("--task: the world has no task \"{name}\" (it has: {})", known.join(", "))
+        })?,
+    };
+    let array = vlaps_npy::read(&options.actions).map_err(|e| anyhow!("{}: {e}", options.actions.display()))?;
+    let dim = info.action_dim as usize;
+    if array.shape.len() != 2 || array.shape[1] != dim {
+        bail!("{}: actions must have shape (T, {dim}), found {:?}", options.actions.display(), array.shape);
+    }
+    let actions: Vec<f32> = array.data.iter().map(|&x| x as f32).collect();
+    let cameras: Vec<RString> = options.cameras.iter().map(|c| c.as_str().into()).collect();
+    world.reset(task as u32, options.init_state).into_result().map_err(|e| anyhow!("reset: {e}"))?;
+
+    let file = std::fs::File::create(&options.out).with_context(|| format!("creating {}", options.out.display()))?;
+    let mut out = std::io::BufWriter::new(file);
+    let mut summary = ReplaySummary::default();
+    let observe = |world: &mut vlaps_plugin_api::WorldModelBox| {
+        let start = Instant::now();
+        let observation = world.observe(RSlice::from_slice(&cameras)).into_result().map_err(|e| anyhow!("observe: {e}"))?;
+        Ok::<_, anyhow::Error>((observation, start.elapsed().as_secs_f64()))
+    };
+    let (observation, observe_s) = observe(&mut world)?;
+    writeln!(out, "{}", line(0, false, &observation, 0.0, observe_s))?;
+    for (i, action) in actions.chunks_exact(dim).enumerate() {
+        let start = Instant::now();
+        let outcome = world.step(RSlice::from_slice(action)).into_result().map_err(|e| anyhow!("step {}: {e}", i + 1))?;
+        let step_s = start.elapsed().as_secs_f64();
+        if let Some(failure) = outcome.failure.into_option() {
+            out.flush()?;
+            bail!("step {}: {failure} (the steps before it are in {})", i + 1, options.out.display());
+        }
+        let (observation, observe_s) = observe(&mut world)?;
+        writeln!(out, "{}", line(i + 1, outcome.success, &observation, step_s, observe_s))?;
+        summary.steps += 1;
+        summary.step_s += step_s;
+        summary.observe_s += observe_s;
+        if outcome.success && summary.first_success.is_none() {
+            summary.first_success = Some(i + 1);
+        }
+    }
+    out.flush()?;
+    Ok(summary)
+}
