@@ -245,3 +245,37 @@ fn the_default_experiment_runs_the_trained_torchscript_policy() {
     assert!((hits + misses) as f64 >= vla_calls, "{summary}");
     assert!(counters["forward_calls"].as_u64().unwrap() <= misses, "{summary}");
 }
+
+#[test]
+fn replay_steps_the_world_alone_and_reports_every_step() {
+    let dir = scratch("replay");
+    let actions = dir.join("right.npy");
+    let rows = 12;
+    let values: Vec<f64> = (0..rows).flat_map(|_| [1.0, 0.0]).collect();
+    vlaps_npy::write(&actions, &[rows, 2], &values, vlaps_npy::Dtype::F32).unwrap();
+    let trace = |name: &str| {
+        let out = dir.join(name);
+        let args = ["replay", "--config", &toy_config(), "--task", "corridor", "--init-state", "3"];
+        let result = host(&[&args[..], &["--actions", actions.to_str().unwrap(), "--out", out.to_str().unwrap()]].concat());
+        assert_eq!(result.code, 0, "{}", result.stderr);
+        assert!(result.stdout.contains(&format!("{rows} steps")), "{}", result.stdout);
+        std::fs::read_to_string(out).unwrap().lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()).collect::<Vec<_>>()
+    };
+    let lines = trace("a.jsonl");
+    assert_eq!(lines.len(), rows + 1, "the reset state, then one line per action");
+    let x = |line: &serde_json::Value| line["vectors"]["agent_pos"][0].as_f64().unwrap();
+    assert!(lines.windows(2).all(|w| x(&w[1]) >= x(&w[0])), "pushing right never moves left");
+    assert!(x(&lines[rows]) > x(&lines[0]), "the point moved");
+    assert!(lines.iter().enumerate().all(|(i, l)| l["step"] == i), "steps are numbered from the reset");
+    // Same actions, same trace (timings aside).
+    let again = trace("b.jsonl");
+    let strip = |l: &serde_json::Value| (l["vectors"].clone(), l["success"].clone());
+    assert!(lines.iter().zip(&again).all(|(a, b)| strip(a) == strip(b)));
+
+    let wrong = dir.join("wrong.npy");
+    vlaps_npy::write(&wrong, &[2, 3], &[0.0; 6], vlaps_npy::Dtype::F32).unwrap();
+    let out = dir.join("c.jsonl");
+    let result = host(&["replay", "--config", &toy_config(), "--actions", wrong.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert_ne!(result.code, 0);
+    assert!(result.stderr.contains("wrong.npy") && result.stderr.contains("shape (T, 2)"), "{}", result.stderr);
+}

@@ -342,3 +342,77 @@ fn renders_the_requested_cameras_only() {
     let err = world.observation(&["overhead".into()]).unwrap_err();
     assert!(err.contains("'overhead'") && err.contains("agentview"), "{err}");
 }
+
+/// A LIBERO-style bundle made by hand: two tasks of one suite on the Panda scene.
+fn bundle(name: &str) -> PathBuf {
+    let root = std::env::temp_dir().join(format!("vlaps-bundle-{name}-{}", std::process::id()));
+    let scene = repo().join("configs/panda/scene.xml");
+    std::fs::create_dir_all(&root).unwrap();
+    std::fs::write(root.join("world.toml"), "[controller]\ntype = \"osc_pose\"\n[observation]\ncameras = { agentview = [32, 32] }\n").unwrap();
+    for index in 0..2 {
+        let dir = root.join(format!("suite_a/{index}"));
+        std::fs::create_dir_all(&dir).unwrap();
+        let task = format!(
+            "name = \"suite_a/{index}\"\nscene = \"{}\"\nkeyframe = \"home\"\ninstruction = \"task {index}\"\n\
+             max_steps = {}\nwait_steps = 10\nwait_action = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]\n\
+             goal = [{{ predicate = \"on\", object = \"cube\", target = \"plate\" }}]\n",
+            scene.display(),
+            100 + index
+        );
+        std::fs::write(dir.join("task.toml"), task).unwrap();
+    }
+    std::fs::create_dir_all(root.join("suite_a/7")).unwrap(); // no task.toml: an interrupted export
+    root
+}
+
+fn libero_world(root: &std::path::Path, selection: &str) -> Result<MujocoWorld, String> {
+    let text = format!("libero = {selection}\nlibero_dir = \"{}\"\n", root.display());
+    MujocoWorld::new(parse_plugin_config(&text)?, repo())
+}
+
+#[test]
+fn libero_tasks_are_selected_by_name_or_suite_with_their_episode_defaults() {
+    let root = bundle("select");
+    let world = libero_world(&root, "\"suite_a/*\"").unwrap();
+    let info = world.info();
+    let names: Vec<&str> = info.tasks.iter().map(|t| t.name.as_str()).collect();
+    assert_eq!(names, ["suite_a/0", "suite_a/1"], "the unfinished suite_a/7 is not a task");
+    assert_eq!(info.tasks[1].defaults.max_steps.into_option(), Some(101));
+    assert_eq!(info.tasks[1].defaults.wait_steps.into_option(), Some(10));
+    assert_eq!(info.tasks[1].defaults.wait_action.clone().into_option().unwrap().as_slice(), &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]);
+    assert_eq!(world.shared.config.observation.cameras.len(), 1, "cameras come from the bundle's world.toml");
+
+    let one = libero_world(&root, "[\"suite_a/1\", \"suite_a/1\"]").unwrap();
+    assert_eq!(one.info().tasks.len(), 1, "a task named twice is loaded once");
+
+    let errors = [
+        ("\"suite_b/0\"", vec!["suite 'suite_b' is not exported", "suite_a"]),
+        ("\"suite_a/7\"", vec!["task 7 of suite_a is not exported"]),
+        ("\"suite_a/x\"", vec!["'x' is neither a task index nor *"]),
+        ("\"suite_a\"", vec!["expected \"suite/index\""]),
+    ];
+    for (selection, needles) in errors {
+        let err = libero_world(&root, selection).err().unwrap();
+        assert!(needles.iter().all(|n| err.contains(n)), "{selection}: {err}");
+    }
+    let err = libero_world(&root.join("nowhere"), "\"suite_a/0\"").err().unwrap();
+    assert!(err.contains("no exported LIBERO bundles") && err.contains("tools/libero/setup"), "{err}");
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn robosuite_reset_cache_sets_the_first_goal_from_the_rest_pose() {
+    // A rest pose away from the keyframe the episode starts in.
+    let rest = "rest_qpos = [0.3, 0.19634954, 0.0, -2.61799388, 0.0, 2.94159265, 0.78539816]";
+    let moved = |cache: bool| {
+        let mut world =
+            panda(&format!("[controller]\ntype = \"osc_pose\"\n{rest}\nrobosuite_reset_cache = {cache}\n[controller.gripper]\n"));
+        let before = eef(&mut world);
+        step(&mut world, &[0.0; 7]);
+        let after = eef(&mut world);
+        (0..3).map(|k| (after[k] - before[k]).powi(2)).sum::<f64>().sqrt()
+    };
+    let (stale, fresh) = (moved(true), moved(false));
+    assert!(fresh < 1e-3, "without the cache a zero action holds the pose: moved {fresh} m");
+    assert!(stale > 5e-3, "with the cache the first goal is the rest pose's: moved {stale} m");
+}
