@@ -54,21 +54,29 @@ class ScriptedPick:
         self.inner = inner
         pairs = [(p[1], p[2] if len(p) > 2 else None) for p in inner.parsed_problem["goal_state"] if p[1] in inner.objects_dict]
         interest = [o for o in inner.parsed_problem.get("obj_of_interest", []) if o in inner.objects_dict]
-        name, self.target = pairs[0] if pairs else (interest or list(inner.objects_dict))[0], None
-        if pairs:
-            name, self.target = pairs[0]
+        name, self.target = pairs[0] if pairs else ((interest or list(inner.objects_dict))[0], None)
         self.object = inner.obj_body_id[name]
         self.phase, self.timer = 0, 0
+
+    def target_pos(self):
+        inner = self.inner
+        if self.target is None:
+            return self.lift
+        if self.target in inner.obj_body_id:
+            return inner.sim.data.body_xpos[inner.obj_body_id[self.target]].copy()
+        return inner.sim.data.get_site_xpos(self.target).copy()
 
     def __call__(self):
         data = self.inner.sim.data
         eef = data.get_site_xpos("gripper0_grip_site").copy()
         obj = data.body_xpos[self.object].copy()
-        goal = [obj + [0, 0, 0.12], obj + [0, 0, 0.005], obj, obj + [0, 0, 0.20], None, None][self.phase]
+        if self.phase < 3:
+            self.lift = obj + [0, 0, 0.20]  # fixed once grasped: the object moves with the hand
+        goal = [obj + [0, 0, 0.12], obj + [0, 0, 0.005], obj, self.lift, None, None][self.phase]
         if self.phase == 4:
             goal = self.target_pos() + [0, 0, 0.20]
         if self.phase == 5:
-            goal = self.target_pos() + [0, 0, 0.10]
+            goal = self.target_pos() + [0, 0, 0.03]
         delta = goal - eef
         action = np.zeros(7)
         action[:3] = np.clip(12.0 * delta, -1, 1)
