@@ -226,9 +226,9 @@ fn a_library_built_from_recorded_successes_drives_vlaps() {
 }
 
 #[test]
-fn the_default_experiment_runs_the_trained_torchscript_policy() {
-    let out = scratch("quickstart-torchscript");
-    let config = repo().join("configs/quickstart.toml").display().to_string();
+fn the_panda_experiment_runs_the_trained_torchscript_policy() {
+    let out = scratch("panda-torchscript");
+    let config = repo().join("configs/panda.toml").display().to_string();
     let result = host(&[
         "--config", &config, "--out", out.to_str().unwrap(),
         "--set", "experiment.init_states=[0]", "--set", "search.iterations=4", "--set", "episode.max_steps=24",

@@ -43,6 +43,16 @@ pub struct Config {
     /// Object height above the target's origin at which it is released.
     #[serde(default = "default_release_height")]
     pub release_height: f64,
+    /// Finger opening (m) between which a closed hand counts as holding the object:
+    /// above the opening of an empty closed hand, below the object's width.
+    #[serde(default = "default_held_opening")]
+    pub held_opening: [f64; 2],
+    /// Finger opening above which the hand counts as open.
+    #[serde(default = "default_open_opening")]
+    pub open_opening: f64,
+    /// End-effector height above the object's origin at which it grasps.
+    #[serde(default)]
+    pub grasp_height: f64,
 }
 
 fn default_object() -> String {
@@ -62,6 +72,12 @@ fn default_carry_height() -> f64 {
 }
 fn default_release_height() -> f64 {
     0.045
+}
+fn default_held_opening() -> [f64; 2] {
+    [0.01, 0.05]
+}
+fn default_open_opening() -> f64 {
+    0.07
 }
 
 const ACTION_DIM: usize = 7;
@@ -117,7 +133,11 @@ impl ScriptedPickPlace {
         let c = &self.config;
         let xy = |a: [f64; 3], b: [f64; 3]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
         let grasp_offset = [eef[0] - v.object[0], eef[1] - v.object[1], eef[2] - v.object[2]];
-        let held = xy(eef, v.object) < 0.02 && grasp_offset[2].abs() < 0.025 && v.opening < 0.05 && v.opening > 0.01;
+        let [held_low, held_high] = c.held_opening;
+        let held = xy(eef, v.object) < 0.02
+            && (grasp_offset[2] - c.grasp_height).abs() < 0.025
+            && v.opening < held_high
+            && v.opening > held_low;
         if held {
             let carry_z = v.target[2] + c.carry_height + grasp_offset[2];
             if xy(v.object, v.target) > 0.01 {
@@ -133,18 +153,19 @@ impl ScriptedPickPlace {
             let goal = [eef[0], eef[1], v.target[2] + c.release_height - 0.01 + grasp_offset[2]];
             return (goal, if release { -1.0 } else { 1.0 });
         }
-        let above = [v.object[0], v.object[1], v.object[2] + 0.08];
+        let grasp = [v.object[0], v.object[1], v.object[2] + c.grasp_height];
+        let above = [grasp[0], grasp[1], grasp[2] + 0.08];
         if xy(eef, v.object) > 0.012 {
             // Rise before travelling, so the fingers do not sweep the object.
-            let goal = if eef[2] < v.object[2] + 0.05 { [eef[0], eef[1], above[2]] } else { above };
+            let goal = if eef[2] < grasp[2] + 0.05 { [eef[0], eef[1], above[2]] } else { above };
             return (goal, -1.0);
         }
-        if eef[2] - v.object[2] > 0.008 {
+        if eef[2] - grasp[2] > 0.008 {
             // Descend with the gripper open; wait above until it is.
-            let goal = if v.opening < 0.07 && eef[2] - v.object[2] < 0.04 { eef } else { v.object };
+            let goal = if v.opening < c.open_opening && eef[2] - grasp[2] < 0.04 { eef } else { grasp };
             return (goal, -1.0);
         }
-        (v.object, 1.0)
+        (grasp, 1.0)
     }
 
     /// The phase, its goal and the action are read once from the observation and
@@ -241,6 +262,19 @@ mod tests {
         // Holding it above the plate, low enough: release.
         let a = first_action(&observation([0.0, 0.2, 0.84], 0.04, [0.0, 0.2, 0.84], plate));
         assert_eq!(a[6], -1.0, "{a:?}");
+    }
+
+    #[test]
+    fn a_wide_object_counts_as_held_within_held_opening() {
+        let (cube, plate) = ([0.0, 0.0, 0.82], [0.0, 0.2, 0.805]);
+        // Fingers closed on a 6.6 cm can: not "held" for the default (cube-sized) range...
+        let obs = observation([0.0, 0.0, 0.82], 0.066, cube, plate);
+        assert_eq!(first_action(&obs)[2], 0.0, "default: keeps closing at the object");
+        // ...but held, so lifted, with a range that includes the can's width.
+        let config = parse_plugin_config("held_opening = [0.01, 0.075]").unwrap();
+        let mut expert = ScriptedPickPlace::new(config).unwrap();
+        let chunk = expert.predict(RSlice::from_slice(std::slice::from_ref(&obs)), RStr::from_str(""), 0).unwrap();
+        assert!(chunk[2] > 0.0 && chunk[6] == 1.0, "{:?}", &chunk[..7]);
     }
 
     #[test]
