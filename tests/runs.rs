@@ -31,6 +31,8 @@ fn toy_experiment_vlaps_beats_vla_only_by_30_points() {
     for key in ["mode", "task", "init_state", "seed", "success", "steps", "vla_calls", "sim_steps", "nodes", "max_depth"] {
         assert!(first.get(key).is_some(), "record lacks {key}: {first}");
     }
+    // The limits it ran under: the config's max_steps; the toy tasks have no wait steps.
+    assert_eq!(first["limits"], serde_json::json!({ "max_steps": 80, "wait_steps": 0, "wait_action": [0.0, 0.0] }));
 }
 
 #[test]
@@ -276,6 +278,18 @@ fn replay_steps_the_world_alone_and_reports_every_step() {
     vlaps_npy::write(&wrong, &[2, 3], &[0.0; 6], vlaps_npy::Dtype::F32).unwrap();
     let out = dir.join("c.jsonl");
     let result = host(&["replay", "--config", &toy_config(), "--actions", wrong.to_str().unwrap(), "--out", out.to_str().unwrap()]);
-    assert_ne!(result.code, 0);
+    assert_eq!(result.code, 2, "bad input");
     assert!(result.stderr.contains("wrong.npy") && result.stderr.contains("shape (T, 2)"), "{}", result.stderr);
+    let result = host(&["replay", "--config", &toy_config(), "--actions", actions.to_str().unwrap(), "--out", out.to_str().unwrap(), "--init-state", "999"]);
+    assert_eq!(result.code, 2, "{}", result.stderr);
+    assert!(result.stderr.contains("--init-state 999"), "{}", result.stderr);
+
+    // Rendered images are written per step when asked for.
+    let images = dir.join("images");
+    let args = ["replay", "--config", &toy_config(), "--task", "corridor", "--cameras", "top", "--images", images.to_str().unwrap()];
+    let result = host(&[&args[..], &["--actions", actions.to_str().unwrap(), "--out", out.to_str().unwrap()]].concat());
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    let first = vlaps_npy::read(&images.join("0_top.npy")).unwrap();
+    assert_eq!(first.shape, [32, 32, 3]);
+    assert!(images.join(format!("{rows}_top.npy")).is_file());
 }

@@ -20,7 +20,7 @@ USAGE:
     vlaps-host check --config FILE [--set KEY=VALUE]...
     vlaps-host record --config FILE --out DEMOS.hdf5 [--cameras A,B] [--all] [--set KEY=VALUE]...
     vlaps-host replay --config FILE --actions A.npy --out TRACE.jsonl [--task NAME] [--init-state N]
-                      [--cameras A,B] [--set KEY=VALUE]...
+                      [--cameras A,B] [--images DIR] [--set KEY=VALUE]...
 
 COMMANDS:
     run      run every episode of the experiment (the default)
@@ -38,6 +38,7 @@ OPTIONS:
     --actions A.npy    (replay) float actions, shape (T, action_dim)
     --task NAME        (replay) default: experiment.tasks' first, else the world's first
     --init-state N     (replay) default 0
+    --images DIR       (replay) write every rendered image as DIR/<step>_<camera>.npy (H, W, 3)
     --all              (record) keep failed episodes too
     --quiet            no progress output
     -h, --help         this text
@@ -60,6 +61,7 @@ struct Args {
     cameras: Vec<String>,
     all: bool,
     actions: Option<PathBuf>,
+    images: Option<PathBuf>,
     task: Option<String>,
     init_state: u32,
     config: Option<PathBuf>,
@@ -84,6 +86,7 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             "record" if first => args.command = Command::Record,
             "replay" if first => args.command = Command::Replay,
             "--actions" => args.actions = Some(PathBuf::from(value("--actions")?)),
+            "--images" => args.images = Some(PathBuf::from(value("--images")?)),
             "--task" => args.task = Some(value("--task")?),
             "--init-state" => {
                 let text = value("--init-state")?;
@@ -148,8 +151,12 @@ fn execute(args: Args) -> Result<(), Failure> {
             actions: args.actions.ok_or_else(usage)?,
             out: args.out.ok_or_else(usage)?,
             cameras: args.cameras,
+            images: args.images,
         };
-        let summary = replay::replay(&experiment.variants[0].config, &options).map_err(|error| Failure { code: 1, error })?;
+        let summary = replay::replay(&experiment.variants[0].config, &options).map_err(|e| match e {
+            replay::ReplayError::Input(error) => bad_input(error),
+            replay::ReplayError::Run(error) => Failure { code: 1, error },
+        })?;
         let per_step = |total: f64| 1e3 * total / summary.steps.max(1) as f64;
         println!(
             "{}: {} steps, first success at {}, {:.3} ms per control step, {:.3} ms per observation",

@@ -21,7 +21,16 @@ pub struct ReplayOptions {
     pub actions: PathBuf,
     pub out: PathBuf,
     pub cameras: Vec<String>,
+    /// Where to write each rendered image as `<step>_<camera>.npy`, (H, W, 3).
+    pub images: Option<PathBuf>,
 }
+
+/// Why a replay stopped: bad input (nothing was stepped), or a failure while stepping.
+pub enum ReplayError {
+    Input(anyhow::Error),
+    Run(anyhow::Error),
+}
+
 
 #[derive(Debug, Default)]
 pub struct ReplaySummary {
@@ -39,7 +48,15 @@ fn line(step: usize, success: bool, observation: &vlaps_plugin_api::Observation,
     serde_json::json!({ "step": step, "success": success, "step_s": step_s, "observe_s": observe_s, "vectors": vectors })
 }
 
-pub fn replay(config: &ExperimentConfig, options: &ReplayOptions) -> Result<ReplaySummary> {
+pub fn replay(config: &ExperimentConfig, options: &ReplayOptions) -> Result<ReplaySummary, ReplayError> {
+    let (mut world, actions, dim) = prepare(config, options).map_err(ReplayError::Input)?;
+    run(&mut world, &actions, dim, options).map_err(ReplayError::Run)
+}
+
+type World = vlaps_plugin_api::WorldModelBox;
+
+/// The world reset to the initial state, and the actions, checked before anything is stepped.
+fn prepare(config: &ExperimentConfig, options: &ReplayOptions) -> Result<(World, Vec<f32>, usize)> {
     let loaded = plugins::load("world", &config.world, PluginKind::WorldModel)?;
     let PluginInstance::WorldModel(mut world) = loaded.instantiate()? else { unreachable!("instantiate checks the kind") };
     let info = world.info();
@@ -57,18 +74,35 @@ pub fn replay(config: &ExperimentConfig, options: &ReplayOptions) -> Result<Repl
         bail!("{}: actions must have shape (T, {dim}), found {:?}", options.actions.display(), array.shape);
     }
     let actions: Vec<f32> = array.data.iter().map(|&x| x as f32).collect();
+    if let Some(dir) = &options.images {
+        std::fs::create_dir_all(dir).with_context(|| format!("--images: creating {}", dir.display()))?;
+    }
+    world.reset(task as u32, options.init_state).into_result().map_err(|e| anyhow!("--init-state {}: {e}", options.init_state))?;
+    Ok((world, actions, dim))
+}
+
+/// Steps the world, already reset to the initial state, through `actions`.
+fn run(world: &mut World, actions: &[f32], dim: usize, options: &ReplayOptions) -> Result<ReplaySummary> {
     let cameras: Vec<RString> = options.cameras.iter().map(|c| c.as_str().into()).collect();
-    world.reset(task as u32, options.init_state).into_result().map_err(|e| anyhow!("reset: {e}"))?;
 
     let file = std::fs::File::create(&options.out).with_context(|| format!("creating {}", options.out.display()))?;
     let mut out = std::io::BufWriter::new(file);
     let mut summary = ReplaySummary::default();
-    let observe = |world: &mut vlaps_plugin_api::WorldModelBox| {
+    let observe = |world: &mut World, step: usize| {
         let start = Instant::now();
         let observation = world.observe(RSlice::from_slice(&cameras)).into_result().map_err(|e| anyhow!("observe: {e}"))?;
-        Ok::<_, anyhow::Error>((observation, start.elapsed().as_secs_f64()))
+        let seconds = start.elapsed().as_secs_f64();
+        if let Some(dir) = &options.images {
+            for image in observation.images.iter() {
+                let path = dir.join(format!("{step}_{}.npy", image.name));
+                let pixels: Vec<f64> = image.pixels.iter().map(|&p| p as f64).collect();
+                let shape = [image.height as usize, image.width as usize, 3];
+                vlaps_npy::write(&path, &shape, &pixels, vlaps_npy::Dtype::F32).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+            }
+        }
+        Ok::<_, anyhow::Error>((observation, seconds))
     };
-    let (observation, observe_s) = observe(&mut world)?;
+    let (observation, observe_s) = observe(world, 0)?;
     writeln!(out, "{}", line(0, false, &observation, 0.0, observe_s))?;
     for (i, action) in actions.chunks_exact(dim).enumerate() {
         let start = Instant::now();
@@ -78,7 +112,7 @@ pub fn replay(config: &ExperimentConfig, options: &ReplayOptions) -> Result<Repl
             out.flush()?;
             bail!("step {}: {failure} (the steps before it are in {})", i + 1, options.out.display());
         }
-        let (observation, observe_s) = observe(&mut world)?;
+        let (observation, observe_s) = observe(world, i + 1)?;
         writeln!(out, "{}", line(i + 1, outcome.success, &observation, step_s, observe_s))?;
         summary.steps += 1;
         summary.step_s += step_s;

@@ -61,7 +61,7 @@ impl Default for EpisodeSettings {
 
 /// What an episode of one task runs under: the experiment's settings where it
 /// gives them, else the task's defaults.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeLimits {
     pub max_steps: u32,
     pub wait_steps: u32,
@@ -110,6 +110,10 @@ pub struct EpisodeOutcome {
     pub max_depth: u32,
     /// Why the episode ended without success, when it was not the step limit.
     pub failure: Option<String>,
+    /// The step limit and wait steps the episode ran under (the task's defaults
+    /// unless `[episode]` set them).
+    #[serde(default)]
+    pub limits: EpisodeLimits,
     /// How much the VLA plugin's counters (cache hits, forward passes) grew.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub vla_counters: BTreeMap<String, u64>,
@@ -143,6 +147,7 @@ pub fn run_episode(
     let instruction = real.instruction();
 
     let limits = settings.limits(&real.task_defaults(task)?, a);
+    result.limits = limits.clone();
     if let Some(outcome) = settle(&mut real, &limits)? {
         result.failure = outcome.failure.into_option().map(|f| f.into_string());
         result.success = outcome.success;
@@ -283,4 +288,29 @@ fn settle(real: &mut Sim<'_>, limits: &EpisodeLimits) -> Result<Option<StepOutco
     let waits: Vec<f32> = limits.wait_action.iter().copied().cycle().take(limits.wait_action.len() * limits.wait_steps as usize).collect();
     let outcome = real.step(&waits)?;
     Ok(outcome.terminal.then_some(outcome))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vlaps_plugin_api::abi_stable::std_types::ROption;
+
+    #[test]
+    fn limits_take_the_experiment_then_the_task_then_the_defaults() {
+        let libero = EpisodeDefaults {
+            max_steps: ROption::RSome(280),
+            wait_steps: ROption::RSome(10),
+            wait_action: ROption::RSome(vec![0.0, 0.0, -1.0].into()),
+        };
+        let none = EpisodeSettings::default();
+        assert_eq!(none.limits(&libero, 3), EpisodeLimits { max_steps: 280, wait_steps: 10, wait_action: vec![0.0, 0.0, -1.0] });
+        assert_eq!(
+            none.limits(&EpisodeDefaults::default(), 2),
+            EpisodeLimits { max_steps: DEFAULT_MAX_STEPS, wait_steps: 0, wait_action: vec![0.0, 0.0] }
+        );
+        let set = EpisodeSettings { max_steps: Some(50), wait_steps: Some(0), ..EpisodeSettings::default() };
+        let limits = set.limits(&libero, 3);
+        assert_eq!((limits.max_steps, limits.wait_steps), (50, 0), "the experiment's keys win");
+        assert_eq!(limits.wait_action, vec![0.0, 0.0, -1.0], "a key it leaves out still comes from the task");
+    }
 }
