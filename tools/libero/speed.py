@@ -7,7 +7,9 @@ Three settings: no rendering; both cameras (agentview, robot0_eye_in_hand) at
 128x128; both at 256x256. LIBERO's time is `env.step` (25 physics substeps,
 its observables and, with cameras, the renders); the Rust time is
 `vlaps-host replay`'s step plus observation (vectors and, with cameras, the
-same two renders). Means over the steps after LIBERO's 10 wait steps.
+same two renders), with the world model's default `fast_render` (no shadows,
+no multisampling) and with robosuite's settings (pixel-identical to LIBERO's
+images, see render_check.py). Means over the steps after LIBERO's 10 wait steps.
 """
 
 import argparse
@@ -39,10 +41,11 @@ def libero_ms(suite, index, actions, size):
     return 1e3 * float(np.mean(times))
 
 
-def rust_ms(task, actions, size, host, tmp):
+def rust_ms(task, actions, size, host, tmp, fast_render=True):
     np.save(Path(tmp) / "a.npy", actions)
     command = [str(host), "replay", "--config", str(ROOT / "configs/libero-world.toml"),
                "--set", f'world.config.libero="{task}"', "--actions", str(Path(tmp) / "a.npy"), "--out", str(Path(tmp) / "t.jsonl")]
+    command += ["--set", f"world.config.fast_render={'true' if fast_render else 'false'}"]
     if size is not None:
         command += ["--cameras", ",".join(libero_env.CAMERAS),
                     "--set", "world.config.observation.cameras={ " + ", ".join(f"{c} = [{size}, {size}]" for c in libero_env.CAMERAS) + " }"]
@@ -62,14 +65,20 @@ def main():
     actions[: libero_env.WAIT_STEPS] = libero_env.WAIT_ACTION
     actions = actions.astype(np.float32).astype(np.float64)
     print(f"{args.task}, {args.steps} steps: mean ms per control step")
-    print("| rendering | LIBERO env.step (ms) | Rust world model (ms) | ratio |")
-    print("|---|---|---|---|")
+    print("| rendering | LIBERO env.step (ms) | Rust, fast_render (ms) | ratio | Rust, robosuite's render settings (ms) | ratio |")
+    print("|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for size in (None, 128, 256):
             libero = libero_ms(suite, index, actions, size)
-            rust = rust_ms(args.task, actions, size, args.host, tmp)
+            fast = rust_ms(args.task, actions, size, args.host, tmp)
             label = "none" if size is None else f"both cameras {size}x{size}"
-            print(f"| {label} | {libero:.2f} | {rust:.2f} | {libero / rust:.2f}x |", flush=True)
+            row = f"| {label} | {libero:.2f} | {fast:.2f} | {libero / fast:.2f}x |"
+            if size is None:
+                row += " (same) | |"
+            else:
+                exact = rust_ms(args.task, actions, size, args.host, tmp, fast_render=False)
+                row += f" {exact:.2f} | {libero / exact:.2f}x |"
+            print(row, flush=True)
 
 
 if __name__ == "__main__":
