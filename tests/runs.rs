@@ -26,6 +26,8 @@ fn toy_experiment_vlaps_beats_vla_only_by_30_points() {
     assert!(plugins.iter().all(|p| p["version"] == "0.1.0"));
     assert_eq!(info["variants"][0]["seeds"], serde_json::json!([0]));
     assert_eq!(info["variants"][0]["config"]["search"]["iterations"], 100);
+    let tasks: Vec<&str> = info["variants"][0]["tasks"].as_array().unwrap().iter().map(|t| t["name"].as_str().unwrap()).collect();
+    assert_eq!(tasks, ["corridor", "pit"], "run.json lists the tasks with their digests and defaults");
     // Each record carries the per-episode measurements.
     let first = &records(&out)[0];
     for key in ["mode", "task", "init_state", "seed", "success", "steps", "vla_calls", "sim_steps", "nodes", "max_depth"] {

@@ -53,7 +53,10 @@ pub fn plan(prepared: &[Prepared]) -> Vec<Planned> {
             for (task_index, task) in &p.tasks {
                 for init_state in p.init_states(task) {
                     for &seed in &c.seeds {
-                        let identity = json!({"mode": mode.name(), "task": task.name.as_str(), "init": init_state, "seed": seed});
+                        let identity = json!({
+                            "mode": mode.name(), "task": task.name.as_str(), "task_digest": task.digest.as_str(),
+                            "init": init_state, "seed": seed,
+                        });
                         planned.push(Planned {
                             variant: v,
                             mode,
@@ -346,6 +349,14 @@ fn write_run_info(prepared: &[Prepared], options: &RunOptions, experiment_finger
                     "normalization": l.normalization,
                 })),
                 "seeds": p.config.seeds,
+                "tasks": p.tasks.iter().map(|(_, t)| json!({
+                    "name": t.name.as_str(), "init_states": t.num_init_states, "digest": t.digest.as_str(),
+                    "defaults": {
+                        "max_steps": t.defaults.max_steps.into_option(),
+                        "wait_steps": t.defaults.wait_steps.into_option(),
+                        "wait_action": t.defaults.wait_action.as_ref().into_option().map(|a| a.as_slice()),
+                    },
+                })).collect::<Vec<_>>(),
             })
         })
         .collect();

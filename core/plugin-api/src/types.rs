@@ -43,6 +43,9 @@ pub struct TaskInfo {
     pub num_init_states: u32,
     /// How the task's benchmark runs an episode; the experiment's `[episode]` overrides each.
     pub defaults: EpisodeDefaults,
+    /// A digest of what the task is made of (scene, initial states, goal), recorded
+    /// with results so that a changed task is not mistaken for the old one; may be empty.
+    pub digest: RString,
 }
 
 /// A benchmark's episode conventions, e.g. LIBERO's per-suite step limits and

@@ -26,7 +26,7 @@ impl LineWorld {
 
 impl WorldModel for LineWorld {
     fn info(&self) -> WorldInfo {
-        let task = TaskInfo { name: "line".into(), instruction: "go right".into(), num_init_states: 1, defaults: Default::default() };
+        let task = TaskInfo { name: "line".into(), instruction: "go right".into(), num_init_states: 1, defaults: Default::default(), digest: "".into() };
         WorldInfo { action_dim: self.action_dim, tasks: vec![task].into() }
     }
     fn reset(&mut self, _task: u32, _init_state: u32) -> RResult<(), RString> {

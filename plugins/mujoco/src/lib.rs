@@ -40,6 +40,8 @@ type Data = MjData<Arc<MjModel>>;
 struct Shared {
     config: Config,
     controller: config::ControllerConfig,
+    /// Per task, a digest of its scene file, initial states and settings.
+    digests: Vec<String>,
     base_dir: PathBuf,
     init_states: Vec<InitStates>,
     scenes: Vec<OnceLock<Result<Arc<Scene>, String>>>,
@@ -86,7 +88,8 @@ impl MujocoWorld {
         }
         let scenes = config.tasks.iter().map(|_| OnceLock::new()).collect();
         let controller = config.controller.clone().unwrap_or_default();
-        let shared = Arc::new(Shared { config, controller, base_dir, init_states, scenes });
+        let digests = config.tasks.iter().map(|t| task_digest(t, &base_dir)).collect::<Result<_, _>>()?;
+        let shared = Arc::new(Shared { config, controller, digests, base_dir, init_states, scenes });
         let active = Self::activate(&shared, 0)?;
         let mut world = MujocoWorld { shared, active };
         world.reset_to(0, 0)?;
@@ -258,6 +261,24 @@ impl MujocoWorld {
     }
 }
 
+/// FNV-1a (64-bit) of the scene file, the initial states file and the task's
+/// settings. A LIBERO scene names its assets by their SHA-256, so its digest
+/// covers the meshes and textures too; other scenes' asset files are not read.
+fn task_digest(task: &config::TaskConfig, base_dir: &std::path::Path) -> Result<String, String> {
+    let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut feed = |bytes: &[u8]| {
+        for &b in bytes {
+            hash = (hash ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    for path in std::iter::once(&task.scene).chain(task.init_states.as_ref()) {
+        let path = base_dir.join(path);
+        feed(&std::fs::read(&path).map_err(|e| format!("task '{}': {}: {e}", task.name, path.display()))?);
+    }
+    feed(format!("{:?}{:?}{:?}{:?}{:?}{:?}", task.instruction, task.goal, task.keyframe, task.max_steps, task.wait_steps, task.wait_action).as_bytes());
+    Ok(format!("fnv1a64:{hash:016x}"))
+}
+
 fn mat_to_quat(mat: &[f64; 9]) -> [f64; 4] {
     let mut quat = [0.0; 4];
     // SAFETY: mju_mat2Quat reads 9 and writes 4 numbers.
@@ -290,7 +311,8 @@ impl WorldModel for MujocoWorld {
             .tasks
             .iter()
             .zip(&self.shared.init_states)
-            .map(|(t, s)| TaskInfo {
+            .zip(&self.shared.digests)
+            .map(|((t, s), digest)| TaskInfo {
                 name: t.name.as_str().into(),
                 instruction: t.instruction.as_str().into(),
                 num_init_states: s.len() as u32,
@@ -299,6 +321,7 @@ impl WorldModel for MujocoWorld {
                     wait_steps: t.wait_steps.into(),
                     wait_action: t.wait_action.clone().map(RVec::from).into(),
                 },
+                digest: digest.as_str().into(),
             })
             .collect();
         WorldInfo { action_dim, tasks }

@@ -385,6 +385,17 @@ fn libero_tasks_are_selected_by_name_or_suite_with_their_episode_defaults() {
     let one = libero_world(&root, "[\"suite_a/1\", \"suite_a/1\"]").unwrap();
     assert_eq!(one.info().tasks.len(), 1, "a task named twice is loaded once");
 
+    // Each task has a digest of what it is made of: stable, and different for different tasks.
+    let digest = |info: &WorldInfo, i: usize| info.tasks[i].digest.to_string();
+    assert!(digest(&info, 0).starts_with("fnv1a64:"));
+    assert_ne!(digest(&info, 0), digest(&info, 1));
+    assert_eq!(digest(&one.info(), 0), digest(&info, 1));
+    let task = root.join("suite_a/1/task.toml");
+    let text = std::fs::read_to_string(&task).unwrap();
+    std::fs::write(&task, text.replace("max_steps = 101", "max_steps = 102")).unwrap();
+    let changed = libero_world(&root, "\"suite_a/1\"").unwrap();
+    assert_ne!(digest(&changed.info(), 0), digest(&info, 1), "a re-exported task is a different task");
+
     let errors = [
         ("\"suite_b/0\"", vec!["suite 'suite_b' is not exported", "suite_a"]),
         ("\"suite_a/7\"", vec!["task 7 of suite_a is not exported"]),

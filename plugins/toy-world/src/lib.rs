@@ -249,6 +249,7 @@ impl WorldModel for ToyWorld {
                     instruction: l.instruction.into(),
                     num_init_states: self.config.init_states,
                     defaults: Default::default(),
+                    digest: RString::new(),
                 })
                 .collect(),
         }
