@@ -482,12 +482,15 @@ impl Osc {
     }
 
     fn set_goal(&mut self, data: &Data, action: &[f64]) {
-        self.current(data);
         let mut scaled = [0.0; 6];
         for i in 0..6 {
             scaled[i] = action[i].clamp(-1.0, 1.0) * self.output_max[i];
         }
-        let (ee_pos, ee_ori) = (self.ws.arm.ee_pos, self.ws.arm.ee_ori);
+        // Only the pose is needed here; `apply` gathers the Jacobian and inertia.
+        let (ee_pos, ee_ori) = match (&self.rest, self.stale) {
+            (Some(rest), true) => (rest.ee_pos, rest.ee_ori),
+            _ => (data.site_xpos()[self.site], data.site_xmat()[self.site]),
+        };
         // The orientation goal moves only with a non-zero rotation (osc.py's math.isclose test).
         if scaled[3..6].iter().any(|&x| x != 0.0) {
             self.goal_ori = mat3_mul(&rotation_from_axis_angle([scaled[3], scaled[4], scaled[5]]), &ee_ori);
