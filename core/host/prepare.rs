@@ -4,7 +4,7 @@
 use anyhow::{bail, Context, Result};
 use vlaps_config::{ExperimentConfig, InitStates, Variant};
 use vlaps_plugin_api::{
-    ChunkDistanceBox, ChunkShape, PluginInstance, PluginKind, SelectionRuleBox, TaskInfo, VlaBox, WorldModelBox,
+    ChunkDistanceBox, ChunkShape, PluginInstance, PluginKind, SelectionRuleBox, TaskInfo, VlaBox, WorldInfo, WorldModelBox,
 };
 use vlaps_search::{ChunkLibrary, Mode};
 
@@ -134,12 +134,8 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         Some(names) => names
             .iter()
             .map(|name| {
-                info.tasks.iter().position(|t| t.name == name.as_str()).map(|i| (i as u32, info.tasks[i].clone())).with_context(
-                    || {
-                        let known: Vec<&str> = info.tasks.iter().map(|t| t.name.as_str()).collect();
-                        format!("experiment.tasks: the world has no task \"{name}\" (it has: {})", known.join(", "))
-                    },
-                )
+                let i = find_task(&info, name).context("experiment.tasks")?;
+                Ok((i as u32, info.tasks[i].clone()))
             })
             .collect::<Result<_>>()?,
     };
@@ -164,4 +160,12 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         }
     }
     Ok(prepared)
+}
+
+/// The index of the world's task called `name`; the error lists the tasks it has.
+pub fn find_task(info: &WorldInfo, name: &str) -> Result<usize> {
+    info.tasks.iter().position(|t| t.name == name).with_context(|| {
+        let known: Vec<&str> = info.tasks.iter().map(|t| t.name.as_str()).collect();
+        format!("the world has no task \"{name}\" (it has: {})", known.join(", "))
+    })
 }

@@ -14,6 +14,7 @@ use vlaps_plugin_api::abi_stable::std_types::{RSlice, RString};
 use vlaps_plugin_api::{PluginInstance, PluginKind};
 
 use crate::plugins;
+use crate::prepare::find_task;
 
 pub struct ReplayOptions {
     pub task: Option<String>,
@@ -30,7 +31,6 @@ pub enum ReplayError {
     Input(anyhow::Error),
     Run(anyhow::Error),
 }
-
 
 #[derive(Debug, Default)]
 pub struct ReplaySummary {
@@ -63,10 +63,7 @@ fn prepare(config: &ExperimentConfig, options: &ReplayOptions) -> Result<(World,
     let wanted = options.task.as_deref().or(config.tasks.as_ref().and_then(|t| t.first()).map(String::as_str));
     let task = match wanted {
         None => 0,
-        Some(name) => info.tasks.iter().position(|t| t.name == name).with_context(|| {
-            let known: Vec<&str> = info.tasks.iter().map(|t| t.name.as_str()).collect();
-            format!("--task: the world has no task \"{name}\" (it has: {})", known.join(", "))
-        })?,
+        Some(name) => find_task(&info, name).context("--task")?,
     };
     let array = vlaps_npy::read(&options.actions).map_err(|e| anyhow!("{}: {e}", options.actions.display()))?;
     let dim = info.action_dim as usize;
