@@ -26,18 +26,15 @@ fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, String> {
 
 fn locate(config: &Config, base_dir: &Path) -> Result<PathBuf, String> {
     let export_hint = "export them with tools/libero/setup (see the README's LIBERO section)";
-    if let Some(dir) = &config.libero_dir {
-        let dir = base_dir.join(dir);
+    let named = match (&config.libero_dir, std::env::var_os(DIR_VARIABLE)) {
+        (Some(dir), _) => Some(("libero_dir".to_string(), base_dir.join(dir))),
+        (None, Some(dir)) => Some((format!("${DIR_VARIABLE}"), PathBuf::from(dir))),
+        (None, None) => None,
+    };
+    if let Some((source, dir)) = named {
         return match dir.join("world.toml").is_file() {
             true => Ok(dir),
-            false => Err(format!("libero_dir = {}: no exported LIBERO bundles there (world.toml missing); {export_hint}", dir.display())),
-        };
-    }
-    if let Some(dir) = std::env::var_os(DIR_VARIABLE) {
-        let dir = PathBuf::from(dir);
-        return match dir.join("world.toml").is_file() {
-            true => Ok(dir),
-            false => Err(format!("${DIR_VARIABLE} = {}: no exported LIBERO bundles there; {export_hint}", dir.display())),
+            false => Err(format!("{source} = {}: no exported LIBERO bundles there (world.toml missing); {export_hint}", dir.display())),
         };
     }
     base_dir
