@@ -17,7 +17,6 @@ Exit status 1 if any task misses the targets (eef < 1 mm, identical flags).
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 import time
@@ -26,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 import libero_env
+import rust_world
 
-ROOT = Path(__file__).resolve().parents[2]
 EEF_TARGET_M = 1e-3
 
 
@@ -123,12 +122,7 @@ def rust(suite, index, init_state, actions, host, workdir):
     path = workdir / "actions.npy"
     np.save(path, actions)
     trace = workdir / "trace.jsonl"
-    command = [
-        str(host), "replay", "--config", str(ROOT / "configs/libero-world.toml"),
-        "--set", f'world.config.libero="{suite}/{index}"', "--task", f"{suite}/{index}",
-        "--init-state", str(init_state), "--actions", str(path), "--out", str(trace),
-    ]
-    subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+    rust_world.replay(host, f"{suite}/{index}", path, trace, "--init-state", str(init_state))
     rows = [json.loads(line) for line in trace.read_text().splitlines()]
     eef = np.array([r["vectors"]["eef_pos"] for r in rows])
     qpos = np.array([r["vectors"]["qpos"] for r in rows])
@@ -142,7 +136,7 @@ def main():
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--init-state", type=int, default=0)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--host", type=Path, default=ROOT / "target/release/vlaps-host")
+    parser.add_argument("--host", type=Path, default=rust_world.HOST)
     parser.add_argument("--json", type=Path, help="also write the rows here")
     args = parser.parse_args()
     rows = []

@@ -10,7 +10,6 @@ the mean absolute difference (0-255).
 """
 
 import argparse
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -18,16 +17,14 @@ from pathlib import Path
 import numpy as np
 
 import libero_env
-
-ROOT = Path(__file__).resolve().parents[2]
-
+import rust_world
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("tasks", nargs="*", default=[f"{s}/0" for s in libero_env.SUITES])
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--fast-render", action="store_true", help="the world model's default: no shadows, no multisampling")
-    parser.add_argument("--host", type=Path, default=ROOT / "target/release/vlaps-host")
+    parser.add_argument("--host", type=Path, default=rust_world.HOST)
     args = parser.parse_args()
     print("| task | camera | identical pixels | mean abs difference |")
     print("|---|---|---|---|")
@@ -38,14 +35,10 @@ def main():
             env, _, init_states = libero_env.make(suite, index, cameras=True, size=args.size)
             observation = env.set_init_state(init_states[0])
             env.close()
-            cameras = "{ " + ", ".join(f"{c} = [{args.size}, {args.size}]" for c in libero_env.CAMERAS) + " }"
-            subprocess.run(
-                [str(args.host), "replay", "--config", str(ROOT / "configs/libero-world.toml"),
-                 "--set", f'world.config.libero="{suite}/{index}"', "--set", f"world.config.observation.cameras={cameras}",
-                 "--set", f"world.config.fast_render={'true' if args.fast_render else 'false'}",
-                 "--cameras", ",".join(libero_env.CAMERAS), "--images", str(tmp / "images"),
-                 "--actions", str(tmp / "none.npy"), "--out", str(tmp / "trace.jsonl")],
-                check=True, stdout=subprocess.DEVNULL,
+            rust_world.replay(
+                args.host, f"{suite}/{index}", tmp / "none.npy", tmp / "trace.jsonl",
+                *rust_world.camera_options(args.size), *rust_world.fast_render_option(args.fast_render),
+                "--images", str(tmp / "images"),
             )
             for camera in libero_env.CAMERAS:
                 theirs = observation[f"{camera}_image"][::-1].astype(np.int16)

@@ -14,7 +14,6 @@ images, see render_check.py). Means over the steps after LIBERO's 10 wait steps.
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
 import time
@@ -24,9 +23,7 @@ import numpy as np
 
 import fidelity
 import libero_env
-
-ROOT = Path(__file__).resolve().parents[2]
-
+import rust_world
 
 def libero_ms(suite, index, actions, size):
     env, _, init_states = libero_env.make(suite, index, cameras=size is not None, size=size or 128)
@@ -43,13 +40,8 @@ def libero_ms(suite, index, actions, size):
 
 def rust_ms(task, actions, size, host, tmp, fast_render=True):
     np.save(Path(tmp) / "a.npy", actions)
-    command = [str(host), "replay", "--config", str(ROOT / "configs/libero-world.toml"),
-               "--set", f'world.config.libero="{task}"', "--actions", str(Path(tmp) / "a.npy"), "--out", str(Path(tmp) / "t.jsonl")]
-    command += ["--set", f"world.config.fast_render={'true' if fast_render else 'false'}"]
-    if size is not None:
-        command += ["--cameras", ",".join(libero_env.CAMERAS),
-                    "--set", "world.config.observation.cameras={ " + ", ".join(f"{c} = [{size}, {size}]" for c in libero_env.CAMERAS) + " }"]
-    subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+    options = rust_world.fast_render_option(fast_render) + ([] if size is None else rust_world.camera_options(size))
+    rust_world.replay(host, task, Path(tmp) / "a.npy", Path(tmp) / "t.jsonl", *options)
     rows = [json.loads(line) for line in (Path(tmp) / "t.jsonl").read_text().splitlines()][1 + libero_env.WAIT_STEPS:]
     return 1e3 * float(np.mean([r["step_s"] + r["observe_s"] for r in rows]))
 
@@ -58,7 +50,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("task", nargs="?", default="libero_object/0")
     parser.add_argument("--steps", type=int, default=100)
-    parser.add_argument("--host", type=Path, default=ROOT / "target/release/vlaps-host")
+    parser.add_argument("--host", type=Path, default=rust_world.HOST)
     args = parser.parse_args()
     [(suite, index)] = libero_env.select([args.task])
     actions = fidelity.random_actions(args.steps + libero_env.WAIT_STEPS, seed=0)

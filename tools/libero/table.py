@@ -10,7 +10,6 @@ has the exported nq values.
 import argparse
 import collections
 import json
-import subprocess
 import sys
 import tempfile
 import time
@@ -18,6 +17,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+
+import rust_world
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -27,11 +28,8 @@ def load(task, host, bundles, tmp):
     work.mkdir()
     np.save(work / "a.npy", np.array([[0, 0, 0, 0, 0, 0, -1.0]]))
     start = time.time()
-    result = subprocess.run(
-        [str(host), "replay", "--config", str(ROOT / "configs/libero-world.toml"),
-         "--set", f'world.config.libero="{task}"', "--set", f'world.config.libero_dir="{bundles.resolve()}"',
-         "--actions", str(work / "a.npy"), "--out", str(work / "t.jsonl")],
-        capture_output=True, text=True,
+    result = rust_world.replay(
+        host, task, work / "a.npy", work / "t.jsonl", "--set", f'world.config.libero_dir="{bundles.resolve()}"', check=False
     )
     if result.returncode != 0:
         return None, time.time() - start, result.stderr.strip()
@@ -43,7 +41,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bundles", type=Path, default=ROOT / ".deps/libero")
     parser.add_argument("--load", action="store_true")
-    parser.add_argument("--host", type=Path, default=ROOT / "target/release/vlaps-host")
+    parser.add_argument("--host", type=Path, default=rust_world.HOST)
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     manifest = json.loads((args.bundles / "manifest.json").read_text())
