@@ -104,34 +104,39 @@ fn library_errors_name_the_file_and_the_shapes() {
     expect_error(&["--config", &config, "--set", &format!("library.path={not_npy}")], 2, &["lib.npy", "not a .npy file"]);
 }
 
-/// Builds a plugin against a copy of the interface crate with an older version
-/// number, as a plugin built against a previous release would be.
-#[test]
-fn a_plugin_built_against_another_interface_version_is_refused() {
-    let dir = scratch("errors-abi");
+/// Builds the example plugin, as a third party would have copied it, against a
+/// copy of the interface crate with `version` and `edit` applied to its sources.
+fn plugin_built_against(name: &str, version: &str, edit: impl Fn(&str, String) -> String) -> std::path::PathBuf {
+    let dir = scratch(&format!("errors-abi-{name}"));
     let api = dir.join("plugin-api");
     std::fs::create_dir_all(api.join("src")).unwrap();
-    for file in ["lib.rs", "types.rs", "config.rs"] {
-        std::fs::copy(repo().join("core/plugin-api/src").join(file), api.join("src").join(file)).unwrap();
+    for entry in std::fs::read_dir(repo().join("core/plugin-api/src")).unwrap() {
+        let path = entry.unwrap().path();
+        let file = path.file_name().unwrap().to_str().unwrap().to_string();
+        std::fs::write(api.join("src").join(&file), edit(&file, std::fs::read_to_string(&path).unwrap())).unwrap();
     }
     std::fs::write(
         api.join("Cargo.toml"),
-        "[package]\nname = \"vlaps-plugin-api\"\nversion = \"0.0.9\"\nedition = \"2021\"\n\n[dependencies]\n\
-         abi_stable = \"0.11.3\"\nserde = { version = \"1\", features = [\"derive\"] }\ntoml = \"1.2\"\n",
+        format!(
+            "[package]\nname = \"vlaps-plugin-api\"\nversion = \"{version}\"\nedition = \"2021\"\n\n[dependencies]\n\
+             abi_stable = \"0.11.3\"\nanyhow = \"1\"\nserde = {{ version = \"1\", features = [\"derive\"] }}\ntoml = \"1.2\"\n"
+        ),
     )
     .unwrap();
-    let plugin = dir.join("old-plugin");
+    let plugin = dir.join("plugin");
     std::fs::create_dir_all(plugin.join("src")).unwrap();
     std::fs::write(
         plugin.join("Cargo.toml"),
-        "[package]\nname = \"old-plugin\"\nversion = \"0.0.1\"\nedition = \"2021\"\n\n[lib]\ncrate-type = [\"cdylib\"]\n\n\
-         [dependencies]\nabi_stable = \"0.11.3\"\nserde = { version = \"1\", features = [\"derive\"] }\n\
-         vlaps-plugin-api = { path = \"../plugin-api\" }\n\n[workspace]\n",
+        format!(
+            "[package]\nname = \"{name}-plugin\"\nversion = \"0.0.1\"\nedition = \"2021\"\n\n[lib]\ncrate-type = [\"cdylib\"]\n\n\
+             [dependencies]\nserde = {{ version = \"1\", features = [\"derive\"] }}\n\
+             vlaps-plugin-api = {{ path = \"../plugin-api\" }}\n\n[workspace]\n"
+        ),
     )
     .unwrap();
-    // The example plugin, as a third party would have copied it, minus its tests.
     let source = std::fs::read_to_string(repo().join("plugins/example-manhattan/src/lib.rs")).unwrap();
     std::fs::write(plugin.join("src/lib.rs"), &source[..source.find("#[cfg(test)]").unwrap()]).unwrap();
+    // One target directory for every fixture: abi_stable is built once.
     let target = repo().join("target").join("abi-fixture");
     let build = std::process::Command::new(env!("CARGO"))
         .args(["build", "--offline", "--quiet", "--manifest-path"])
@@ -139,11 +144,38 @@ fn a_plugin_built_against_another_interface_version_is_refused() {
         .env("CARGO_TARGET_DIR", &target)
         .output()
         .unwrap();
-    assert!(build.status.success(), "building the fixture failed:\n{}", String::from_utf8_lossy(&build.stderr));
-    let library = target.join("debug/libold_plugin.so");
-    expect_error(
-        &["--config", &toy_config(), "--set", &format!("distance.plugin={}", library.display())],
-        2,
-        &["libold_plugin.so", "plugin built against vlaps-plugin-api 0.0.9, this host has 0.2.0", "rebuild the plugin"],
-    );
+    assert!(build.status.success(), "building the {name} fixture failed:\n{}", String::from_utf8_lossy(&build.stderr));
+    target.join(format!("debug/lib{name}_plugin.so"))
+}
+
+fn expect_short_refusal(library: &Path, needles: &[&str]) {
+    let result = host(&["--config", &toy_config(), "--set", &format!("distance.plugin={}", library.display())]);
+    assert_eq!(result.code, 2, "{}", result.stderr);
+    for needle in needles {
+        assert!(result.stderr.contains(needle), "missing {needle:?} in:\n{}", result.stderr);
+    }
+    let lines = result.stderr.trim_end().lines().count();
+    assert!(lines <= 3, "a refusal takes at most 3 lines, this one {lines}:\n{}", result.stderr);
+}
+
+#[test]
+fn plugins_built_against_another_interface_are_refused_in_a_few_lines() {
+    let api = vlaps_plugin_api::API_VERSION;
+    let unchanged = |_: &str, text: String| text;
+    let older = plugin_built_against("older", "0.0.9", unchanged);
+    expect_short_refusal(&older, &["libolder_plugin.so", &format!("vlaps-plugin-api 0.0.9, this host has {api}"), "an older interface", "rebuild the plugin"]);
+    let newer = plugin_built_against("newer", "0.9.0", unchanged);
+    expect_short_refusal(&newer, &["libnewer_plugin.so", &format!("vlaps-plugin-api 0.9.0, this host has {api}"), "a newer interface", "update vlaps-host"]);
+    // The same version number with a changed type: abi_stable's layout check catches it.
+    let edited = plugin_built_against("edited", api, |file, text| {
+        if file == "abi.rs" {
+            text.replacen("pub struct AbiContext {\n", "pub struct AbiContext {\n    pub extra: u64,\n", 1)
+                .replace("AbiContext { config_toml: c.config_toml.as_str().into()", "AbiContext { extra: 0, config_toml: c.config_toml.as_str().into()")
+        } else {
+            text
+        }
+    });
+    expect_short_refusal(&edited, &["libedited_plugin.so", "interface types differ", "--verbose"]);
+    let verbose = host(&["--verbose", "--config", &toy_config(), "--set", &format!("distance.plugin={}", edited.display())]);
+    assert!(verbose.stderr.lines().count() > 10, "--verbose shows the layout report:\n{}", verbose.stderr);
 }

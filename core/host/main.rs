@@ -1,5 +1,6 @@
 //! `vlaps-host`: runs VLAPS experiments described by a TOML config.
 
+mod boundary;
 mod plugins;
 mod prepare;
 mod record;
@@ -16,7 +17,7 @@ const USAGE: &str = "\
 vlaps-host: test-time search for VLA policies with a world model (VLAPS)
 
 USAGE:
-    vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet]
+    vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet] [--allow-changed-plugins]
     vlaps-host check --config FILE [--set KEY=VALUE]...
     vlaps-host record --config FILE --out DEMOS.hdf5 [--cameras A,B] [--all] [--set KEY=VALUE]...
     vlaps-host replay --config FILE --actions A.npy --out TRACE.jsonl [--task NAME] [--init-state N]
@@ -33,7 +34,10 @@ COMMANDS:
 OPTIONS:
     --config FILE      the experiment (TOML)
     --out DIR          where results go (default: experiment.out, else runs/<name>)
-    --set KEY=VALUE    override a config key, e.g. --set search.iterations=50
+    --set KEY=VALUE    override a config key, e.g. --set search.iterations=50; a relative
+                       library.path, library.stats or plugin path is relative to the
+                       current directory, one inside a plugin's table (vla.config.model)
+                       to the directory of the config file that sets that section
     --cameras A,B      (record) cameras to store with every step; (replay) to render
     --actions A.npy    (replay) float actions, shape (T, action_dim)
     --task NAME        (replay) default: experiment.tasks' first, else the world's first
@@ -41,10 +45,23 @@ OPTIONS:
     --images DIR       (replay) write every rendered image as DIR/<step>_<camera>.npy (H, W, 3)
     --all              (record) keep failed episodes too
     --quiet            no progress output
+    --allow-changed-plugins
+                       resume although a plugin library changed since the run started
+    --verbose          show abi_stable's full layout report for a mismatched plugin
     -h, --help         this text
     -V, --version      the version and interface version
 
-An interrupted run resumes with the same command and --out.";
+An interrupted run resumes with the same command and --out.
+
+EXIT CODES:
+    0    every episode ran
+    1    a plugin failed (an error, a panic or a hang), or results could not be written;
+         finished episodes are kept and the same command resumes the run
+    2    bad input: config, plugin library, model or library file, or an --out
+         directory that holds another experiment or was made with other plugins
+    130  interrupted (Ctrl-C or SIGTERM); finished episodes are kept
+    A plugin that crashes the process (a segfault or abort in native code)
+    ends it with the signal's status (134, 139); finished episodes are kept.";
 
 #[derive(Debug, Default, PartialEq)]
 enum Command {
@@ -68,6 +85,7 @@ struct Args {
     out: Option<PathBuf>,
     overrides: Vec<String>,
     quiet: bool,
+    allow_changed_plugins: bool,
 }
 
 enum Parsed {
@@ -98,6 +116,8 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             "--out" | "-o" => args.out = Some(PathBuf::from(value("--out")?)),
             "--set" => args.overrides.push(value("--set")?),
             "--quiet" | "-q" => args.quiet = true,
+            "--allow-changed-plugins" => args.allow_changed_plugins = true,
+            "--verbose" | "-v" => plugins::VERBOSE.store(true, std::sync::atomic::Ordering::Relaxed),
             "-h" | "--help" => return Ok(Parsed::Exit(USAGE)),
             "-V" | "--version" => return Ok(Parsed::Exit(concat!(
                 "vlaps-host ", env!("CARGO_PKG_VERSION"), " (git ", env!("VLAPS_GIT_REVISION"), ")"
@@ -109,7 +129,7 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
     Ok(Parsed::Run(args))
 }
 
-/// Exit codes: 0 done, 1 a run failed (finished episodes are kept), 2 bad input.
+/// Exit codes: see USAGE.
 fn main() -> ExitCode {
     let args = match parse_args(std::env::args().skip(1)) {
         Ok(Parsed::Run(args)) => args,
@@ -203,9 +223,30 @@ fn execute(args: Args) -> Result<(), Failure> {
         .out
         .or_else(|| first.out.clone())
         .unwrap_or_else(|| PathBuf::from("runs").join(&first.name));
-    let options = run::RunOptions { config_path: &config_path, out_dir: out_dir.clone(), quiet: args.quiet };
-    let summary = run::run(&prepared, &options).map_err(|error| Failure { code: 1, error })?;
+    let options = run::RunOptions {
+        config_path: &config_path,
+        out_dir: out_dir.clone(),
+        quiet: args.quiet,
+        allow_changed_plugins: args.allow_changed_plugins,
+    };
+    // A second Ctrl-C while the handler is set cannot be caught twice; the first stops the run.
+    ctrlc::set_handler(|| run::INTERRUPTED.store(true, std::sync::atomic::Ordering::SeqCst))
+        .map_err(|e| Failure { code: 1, error: anyhow::anyhow!("installing the Ctrl-C handler: {e}") })?;
+    let summary = run::run(std::sync::Arc::new(prepared), &options).map_err(|stop| match stop {
+        run::RunStop::Refused(error) => bad_input(error),
+        run::RunStop::Failed(error) => Failure { code: 1, error },
+        run::RunStop::Interrupted(error) => Failure { code: 130, error },
+    })?;
     print!("{}", records::table(&summary));
     println!("results: {}", out_dir.display());
+    let errors: usize = summary.modes.values().map(|m| m.errors).sum();
+    if errors > 0 {
+        return Err(Failure {
+            code: 1,
+            error: anyhow::anyhow!(
+                "{errors} episodes ended with a plugin error (their `error` is in episodes.jsonl); the same command retries them"
+            ),
+        });
+    }
     Ok(())
 }

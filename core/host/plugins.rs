@@ -2,35 +2,87 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 use abi_stable::library::{lib_header_from_path, LibraryError};
+use abi_stable::sabi_types::VersionNumber;
 use anyhow::{anyhow, bail, Context, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 use vlaps_config::PluginSpec;
-use vlaps_plugin_api::{PluginContext, PluginInstance, PluginKind, VlapsPluginRef, API_VERSION};
+use vlaps_plugin_api::abi::{AbiContext, PluginInstance, VlapsPluginRef};
+use vlaps_plugin_api::{ChunkDistance, PluginContext, PluginKind, SelectionRule, Vla, WorldModel, API_VERSION};
+
+use crate::boundary::{Boundary, CallWatch, HostDistance, HostSelection, HostVla, HostWorld};
+
+/// `--verbose`: show abi_stable's whole layout report when a plugin's types differ.
+pub static VERBOSE: AtomicBool = AtomicBool::new(false);
 
 /// What is recorded of each plugin with the results.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PluginRecord {
     pub section: String,
-    pub kind: &'static str,
+    pub kind: String,
     pub name: String,
     pub version: String,
     pub path: PathBuf,
+    /// SHA-256 of the library file: a rebuilt plugin is told apart from the one a run started with.
+    pub sha256: String,
+}
+
+impl PluginRecord {
+    /// "plugin NAME VERSION ([section] PATH)", as errors name it.
+    pub fn describe(&self) -> String {
+        format!("plugin {} {} ([{}] {})", self.name, self.version, self.section, self.path.display())
+    }
 }
 
 /// A loaded plugin library and the table its instances are created from.
 #[derive(Clone)]
 pub struct LoadedPlugin {
     module: VlapsPluginRef,
-    context: PluginContext,
+    context: AbiContext,
+    timeout: Option<Duration>,
     pub record: PluginRecord,
 }
 
 impl LoadedPlugin {
+    fn boundary(&self, watch: &Arc<CallWatch>) -> Boundary {
+        Boundary { plugin: Arc::new(self.record.clone()), timeout: self.timeout, watch: watch.clone() }
+    }
+
+    pub fn world(&self, watch: &Arc<CallWatch>) -> Result<Box<dyn WorldModel>> {
+        match self.instantiate()? {
+            PluginInstance::WorldModel(inner) => Ok(Box::new(HostWorld { inner, boundary: self.boundary(watch) })),
+            _ => unreachable!("instantiate checks the kind"),
+        }
+    }
+
+    pub fn vla(&self, watch: &Arc<CallWatch>) -> Result<Box<dyn Vla>> {
+        match self.instantiate()? {
+            PluginInstance::Vla(inner) => Ok(Box::new(HostVla { inner, boundary: self.boundary(watch) })),
+            _ => unreachable!("instantiate checks the kind"),
+        }
+    }
+
+    pub fn distance(&self, watch: &Arc<CallWatch>) -> Result<Box<dyn ChunkDistance>> {
+        match self.instantiate()? {
+            PluginInstance::Distance(inner) => Ok(Box::new(HostDistance { inner, boundary: self.boundary(watch) })),
+            _ => unreachable!("instantiate checks the kind"),
+        }
+    }
+
+    pub fn selection(&self, watch: &Arc<CallWatch>) -> Result<Box<dyn SelectionRule>> {
+        match self.instantiate()? {
+            PluginInstance::Selection(inner) => Ok(Box::new(HostSelection { inner, boundary: self.boundary(watch) })),
+            _ => unreachable!("instantiate checks the kind"),
+        }
+    }
+
     /// A fresh instance; each worker thread makes its own.
-    pub fn instantiate(&self) -> Result<PluginInstance> {
+    fn instantiate(&self) -> Result<PluginInstance> {
         let instance = (self.module.create())(&self.context)
             .into_result()
             .map_err(|e| anyhow!("[{}] plugin {} ({}): {e}", self.record.section, self.record.name, self.record.path.display()))?;
@@ -121,18 +173,40 @@ pub fn locate(plugin: &str, section: &str) -> Result<PathBuf> {
 static LOADED: Mutex<Option<HashMap<PathBuf, VlapsPluginRef>>> = Mutex::new(None);
 
 /// Loads a plugin library once per process (abi_stable never unloads them) and
-/// checks its interface version and layout against this host's.
+/// checks its interface version, then its layout, against this host's.
 pub fn load_module(path: &Path) -> Result<VlapsPluginRef> {
     let key = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
     let mut loaded = LOADED.lock().unwrap_or_else(|e| e.into_inner());
     if let Some(module) = loaded.get_or_insert_with(HashMap::new).get(&key) {
         return Ok(*module);
     }
-    let module = lib_header_from_path(path)
-        .and_then(|header| header.init_root_module::<VlapsPluginRef>())
-        .map_err(|e| describe_load_error(path, e))?;
+    let header = lib_header_from_path(path).map_err(|e| describe_load_error(path, e))?;
+    check_interface_version(path, header.version_strings())?;
+    let module = header.init_root_module::<VlapsPluginRef>().map_err(|e| describe_load_error(path, e))?;
     loaded.get_or_insert_with(HashMap::new).insert(key, module);
     Ok(module)
+}
+
+/// The rule the README states: the same major version, and for `0.x` the same `x`.
+/// Checked before abi_stable's own layout check, whose report of a newer
+/// interface runs to thousands of lines.
+fn check_interface_version(path: &Path, theirs: abi_stable::sabi_types::VersionStrings) -> Result<()> {
+    let ours = VersionNumber::new(<VlapsPluginRef as abi_stable::library::RootModule>::VERSION_STRINGS)
+        .expect("the interface crate's own version parses");
+    let theirs = VersionNumber::new(theirs).map_err(|e| anyhow!("{}: unreadable interface version: {e}", path.display()))?;
+    let compatible = theirs.major == ours.major && (ours.major != 0 || theirs.minor == ours.minor);
+    if compatible {
+        return Ok(());
+    }
+    let (newer, what_to_do) = if (theirs.major, theirs.minor) > (ours.major, ours.minor) {
+        ("a newer", "update vlaps-host, or rebuild the plugin against the host's vlaps-plugin-api")
+    } else {
+        ("an older", "rebuild the plugin against the host's vlaps-plugin-api")
+    };
+    bail!(
+        "{}: plugin built against vlaps-plugin-api {theirs}, this host has {API_VERSION} ({newer} interface): {what_to_do} {API_VERSION}",
+        path.display()
+    )
 }
 
 fn describe_load_error(path: &Path, error: LibraryError) -> anyhow::Error {
@@ -146,15 +220,27 @@ fn describe_load_error(path: &Path, error: LibraryError) -> anyhow::Error {
             "{path}: plugin built against vlaps-plugin-api {actual_version}, this host has {expected_version}: \
              rebuild the plugin against vlaps-plugin-api {API_VERSION}"
         ),
-        LibraryError::AbiInstability(detail) => anyhow!(
-            "{path}: the plugin's interface types differ from this host's (vlaps-plugin-api {API_VERSION}): \
-             rebuild the plugin against this version.\n\ndetail:\n{detail}"
-        ),
+        LibraryError::AbiInstability(detail) => {
+            let detail = if VERBOSE.load(Ordering::Relaxed) {
+                format!("\n\nabi_stable's layout report:\n{detail}")
+            } else {
+                "\n(run with --verbose for abi_stable's layout report)".into()
+            };
+            anyhow!(
+                "{path}: the plugin's interface types differ from this host's, though both say vlaps-plugin-api {API_VERSION} \
+                 (an edited copy of the interface crate?): rebuild the plugin against the host's vlaps-plugin-api.{detail}"
+            )
+        }
         LibraryError::InvalidAbiHeader(_) => {
             anyhow!("{path} was built with an incompatible abi_stable release: rebuild it against vlaps-plugin-api {API_VERSION}")
         }
         other => anyhow!("cannot load plugin {path}: {other}"),
     }
+}
+
+fn sha256_of(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    Ok(Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect())
 }
 
 /// Locates and loads the plugin of `[section]`, which must be of `kind`.
@@ -172,14 +258,17 @@ pub fn load(section: &str, spec: &PluginSpec, kind: PluginKind) -> Result<Loaded
         );
     }
     let config_toml = toml::to_string(&spec.config).context("re-encoding a plugin table as TOML")?;
+    let context = PluginContext { config_toml, base_dir: spec.base_dir.clone() };
     Ok(LoadedPlugin {
         module,
-        context: PluginContext { config_toml: config_toml.into(), base_dir: spec.base_dir.display().to_string().into() },
+        context: AbiContext::from(&context),
+        timeout: spec.timeout,
         record: PluginRecord {
             section: section.to_string(),
-            kind: kind.describe(),
+            kind: kind.describe().to_string(),
             name: module.name().to_string(),
             version: module.version().to_string(),
+            sha256: sha256_of(&path)?,
             path,
         },
     })

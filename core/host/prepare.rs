@@ -1,13 +1,14 @@
 //! Turning a validated variant into loaded plugins, a library and a list of
 //! episodes, checking everything that can be checked before the first step.
 
+use std::sync::Arc;
+
 use anyhow::{bail, Context, Result};
 use vlaps_config::{ExperimentConfig, InitStates, Variant};
-use vlaps_plugin_api::{
-    ChunkDistanceBox, ChunkShape, PluginInstance, PluginKind, SelectionRuleBox, TaskInfo, VlaBox, WorldInfo, WorldModelBox,
-};
+use vlaps_plugin_api::{ChunkDistance, ChunkShape, PluginKind, SelectionRule, TaskInfo, Vla, WorldInfo, WorldModel};
 use vlaps_search::{ChunkLibrary, Mode};
 
+use crate::boundary::CallWatch;
 use crate::plugins::{self, LoadedPlugin, PluginRecord};
 
 /// One variant, ready to run.
@@ -42,33 +43,23 @@ impl Prepared {
         }
     }
 
-    pub fn instances(&self) -> Result<Instances> {
-        let world = match self.world.instantiate()? {
-            PluginInstance::WorldModel(w) => w,
-            _ => unreachable!("instantiate checks the kind"),
-        };
-        let vla = match self.vla.instantiate()? {
-            PluginInstance::Vla(v) => v,
-            _ => unreachable!("instantiate checks the kind"),
-        };
-        let distance = match self.distance.as_ref().map(LoadedPlugin::instantiate).transpose()? {
-            Some(PluginInstance::Distance(d)) => Some(d),
-            _ => None,
-        };
-        let selection = match self.selection.as_ref().map(LoadedPlugin::instantiate).transpose()? {
-            Some(PluginInstance::Selection(s)) => Some(s),
-            _ => None,
-        };
-        Ok(Instances { world, vla, distance, selection })
+    /// One worker's plugin objects, their calls reported to `watch`.
+    pub fn instances(&self, watch: &Arc<CallWatch>) -> Result<Instances> {
+        Ok(Instances {
+            world: self.world.world(watch)?,
+            vla: self.vla.vla(watch)?,
+            distance: self.distance.as_ref().map(|d| d.distance(watch)).transpose()?,
+            selection: self.selection.as_ref().map(|s| s.selection(watch)).transpose()?,
+        })
     }
 }
 
 /// One worker's plugin objects for one variant.
 pub struct Instances {
-    pub world: WorldModelBox,
-    pub vla: VlaBox,
-    pub distance: Option<ChunkDistanceBox>,
-    pub selection: Option<SelectionRuleBox>,
+    pub world: Box<dyn WorldModel>,
+    pub vla: Box<dyn Vla>,
+    pub distance: Option<Box<dyn ChunkDistance>>,
+    pub selection: Option<Box<dyn SelectionRule>>,
 }
 
 pub fn prepare(variant: &Variant) -> Result<Prepared> {
@@ -100,9 +91,9 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         chunk_shape: ChunkShape { steps: 0, action_dim: 0 },
     };
     // One instance of each, to check that they start and fit together.
-    let instances = prepared.instances()?;
-    let info = instances.world.info();
-    let spec = instances.vla.spec();
+    let instances = prepared.instances(&Arc::new(CallWatch::default()))?;
+    let info = instances.world.info()?;
+    let spec = instances.vla.spec()?;
     prepared.chunk_shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
     if spec.action_dim != info.action_dim {
         bail!(
@@ -111,6 +102,15 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
             spec.action_dim,
             prepared.world.record.name,
             info.action_dim
+        );
+    }
+    if let Some(missing) = spec.images.iter().find(|c| !info.cameras.iter().any(|w| &w.name == *c)) {
+        let offered: Vec<&str> = info.cameras.iter().map(|c| c.name.as_str()).collect();
+        bail!(
+            "the VLA ({}) reads camera '{missing}', which the world model ({}) does not render (it offers: {})",
+            prepared.vla.record.name,
+            prepared.world.record.name,
+            if offered.is_empty() { "no cameras".to_string() } else { offered.join(", ") }
         );
     }
     if config.search.chunk_steps > spec.chunk_len {

@@ -38,7 +38,7 @@ pub fn record(prepared: &Prepared, options: &RecordOptions) -> Result<(usize, us
     data.new_attr::<VarLenUnicode>()
         .create("env_args")?
         .write_scalar(&text(&serde_json::to_string(&prepared.resolved)?)?)?;
-    let mut instances = prepared.instances()?;
+    let mut instances = prepared.instances(&std::sync::Arc::new(crate::boundary::CallWatch::default()))?;
     let (mut kept, mut tried, mut samples) = (0usize, 0usize, 0usize);
     for (task_index, task) in &prepared.tasks {
         for init_state in prepared.init_states(task) {
@@ -46,8 +46,8 @@ pub fn record(prepared: &Prepared, options: &RecordOptions) -> Result<(usize, us
                 tried += 1;
                 let stream = (*task_index as u64) << 32 | init_state as u64;
                 let recording = record_episode(
-                    &mut instances.world,
-                    &mut instances.vla,
+                    instances.world.as_mut(),
+                    instances.vla.as_mut(),
                     &prepared.config.search,
                     &prepared.config.episode,
                     *task_index,

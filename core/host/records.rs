@@ -22,13 +22,22 @@ pub struct EpisodeRecord {
     /// The executed actions, `(steps, action_dim)` `.npy`, relative to the output directory.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub actions_file: Option<String>,
+    /// The plugin error that ended the episode (`experiment.on_episode_error =
+    /// "continue"`); such an episode is no result: rates leave it out and a
+    /// resumed run tries it again.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
     #[serde(flatten)]
     pub outcome: EpisodeOutcome,
 }
 
 #[derive(Debug, Clone, Default, Serialize, PartialEq)]
 pub struct ModeSummary {
+    /// Episodes with a result (errored ones excluded).
     pub episodes: usize,
+    /// Episodes that ended with a plugin error instead of a result.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub errors: usize,
     pub successes: usize,
     pub success_rate: f64,
     /// Mean wall time of the successful episodes (the paper's runtime column).
@@ -55,8 +64,12 @@ pub struct VariantSummary {
     pub modes: BTreeMap<String, ModeSummary>,
 }
 
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
 fn summarize_mode<'a>(records: impl Iterator<Item = &'a EpisodeRecord>) -> ModeSummary {
-    let records: Vec<&EpisodeRecord> = records.collect();
+    let (errored, records): (Vec<&EpisodeRecord>, Vec<&EpisodeRecord>) = records.partition(|r| r.error.is_some());
     let n = records.len();
     let successes: Vec<&&EpisodeRecord> = records.iter().filter(|r| r.outcome.success).collect();
     let mean = |f: &dyn Fn(&EpisodeRecord) -> f64| {
@@ -64,6 +77,7 @@ fn summarize_mode<'a>(records: impl Iterator<Item = &'a EpisodeRecord>) -> ModeS
     };
     ModeSummary {
         episodes: n,
+        errors: errored.len(),
         successes: successes.len(),
         success_rate: if n == 0 { 0.0 } else { successes.len() as f64 / n as f64 },
         mean_runtime_s_success: (!successes.is_empty())
@@ -129,7 +143,7 @@ pub fn table(summary: &Summary) -> String {
             rows.push([
                 variant.to_string(),
                 mode.clone(),
-                s.episodes.to_string(),
+                if s.errors == 0 { s.episodes.to_string() } else { format!("{} (+{} errors)", s.episodes, s.errors) },
                 format!("{:.1}% ({}/{})", 100.0 * s.success_rate, s.successes, s.episodes),
                 s.mean_runtime_s_success.map_or("-".into(), |t| format!("{t:.2}")),
                 format!("{:.1}", s.mean_vla_calls),
@@ -176,6 +190,7 @@ mod tests {
             seed: 0,
             reused: false,
             actions_file: None,
+            error: None,
             outcome: EpisodeOutcome { success, wall_time_s: wall, vla_calls: 4, ..Default::default() },
         }
     }
@@ -193,6 +208,17 @@ mod tests {
         let text = table(&summary);
         assert!(text.contains("66.7% (2/3)") && text.contains("3.00"), "{text}");
         assert!(text.find("vla_only").unwrap() < text.find("vlaps").unwrap());
+    }
+
+    #[test]
+    fn errored_episodes_are_counted_apart_from_results() {
+        let mut errored = record("", "vlaps", false, 1.0);
+        errored.error = Some("plugin panicked".into());
+        let summary = summarize(&[record("", "vlaps", true, 2.0), errored], false);
+        let vlaps = &summary.modes["vlaps"];
+        assert_eq!((vlaps.episodes, vlaps.successes, vlaps.errors), (1, 1, 1));
+        assert_eq!(vlaps.success_rate, 1.0);
+        assert!(table(&summary).contains("1 errors"), "{}", table(&summary));
     }
 
     #[test]

@@ -10,9 +10,9 @@ use std::time::Instant;
 
 use anyhow::{anyhow, bail, Context, Result};
 use vlaps_config::ExperimentConfig;
-use vlaps_plugin_api::abi_stable::std_types::{RSlice, RString};
-use vlaps_plugin_api::{PluginInstance, PluginKind};
+use vlaps_plugin_api::{PluginKind, WorldModel};
 
+use crate::boundary::CallWatch;
 use crate::plugins;
 use crate::prepare::find_task;
 
@@ -53,13 +53,13 @@ pub fn replay(config: &ExperimentConfig, options: &ReplayOptions) -> Result<Repl
     run(&mut world, &actions, dim, options).map_err(ReplayError::Run)
 }
 
-type World = vlaps_plugin_api::WorldModelBox;
+type World = Box<dyn WorldModel>;
 
 /// The world reset to the initial state, and the actions, checked before anything is stepped.
 fn prepare(config: &ExperimentConfig, options: &ReplayOptions) -> Result<(World, Vec<f32>, usize)> {
     let loaded = plugins::load("world", &config.world, PluginKind::WorldModel)?;
-    let PluginInstance::WorldModel(mut world) = loaded.instantiate()? else { unreachable!("instantiate checks the kind") };
-    let info = world.info();
+    let mut world = loaded.world(&std::sync::Arc::new(CallWatch::default()))?;
+    let info = world.info()?;
     let wanted = options.task.as_deref().or(config.tasks.as_ref().and_then(|t| t.first()).map(String::as_str));
     let task = match wanted {
         None => 0,
@@ -74,20 +74,19 @@ fn prepare(config: &ExperimentConfig, options: &ReplayOptions) -> Result<(World,
     if let Some(dir) = &options.images {
         std::fs::create_dir_all(dir).with_context(|| format!("--images: creating {}", dir.display()))?;
     }
-    world.reset(task as u32, options.init_state).into_result().map_err(|e| anyhow!("--init-state {}: {e}", options.init_state))?;
+    world.reset(task as u32, options.init_state).map_err(|e| anyhow!("--init-state {}: {e:#}", options.init_state))?;
     Ok((world, actions, dim))
 }
 
 /// Steps the world, already reset to the initial state, through `actions`.
 fn run(world: &mut World, actions: &[f32], dim: usize, options: &ReplayOptions) -> Result<ReplaySummary> {
-    let cameras: Vec<RString> = options.cameras.iter().map(|c| c.as_str().into()).collect();
 
     let file = std::fs::File::create(&options.out).with_context(|| format!("creating {}", options.out.display()))?;
     let mut out = std::io::BufWriter::new(file);
     let mut summary = ReplaySummary::default();
     let observe = |world: &mut World, step: usize| {
         let start = Instant::now();
-        let observation = world.observe(RSlice::from_slice(&cameras)).into_result().map_err(|e| anyhow!("observe: {e}"))?;
+        let observation = world.observe(&options.cameras).context("observe")?;
         let seconds = start.elapsed().as_secs_f64();
         if let Some(dir) = &options.images {
             for image in observation.images.iter() {
@@ -103,9 +102,9 @@ fn run(world: &mut World, actions: &[f32], dim: usize, options: &ReplayOptions) 
     writeln!(out, "{}", line(0, false, &observation, 0.0, observe_s))?;
     for (i, action) in actions.chunks_exact(dim).enumerate() {
         let start = Instant::now();
-        let outcome = world.step(RSlice::from_slice(action)).into_result().map_err(|e| anyhow!("step {}: {e}", i + 1))?;
+        let outcome = world.step(action).with_context(|| format!("step {}", i + 1))?;
         let step_s = start.elapsed().as_secs_f64();
-        if let Some(failure) = outcome.failure.into_option() {
+        if let Some(failure) = outcome.failure {
             out.flush()?;
             bail!("step {}: {failure} (the steps before it are in {})", i + 1, options.out.display());
         }

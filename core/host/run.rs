@@ -1,22 +1,39 @@
-//! Running every planned episode, in parallel workers, appending each result to
-//! `episodes.jsonl` as it finishes so that an interrupted run resumes where it stopped.
+//! Running every planned episode in parallel workers. Each worker appends its
+//! finished episode to `episodes.jsonl` itself, under a lock, before it takes
+//! the next one, so that nothing finished is lost when a plugin crashes the
+//! process; an interrupted run resumes where it stopped.
+//!
+//! A plugin error stops the run deterministically: every episode before the
+//! failed one (in plan order) is finished and kept, none after it is kept
+//! (`experiment.on_episode_error = "continue"` records the error instead). A
+//! call that outlives its plugin's `timeout_s` is abandoned by the watchdog,
+//! which is the main thread.
 
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::fs::{self, File, OpenOptions};
 use std::io::{BufRead, BufReader, IsTerminal, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{mpsc, Mutex};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
 use serde_json::json;
+use vlaps_config::OnEpisodeError;
 use vlaps_search::rng::Rng;
-use vlaps_search::{run_episode, EpisodeOutcome, EpisodeParts, Mode};
+use vlaps_search::{run_episode, EpisodeOutcome, EpisodeParts, Mode, SearchError};
 
+use crate::boundary::CallWatch;
+use crate::plugins::PluginRecord;
 use crate::prepare::{Instances, Prepared};
 use crate::records::{fingerprint, summarize, table, EpisodeRecord, Summary};
 
+/// Set by Ctrl-C or SIGTERM: no episode starts after it.
+pub static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+/// How often the watchdog looks at the workers' open calls.
+const WATCH_PERIOD: Duration = Duration::from_millis(50);
 /// One episode to run: which variant, mode, task, initial state and seed.
 #[derive(Debug, Clone)]
 pub struct Planned {
@@ -93,35 +110,130 @@ pub struct RunOptions<'a> {
     pub config_path: &'a Path,
     pub out_dir: PathBuf,
     pub quiet: bool,
+    /// Resume even though a plugin library's SHA-256 differs from the one recorded.
+    pub allow_changed_plugins: bool,
 }
 
-pub fn run(prepared: &[Prepared], options: &RunOptions) -> Result<Summary> {
-    let planned = plan(prepared);
+/// Why a run ended early; each has its own exit code.
+pub enum RunStop {
+    /// The output directory belongs to another experiment or other plugins (exit 2).
+    Refused(anyhow::Error),
+    /// A plugin failed, panicked or hung, or results could not be written (exit 1).
+    Failed(anyhow::Error),
+    /// Ctrl-C or SIGTERM (exit 130).
+    Interrupted(anyhow::Error),
+}
+
+/// Everything the workers share.
+struct Shared {
+    prepared: Arc<Vec<Prepared>>,
+    /// Groups of identical planned episodes still to run, in plan order; the
+    /// position in this list is what "before the failed one" means.
+    jobs: Vec<Vec<Planned>>,
+    queue: Mutex<VecDeque<usize>>,
+    /// The smallest job that failed under `on_episode_error = "stop"`.
+    stop_at: AtomicUsize,
+    sink: Mutex<Sink>,
+    out_dir: PathBuf,
+    episodes_path: PathBuf,
+}
+
+/// Where finished episodes go; one lock guards the file and the bookkeeping.
+struct Sink {
+    file: File,
+    records: Vec<EpisodeRecord>,
+    progress: Progress,
+    /// Jobs finished in this run, with their keys (dropped again on a stop).
+    written: Vec<(usize, Vec<String>)>,
+    /// The first error of each failed job.
+    failures: BTreeMap<usize, anyhow::Error>,
+    workers: HashMap<usize, Worker>,
+}
+
+/// What the watchdog knows of a worker thread.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Worker {
+    Idle,
+    Busy(usize),
+    /// Its call outlived the timeout, or the run was interrupted: whatever it
+    /// finishes is not written.
+    Abandoned,
+    Done,
+}
+
+impl Shared {
+    fn sink(&self) -> MutexGuard<'_, Sink> {
+        self.sink.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn on_error(&self, job: usize) -> OnEpisodeError {
+        self.prepared[self.jobs[job][0].variant].config.on_episode_error
+    }
+
+    /// Records what became of `job`; the caller holds the sink.
+    fn settle(&self, sink: &mut Sink, job: usize, result: Result<EpisodeOutcome>) {
+        if job > self.stop_at.load(Ordering::SeqCst) {
+            return;
+        }
+        let (outcome, error) = match result {
+            Ok(outcome) => (outcome, None),
+            Err(e) if self.on_error(job) == OnEpisodeError::Continue => (EpisodeOutcome::default(), Some(format!("{e:#}"))),
+            Err(e) => {
+                self.stop_at.fetch_min(job, Ordering::SeqCst);
+                sink.failures.entry(job).or_insert(e);
+                return;
+            }
+        };
+        let mut keys = Vec::new();
+        for (i, p) in self.jobs[job].iter().enumerate() {
+            let mut record = to_record(&self.prepared, p, outcome.clone(), i > 0);
+            record.error = error.clone();
+            let action_dim = self.prepared[p.variant].chunk_shape.action_dim as usize;
+            let written = save_actions(&self.out_dir, &record, action_dim).and_then(|()| append(&mut sink.file, &record, &self.episodes_path));
+            if let Err(e) = written {
+                self.stop_at.fetch_min(job, Ordering::SeqCst);
+                sink.failures.entry(job).or_insert(e);
+                return;
+            }
+            sink.progress.finished(&record);
+            keys.push(record.key.clone());
+            sink.records.push(record);
+        }
+        sink.written.push((job, keys));
+    }
+}
+
+pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary, RunStop> {
+    let failed = RunStop::Failed;
+    let planned = plan(&prepared);
     let experiment_fingerprint = fingerprint(&planned.iter().map(|p| p.fingerprint.as_str()).collect::<Vec<_>>().join(","));
-    fs::create_dir_all(&options.out_dir).with_context(|| format!("creating {}", options.out_dir.display()))?;
-    write_run_info(prepared, options, &experiment_fingerprint)?;
+    fs::create_dir_all(&options.out_dir).with_context(|| format!("creating {}", options.out_dir.display())).map_err(failed)?;
+    write_run_info(&prepared, options, &experiment_fingerprint)?;
 
     let episodes_path = options.out_dir.join("episodes.jsonl");
-    let mut records = read_finished(&episodes_path)?;
+    let mut records = read_finished(&episodes_path).map_err(failed)?;
     let planned_keys: HashSet<&str> = planned.iter().map(|p| p.key.as_str()).collect();
     records.retain(|r| planned_keys.contains(r.key.as_str()));
-    let done: HashMap<String, EpisodeRecord> = records.iter().map(|r| (r.key.clone(), r.clone())).collect();
+    // An episode that ended with an error has no result yet: it is run again.
+    let done: HashSet<String> = records.iter().filter(|r| r.error.is_none()).map(|r| r.key.clone()).collect();
+    records.retain(|r| r.error.is_none());
 
     // Episodes still to do, grouped by fingerprint: each group is run once.
-    let mut groups: Vec<Vec<&Planned>> = Vec::new();
-    let mut group_of: HashMap<&str, usize> = HashMap::new();
-    for p in planned.iter().filter(|p| !done.contains_key(&p.key)) {
-        let g = *group_of.entry(p.fingerprint.as_str()).or_insert_with(|| {
+    let mut groups: Vec<Vec<Planned>> = Vec::new();
+    let mut group_of: HashMap<String, usize> = HashMap::new();
+    for p in planned.iter().filter(|p| !done.contains(&p.key)) {
+        let g = *group_of.entry(p.fingerprint.clone()).or_insert_with(|| {
             groups.push(Vec::new());
             groups.len() - 1
         });
-        groups[g].push(p);
+        groups[g].push(p.clone());
     }
     let mut file = OpenOptions::new()
         .create(true)
         .append(true)
         .open(&episodes_path)
-        .with_context(|| format!("opening {}", episodes_path.display()))?;
+        .with_context(|| format!("opening {}", episodes_path.display()))
+        .map_err(failed)?;
     let mut progress = Progress::new(planned.len(), records.len(), options.quiet);
     if !records.is_empty() {
         progress.note(&format!("resuming: {} of {} episodes already in {}", records.len(), planned.len(), episodes_path.display()));
@@ -130,129 +242,217 @@ pub fn run(prepared: &[Prepared], options: &RunOptions) -> Result<Summary> {
     // Groups whose outcome is already known from a finished identical episode.
     let finished_by_fingerprint: HashMap<String, EpisodeOutcome> =
         records.iter().map(|r| (r.fingerprint.clone(), r.outcome.clone())).collect();
-    let mut queue = VecDeque::new();
-    for (g, members) in groups.iter().enumerate() {
+    let mut jobs = Vec::new();
+    for members in groups {
         match finished_by_fingerprint.get(&members[0].fingerprint) {
             Some(outcome) => {
-                for p in members {
-                    let record = to_record(prepared, p, outcome.clone(), true);
-                    append(&mut file, &record, &episodes_path)?;
+                for p in &members {
+                    let record = to_record(&prepared, p, outcome.clone(), true);
+                    append(&mut file, &record, &episodes_path).map_err(failed)?;
                     progress.finished(&record);
                     records.push(record);
                 }
             }
-            None => queue.push_back(g),
+            None => jobs.push(members),
         }
     }
 
-    let workers = prepared.iter().map(|p| p.config.workers).max().unwrap_or(1).min(queue.len().max(1));
-    let queue = Mutex::new(queue);
-    let abort = AtomicBool::new(false);
-    let (sender, receiver) = mpsc::channel::<(usize, Result<EpisodeOutcome>)>();
-    let mut first_error: Option<anyhow::Error> = None;
-    std::thread::scope(|scope| {
-        for _ in 0..workers {
-            let sender = sender.clone();
-            let (queue, abort, groups) = (&queue, &abort, &groups);
-            scope.spawn(move || {
-                let mut instances: HashMap<usize, Instances> = HashMap::new();
-                loop {
-                    if abort.load(Ordering::Relaxed) {
-                        break;
-                    }
-                    let Some(g) = queue.lock().unwrap_or_else(|e| e.into_inner()).pop_front() else { break };
-                    let result = run_planned(prepared, groups[g][0], &mut instances);
-                    if sender.send((g, result)).is_err() {
-                        break;
-                    }
-                }
-            });
-        }
-        drop(sender);
-        for (g, result) in receiver {
-            match result {
-                Ok(outcome) => {
-                    for (i, p) in groups[g].iter().enumerate() {
-                        let record = to_record(prepared, p, outcome.clone(), i > 0);
-                        let action_dim = prepared[p.variant].chunk_shape.action_dim as usize;
-                        let written = save_actions(&options.out_dir, &record, action_dim)
-                            .and_then(|()| append(&mut file, &record, &episodes_path));
-                        if let Err(e) = written {
-                            first_error.get_or_insert(e);
-                            abort.store(true, Ordering::Relaxed);
-                        }
-                        progress.finished(&record);
-                        records.push(record);
-                    }
-                }
-                Err(e) => {
-                    first_error.get_or_insert(e);
-                    abort.store(true, Ordering::Relaxed);
-                }
-            }
-        }
+    let workers = prepared.iter().map(|p| p.config.workers).max().unwrap_or(1).min(jobs.len().max(1));
+    let shared = Arc::new(Shared {
+        prepared: prepared.clone(),
+        queue: Mutex::new((0..jobs.len()).collect()),
+        jobs,
+        stop_at: AtomicUsize::new(usize::MAX),
+        sink: Mutex::new(Sink {
+            file,
+            records,
+            progress,
+            written: Vec::new(),
+            failures: BTreeMap::new(),
+            workers: HashMap::new(),
+        }),
+        out_dir: options.out_dir.clone(),
+        episodes_path: episodes_path.clone(),
     });
-    progress.done();
-    if let Some(e) = first_error {
-        return Err(anyhow!(
-            "{e:#}\nthe run stopped; its {} finished episodes are kept in {} and the same command resumes it",
-            records.len(),
-            episodes_path.display()
-        ));
+    let interrupted = supervise(&shared, workers);
+
+    let mut sink = shared.sink();
+    sink.progress.done();
+    let kept = |sink: &Sink| format!("{} finished episodes are kept in {}", sink.records.len(), episodes_path.display());
+    if interrupted {
+        return Err(RunStop::Interrupted(anyhow!("interrupted: {}; the same command resumes the run", kept(&sink))));
+    }
+    let stop_at = shared.stop_at.load(Ordering::SeqCst);
+    if stop_at != usize::MAX {
+        drop_after(&mut sink, stop_at, &episodes_path).map_err(failed)?;
+        let first = &shared.jobs[stop_at][0];
+        let error = sink.failures.remove(&stop_at).expect("a failure is recorded for the job that stopped the run");
+        return Err(failed(anyhow!(
+            "{}
+the run stopped at episode {} of the plan ({} {}#{} seed {}); {}, and the same command resumes it",
+            format!("{error:#}"),
+            stop_at + 1,
+            first.mode.name(),
+            first.task,
+            first.init_state,
+            first.seed,
+            kept(&sink)
+        )));
     }
 
     let order: HashMap<&str, usize> = planned.iter().enumerate().map(|(i, p)| (p.key.as_str(), i)).collect();
+    let mut records = std::mem::take(&mut sink.records);
     records.sort_by_key(|r| order.get(r.key.as_str()).copied().unwrap_or(usize::MAX));
     let summary = summarize(&records, prepared.len() > 1 || !prepared[0].name.is_empty());
     let summary_path = options.out_dir.join("summary.json");
-    fs::write(&summary_path, serde_json::to_string_pretty(&summary)? + "\n")
-        .with_context(|| format!("writing {}", summary_path.display()))?;
-    fs::write(options.out_dir.join("table.txt"), table(&summary))?;
+    let written = serde_json::to_string_pretty(&summary)
+        .map_err(anyhow::Error::from)
+        .and_then(|text| fs::write(&summary_path, text + "\n").with_context(|| format!("writing {}", summary_path.display())))
+        .and_then(|()| fs::write(options.out_dir.join("table.txt"), table(&summary)).context("writing table.txt"));
+    written.map_err(failed)?;
     Ok(summary)
 }
 
-fn run_planned(prepared: &[Prepared], p: &Planned, cache: &mut HashMap<usize, Instances>) -> Result<EpisodeOutcome> {
+/// Runs the workers and watches their calls until they are done. Returns
+/// whether the run was interrupted. Abandoned workers are left running: a
+/// call that never returns cannot be taken back.
+fn supervise(shared: &Arc<Shared>, workers: usize) -> bool {
+    let mut watches: Vec<(usize, Arc<CallWatch>)> = Vec::new();
+    let spawn = |watches: &mut Vec<(usize, Arc<CallWatch>)>| {
+        let (id, watch) = (watches.len(), Arc::new(CallWatch::default()));
+        shared.sink().workers.insert(id, Worker::Idle);
+        let (shared, worker_watch) = (shared.clone(), watch.clone());
+        std::thread::spawn(move || work(&shared, id, &worker_watch));
+        watches.push((id, watch));
+    };
+    for _ in 0..workers {
+        spawn(&mut watches);
+    }
+    loop {
+        std::thread::sleep(WATCH_PERIOD);
+        if INTERRUPTED.load(Ordering::SeqCst) {
+            let mut sink = shared.sink();
+            sink.workers.values_mut().filter(|w| **w != Worker::Done).for_each(|w| *w = Worker::Abandoned);
+            return true;
+        }
+        let now = Instant::now();
+        let mut replacements = 0;
+        for (id, watch) in &watches {
+            let Some(call) = watch.overdue(now) else { continue };
+            let mut sink = shared.sink();
+            let Some(&Worker::Busy(job)) = sink.workers.get(id) else { continue };
+            sink.workers.insert(*id, Worker::Abandoned);
+            replacements += (shared.on_error(job) == OnEpisodeError::Continue) as usize;
+            shared.settle(&mut sink, job, Err(anyhow!("{}: {}", describe(shared, job), call.describe_timeout())));
+        }
+        for _ in 0..replacements {
+            spawn(&mut watches);
+        }
+        if shared.sink().workers.values().all(|w| matches!(w, Worker::Done | Worker::Abandoned)) {
+            return false;
+        }
+    }
+}
+
+fn work(shared: &Shared, id: usize, watch: &Arc<CallWatch>) {
+    let mut instances: HashMap<usize, Instances> = HashMap::new();
+    loop {
+        if INTERRUPTED.load(Ordering::SeqCst) {
+            break;
+        }
+        let Some(job) = shared.queue.lock().unwrap_or_else(|e| e.into_inner()).pop_front() else { break };
+        if job > shared.stop_at.load(Ordering::SeqCst) {
+            break; // the queue is in plan order: every later job is after the failure too
+        }
+        {
+            let mut sink = shared.sink();
+            if sink.workers.get(&id) != Some(&Worker::Idle) {
+                return;
+            }
+            sink.workers.insert(id, Worker::Busy(job));
+        }
+        let p = &shared.jobs[job][0];
+        // The plugins' own panics come back as errors; this catches one of the host's.
+        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_planned(&shared.prepared, p, &mut instances, watch)))
+            .unwrap_or_else(|panic| Err(anyhow!("vlaps-host panicked: {}", vlaps_plugin_api::abi::panic_message(&*panic))))
+            .map_err(|e| anyhow!("{}: {e:#}", describe(shared, job)));
+        if result.is_err() {
+            // The plugin objects may be in any state after an error or a panic.
+            instances.remove(&p.variant);
+        }
+        let mut sink = shared.sink();
+        if sink.workers.get(&id) != Some(&Worker::Busy(job)) {
+            return; // abandoned by the watchdog, or the run was interrupted
+        }
+        sink.workers.insert(id, Worker::Idle);
+        shared.settle(&mut sink, job, result);
+    }
+    let mut sink = shared.sink();
+    if sink.workers.get(&id) == Some(&Worker::Idle) {
+        sink.workers.insert(id, Worker::Done);
+    }
+}
+
+/// "episode MODE task "T" init state N seed S [of variant V]", as errors name it.
+fn describe(shared: &Shared, job: usize) -> String {
+    let p = &shared.jobs[job][0];
+    let variant = &shared.prepared[p.variant];
+    let variant_name = if variant.name.is_empty() { String::new() } else { format!(" of variant [{}]", variant.name) };
+    format!("episode {} task \"{}\" init state {} seed {}{variant_name}", p.mode.name(), p.task, p.init_state, p.seed)
+}
+
+/// After a stop at `stop_at`, removes the episodes of later jobs that finished
+/// first, so that what a stopped run keeps does not depend on timing.
+fn drop_after(sink: &mut Sink, stop_at: usize, path: &Path) -> Result<()> {
+    let late: HashSet<String> = sink.written.iter().filter(|(job, _)| *job > stop_at).flat_map(|(_, keys)| keys.clone()).collect();
+    if late.is_empty() {
+        return Ok(());
+    }
+    let mut text = String::new();
+    for line in fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?.lines() {
+        let keep = serde_json::from_str::<EpisodeRecord>(line).map_or(true, |r| !late.contains(&r.key) || r.error.is_some());
+        if keep {
+            text.push_str(line);
+            text.push('\n');
+        }
+    }
+    let partial = path.with_extension("jsonl.partial");
+    fs::write(&partial, text).and_then(|()| fs::rename(&partial, path)).with_context(|| format!("rewriting {}", path.display()))?;
+    sink.records.retain(|r| !late.contains(&r.key));
+    Ok(())
+}
+
+fn run_planned(prepared: &[Prepared], p: &Planned, cache: &mut HashMap<usize, Instances>, watch: &Arc<CallWatch>) -> Result<EpisodeOutcome> {
     let variant = &prepared[p.variant];
     let instances = match cache.entry(p.variant) {
         std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-        std::collections::hash_map::Entry::Vacant(e) => e.insert(variant.instances()?),
-    };
-    let describe = || {
-        let variant_name = if variant.name.is_empty() { String::new() } else { format!(" of variant [{}]", variant.name) };
-        format!("episode {} task \"{}\" init state {} seed {}{variant_name}", p.mode.name(), p.task, p.init_state, p.seed)
+        std::collections::hash_map::Entry::Vacant(e) => e.insert(variant.instances(watch)?),
     };
     let (distance, selection, library) = match p.mode {
-        Mode::Vlaps => (
-            instances.distance.as_ref(),
-            instances.selection.as_ref(),
-            variant.library.as_ref(),
-        ),
+        Mode::Vlaps => (instances.distance.as_deref(), instances.selection.as_deref(), variant.library.as_ref()),
         Mode::VlaOnly => (None, None, None),
     };
-    let parts = EpisodeParts {
-        real: &mut instances.world,
-        vla: &mut instances.vla,
-        distance,
-        selection,
-        library,
-    };
+    let parts = EpisodeParts { real: instances.world.as_mut(), vla: instances.vla.as_mut(), distance, selection, library };
     // The episode's stream depends on its seed, task and initial state only, so
     // both modes face the same episodes.
     let stream = (p.task_index as u64) << 32 | p.init_state as u64;
     let seed = Rng::derive(p.seed, stream).next_u64();
-    run_episode(p.mode, parts, &variant.config.search, &variant.config.episode, p.task_index, p.init_state, seed)
-        .map_err(|e| {
-            let plugin = match &e {
-                vlaps_search::SearchError::World(_) => Some(&variant.world.record),
-                vlaps_search::SearchError::Vla(_) => Some(&variant.vla.record),
-                vlaps_search::SearchError::Selection(_) => variant.selection.as_ref().map(|s| &s.record),
-                vlaps_search::SearchError::Setup(_) => None,
-            };
-            match plugin {
-                Some(r) => anyhow!("{}: {e} (plugin {} {} at {})", describe(), r.name, r.version, r.path.display()),
-                None => anyhow!("{}: {e}", describe()),
-            }
-        })
+    run_episode(p.mode, parts, &variant.config.search, &variant.config.episode, p.task_index, p.init_state, seed).map_err(|e| {
+        // Errors from a plugin call name the plugin already; the search core's own
+        // checks of what a plugin returned (NaN actions, shapes) name it here.
+        let plugin = match &e {
+            SearchError::World(_) => Some(&variant.world.record),
+            SearchError::Vla(_) => Some(&variant.vla.record),
+            SearchError::Distance(_) => variant.distance.as_ref().map(|d| &d.record),
+            SearchError::Selection(_) => variant.selection.as_ref().map(|s| &s.record),
+            SearchError::Setup(_) => None,
+        };
+        let message = e.to_string();
+        match plugin {
+            Some(record) if !message.contains(&record.path.display().to_string()) => anyhow!("{message} ({})", record.describe()),
+            _ => anyhow!(message),
+        }
+    })
 }
 
 fn to_record(prepared: &[Prepared], p: &Planned, outcome: EpisodeOutcome, reused: bool) -> EpisodeRecord {
@@ -268,6 +468,7 @@ fn to_record(prepared: &[Prepared], p: &Planned, outcome: EpisodeOutcome, reused
         seed: p.seed,
         reused,
         actions_file,
+        error: None,
         outcome,
     }
 }
@@ -292,7 +493,8 @@ fn append(file: &mut File, record: &EpisodeRecord, path: &Path) -> Result<()> {
         .with_context(|| format!("appending to {}", path.display()))
 }
 
-/// Finished episodes from an earlier, interrupted run. A torn last line (the
+/// Finished episodes from an earlier, interrupted run, the last line of each
+/// key winning (a retried episode is appended again). A torn last line (the
 /// process died mid-write) is cut off so appending continues cleanly.
 fn read_finished(path: &Path) -> Result<Vec<EpisodeRecord>> {
     let Ok(file) = File::open(path) else { return Ok(Vec::new()) };
@@ -320,22 +522,27 @@ fn read_finished(path: &Path) -> Result<Vec<EpisodeRecord>> {
             }
         }
     }
-    Ok(records)
+    let mut last: HashMap<String, usize> = HashMap::new();
+    for (i, r) in records.iter().enumerate() {
+        last.insert(r.key.clone(), i);
+    }
+    Ok(records.into_iter().enumerate().filter(|(i, r)| last[&r.key] == *i).map(|(_, r)| r).collect())
 }
 
-fn write_run_info(prepared: &[Prepared], options: &RunOptions, experiment_fingerprint: &str) -> Result<()> {
+fn write_run_info(prepared: &[Prepared], options: &RunOptions, experiment_fingerprint: &str) -> Result<(), RunStop> {
     let path = options.out_dir.join("run.json");
     if let Ok(text) = fs::read_to_string(&path) {
-        let earlier: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", path.display()))?;
+        let earlier: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not valid JSON", path.display()))
+            .map_err(RunStop::Refused)?;
         if earlier["experiment_fingerprint"] != experiment_fingerprint {
-            bail!(
+            return Err(RunStop::Refused(anyhow!(
                 "{} holds results of a different experiment (config, seeds or plugin versions changed); \
                  use another --out directory or remove it",
                 options.out_dir.display()
-            );
+            )));
         }
-        return Ok(());
+        return check_plugins_unchanged(prepared, &earlier, options).map_err(RunStop::Refused);
     }
     let variants = prepared
         .iter()
@@ -352,9 +559,9 @@ fn write_run_info(prepared: &[Prepared], options: &RunOptions, experiment_finger
                 "tasks": p.tasks.iter().map(|(_, t)| json!({
                     "name": t.name.as_str(), "init_states": t.num_init_states, "digest": t.digest.as_str(),
                     "defaults": {
-                        "max_steps": t.defaults.max_steps.into_option(),
-                        "wait_steps": t.defaults.wait_steps.into_option(),
-                        "wait_action": t.defaults.wait_action.as_ref().into_option().map(|a| a.as_slice()),
+                        "max_steps": t.defaults.max_steps,
+                        "wait_steps": t.defaults.wait_steps,
+                        "wait_action": t.defaults.wait_action,
                     },
                 })).collect::<Vec<_>>(),
             })
@@ -370,7 +577,41 @@ fn write_run_info(prepared: &[Prepared], options: &RunOptions, experiment_finger
         experiment_fingerprint: experiment_fingerprint.to_string(),
         variants,
     };
-    fs::write(&path, serde_json::to_string_pretty(&info)? + "\n").with_context(|| format!("writing {}", path.display()))
+    let text = serde_json::to_string_pretty(&info).map_err(|e| RunStop::Failed(e.into()))? + "\n";
+    fs::write(&path, text).with_context(|| format!("writing {}", path.display())).map_err(RunStop::Failed)
+}
+
+/// Refuses to resume with a plugin library whose content changed since the run
+/// started: results of the old and the new build would be mixed.
+fn check_plugins_unchanged(prepared: &[Prepared], earlier: &serde_json::Value, options: &RunOptions) -> Result<()> {
+    let recorded: Vec<PluginRecord> = earlier["variants"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .flat_map(|v| v["plugins"].as_array().cloned().unwrap_or_default())
+        .filter_map(|p| serde_json::from_value(p).ok())
+        .collect();
+    for now in prepared.iter().flat_map(Prepared::plugin_records) {
+        let before = recorded.iter().find(|r| r.section == now.section && r.name == now.name);
+        let Some(before) = before.filter(|r| r.sha256 != now.sha256) else { continue };
+        if options.allow_changed_plugins {
+            eprintln!("warning: resuming with a changed {} (--allow-changed-plugins)", now.describe());
+            continue;
+        }
+        bail!(
+            "{}: {} changed since this run started (SHA-256 {} now, {} in run.json), so old and new results would be mixed; \
+             use another --out directory, or pass --allow-changed-plugins to resume anyway",
+            options.out_dir.display(),
+            now.describe(),
+            short(&now.sha256),
+            short(&before.sha256)
+        );
+    }
+    Ok(())
+}
+
+fn short(hash: &str) -> &str {
+    &hash[..hash.len().min(12)]
 }
 
 /// Progress on stderr: a redrawn bar on a terminal, a line per episode otherwise.

@@ -25,7 +25,10 @@ pub fn host(args: &[&str]) -> Output {
         stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
         stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
     };
-    assert!(!output.stderr.contains("panicked"), "vlaps-host panicked:\n{}", output.stderr);
+    // Plugins may panic (the fault-injection tests make them); the host and the
+    // search core (core/) must not, and no panic may reach the ffi boundary.
+    assert!(!output.stderr.contains("panicked at core/"), "vlaps-host panicked:\n{}", output.stderr);
+    assert!(!output.stderr.contains("across the ffi boundary"), "a panic crossed the plugin boundary:\n{}", output.stderr);
     output
 }
 

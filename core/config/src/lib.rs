@@ -10,6 +10,7 @@ mod validate;
 
 use std::fmt;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use serde::Serialize;
 use vlaps_search::{EpisodeSettings, Mode, SearchSettings};
@@ -51,6 +52,24 @@ pub struct PluginSpec {
     /// Directory of the config file that set this section; the plugin resolves
     /// relative paths in its table against it.
     pub base_dir: PathBuf,
+    /// How long one call may take (`timeout_s`, default [`DEFAULT_PLUGIN_TIMEOUT`]);
+    /// it does not change results, so it is not part of what results depend on.
+    #[serde(skip)]
+    pub timeout: Option<Duration>,
+}
+
+/// `timeout_s` when a plugin section does not set it: long enough for any single
+/// step, render or batched forward pass, short enough to notice a hang.
+pub const DEFAULT_PLUGIN_TIMEOUT: Duration = Duration::from_secs(600);
+
+/// What a run does when an episode fails with a plugin error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OnEpisodeError {
+    /// Stop: episodes after the failed one (in plan order) are not kept.
+    Stop,
+    /// Record the episode with its error and go on.
+    Continue,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -80,6 +99,8 @@ pub struct ExperimentConfig {
     pub out: Option<PathBuf>,
     /// Write each episode's executed actions to `<out>/actions/` (for building libraries).
     pub save_actions: bool,
+    #[serde(skip)]
+    pub on_episode_error: OnEpisodeError,
     pub world: PluginSpec,
     /// Needed to run episodes; `vlaps-host replay` uses the world alone.
     pub vla: Option<PluginSpec>,

@@ -31,6 +31,7 @@ pub struct RawExperiment {
     pub workers: Option<usize>,
     pub out: Option<String>,
     pub save_actions: Option<bool>,
+    pub on_episode_error: Option<String>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -48,6 +49,8 @@ pub struct RawPlugin {
     pub plugin: Option<String>,
     /// The plugin's own settings, handed to it as they are.
     pub config: Option<toml::Table>,
+    /// Seconds one call into the plugin may take before it is abandoned.
+    pub timeout_s: Option<f64>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]

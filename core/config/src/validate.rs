@@ -8,7 +8,7 @@ use vlaps_search::{EpisodeSettings, Mode, Prior, Proposal, RolloutPolicy, Search
 
 use crate::layers::{parent_dir, Layered};
 use crate::raw::{RawConfig, RawInitStates, RawPlugin};
-use crate::{ConfigError, ErrorKind, ExperimentConfig, InitStates, LibrarySpec, PluginSpec};
+use crate::{ConfigError, ErrorKind, ExperimentConfig, InitStates, LibrarySpec, OnEpisodeError, PluginSpec, DEFAULT_PLUGIN_TIMEOUT};
 
 /// Collects every semantic problem, so one run of `check` reports them all.
 struct Problems(Vec<String>);
@@ -78,11 +78,13 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
     let vlaps = modes.contains(&Mode::Vlaps);
     let plugin = |name: &str, raw: Option<RawPlugin>, problems: &mut Problems, needed: bool| {
         let raw = raw.unwrap_or_default();
+        let timeout = seconds(&format!("{name}.timeout_s"), raw.timeout_s, Some(DEFAULT_PLUGIN_TIMEOUT), problems);
         match raw.plugin {
             Some(plugin) => Some(PluginSpec {
                 plugin,
                 config: raw.config.unwrap_or_default(),
                 base_dir: layered.section_dirs.get(name).cloned().unwrap_or_else(|| parent_dir(source)),
+                timeout,
             }),
             None => {
                 if needed {
@@ -118,6 +120,13 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
         workers,
         out: experiment.out.map(PathBuf::from),
         save_actions: experiment.save_actions.unwrap_or(false),
+        on_episode_error: choice(
+            "experiment.on_episode_error",
+            experiment.on_episode_error,
+            OnEpisodeError::Stop,
+            &[("stop", OnEpisodeError::Stop), ("continue", OnEpisodeError::Continue)],
+            problems,
+        ),
         world: world?,
         vla,
         distance,

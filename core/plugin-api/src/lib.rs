@@ -1,211 +1,188 @@
 //! The interface between `vlaps-host` and its plugins.
 //!
-//! Everything that crosses a dynamic-library boundary is defined here with
-//! `abi_stable` types, so a plugin built with another rustc still loads. The
-//! host and every plugin depend on this crate; its version is the interface
-//! version, checked when a plugin is loaded (`0.x` releases must match in `x`).
+//! A plugin implements one of four plain Rust traits — [`WorldModel`], [`Vla`],
+//! [`ChunkDistance`] or [`SelectionRule`] — with ordinary types (`&[f32]`,
+//! `Vec`, `String`) and [`Result`] (anyhow's, so `?` works on any error), then
+//! exports it with [`export_plugin!`]:
 //!
-//! A plugin crate is a `cdylib` + `rlib` that implements one of the four
-//! traits and calls [`export_plugin!`]. See the README's plugin guide.
+//! ```
+//! use vlaps_plugin_api::{export_plugin, parse_plugin_config, ChunkDistance, ChunkShape, PluginContext, Result};
+//!
+//! struct Chebyshev;
+//!
+//! impl ChunkDistance for Chebyshev {
+//!     fn distances(&self, query: &[f32], chunks: &[f32], shape: ChunkShape) -> Result<Vec<f64>> {
+//!         let max_abs = |c: &[f32]| query.iter().zip(c).map(|(a, b)| (a - b).abs() as f64).fold(0.0, f64::max);
+//!         Ok(chunks.chunks_exact(shape.len()).map(max_abs).collect())
+//!     }
+//! }
+//!
+//! fn create(context: &PluginContext) -> Result<Chebyshev> {
+//!     #[derive(serde::Deserialize)]
+//!     #[serde(deny_unknown_fields)]
+//!     struct Config {}
+//!     let _: Config = parse_plugin_config(&context.config_toml)?;
+//!     Ok(Chebyshev)
+//! }
+//!
+//! export_plugin!(ChunkDistance, create);
+//! ```
+//!
+//! The macro generates the `abi_stable` side ([`abi`]): a versioned root module
+//! and, for every trait method, glue that converts the types and turns a panic
+//! into an error naming the method, so a faulty plugin cannot abort the host.
+//! The crate's version is the interface version: the host loads a plugin only if
+//! it was built against the same `0.x` (patch releases differ only in
+//! documentation and helpers, never in what crosses the boundary).
 #![allow(non_local_definitions)] // raised by every `#[sabi_trait]`
 
-pub use abi_stable;
-
+pub mod abi;
 mod config;
 mod types;
 
+pub use anyhow::{anyhow, bail, ensure, Context, Error};
 pub use config::parse_plugin_config;
 pub use types::*;
 
-use abi_stable::{
-    declare_root_module_statics,
-    library::RootModule,
-    package_version_strings,
-    sabi_trait,
-    sabi_types::VersionStrings,
-    std_types::{RBox, RResult, RSlice, RStr, RString, RVec},
-    StableAbi,
-};
-
-/// A simulator of the task: the world model VLAPS searches in.
-///
-/// States are opaque bytes so that the search core can keep one per tree node
-/// without knowing what a world is.
-#[sabi_trait]
-pub trait WorldModel: Send {
-    /// Action dimension and the tasks this world can be reset to.
-    fn info(&self) -> WorldInfo;
-
-    /// Resets to initial state `init_state` of task `task` (indices into `info().tasks`).
-    fn reset(&mut self, task: u32, init_state: u32) -> RResult<(), RString>;
-
-    /// Everything needed to resume from the current state, as bytes.
-    fn save_state(&self) -> RResult<RVec<u8>, RString>;
-
-    /// Restores a state produced by `save_state` of this world or one of its forks.
-    fn restore_state(&mut self, state: RSlice<'_, u8>) -> RResult<(), RString>;
-
-    /// Applies `actions` (row-major, `actions.len() / action_dim` actions) until they
-    /// run out or the episode ends.
-    fn step(&mut self, actions: RSlice<'_, f32>) -> RResult<StepOutcome, RString>;
-
-    /// The observation at the current state. Only the cameras named in `images`
-    /// are rendered; float vectors are always included.
-    fn observe(&mut self, images: RSlice<'_, RString>) -> RResult<Observation, RString>;
-
-    /// The language instruction of the current task.
-    fn instruction(&self) -> RString;
-
-    /// An independent copy in the same state, for another worker or for search.
-    #[sabi(last_prefix_field)]
-    fn fork(&self) -> RResult<WorldModelBox, RString>;
-}
-
-/// A vision-language-action policy: observations and an instruction in, chunks out.
-#[sabi_trait]
-pub trait Vla: Send {
-    /// Chunk shape and the cameras it reads.
-    fn spec(&self) -> VlaSpec;
-
-    /// Running totals the plugin wants recorded with each episode (cache hits,
-    /// forward passes); the host records their change over the episode.
-    fn counters(&self) -> RVec<Counter> {
-        RVec::new()
-    }
-
-    /// One chunk per observation, row-major `[batch, chunk_len, action_dim]`.
-    /// `seed` makes a stochastic policy reproducible.
-    #[sabi(last_prefix_field)]
-    fn predict(
-        &mut self,
-        observations: RSlice<'_, Observation>,
-        instruction: RStr<'_>,
-        seed: u64,
-    ) -> RResult<RVec<f32>, RString>;
-}
-
-/// A distance between action chunks.
-#[sabi_trait]
-pub trait ChunkDistance: Send + Sync {
-    /// The distance from `query` (one chunk) to each chunk in `chunks`
-    /// (row-major `[n, shape.steps, shape.action_dim]`).
-    #[sabi(last_prefix_field)]
-    fn distances(
-        &self,
-        query: RSlice<'_, f32>,
-        chunks: RSlice<'_, f32>,
-        shape: ChunkShape,
-    ) -> RVec<f64>;
-}
-
-/// The tree policy: which expanded child to descend into.
-#[sabi_trait]
-pub trait SelectionRule: Send + Sync {
-    /// The index into `children` to follow. `parent_visits` counts visits of the parent.
-    #[sabi(last_prefix_field)]
-    fn select(&self, children: RSlice<'_, ChildStats>, parent_visits: u32) -> u32;
-}
-
-pub type WorldModelBox = WorldModel_TO<'static, RBox<()>>;
-pub type VlaBox = Vla_TO<'static, RBox<()>>;
-pub type ChunkDistanceBox = ChunkDistance_TO<'static, RBox<()>>;
-pub type SelectionRuleBox = SelectionRule_TO<'static, RBox<()>>;
-
-/// What a plugin's `create` returns: one instance of its kind.
-#[repr(u8)]
-#[derive(StableAbi)]
-pub enum PluginInstance {
-    WorldModel(WorldModelBox),
-    Vla(VlaBox),
-    Distance(ChunkDistanceBox),
-    Selection(SelectionRuleBox),
-}
-
-impl PluginInstance {
-    pub fn kind(&self) -> PluginKind {
-        match self {
-            PluginInstance::WorldModel(_) => PluginKind::WorldModel,
-            PluginInstance::Vla(_) => PluginKind::Vla,
-            PluginInstance::Distance(_) => PluginKind::Distance,
-            PluginInstance::Selection(_) => PluginKind::Selection,
-        }
-    }
-}
-
-/// The root module every plugin exports (through [`export_plugin!`]).
-#[repr(C)]
-#[derive(StableAbi)]
-#[sabi(kind(Prefix(prefix_ref = VlapsPluginRef)))]
-#[sabi(missing_field(panic))]
-pub struct VlapsPlugin {
-    /// What the plugin makes; the host checks it before calling `create`.
-    pub kind: PluginKind,
-    /// The plugin's crate name and version, recorded with every result.
-    pub name: RStr<'static>,
-    pub version: RStr<'static>,
-    /// Builds an instance from the plugin's own config table.
-    #[sabi(last_prefix_field)]
-    pub create: extern "C" fn(&PluginContext) -> RResult<PluginInstance, RString>,
-}
-
-impl RootModule for VlapsPluginRef {
-    declare_root_module_statics! {VlapsPluginRef}
-    const BASE_NAME: &'static str = "vlaps_plugin";
-    const NAME: &'static str = "vlaps-plugin-api";
-    const VERSION_STRINGS: VersionStrings = package_version_strings!();
-}
+/// What every plugin method returns: anyhow's `Result`, so that `?` converts any error.
+pub type Result<T, E = anyhow::Error> = std::result::Result<T, E>;
 
 /// The interface version the host and plugins of this build agree on.
 pub const API_VERSION: &str = env!("CARGO_PKG_VERSION");
 
-/// Exports a plugin's root module.
+/// A simulator of the task: the world model VLAPS searches in.
 ///
-/// ```ignore
-/// fn create(ctx: &PluginContext) -> Result<PluginInstance, String> { ... }
-/// vlaps_plugin_api::export_plugin!(PluginKind::Distance, create);
-/// ```
-/// A panic in `create` becomes an error instead of crossing the boundary.
-#[macro_export]
-macro_rules! export_plugin {
-    ($kind:expr, $create:path) => {
-        #[$crate::abi_stable::export_root_module]
-        pub fn vlaps_plugin_root() -> $crate::VlapsPluginRef {
-            use $crate::abi_stable::prefix_type::PrefixTypeTrait;
-            extern "C" fn create_instance(
-                context: &$crate::PluginContext,
-            ) -> $crate::abi_stable::std_types::RResult<
-                $crate::PluginInstance,
-                $crate::abi_stable::std_types::RString,
-            > {
-                $crate::call_create(context, $create)
-            }
-            $crate::VlapsPlugin {
-                kind: $kind,
-                name: $crate::abi_stable::std_types::RStr::from_str(env!("CARGO_PKG_NAME")),
-                version: $crate::abi_stable::std_types::RStr::from_str(env!("CARGO_PKG_VERSION")),
-                create: create_instance,
-            }
-            .leak_into_prefix()
-        }
-    };
+/// States are opaque bytes so that the search core can keep one per tree node
+/// without knowing what a world is. Every method may fail; an error or a panic
+/// ends the episode (see `experiment.on_episode_error`).
+pub trait WorldModel: Send {
+    /// Action dimension, tasks and cameras.
+    fn info(&self) -> Result<WorldInfo>;
+
+    /// Resets to initial state `init_state` of task `task` (indices into `info().tasks`).
+    fn reset(&mut self, task: u32, init_state: u32) -> Result<()>;
+
+    /// Everything needed to resume from the current state, as bytes.
+    fn save_state(&self) -> Result<Vec<u8>>;
+
+    /// Restores a state produced by `save_state` of this world or one of its forks.
+    fn restore_state(&mut self, state: &[u8]) -> Result<()>;
+
+    /// Applies `actions` (row-major, `actions.len() / action_dim` actions) until they
+    /// run out or the episode ends.
+    fn step(&mut self, actions: &[f32]) -> Result<StepOutcome>;
+
+    /// The observation at the current state. Only the cameras named in `images`
+    /// are rendered; float vectors are always included.
+    fn observe(&mut self, images: &[String]) -> Result<Observation>;
+
+    /// The language instruction of the current task.
+    fn instruction(&self) -> Result<String>;
+
+    /// An independent copy in the same state, for another worker or for search.
+    fn fork(&self) -> Result<Box<dyn WorldModel>>;
 }
 
-/// Runs a plugin's `create`, turning an `Err` or a panic into an error for the host.
-#[doc(hidden)]
-pub fn call_create(
-    context: &PluginContext,
-    create: fn(&PluginContext) -> Result<PluginInstance, String>,
-) -> RResult<PluginInstance, RString> {
-    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| create(context))) {
-        Ok(Ok(instance)) => RResult::ROk(instance),
-        Ok(Err(message)) => RResult::RErr(message.into()),
-        Err(panic) => {
-            let what = panic
-                .downcast_ref::<&str>()
-                .map(|s| s.to_string())
-                .or_else(|| panic.downcast_ref::<String>().cloned())
-                .unwrap_or_else(|| "unknown panic".into());
-            RResult::RErr(format!("plugin panicked while starting: {what}").into())
-        }
+/// A vision-language-action policy: observations and an instruction in, chunks out.
+pub trait Vla: Send {
+    /// Chunk shape and the cameras it reads.
+    fn spec(&self) -> Result<VlaSpec>;
+
+    /// Running totals to record with each episode (cache hits, forward passes);
+    /// the host records their change over the episode.
+    fn counters(&self) -> Result<Vec<Counter>> {
+        Ok(Vec::new())
     }
+
+    /// One chunk per observation, row-major `[batch, chunk_len, action_dim]`.
+    /// `seed` makes a stochastic policy reproducible.
+    fn predict(&mut self, observations: &[Observation], instruction: &str, seed: u64) -> Result<Vec<f32>>;
+}
+
+/// A distance between action chunks.
+pub trait ChunkDistance: Send + Sync {
+    /// The distance from `query` (one chunk) to each chunk in `chunks`
+    /// (row-major `[n, shape.steps, shape.action_dim]`).
+    fn distances(&self, query: &[f32], chunks: &[f32], shape: ChunkShape) -> Result<Vec<f64>>;
+}
+
+/// The tree policy: which expanded child to descend into.
+pub trait SelectionRule: Send + Sync {
+    /// The index into `children` to follow. `parent_visits` counts visits of the parent.
+    fn select(&self, children: &[ChildStats], parent_visits: u32) -> Result<usize>;
+}
+
+impl<W: WorldModel + ?Sized> WorldModel for Box<W> {
+    fn info(&self) -> Result<WorldInfo> {
+        (**self).info()
+    }
+    fn reset(&mut self, task: u32, init_state: u32) -> Result<()> {
+        (**self).reset(task, init_state)
+    }
+    fn save_state(&self) -> Result<Vec<u8>> {
+        (**self).save_state()
+    }
+    fn restore_state(&mut self, state: &[u8]) -> Result<()> {
+        (**self).restore_state(state)
+    }
+    fn step(&mut self, actions: &[f32]) -> Result<StepOutcome> {
+        (**self).step(actions)
+    }
+    fn observe(&mut self, images: &[String]) -> Result<Observation> {
+        (**self).observe(images)
+    }
+    fn instruction(&self) -> Result<String> {
+        (**self).instruction()
+    }
+    fn fork(&self) -> Result<Box<dyn WorldModel>> {
+        (**self).fork()
+    }
+}
+
+/// Exports a plugin: `export_plugin!(Trait, create)`, where `Trait` is one of
+/// `WorldModel`, `Vla`, `ChunkDistance`, `SelectionRule` and `create` is a
+/// `fn(&PluginContext) -> Result<T>` for a `T` implementing it. The host calls
+/// `create` once per worker thread.
+#[macro_export]
+macro_rules! export_plugin {
+    (WorldModel, $create:path) => {
+        $crate::export_plugin!(@root WorldModel, world_model, $create);
+    };
+    (Vla, $create:path) => {
+        $crate::export_plugin!(@root Vla, vla, $create);
+    };
+    (ChunkDistance, $create:path) => {
+        $crate::export_plugin!(@root Distance, distance, $create);
+    };
+    (SelectionRule, $create:path) => {
+        $crate::export_plugin!(@root Selection, selection, $create);
+    };
+    (@root $kind:ident, $wrap:ident, $create:path) => {
+        /// The plugin's root module (what `#[abi_stable::export_root_module]`
+        /// would generate, spelled with `$crate` paths so that plugin crates
+        /// need no abi_stable dependency of their own).
+        pub fn vlaps_plugin_root() -> $crate::abi::VlapsPluginRef {
+            extern "C" fn create_instance(
+                context: &$crate::abi::AbiContext,
+            ) -> $crate::abi::abi_stable::std_types::RResult<$crate::abi::PluginInstance, $crate::abi::abi_stable::std_types::RString> {
+                $crate::abi::create_guarded(context, |context| $create(context).map($crate::abi::PluginInstance::$wrap))
+            }
+            $crate::abi::root_module($crate::PluginKind::$kind, env!("CARGO_PKG_NAME"), env!("CARGO_PKG_VERSION"), create_instance)
+        }
+
+        #[export_name = "_1as_0lib_1header_0root_bmodule_bloader"]
+        pub static VLAPS_PLUGIN_HEADER: $crate::abi::abi_stable::library::LibHeader = {
+            extern "C" fn load_root_module() -> $crate::abi::abi_stable::library::RootModuleResult {
+                $crate::abi::abi_stable::library::__call_root_module_loader(vlaps_plugin_root)
+            }
+            // SAFETY: as in abi_stable's `export_root_module`: the loader returns
+            // the module type the header is built for, and its layout is checked.
+            unsafe {
+                $crate::abi::abi_stable::library::LibHeader::from_constructor::<$crate::abi::VlapsPluginRef>(
+                    load_root_module,
+                    $crate::abi::abi_stable::library::CheckTypeLayout::Yes,
+                )
+            }
+        };
+    };
 }

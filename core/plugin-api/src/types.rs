@@ -1,10 +1,11 @@
-//! Plain data that crosses the plugin boundary.
+//! The plain data plugins and the host exchange. Only their `abi` mirrors cross
+//! the library boundary; plugin code never sees those.
 
-use abi_stable::{
-    std_types::{ROption, RString, RVec},
-    StableAbi,
-};
+use std::path::PathBuf;
 
+use abi_stable::StableAbi;
+
+/// Which of the four traits a plugin implements.
 #[repr(u8)]
 #[derive(StableAbi, Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PluginKind {
@@ -15,6 +16,7 @@ pub enum PluginKind {
 }
 
 impl PluginKind {
+    /// The word used in messages ("world-model", "VLA", ...).
     pub fn describe(self) -> &'static str {
         match self {
             PluginKind::WorldModel => "world-model",
@@ -25,49 +27,66 @@ impl PluginKind {
     }
 }
 
-/// Given to a plugin's `create`.
-#[repr(C)]
-#[derive(StableAbi, Debug, Clone)]
+/// What a plugin's `create` is given.
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct PluginContext {
-    /// The plugin's own table from the experiment config, as TOML text.
-    pub config_toml: RString,
-    /// The directory of the experiment config; relative paths in the table are relative to it.
-    pub base_dir: RString,
+    /// The plugin's own table (`[world.config]`, ...) as TOML text; parse it
+    /// with [`crate::parse_plugin_config`].
+    pub config_toml: String,
+    /// The experiment config's directory: resolve relative paths of the table against it.
+    pub base_dir: PathBuf,
 }
 
-#[repr(C)]
-#[derive(StableAbi, Debug, Clone, PartialEq)]
+/// What a world model simulates.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct WorldInfo {
+    /// Floats per action; `step` takes a multiple of this many.
+    pub action_dim: u32,
+    /// The tasks `reset` accepts, by index.
+    pub tasks: Vec<TaskInfo>,
+    /// The cameras `observe` can render. The host refuses a VLA that reads any other.
+    pub cameras: Vec<CameraInfo>,
+}
+
+/// One camera a world can render.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CameraInfo {
+    pub name: String,
+    /// Rows and columns of the images `observe` returns for it.
+    pub height: u32,
+    pub width: u32,
+}
+
+/// One task of a world.
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct TaskInfo {
-    pub name: RString,
-    pub instruction: RString,
+    /// Unique within the world; what `experiment.tasks` names.
+    pub name: String,
+    /// The language instruction given to the VLA.
+    pub instruction: String,
+    /// `reset` accepts initial states `0..num_init_states`.
     pub num_init_states: u32,
     /// How the task's benchmark runs an episode; the experiment's `[episode]` overrides each.
     pub defaults: EpisodeDefaults,
     /// A digest of what the task is made of (scene, initial states, goal), recorded
     /// with results so that a changed task is not mistaken for the old one; may be empty.
-    pub digest: RString,
+    pub digest: String,
 }
 
 /// A benchmark's episode conventions, e.g. LIBERO's per-suite step limits and
-/// its 10 settling steps of `[0, 0, 0, 0, 0, 0, -1]`.
-#[repr(C)]
-#[derive(StableAbi, Debug, Clone, Default, PartialEq)]
+/// its 10 settling steps of `[0, 0, 0, 0, 0, 0, -1]`. `None` leaves the host's default.
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct EpisodeDefaults {
-    pub max_steps: ROption<u32>,
-    pub wait_steps: ROption<u32>,
-    pub wait_action: ROption<RVec<f32>>,
-}
-
-#[repr(C)]
-#[derive(StableAbi, Debug, Clone, PartialEq)]
-pub struct WorldInfo {
-    pub action_dim: u32,
-    pub tasks: RVec<TaskInfo>,
+    /// Control steps an episode may take after the wait steps.
+    pub max_steps: Option<u32>,
+    /// Actions of `wait_action` applied after `reset`, before the VLA acts.
+    pub wait_steps: Option<u32>,
+    /// `action_dim` floats.
+    pub wait_action: Option<Vec<f32>>,
 }
 
 /// The result of stepping a world through some actions.
-#[repr(C)]
-#[derive(StableAbi, Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct StepOutcome {
     /// Sum of rewards over the executed actions (undiscounted).
     pub reward: f64,
@@ -78,31 +97,51 @@ pub struct StepOutcome {
     /// How many actions ran before the chunk ran out or the episode ended.
     pub steps_executed: u32,
     /// Why the world failed (for example an unstable simulation), if it did.
-    pub failure: ROption<RString>,
+    pub failure: Option<String>,
 }
 
-/// An RGB image, `height x width x 3`, row-major.
-#[repr(C)]
-#[derive(StableAbi, Debug, Clone, PartialEq)]
+impl StepOutcome {
+    /// The goal was reached on the last of `steps_executed` actions (reward 1).
+    pub fn succeeded(steps_executed: u32) -> Self {
+        StepOutcome { reward: 1.0, success: true, terminal: true, steps_executed, failure: None }
+    }
+
+    /// The actions ran out with the episode still going.
+    pub fn ongoing(steps_executed: u32) -> Self {
+        StepOutcome { reward: 0.0, success: false, terminal: false, steps_executed, failure: None }
+    }
+
+    /// The episode ended without success, for `reason`.
+    pub fn failed(reason: impl Into<String>, steps_executed: u32) -> Self {
+        StepOutcome { reward: 0.0, success: false, terminal: true, steps_executed, failure: Some(reason.into()) }
+    }
+}
+
+/// An RGB image.
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct Image {
-    pub name: RString,
+    /// The camera's name, as in [`CameraInfo::name`].
+    pub name: String,
     pub height: u32,
     pub width: u32,
-    pub pixels: RVec<u8>,
+    /// `height x width x 3` bytes, row-major, top row first.
+    pub pixels: Vec<u8>,
 }
 
-#[repr(C)]
-#[derive(StableAbi, Debug, Clone, PartialEq)]
+/// A named float vector of an observation (`eef_pos`, `gripper_qpos`, ...).
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct NamedVector {
-    pub name: RString,
-    pub values: RVec<f32>,
+    pub name: String,
+    pub values: Vec<f32>,
 }
 
-#[repr(C)]
-#[derive(StableAbi, Debug, Clone, PartialEq, Default)]
+/// What a VLA sees at one state.
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct Observation {
-    pub images: RVec<Image>,
-    pub vectors: RVec<NamedVector>,
+    /// Only the cameras the VLA asked for ([`VlaSpec::images`]).
+    pub images: Vec<Image>,
+    /// Every state vector the world offers.
+    pub vectors: Vec<NamedVector>,
 }
 
 impl Observation {
@@ -115,15 +154,18 @@ impl Observation {
     }
 }
 
-#[repr(C)]
-#[derive(StableAbi, Debug, Clone, PartialEq)]
+/// What a VLA produces and reads.
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct VlaSpec {
+    /// Actions per chunk.
     pub chunk_len: u32,
+    /// Floats per action; must equal the world's.
     pub action_dim: u32,
     /// Camera names the policy reads; the world renders only these.
-    pub images: RVec<RString>,
+    pub images: Vec<String>,
 }
 
+/// The shape of one action chunk: `steps` actions of `action_dim` floats.
 #[repr(C)]
 #[derive(StableAbi, Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ChunkShape {
@@ -132,6 +174,7 @@ pub struct ChunkShape {
 }
 
 impl ChunkShape {
+    /// Floats per chunk.
     pub fn len(self) -> usize {
         self.steps as usize * self.action_dim as usize
     }
@@ -147,6 +190,7 @@ impl ChunkShape {
 pub struct ChildStats {
     /// The prior psi of the child's candidate chunk.
     pub prior: f64,
+    /// Times a simulation passed through the child.
     pub visits: u32,
     /// Sum of returns backed up through this child, measured from the parent.
     pub value_sum: f64,
@@ -158,6 +202,7 @@ impl ChildStats {
         self.prior * (parent_visits as f64).sqrt() / (1.0 + self.visits as f64)
     }
 
+    /// `value_sum / visits`, 0 before the first visit.
     pub fn mean_value(&self) -> f64 {
         if self.visits == 0 {
             0.0
@@ -167,43 +212,25 @@ impl ChildStats {
     }
 }
 
-impl StepOutcome {
-    /// The goal was reached on the last of `steps_executed` actions (reward 1).
-    pub fn succeeded(steps_executed: u32) -> Self {
-        StepOutcome { reward: 1.0, success: true, terminal: true, steps_executed, failure: ROption::RNone }
-    }
-
-    /// The actions ran out with the episode still going.
-    pub fn ongoing(steps_executed: u32) -> Self {
-        StepOutcome { reward: 0.0, success: false, terminal: false, steps_executed, failure: ROption::RNone }
-    }
-
-    pub fn failed(reason: impl Into<String>, steps_executed: u32) -> Self {
-        StepOutcome {
-            reward: 0.0,
-            success: false,
-            terminal: true,
-            steps_executed,
-            failure: ROption::RSome(RString::from(reason.into())),
+/// The child with the highest score: what a selection rule returns. Exact ties
+/// go to the higher prior, then to the lower index (as the reference code does).
+pub fn argmax(children: &[ChildStats], scores: impl IntoIterator<Item = f64>) -> usize {
+    let mut best: Option<(usize, f64)> = None;
+    for (i, score) in scores.into_iter().enumerate() {
+        let better = match best {
+            None => true,
+            Some((b, best_score)) => score > best_score || (score == best_score && children[i].prior > children[b].prior),
+        };
+        if better {
+            best = Some((i, score));
         }
     }
+    best.map_or(0, |(i, _)| i)
 }
 
-/// The index of the highest score, the first one on ties: what a selection rule returns.
-pub fn argmax(scores: impl Iterator<Item = f64>) -> u32 {
-    let mut best = (0u32, f64::NEG_INFINITY);
-    for (i, score) in scores.enumerate() {
-        if score > best.1 {
-            best = (i as u32, score);
-        }
-    }
-    best.0
-}
-
-/// A named running total reported by a plugin.
-#[repr(C)]
-#[derive(StableAbi, Debug, Clone, PartialEq)]
+/// A named running total reported by a VLA (cache hits, forward passes).
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct Counter {
-    pub name: RString,
+    pub name: String,
     pub value: u64,
 }

@@ -6,7 +6,7 @@
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use vlaps_plugin_api::ChunkShape;
 use vlaps_search::rng::Rng;
-use vlaps_search::testing::{l2, puct, ConstantVla, LineWorld};
+use vlaps_search::testing::{ConstantVla, LineWorld, Puct, L2};
 use vlaps_search::{search, ChunkLibrary, Normalization, Policy, RolloutPolicy, SearchParts, SearchSettings, Sim};
 
 fn bench_search(c: &mut Criterion) {
@@ -15,19 +15,18 @@ fn bench_search(c: &mut Criterion) {
     let mut rng = Rng::new(0);
     let data: Vec<f32> = (0..2000 * shape.len()).map(|_| rng.next_f64() as f32 * 2.0 - 1.0).collect();
     let library = ChunkLibrary::new(shape, data, Normalization::Identity, "bench".into()).unwrap();
-    let distance = l2();
-    let selection = puct();
+    let (distance, selection) = (L2, Puct);
 
     let mut group = c.benchmark_group("search");
     for (label, rollout, rollout_steps) in [("tree_only", RolloutPolicy::None, 0), ("vla_rollouts_300", RolloutPolicy::Vla, 300)] {
         let settings = SearchSettings { iterations: 300, rollout, max_rollout_steps: rollout_steps, ..SearchSettings::default() };
         group.throughput(Throughput::Elements(settings.iterations as u64));
         group.bench_with_input(BenchmarkId::new("300_iterations", label), &settings, |b, settings| {
-            let mut world = LineWorld::boxed(None, 7);
-            let mut vla = ConstantVla::boxed(vec![0.01; shape.len()], shape);
+            let mut world = LineWorld::new(None, 7);
+            let mut vla = ConstantVla { chunk: vec![0.01; shape.len()], shape };
             b.iter(|| {
-                let mut sim = Sim::new(&mut world);
-                let mut policy = Policy::new(&mut vla);
+                let mut sim = Sim::new(&mut world).unwrap();
+                let mut policy = Policy::new(&mut vla).unwrap();
                 let parts = SearchParts { sim: &mut sim, policy: &mut policy, distance: &distance, selection: &selection, library: &library };
                 search(parts, settings, 0.0f64.to_le_bytes().to_vec(), &mut Rng::new(1), None).unwrap()
             })

@@ -5,14 +5,14 @@
 use std::collections::BTreeMap;
 use std::fmt;
 
-use vlaps_plugin_api::abi_stable::std_types::{RSlice, RStr, RString};
-use vlaps_plugin_api::{ChunkShape, EpisodeDefaults, Observation, StepOutcome, VlaBox, WorldModelBox};
+use vlaps_plugin_api::{ChunkShape, EpisodeDefaults, Observation, StepOutcome, Vla, WorldModel};
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum SearchError {
     World(String),
     Vla(String),
     Selection(String),
+    Distance(String),
     /// The parts handed to the search do not fit together.
     Setup(String),
 }
@@ -23,6 +23,7 @@ impl fmt::Display for SearchError {
             SearchError::World(m) => write!(f, "world model: {m}"),
             SearchError::Vla(m) => write!(f, "VLA: {m}"),
             SearchError::Selection(m) => write!(f, "selection rule: {m}"),
+            SearchError::Distance(m) => write!(f, "distance: {m}"),
             SearchError::Setup(m) => write!(f, "setup: {m}"),
         }
     }
@@ -32,69 +33,73 @@ impl std::error::Error for SearchError {}
 
 /// A world model plus a count of the actions it simulated.
 pub struct Sim<'a> {
-    world: &'a mut WorldModelBox,
+    world: &'a mut dyn WorldModel,
     pub action_dim: usize,
     pub steps: u64,
 }
 
 impl<'a> Sim<'a> {
-    pub fn new(world: &'a mut WorldModelBox) -> Self {
-        let action_dim = world.info().action_dim as usize;
-        Sim { world, action_dim, steps: 0 }
+    pub fn new(world: &'a mut dyn WorldModel) -> Result<Self, SearchError> {
+        let action_dim = world.info().map_err(world_error)?.action_dim as usize;
+        Ok(Sim { world, action_dim, steps: 0 })
     }
 
     pub fn step(&mut self, actions: &[f32]) -> Result<StepOutcome, SearchError> {
-        let outcome = self.world.step(RSlice::from_slice(actions)).into_result().map_err(world_error)?;
+        let outcome = self.world.step(actions).map_err(world_error)?;
         self.steps += outcome.steps_executed as u64;
         Ok(outcome)
     }
 
     pub fn save(&self) -> Result<Vec<u8>, SearchError> {
-        self.world.save_state().into_result().map(|v| v.into_vec()).map_err(world_error)
+        self.world.save_state().map_err(world_error)
     }
 
     pub fn restore(&mut self, state: &[u8]) -> Result<(), SearchError> {
-        self.world.restore_state(RSlice::from_slice(state)).into_result().map_err(world_error)
+        self.world.restore_state(state).map_err(world_error)
     }
 
-    pub fn observe(&mut self, images: &[RString]) -> Result<Observation, SearchError> {
-        self.world.observe(RSlice::from_slice(images)).into_result().map_err(world_error)
+    pub fn observe(&mut self, images: &[String]) -> Result<Observation, SearchError> {
+        self.world.observe(images).map_err(world_error)
     }
 
-    pub fn instruction(&self) -> String {
-        self.world.instruction().into_string()
+    pub fn instruction(&self) -> Result<String, SearchError> {
+        self.world.instruction().map_err(world_error)
     }
 
     pub fn task_defaults(&self, task: u32) -> Result<EpisodeDefaults, SearchError> {
-        let info = self.world.info();
+        let info = self.world.info().map_err(world_error)?;
         info.tasks.get(task as usize).map(|t| t.defaults.clone()).ok_or_else(|| {
             SearchError::World(format!("task index {task} out of range ({} tasks)", info.tasks.len()))
         })
     }
 }
 
-fn world_error(message: RString) -> SearchError {
-    SearchError::World(message.into_string())
+pub(crate) fn world_error(error: anyhow::Error) -> SearchError {
+    SearchError::World(format!("{error:#}"))
+}
+
+fn vla_error(error: anyhow::Error) -> SearchError {
+    SearchError::Vla(format!("{error:#}"))
 }
 
 /// A VLA whose every chunk is checked for shape and finiteness.
 pub struct Policy<'a> {
-    vla: &'a mut VlaBox,
+    vla: &'a mut dyn Vla,
     pub shape: ChunkShape,
-    pub images: Vec<RString>,
+    pub images: Vec<String>,
     pub calls: u64,
 }
 
 impl<'a> Policy<'a> {
-    pub fn new(vla: &'a mut VlaBox) -> Self {
-        let spec = vla.spec();
+    pub fn new(vla: &'a mut dyn Vla) -> Result<Self, SearchError> {
+        let spec = vla.spec().map_err(vla_error)?;
         let shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
-        Policy { vla, shape, images: spec.images.into_vec(), calls: 0 }
+        Ok(Policy { vla, shape, images: spec.images, calls: 0 })
     }
 
     /// The plugin's running totals (cache hits and the like).
-    pub fn counters(&self) -> BTreeMap<String, u64> {
-        self.vla.counters().into_iter().map(|c| (c.name.into_string(), c.value)).collect()
+    pub fn counters(&self) -> Result<BTreeMap<String, u64>, SearchError> {
+        Ok(self.vla.counters().map_err(vla_error)?.into_iter().map(|c| (c.name, c.value)).collect())
     }
 
     /// One chunk per observation, in the world's action space.
@@ -105,11 +110,7 @@ impl<'a> Policy<'a> {
         seed: u64,
     ) -> Result<Vec<Vec<f32>>, SearchError> {
         self.calls += 1;
-        let flat = self
-            .vla
-            .predict(RSlice::from_slice(observations), RStr::from_str(instruction), seed)
-            .into_result()
-            .map_err(|m| SearchError::Vla(m.into_string()))?;
+        let flat = self.vla.predict(observations, instruction, seed).map_err(vla_error)?;
         let len = self.shape.len();
         if flat.len() != observations.len() * len {
             return Err(SearchError::Vla(format!(

@@ -5,9 +5,9 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
-use vlaps_plugin_api::{ChunkDistanceBox, EpisodeDefaults, SelectionRuleBox, StepOutcome, VlaBox, WorldModelBox};
+use vlaps_plugin_api::{ChunkDistance, EpisodeDefaults, SelectionRule, StepOutcome, Vla, WorldModel};
 
-use crate::components::{Policy, SearchError, Sim};
+use crate::components::{world_error, Policy, SearchError, Sim};
 use crate::library::ChunkLibrary;
 use crate::rng::Rng;
 use crate::search::{search, SearchParts, SearchSettings};
@@ -47,6 +47,8 @@ pub struct EpisodeSettings {
 
 pub const DEFAULT_MAX_STEPS: u32 = 300;
 
+const TIME_LIMIT: &str = "episode time limit reached";
+
 impl Default for EpisodeSettings {
     fn default() -> Self {
         EpisodeSettings {
@@ -71,12 +73,12 @@ pub struct EpisodeLimits {
 impl EpisodeSettings {
     pub fn limits(&self, task: &EpisodeDefaults, action_dim: usize) -> EpisodeLimits {
         EpisodeLimits {
-            max_steps: self.max_steps.or(task.max_steps.into_option()).unwrap_or(DEFAULT_MAX_STEPS),
-            wait_steps: self.wait_steps.or(task.wait_steps.into_option()).unwrap_or(0),
+            max_steps: self.max_steps.or(task.max_steps).unwrap_or(DEFAULT_MAX_STEPS),
+            wait_steps: self.wait_steps.or(task.wait_steps).unwrap_or(0),
             wait_action: self
                 .wait_action
                 .clone()
-                .or(task.wait_action.clone().into_option().map(|a| a.into_vec()))
+                .or(task.wait_action.clone())
                 .unwrap_or_else(|| vec![0.0; action_dim]),
         }
     }
@@ -85,11 +87,11 @@ impl EpisodeSettings {
 /// The plugins an episode runs on. The search runs in a fork of `real`, made
 /// after the reset, so the real world is only ever stepped by executed plans.
 pub struct EpisodeParts<'a> {
-    pub real: &'a mut WorldModelBox,
-    pub vla: &'a mut VlaBox,
+    pub real: &'a mut dyn WorldModel,
+    pub vla: &'a mut dyn Vla,
     /// The search's parts, needed in mode `vlaps` only.
-    pub distance: Option<&'a ChunkDistanceBox>,
-    pub selection: Option<&'a SelectionRuleBox>,
+    pub distance: Option<&'a dyn ChunkDistance>,
+    pub selection: Option<&'a dyn SelectionRule>,
     pub library: Option<&'a ChunkLibrary>,
 }
 
@@ -108,7 +110,8 @@ pub struct EpisodeOutcome {
     pub sim_steps: u64,
     pub nodes: u64,
     pub max_depth: u32,
-    /// Why the episode ended without success, when it was not the step limit.
+    /// Why the episode ended without success: "step limit", "episode time limit
+    /// reached", or what the world reported.
     pub failure: Option<String>,
     /// The step limit and wait steps the episode ran under (the task's defaults
     /// unless `[episode]` set them).
@@ -136,20 +139,19 @@ pub fn run_episode(
     let mut rng = Rng::new(seed);
     let mut result = EpisodeOutcome::default();
 
-    let world_error = |e: vlaps_plugin_api::abi_stable::std_types::RString| SearchError::World(e.into_string());
-    parts.real.reset(task, init_state).into_result().map_err(world_error)?;
-    let mut sim_world = parts.real.fork().into_result().map_err(world_error)?;
-    let mut real = Sim::new(parts.real);
-    let mut sim = Sim::new(&mut sim_world);
-    let mut policy = Policy::new(parts.vla);
-    let counters_before = policy.counters();
+    parts.real.reset(task, init_state).map_err(world_error)?;
+    let mut sim_world = parts.real.fork().map_err(world_error)?;
+    let mut real = Sim::new(parts.real)?;
+    let mut sim = Sim::new(sim_world.as_mut())?;
+    let mut policy = Policy::new(parts.vla)?;
+    let counters_before = policy.counters()?;
     let a = real.action_dim;
-    let instruction = real.instruction();
+    let instruction = real.instruction()?;
 
     let limits = settings.limits(&real.task_defaults(task)?, a);
     result.limits = limits.clone();
     if let Some(outcome) = settle(&mut real, &limits)? {
-        result.failure = outcome.failure.into_option().map(|f| f.into_string());
+        result.failure = outcome.failure;
         result.success = outcome.success;
         result.wall_time_s = start.elapsed().as_secs_f64();
         return Ok(result);
@@ -157,7 +159,7 @@ pub fn run_episode(
 
     while result.steps < limits.max_steps {
         if deadline.is_some_and(|d| Instant::now() >= d) {
-            result.failure = Some("episode time limit reached".into());
+            result.failure = Some(TIME_LIMIT.into());
             break;
         }
         let mut plan = match mode {
@@ -190,11 +192,16 @@ pub fn run_episode(
         result.actions.extend_from_slice(&plan[..outcome.steps_executed as usize * a]);
         result.steps += outcome.steps_executed;
         if outcome.success {
-            result.success = true;
+            // A success after the deadline is not one: the budget ran out first.
+            if deadline.is_some_and(|d| Instant::now() >= d) {
+                result.failure = Some(TIME_LIMIT.into());
+            } else {
+                result.success = true;
+            }
             break;
         }
         if outcome.terminal {
-            result.failure = outcome.failure.into_option().map(|f| f.into_string());
+            result.failure = outcome.failure;
             break;
         }
         if outcome.steps_executed == 0 {
@@ -202,9 +209,12 @@ pub fn run_episode(
             break;
         }
     }
+    if !result.success && result.failure.is_none() {
+        result.failure = Some("step limit".into());
+    }
     result.vla_calls = policy.calls;
     result.vla_counters = policy
-        .counters()
+        .counters()?
         .into_iter()
         .map(|(name, value)| {
             let before = counters_before.get(&name).copied().unwrap_or(0);
@@ -230,8 +240,8 @@ pub struct Recording {
 /// Runs the VLA alone as `run_episode` does in mode `vla_only`, but one action at
 /// a time, recording the observation (with `cameras` rendered) before each.
 pub fn record_episode(
-    real: &mut WorldModelBox,
-    vla: &mut VlaBox,
+    real: &mut dyn WorldModel,
+    vla: &mut dyn Vla,
     search_settings: &SearchSettings,
     settings: &EpisodeSettings,
     task: u32,
@@ -239,17 +249,16 @@ pub fn record_episode(
     seed: u64,
     cameras: &[String],
 ) -> Result<Recording, SearchError> {
-    let world_error = |e: vlaps_plugin_api::abi_stable::std_types::RString| SearchError::World(e.into_string());
-    real.reset(task, init_state).into_result().map_err(world_error)?;
+    real.reset(task, init_state).map_err(world_error)?;
     let mut rng = Rng::new(seed);
-    let mut real = Sim::new(real);
-    let mut policy = Policy::new(vla);
+    let mut real = Sim::new(real)?;
+    let mut policy = Policy::new(vla)?;
     let a = real.action_dim;
-    let instruction = real.instruction();
+    let instruction = real.instruction()?;
     let mut images = policy.images.clone();
     for camera in cameras {
-        if !images.iter().any(|i| i.as_str() == camera) {
-            images.push(camera.as_str().into());
+        if !images.contains(camera) {
+            images.push(camera.clone());
         }
     }
     let limits = settings.limits(&real.task_defaults(task)?, a);
@@ -293,15 +302,9 @@ fn settle(real: &mut Sim<'_>, limits: &EpisodeLimits) -> Result<Option<StepOutco
 #[cfg(test)]
 mod tests {
     use super::*;
-    use vlaps_plugin_api::abi_stable::std_types::ROption;
-
     #[test]
     fn limits_take_the_experiment_then_the_task_then_the_defaults() {
-        let libero = EpisodeDefaults {
-            max_steps: ROption::RSome(280),
-            wait_steps: ROption::RSome(10),
-            wait_action: ROption::RSome(vec![0.0, 0.0, -1.0].into()),
-        };
+        let libero = EpisodeDefaults { max_steps: Some(280), wait_steps: Some(10), wait_action: Some(vec![0.0, 0.0, -1.0]) };
         let none = EpisodeSettings::default();
         assert_eq!(none.limits(&libero, 3), EpisodeLimits { max_steps: 280, wait_steps: 10, wait_action: vec![0.0, 0.0, -1.0] });
         assert_eq!(

@@ -21,16 +21,43 @@ pub fn uniform(n: usize) -> Vec<f64> {
     vec![1.0 / n as f64; n]
 }
 
-/// Draws `k` distinct indices with probabilities proportional to `weights`
-/// (successive sampling without replacement), by Efraimidis-Spirakis keys
-/// `ln(u) / w`: one pass and one sort instead of k renormalisations.
-pub fn sample_without_replacement(weights: &[f64], k: usize, rng: &mut Rng) -> Vec<usize> {
-    let mut keyed: Vec<(f64, usize)> = weights
+/// `ln((1 - eps) softmax(-alpha * d) + eps / n)`, finite where the softmax
+/// itself underflows to 0 (eps = 0 with a large alpha), so that sampling still
+/// follows the distances there.
+pub fn log_epsilon_softmax(distances: &[f64], alpha: f64, epsilon: f64) -> Vec<f64> {
+    let min = distances.iter().cloned().fold(f64::INFINITY, f64::min);
+    let logits: Vec<f64> = distances.iter().map(|d| -alpha * (d - min)).collect();
+    let log_total = logits.iter().map(|l| l.exp()).sum::<f64>().ln();
+    let log_uniform = (epsilon / distances.len() as f64).ln();
+    logits
+        .into_iter()
+        .map(|l| {
+            let log_softmax = (1.0 - epsilon).ln() + l - log_total;
+            log_add_exp(log_softmax, log_uniform)
+        })
+        .collect()
+}
+
+fn log_add_exp(a: f64, b: f64) -> f64 {
+    let high = a.max(b);
+    if high == f64::NEG_INFINITY {
+        return high;
+    }
+    high + ((a - high).exp() + (b - high).exp()).ln()
+}
+
+/// Draws `k` distinct indices with probabilities proportional to
+/// `exp(log_weights)` (successive sampling without replacement) by Gumbel-top-k:
+/// the `k` largest `log w + Gumbel` keys. Log weights keep tiny weights apart
+/// that would underflow to 0 as plain weights.
+pub fn sample_without_replacement(log_weights: &[f64], k: usize, rng: &mut Rng) -> Vec<usize> {
+    let mut keyed: Vec<(f64, usize)> = log_weights
         .iter()
         .enumerate()
-        .map(|(i, &w)| {
-            let key = if w > 0.0 { rng.next_f64().ln() / w } else { f64::NEG_INFINITY };
-            (key, i)
+        .map(|(i, &lw)| {
+            // 1 - u is in (0, 1], so the Gumbel noise -ln(-ln(.)) stays finite.
+            let gumbel = -(-(1.0 - rng.next_f64()).ln()).ln();
+            (if lw == f64::NEG_INFINITY { lw } else { lw + gumbel }, i)
         })
         .collect();
     let k = k.min(keyed.len());
@@ -102,7 +129,7 @@ mod tests {
     #[test]
     fn sampling_without_replacement_is_distinct_and_follows_weights() {
         let mut rng = Rng::new(1);
-        let weights = [0.7, 0.1, 0.1, 0.05, 0.05];
+        let weights: Vec<f64> = [0.7f64, 0.1, 0.1, 0.05, 0.05].iter().map(|w| w.ln()).collect();
         let mut first = [0usize; 5];
         for _ in 0..20_000 {
             let drawn = sample_without_replacement(&weights, 3, &mut rng);
@@ -122,7 +149,26 @@ mod tests {
     #[test]
     fn zero_weights_come_last() {
         let mut rng = Rng::new(2);
-        let drawn = sample_without_replacement(&[0.0, 1.0, 0.0], 2, &mut rng);
+        let drawn = sample_without_replacement(&[f64::NEG_INFINITY, 0.0, f64::NEG_INFINITY], 2, &mut rng);
         assert_eq!(drawn, vec![1, 0]);
+    }
+
+    #[test]
+    fn log_beta_matches_beta_and_survives_underflow() {
+        let d = [0.0, 1.0, 2.0];
+        let log_beta = log_epsilon_softmax(&d, 1.0, 0.1);
+        for (l, b) in log_beta.iter().zip(epsilon_softmax(&d, 1.0, 0.1)) {
+            assert!((l.exp() - b).abs() < 1e-12);
+        }
+        // eps = 0, alpha = 1000: the plain weights of 1 and 2 underflow to 0 ...
+        let far = [0.0, 1.0, 2.0, 3.0];
+        assert_eq!(&epsilon_softmax(&far, 1000.0, 0.0)[1..], &[0.0, 0.0, 0.0]);
+        // ... but in log space the nearer chunk still comes before the farther ones.
+        let log_beta = log_epsilon_softmax(&far, 1000.0, 0.0);
+        assert!(log_beta.iter().all(|l| l.is_finite()), "{log_beta:?}");
+        let mut rng = Rng::new(3);
+        for _ in 0..100 {
+            assert_eq!(sample_without_replacement(&log_beta, 4, &mut rng), vec![0, 1, 2, 3]);
+        }
     }
 }

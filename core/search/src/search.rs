@@ -3,8 +3,7 @@
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
-use vlaps_plugin_api::abi_stable::std_types::RSlice;
-use vlaps_plugin_api::{ChildStats, ChunkDistanceBox, Observation, SelectionRuleBox};
+use vlaps_plugin_api::{ChildStats, ChunkDistance, Observation, SelectionRule};
 
 use crate::components::{Policy, SearchError, Sim};
 use crate::library::ChunkLibrary;
@@ -102,8 +101,8 @@ impl Default for SearchSettings {
 pub struct SearchParts<'a, 'b> {
     pub sim: &'a mut Sim<'b>,
     pub policy: &'a mut Policy<'b>,
-    pub distance: &'a ChunkDistanceBox,
-    pub selection: &'a SelectionRuleBox,
+    pub distance: &'a dyn ChunkDistance,
+    pub selection: &'a dyn SelectionRule,
     pub library: &'a ChunkLibrary,
 }
 
@@ -176,7 +175,7 @@ pub fn search(
     let mut tree = Tree { parts, settings, rng, nodes: Vec::new(), solution: None, deadline: decision_deadline };
     tree.parts.sim.restore(&root_state)?;
     let observation = tree.parts.sim.observe(&tree.parts.policy.images)?;
-    let instruction = tree.parts.sim.instruction();
+    let instruction = tree.parts.sim.instruction()?;
     let vla_chunk = tree.vla_chunks(&[observation], &instruction)?.remove(0);
     tree.nodes.push(Node {
         state: root_state,
@@ -193,7 +192,7 @@ pub fn search(
         expansion_order: Vec::new(),
         expanded: 0,
     });
-    tree.set_candidates(0, vla_chunk);
+    tree.set_candidates(0, vla_chunk)?;
 
     let mut iterations = 0;
     while iterations < settings.iterations && !tree.out_of_time() {
@@ -244,22 +243,32 @@ impl Tree<'_, '_, '_> {
     }
 
     /// Draws node `id`'s candidates around its VLA chunk and sets their prior.
-    fn set_candidates(&mut self, id: usize, vla_chunk: Vec<f32>) {
+    fn set_candidates(&mut self, id: usize, vla_chunk: Vec<f32>) -> Result<(), SearchError> {
         let s = self.settings;
         let library = self.parts.library;
         let a = library.shape.action_dim as usize;
         let query = library.normalization.normalize(&vla_chunk, a);
-        let distances = self.parts.distance.distances(
-            RSlice::from_slice(&query),
-            RSlice::from_slice(library.normalized()),
-            library.shape,
-        );
-        let beta = match s.proposal {
-            Proposal::Softmax => sampling::epsilon_softmax(&distances, s.alpha_beta, s.epsilon),
-            Proposal::Uniform => sampling::uniform(library.len()),
+        let distances = self
+            .parts
+            .distance
+            .distances(&query, library.normalized(), library.shape)
+            .map_err(|e| SearchError::Distance(format!("{e:#}")))?;
+        if distances.len() != library.len() {
+            return Err(SearchError::Distance(format!(
+                "returned {} distances for a library of {} chunks",
+                distances.len(),
+                library.len()
+            )));
+        }
+        if let Some(i) = distances.iter().position(|d| d.is_nan()) {
+            return Err(SearchError::Distance(format!("returned NaN for library chunk {i}")));
+        }
+        let log_beta = match s.proposal {
+            Proposal::Softmax => sampling::log_epsilon_softmax(&distances, s.alpha_beta, s.epsilon),
+            Proposal::Uniform => vec![0.0; library.len()],
         };
         let from_library = s.candidates.saturating_sub(s.include_vla_chunk as usize);
-        let drawn = sampling::sample_without_replacement(&beta, from_library, self.rng);
+        let drawn = sampling::sample_without_replacement(&log_beta, from_library, self.rng);
 
         let mut chunks: Vec<Vec<f32>> = Vec::with_capacity(drawn.len() + 1);
         let mut candidate_distances = Vec::with_capacity(drawn.len() + 1);
@@ -287,6 +296,7 @@ impl Tree<'_, '_, '_> {
             .collect();
         node.expansion_order = order;
         node.expanded = 0;
+        Ok(())
     }
 
     /// Selection down to a leaf, expansion, rollouts, backup.
@@ -315,7 +325,7 @@ impl Tree<'_, '_, '_> {
                 ChildStats { prior: c.prior, visits: child.visits, value_sum: child.value_sum }
             })
             .collect();
-        let chosen = self.parts.selection.select(RSlice::from_slice(&stats), node.visits) as usize;
+        let chosen = self.parts.selection.select(&stats, node.visits).map_err(|e| SearchError::Selection(format!("{e:#}")))?;
         node.candidates
             .get(chosen)
             .and_then(|c| c.child)
@@ -375,33 +385,41 @@ impl Tree<'_, '_, '_> {
         for &child in &children {
             if !self.nodes[child].terminal {
                 let chunk = vla_chunks.next().expect("one chunk per observation");
-                self.set_candidates(child, chunk);
+                self.set_candidates(child, chunk)?;
                 if self.settings.stop_on_success && self.solution.is_some() {
                     break;
                 }
-                self.nodes[child].leaf_value = self.rollout(child)?;
+                match self.rollout(child)? {
+                    Some(value) => self.nodes[child].leaf_value = value,
+                    // Cut short by the deadline: its value would be a guess, so it is not backed up.
+                    None => continue,
+                }
             }
             self.backup(child, self.nodes[child].leaf_value);
         }
         Ok(())
     }
 
-    /// Plays the rollout policy from `id`'s state; returns the discounted return.
-    fn rollout(&mut self, id: usize) -> Result<f64, SearchError> {
+    /// Plays the rollout policy from `id`'s state; returns the discounted return,
+    /// or `None` when the deadline cut the rollout short.
+    fn rollout(&mut self, id: usize) -> Result<Option<f64>, SearchError> {
         let s = self.settings;
         if s.rollout == RolloutPolicy::None {
-            return Ok(0.0);
+            return Ok(Some(0.0));
         }
         let a = self.action_dim();
         let state = self.nodes[id].state.clone();
         self.parts.sim.restore(&state)?;
-        let instruction = self.parts.sim.instruction();
+        let instruction = self.parts.sim.instruction()?;
         let mut executed: Vec<f32> = Vec::new();
         let mut value = 0.0;
         let mut discount = 1.0;
         let mut steps = 0u32;
         let mut next_chunk = Some(self.nodes[id].vla_chunk.clone());
-        while steps < s.max_rollout_steps && !self.out_of_time() {
+        while steps < s.max_rollout_steps {
+            if self.out_of_time() {
+                return Ok(None);
+            }
             let chunk = match s.rollout {
                 RolloutPolicy::Vla => match next_chunk.take() {
                     Some(chunk) => chunk,
@@ -431,7 +449,7 @@ impl Tree<'_, '_, '_> {
                 break;
             }
         }
-        Ok(value)
+        Ok(Some(value))
     }
 
     /// Adds `value` (a return from `id`'s state onward) to `id` and its ancestors.
@@ -488,7 +506,9 @@ impl Tree<'_, '_, '_> {
                     .then(y.cmp(&x))
             })
         } else {
-            let weights: Vec<f64> = visits.iter().map(|v| v.powf(1.0 / self.settings.temperature)).collect();
+            // (n / max n)^(1/T): without the division, n^(1/T) overflows for T below about 0.008.
+            let most = visits.iter().cloned().fold(0.0, f64::max);
+            let weights: Vec<f64> = visits.iter().map(|v| (v / most).powf(1.0 / self.settings.temperature)).collect();
             Some(sampling::sample_index(&weights, self.rng))
         };
         let chunk = match chosen {
@@ -503,7 +523,8 @@ impl Tree<'_, '_, '_> {
 mod tests {
     use super::*;
     use crate::library::Normalization;
-    use crate::testing::{l2, puct, ConstantVla, LineWorld};
+    use crate::testing::{ConstantVla, LineWorld, Puct, L2};
+    use vlaps_plugin_api::WorldModel;
     use vlaps_plugin_api::ChunkShape;
 
     const SHAPE: ChunkShape = ChunkShape { steps: 2, action_dim: 1 };
@@ -526,27 +547,27 @@ mod tests {
     }
 
     struct Fixture {
-        world: vlaps_plugin_api::WorldModelBox,
-        vla: vlaps_plugin_api::VlaBox,
-        distance: vlaps_plugin_api::ChunkDistanceBox,
-        selection: vlaps_plugin_api::SelectionRuleBox,
+        world: LineWorld,
+        vla: ConstantVla,
+        distance: L2,
+        selection: Puct,
         library: ChunkLibrary,
     }
 
     fn fixture(goal: Option<f64>) -> Fixture {
         Fixture {
-            world: LineWorld::boxed(goal, 1),
-            vla: ConstantVla::boxed(vec![0.3, 0.3], SHAPE),
-            distance: l2(),
-            selection: puct(),
+            world: LineWorld::new(goal, 1),
+            vla: ConstantVla { chunk: vec![0.3, 0.3], shape: SHAPE },
+            distance: L2,
+            selection: Puct,
             library: library(),
         }
     }
 
     /// Runs `iterations` of a tree by hand and hands it to `inspect`.
     fn with_tree(f: &mut Fixture, settings: &SearchSettings, iterations: u32, inspect: impl FnOnce(&mut Tree)) {
-        let mut sim = Sim::new(&mut f.world);
-        let mut policy = Policy::new(&mut f.vla);
+        let mut sim = Sim::new(&mut f.world).unwrap();
+        let mut policy = Policy::new(&mut f.vla).unwrap();
         let mut rng = Rng::new(9);
         let parts = SearchParts { sim: &mut sim, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
         let mut tree = Tree { parts, settings, rng: &mut rng, nodes: Vec::new(), solution: None, deadline: None };
@@ -556,7 +577,7 @@ mod tests {
             leaf_value: 0.0, visits: 0, value_sum: 0.0, vla_chunk: Vec::new(), candidates: Vec::new(),
             expansion_order: Vec::new(), expanded: 0,
         });
-        tree.set_candidates(0, vec![0.3, 0.3]);
+        tree.set_candidates(0, vec![0.3, 0.3]).unwrap();
         for _ in 0..iterations {
             tree.iterate("go right").unwrap();
         }
@@ -585,10 +606,10 @@ mod tests {
                 assert!((c.prior - p).abs() < 1e-9, "{} vs {p}", c.prior);
             }
             assert_eq!(root.expansion_order[0], 0, "the VLA chunk (distance 0) expands first");
-            let mut drawn: Vec<_> = root.candidates.iter().map(|c| (c.actions[0] * 10.0).round() as i32).collect();
+            let mut drawn: Vec<_> = root.candidates[1..].iter().map(|c| (c.actions[0] * 10.0).round() as i32).collect();
             drawn.sort();
             drawn.dedup();
-            assert_eq!(drawn.len(), 4, "candidates are distinct");
+            assert_eq!(drawn.len(), 3, "library chunks are drawn without replacement");
         });
     }
 
@@ -648,16 +669,16 @@ mod tests {
     #[test]
     fn a_simulated_success_returns_the_whole_plan() {
         let mut f = fixture(Some(1.5));
-        let mut sim = Sim::new(&mut f.world);
-        let mut policy = Policy::new(&mut f.vla);
+        let mut sim = Sim::new(&mut f.world).unwrap();
+        let mut policy = Policy::new(&mut f.vla).unwrap();
         let parts = SearchParts { sim: &mut sim, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
         let decision = search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), &mut Rng::new(1), None).unwrap();
         assert!(decision.solved);
         let reached: f32 = decision.actions.iter().sum();
         assert!(reached as f64 >= 1.5, "plan reaches {reached}");
         // Executing it in a fresh world succeeds on its last action.
-        let mut world = LineWorld::boxed(Some(1.5), 1);
-        let outcome = world.step(RSlice::from_slice(&decision.actions)).unwrap();
+        let mut world = LineWorld::new(Some(1.5), 1);
+        let outcome = world.step(&decision.actions).unwrap();
         assert!(outcome.success);
         assert_eq!(outcome.steps_executed as usize, decision.actions.len());
     }
@@ -666,8 +687,8 @@ mod tests {
     fn without_success_the_most_visited_root_chunk_is_returned_and_runs_repeat() {
         let run = |seed: u64| {
             let mut f = fixture(None);
-            let mut sim = Sim::new(&mut f.world);
-            let mut policy = Policy::new(&mut f.vla);
+            let mut sim = Sim::new(&mut f.world).unwrap();
+            let mut policy = Policy::new(&mut f.vla).unwrap();
             let parts = SearchParts { sim: &mut sim, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
             search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), &mut Rng::new(seed), None).unwrap()
         };

@@ -1,12 +1,9 @@
 //! Zero-cost in-process fixtures for the search core's own tests and benchmarks.
 //! They are not plugins and stand in for nothing real.
 
-use vlaps_plugin_api::abi_stable::sabi_trait::TD_Opaque;
-use vlaps_plugin_api::abi_stable::std_types::{RResult, RSlice, RStr, RString, RVec};
 use vlaps_plugin_api::{
-    argmax, ChildStats, ChunkDistance, ChunkDistanceBox, ChunkDistance_TO, ChunkShape, NamedVector, Observation,
-    SelectionRule, SelectionRuleBox, SelectionRule_TO, StepOutcome, TaskInfo, Vla, VlaBox, VlaSpec, Vla_TO,
-    WorldInfo, WorldModel, WorldModelBox, WorldModel_TO,
+    argmax, ChildStats, ChunkDistance, ChunkShape, NamedVector, Observation, Result, SelectionRule, StepOutcome,
+    TaskInfo, Vla, VlaSpec, WorldInfo, WorldModel,
 };
 
 /// A 1-D world: each action adds its first component to the position; reaching
@@ -19,47 +16,47 @@ pub struct LineWorld {
 }
 
 impl LineWorld {
-    pub fn boxed(goal: Option<f64>, action_dim: u32) -> WorldModelBox {
-        WorldModel_TO::from_value(LineWorld { position: 0.0, goal, action_dim }, TD_Opaque)
+    pub fn new(goal: Option<f64>, action_dim: u32) -> Self {
+        LineWorld { position: 0.0, goal, action_dim }
     }
 }
 
 impl WorldModel for LineWorld {
-    fn info(&self) -> WorldInfo {
-        let task = TaskInfo { name: "line".into(), instruction: "go right".into(), num_init_states: 1, defaults: Default::default(), digest: "".into() };
-        WorldInfo { action_dim: self.action_dim, tasks: vec![task].into() }
+    fn info(&self) -> Result<WorldInfo> {
+        let task = TaskInfo { name: "line".into(), instruction: "go right".into(), num_init_states: 1, ..Default::default() };
+        Ok(WorldInfo { action_dim: self.action_dim, tasks: vec![task], cameras: Vec::new() })
     }
-    fn reset(&mut self, _task: u32, _init_state: u32) -> RResult<(), RString> {
+    fn reset(&mut self, _task: u32, _init_state: u32) -> Result<()> {
         self.position = 0.0;
-        RResult::ROk(())
+        Ok(())
     }
-    fn save_state(&self) -> RResult<RVec<u8>, RString> {
-        RResult::ROk(self.position.to_le_bytes().to_vec().into())
+    fn save_state(&self) -> Result<Vec<u8>> {
+        Ok(self.position.to_le_bytes().to_vec())
     }
-    fn restore_state(&mut self, state: RSlice<'_, u8>) -> RResult<(), RString> {
-        self.position = f64::from_le_bytes(state.as_slice().try_into().expect("8 bytes"));
-        RResult::ROk(())
+    fn restore_state(&mut self, state: &[u8]) -> Result<()> {
+        self.position = f64::from_le_bytes(state.try_into()?);
+        Ok(())
     }
-    fn step(&mut self, actions: RSlice<'_, f32>) -> RResult<StepOutcome, RString> {
+    fn step(&mut self, actions: &[f32]) -> Result<StepOutcome> {
         let mut executed = 0;
         for action in actions.chunks_exact(self.action_dim as usize) {
             self.position += action[0] as f64;
             executed += 1;
             if self.goal.is_some_and(|g| self.position >= g) {
-                return RResult::ROk(StepOutcome::succeeded(executed));
+                return Ok(StepOutcome::succeeded(executed));
             }
         }
-        RResult::ROk(StepOutcome::ongoing(executed))
+        Ok(StepOutcome::ongoing(executed))
     }
-    fn observe(&mut self, _images: RSlice<'_, RString>) -> RResult<Observation, RString> {
-        let position = NamedVector { name: "position".into(), values: vec![self.position as f32].into() };
-        RResult::ROk(Observation { images: RVec::new(), vectors: vec![position].into() })
+    fn observe(&mut self, _images: &[String]) -> Result<Observation> {
+        let position = NamedVector { name: "position".into(), values: vec![self.position as f32] };
+        Ok(Observation { images: Vec::new(), vectors: vec![position] })
     }
-    fn instruction(&self) -> RString {
-        "go right".into()
+    fn instruction(&self) -> Result<String> {
+        Ok("go right".into())
     }
-    fn fork(&self) -> RResult<WorldModelBox, RString> {
-        RResult::ROk(WorldModel_TO::from_value(self.clone(), TD_Opaque))
+    fn fork(&self) -> Result<Box<dyn WorldModel>> {
+        Ok(Box::new(self.clone()))
     }
 }
 
@@ -69,18 +66,12 @@ pub struct ConstantVla {
     pub shape: ChunkShape,
 }
 
-impl ConstantVla {
-    pub fn boxed(chunk: Vec<f32>, shape: ChunkShape) -> VlaBox {
-        Vla_TO::from_value(ConstantVla { chunk, shape }, TD_Opaque)
-    }
-}
-
 impl Vla for ConstantVla {
-    fn spec(&self) -> VlaSpec {
-        VlaSpec { chunk_len: self.shape.steps, action_dim: self.shape.action_dim, images: RVec::new() }
+    fn spec(&self) -> Result<VlaSpec> {
+        Ok(VlaSpec { chunk_len: self.shape.steps, action_dim: self.shape.action_dim, images: Vec::new() })
     }
-    fn predict(&mut self, observations: RSlice<'_, Observation>, _: RStr<'_>, _: u64) -> RResult<RVec<f32>, RString> {
-        RResult::ROk(self.chunk.iter().copied().cycle().take(self.chunk.len() * observations.len()).collect())
+    fn predict(&mut self, observations: &[Observation], _: &str, _: u64) -> Result<Vec<f32>> {
+        Ok(self.chunk.iter().copied().cycle().take(self.chunk.len() * observations.len()).collect())
     }
 }
 
@@ -88,24 +79,16 @@ impl Vla for ConstantVla {
 pub struct L2;
 
 impl ChunkDistance for L2 {
-    fn distances(&self, query: RSlice<'_, f32>, chunks: RSlice<'_, f32>, shape: ChunkShape) -> RVec<f64> {
-        chunks.chunks_exact(shape.len()).map(|c| vlaps_distances::euclidean(&query, c)).collect()
+    fn distances(&self, query: &[f32], chunks: &[f32], shape: ChunkShape) -> Result<Vec<f64>> {
+        Ok(chunks.chunks_exact(shape.len()).map(|c| vlaps_distances::euclidean(query, c)).collect())
     }
-}
-
-pub fn l2() -> ChunkDistanceBox {
-    ChunkDistance_TO::from_value(L2, TD_Opaque)
 }
 
 /// PUCT with Q = 0.
 pub struct Puct;
 
 impl SelectionRule for Puct {
-    fn select(&self, children: RSlice<'_, ChildStats>, parent_visits: u32) -> u32 {
-        argmax(children.iter().map(|c| c.exploration(parent_visits)))
+    fn select(&self, children: &[ChildStats], parent_visits: u32) -> Result<usize> {
+        Ok(argmax(children, children.iter().map(|c| c.exploration(parent_visits))))
     }
-}
-
-pub fn puct() -> SelectionRuleBox {
-    SelectionRule_TO::from_value(Puct, TD_Opaque)
 }

@@ -2,23 +2,18 @@
 //! Euclidean distance between actions as the step cost. A Sakoe-Chiba band
 //! (`band = w`) allows only alignments with `|i - j| <= w`.
 
-use abi_stable::sabi_trait::TD_Opaque;
-use abi_stable::std_types::{RSlice, RVec};
 use serde::Deserialize;
 use vlaps_distances::dtw;
-use vlaps_plugin_api::{
-    export_plugin, parse_plugin_config, ChunkDistance, ChunkDistance_TO, ChunkShape, PluginContext,
-    PluginInstance, PluginKind,
-};
+use vlaps_plugin_api::{export_plugin, parse_plugin_config, ChunkDistance, ChunkShape, PluginContext, Result};
 
 pub struct Dtw {
     band: Option<usize>,
 }
 
 impl ChunkDistance for Dtw {
-    fn distances(&self, query: RSlice<'_, f32>, chunks: RSlice<'_, f32>, shape: ChunkShape) -> RVec<f64> {
+    fn distances(&self, query: &[f32], chunks: &[f32], shape: ChunkShape) -> Result<Vec<f64>> {
         let a = shape.action_dim as usize;
-        chunks.chunks_exact(shape.len()).map(|chunk| dtw(&query, chunk, a, self.band)).collect()
+        Ok(chunks.chunks_exact(shape.len()).map(|chunk| dtw(query, chunk, a, self.band)).collect())
     }
 }
 
@@ -29,12 +24,12 @@ struct Config {
     band: Option<usize>,
 }
 
-fn create(context: &PluginContext) -> Result<PluginInstance, String> {
+fn create(context: &PluginContext) -> Result<Dtw> {
     let config: Config = parse_plugin_config(&context.config_toml)?;
-    Ok(PluginInstance::Distance(ChunkDistance_TO::from_value(Dtw { band: config.band }, TD_Opaque)))
+    Ok(Dtw { band: config.band })
 }
 
-export_plugin!(PluginKind::Distance, create);
+export_plugin!(ChunkDistance, create);
 
 #[cfg(test)]
 mod tests {
@@ -42,14 +37,14 @@ mod tests {
 
     #[test]
     fn band_from_config_reaches_the_distance() {
-        let context = PluginContext { config_toml: "band = 0\n".into(), base_dir: ".".into() };
-        let Ok(PluginInstance::Distance(d)) = create(&context) else { panic!("not a distance") };
+        let context = PluginContext { config_toml: "band = 0\n".into(), ..Default::default() };
+        let d = create(&context).unwrap();
         let shape = ChunkShape { steps: 4, action_dim: 1 };
         let query = [0.0f32, 0.0, 5.0, 5.0];
         let chunks = [0.0f32, 5.0, 5.0, 5.0];
         // Band 0 is the diagonal only; unconstrained the distance would be 0.
-        assert_eq!(d.distances(RSlice::from_slice(&query), RSlice::from_slice(&chunks), shape).as_slice(), &[5.0]);
-        let context = PluginContext { config_toml: "window = 2\n".into(), base_dir: ".".into() };
-        assert!(create(&context).err().unwrap().contains("window"));
+        assert_eq!(d.distances(&query, &chunks, shape).unwrap(), vec![5.0]);
+        let context = PluginContext { config_toml: "window = 2\n".into(), ..Default::default() };
+        assert!(create(&context).err().unwrap().to_string().contains("window"));
     }
 }

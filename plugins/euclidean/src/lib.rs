@@ -1,19 +1,14 @@
 //! `euclidean`: `rho(u, v) = ||u_flat - v_flat||_2`, the paper's distance.
 
-use abi_stable::std_types::{RSlice, RVec};
-use abi_stable::sabi_trait::TD_Opaque;
 use serde::Deserialize;
 use vlaps_distances::euclidean;
-use vlaps_plugin_api::{
-    export_plugin, parse_plugin_config, ChunkDistance, ChunkDistance_TO, ChunkShape, PluginContext,
-    PluginInstance, PluginKind,
-};
+use vlaps_plugin_api::{export_plugin, parse_plugin_config, ChunkDistance, ChunkShape, PluginContext, Result};
 
 pub struct Euclidean;
 
 impl ChunkDistance for Euclidean {
-    fn distances(&self, query: RSlice<'_, f32>, chunks: RSlice<'_, f32>, shape: ChunkShape) -> RVec<f64> {
-        chunks.chunks_exact(shape.len()).map(|chunk| euclidean(&query, chunk)).collect()
+    fn distances(&self, query: &[f32], chunks: &[f32], shape: ChunkShape) -> Result<Vec<f64>> {
+        Ok(chunks.chunks_exact(shape.len()).map(|chunk| euclidean(query, chunk)).collect())
     }
 }
 
@@ -21,12 +16,12 @@ impl ChunkDistance for Euclidean {
 #[serde(deny_unknown_fields)]
 struct Config {}
 
-fn create(context: &PluginContext) -> Result<PluginInstance, String> {
+fn create(context: &PluginContext) -> Result<Euclidean> {
     let _: Config = parse_plugin_config(&context.config_toml)?;
-    Ok(PluginInstance::Distance(ChunkDistance_TO::from_value(Euclidean, TD_Opaque)))
+    Ok(Euclidean)
 }
 
-export_plugin!(PluginKind::Distance, create);
+export_plugin!(ChunkDistance, create);
 
 #[cfg(test)]
 mod tests {
@@ -37,14 +32,13 @@ mod tests {
         let shape = ChunkShape { steps: 2, action_dim: 2 };
         let query = [0.0f32, 0.0, 0.0, 0.0];
         let chunks = [3.0f32, 4.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0];
-        let d = Euclidean.distances(RSlice::from_slice(&query), RSlice::from_slice(&chunks), shape);
-        assert_eq!(d.as_slice(), &[5.0, 2.0]);
+        assert_eq!(Euclidean.distances(&query, &chunks, shape).unwrap(), vec![5.0, 2.0]);
     }
 
     #[test]
     fn refuses_unknown_keys() {
-        let context = PluginContext { config_toml: "band = 2\n".into(), base_dir: ".".into() };
-        let err = create(&context).err().unwrap();
+        let context = PluginContext { config_toml: "band = 2\n".into(), ..Default::default() };
+        let err = create(&context).err().unwrap().to_string();
         assert!(err.contains("band"), "{err}");
     }
 }

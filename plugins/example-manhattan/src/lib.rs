@@ -4,13 +4,8 @@
 //! Build it with `cargo build --release -p vlaps-plugin-example-manhattan` and
 //! use it with `[distance] plugin = "example-manhattan"` (or the path to the `.so`).
 
-use abi_stable::sabi_trait::TD_Opaque;
-use abi_stable::std_types::{RSlice, RVec};
 use serde::Deserialize;
-use vlaps_plugin_api::{
-    export_plugin, parse_plugin_config, ChunkDistance, ChunkDistance_TO, ChunkShape, PluginContext,
-    PluginInstance, PluginKind,
-};
+use vlaps_plugin_api::{ensure, export_plugin, parse_plugin_config, ChunkDistance, ChunkShape, PluginContext, Result};
 
 /// The plugin's own table, `[distance.config]`. Unknown keys are refused.
 #[derive(Debug, Deserialize)]
@@ -24,39 +19,28 @@ pub struct Manhattan {
     weights: Option<Vec<f64>>,
 }
 
-impl Manhattan {
-    fn distance(&self, a: &[f32], b: &[f32], action_dim: usize) -> f64 {
-        a.iter()
-            .zip(b)
-            .enumerate()
-            .map(|(i, (x, y))| {
-                let w = self.weights.as_ref().map_or(1.0, |w| w[i % action_dim]);
-                w * (*x as f64 - *y as f64).abs()
-            })
-            .sum()
-    }
-}
-
 impl ChunkDistance for Manhattan {
-    fn distances(&self, query: RSlice<'_, f32>, chunks: RSlice<'_, f32>, shape: ChunkShape) -> RVec<f64> {
-        let action_dim = shape.action_dim as usize;
-        chunks.chunks_exact(shape.len()).map(|chunk| self.distance(&query, chunk, action_dim)).collect()
+    fn distances(&self, query: &[f32], chunks: &[f32], shape: ChunkShape) -> Result<Vec<f64>> {
+        let a = shape.action_dim as usize;
+        if let Some(w) = &self.weights {
+            ensure!(w.len() == a, "weights has {} values but actions have {a}", w.len());
+        }
+        let weight = |i: usize| self.weights.as_ref().map_or(1.0, |w| w[i % a]);
+        let l1 = |chunk: &[f32]| query.iter().zip(chunk).enumerate().map(|(i, (x, y))| weight(i) * (x - y).abs() as f64).sum();
+        Ok(chunks.chunks_exact(shape.len()).map(l1).collect())
     }
 }
 
 /// Called by the host once per worker; errors are shown to the user with the section name.
-fn create(context: &PluginContext) -> Result<PluginInstance, String> {
+fn create(context: &PluginContext) -> Result<Manhattan> {
     let config: Config = parse_plugin_config(&context.config_toml)?;
     if let Some(w) = &config.weights {
-        if w.iter().any(|x| !x.is_finite() || *x < 0.0) {
-            return Err(format!("weights must be finite and >= 0, found {w:?}"));
-        }
+        ensure!(w.iter().all(|x| x.is_finite() && *x >= 0.0), "weights must be finite and >= 0, found {w:?}");
     }
-    let plugin = Manhattan { weights: config.weights };
-    Ok(PluginInstance::Distance(ChunkDistance_TO::from_value(plugin, TD_Opaque)))
+    Ok(Manhattan { weights: config.weights })
 }
 
-export_plugin!(PluginKind::Distance, create);
+export_plugin!(ChunkDistance, create);
 
 #[cfg(test)]
 mod tests {
@@ -66,7 +50,7 @@ mod tests {
     fn weighted_l1() {
         let m = Manhattan { weights: Some(vec![1.0, 10.0]) };
         let shape = ChunkShape { steps: 1, action_dim: 2 };
-        let d = m.distances(RSlice::from_slice(&[0.0, 0.0]), RSlice::from_slice(&[1.0, -1.0, 0.5, 0.0]), shape);
-        assert_eq!(d.as_slice(), &[11.0, 0.5]);
+        assert_eq!(m.distances(&[0.0, 0.0], &[1.0, -1.0, 0.5, 0.0], shape).unwrap(), vec![11.0, 0.5]);
+        assert!(m.distances(&[0.0], &[1.0], ChunkShape { steps: 1, action_dim: 1 }).is_err());
     }
 }

@@ -8,7 +8,6 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use abi_stable::std_types::{RSlice, RString};
 use mujoco_rs::prelude::*;
 use vlaps_plugin_api::{parse_plugin_config, WorldModel};
 use vlaps_plugin_mujoco::{Config, MujocoWorld};
@@ -65,14 +64,14 @@ fn main() {
         t += 1;
         let s = (t as f32 * 0.05).sin() * 0.3;
         let action = [s, -s, 0.5 * s, 0.0, 0.0, 0.0, -1.0];
-        w.step(RSlice::from_slice(&action)).unwrap();
+        w.step(&action).unwrap();
     });
     let state = w.save_state().unwrap();
     let save = time_per_call(7, 20000, || {
         std::hint::black_box(w.save_state().unwrap());
     });
     let restore = time_per_call(7, 20000, || {
-        w.restore_state(state.as_rslice()).unwrap();
+        w.restore_state(&state).unwrap();
     });
 
     println!("Panda pick-and-place scene (nq = {}, nv = {}), one thread", model.ffi().nq, model.ffi().nv);
@@ -91,9 +90,9 @@ fn main() {
     for size in [128, 256] {
         let mut w = world(size);
         for camera in ["agentview", "robot0_eye_in_hand"] {
-            let names = [RString::from(camera)];
+            let names = [camera.to_string()];
             let frame = time_per_call(5, 10, || {
-                w.observe(RSlice::from_slice(&names)).unwrap();
+                w.observe(&names).unwrap();
             });
             println!("{:<44} {:>9.1} ms {:>14.1}", format!("render {camera} {size}x{size}"), frame * 1e3, 1.0 / frame);
         }

@@ -17,13 +17,11 @@ mod scene;
 use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
-use abi_stable::sabi_trait::TD_Opaque;
-use abi_stable::std_types::{RResult, RSlice, RString, RVec};
 use mujoco_rs::mujoco_c::mju_mat2Quat;
 use mujoco_rs::prelude::*;
 use vlaps_plugin_api::{
-    export_plugin, parse_plugin_config, EpisodeDefaults, Image, NamedVector, Observation, PluginContext, PluginInstance, PluginKind,
-    StepOutcome, TaskInfo, WorldInfo, WorldModel, WorldModelBox, WorldModel_TO,
+    anyhow, bail, export_plugin, parse_plugin_config, CameraInfo, EpisodeDefaults, Image, NamedVector, Observation, PluginContext,
+    StepOutcome, TaskInfo, WorldInfo, WorldModel,
 };
 
 pub use config::Config;
@@ -184,7 +182,7 @@ impl MujocoWorld {
         }
     }
 
-    fn observation(&mut self, images: &[RString]) -> Result<Observation, String> {
+    fn observation(&mut self, images: &[String]) -> Result<Observation, String> {
         self.ensure_derived();
         let a = &mut self.active;
         let model = a.scene.model.clone();
@@ -219,9 +217,9 @@ impl MujocoWorld {
                 format!("camera '{name}' is not in observation.cameras (configured: {})", if known.is_empty() { "none".into() } else { known.join(", ") })
             })?;
             let pixels = render::render(&mut a.data, camera, &a.scene.hidden_geom_groups)?;
-            rendered.push(Image { name: name.clone(), height: camera.height, width: camera.width, pixels: pixels.into() });
+            rendered.push(Image { name: name.clone(), height: camera.height, width: camera.width, pixels });
         }
-        Ok(Observation { images: rendered.into(), vectors: vectors.into() })
+        Ok(Observation { images: rendered, vectors })
     }
 
     fn save(&self) -> Vec<u8> {
@@ -302,8 +300,13 @@ fn axis_angle(wxyz: [f64; 4]) -> [f64; 3] {
     [wxyz[1] * scale, wxyz[2] * scale, wxyz[3] * scale]
 }
 
+/// The plugin's internal errors are plain strings.
+fn plain(message: String) -> vlaps_plugin_api::Error {
+    anyhow!(message)
+}
+
 impl WorldModel for MujocoWorld {
-    fn info(&self) -> WorldInfo {
+    fn info(&self) -> vlaps_plugin_api::Result<WorldInfo> {
         let action_dim = self.active.controller.action_dim() as u32;
         let tasks = self
             .shared
@@ -313,81 +316,78 @@ impl WorldModel for MujocoWorld {
             .zip(&self.shared.init_states)
             .zip(&self.shared.digests)
             .map(|((t, s), digest)| TaskInfo {
-                name: t.name.as_str().into(),
-                instruction: t.instruction.as_str().into(),
+                name: t.name.clone(),
+                instruction: t.instruction.clone(),
                 num_init_states: s.len() as u32,
-                defaults: EpisodeDefaults {
-                    max_steps: t.max_steps.into(),
-                    wait_steps: t.wait_steps.into(),
-                    wait_action: t.wait_action.clone().map(RVec::from).into(),
-                },
-                digest: digest.as_str().into(),
+                defaults: EpisodeDefaults { max_steps: t.max_steps, wait_steps: t.wait_steps, wait_action: t.wait_action.clone() },
+                digest: digest.clone(),
             })
             .collect();
-        WorldInfo { action_dim, tasks }
+        let cameras = self
+            .active
+            .scene
+            .cameras
+            .iter()
+            .map(|c| CameraInfo { name: c.name.clone(), height: c.height, width: c.width })
+            .collect();
+        Ok(WorldInfo { action_dim, tasks, cameras })
     }
 
-    fn reset(&mut self, task: u32, init_state: u32) -> RResult<(), RString> {
-        self.reset_to(task as usize, init_state as usize).map_err(RString::from).into()
+    fn reset(&mut self, task: u32, init_state: u32) -> vlaps_plugin_api::Result<()> {
+        self.reset_to(task as usize, init_state as usize).map_err(plain)
     }
 
-    fn save_state(&self) -> RResult<RVec<u8>, RString> {
-        RResult::ROk(self.save().into())
+    fn save_state(&self) -> vlaps_plugin_api::Result<Vec<u8>> {
+        Ok(self.save())
     }
 
-    fn restore_state(&mut self, state: RSlice<'_, u8>) -> RResult<(), RString> {
-        self.restore(&state).map_err(RString::from).into()
+    fn restore_state(&mut self, state: &[u8]) -> vlaps_plugin_api::Result<()> {
+        self.restore(state).map_err(plain)
     }
 
-    fn step(&mut self, actions: RSlice<'_, f32>) -> RResult<StepOutcome, RString> {
+    fn step(&mut self, actions: &[f32]) -> vlaps_plugin_api::Result<StepOutcome> {
         let dim = self.active.controller.action_dim();
         if actions.len() % dim != 0 {
-            return RResult::RErr(format!("{} values is not a whole number of {dim}-D actions", actions.len()).into());
+            bail!("{} values is not a whole number of {dim}-D actions", actions.len());
         }
         if let Some(bad) = actions.iter().find(|x| !x.is_finite()) {
-            return RResult::RErr(format!("action value {bad} is not finite").into());
+            bail!("action value {bad} is not finite");
         }
         let mut executed = 0;
         for action in actions.chunks_exact(dim) {
             if let Some(reason) = self.control_step(action) {
-                return RResult::ROk(StepOutcome::failed(reason, executed));
+                return Ok(StepOutcome::failed(reason, executed));
             }
             executed += 1;
             if self.active.scene.goal.holds(&self.active.data) {
-                return RResult::ROk(StepOutcome::succeeded(executed));
+                return Ok(StepOutcome::succeeded(executed));
             }
         }
-        RResult::ROk(StepOutcome::ongoing(executed))
+        Ok(StepOutcome::ongoing(executed))
     }
 
-    fn observe(&mut self, images: RSlice<'_, RString>) -> RResult<Observation, RString> {
-        self.observation(&images).map_err(RString::from).into()
+    fn observe(&mut self, images: &[String]) -> vlaps_plugin_api::Result<Observation> {
+        self.observation(images).map_err(plain)
     }
 
-    fn instruction(&self) -> RString {
-        self.shared.config.tasks[self.active.task].instruction.as_str().into()
+    fn instruction(&self) -> vlaps_plugin_api::Result<String> {
+        Ok(self.shared.config.tasks[self.active.task].instruction.clone())
     }
 
-    fn fork(&self) -> RResult<WorldModelBox, RString> {
-        let copy = MujocoWorld::activate(&self.shared, self.active.task).and_then(|active| {
-            let mut world = MujocoWorld { shared: self.shared.clone(), active };
-            world.restore(&self.save())?;
-            Ok(world)
-        });
-        match copy {
-            Ok(world) => RResult::ROk(WorldModel_TO::from_value(world, TD_Opaque)),
-            Err(e) => RResult::RErr(e.into()),
-        }
+    fn fork(&self) -> vlaps_plugin_api::Result<Box<dyn WorldModel>> {
+        let active = MujocoWorld::activate(&self.shared, self.active.task).map_err(plain)?;
+        let mut world = MujocoWorld { shared: self.shared.clone(), active };
+        world.restore(&self.save()).map_err(plain)?;
+        Ok(Box::new(world))
     }
 }
 
-fn create(context: &PluginContext) -> Result<PluginInstance, String> {
+fn create(context: &PluginContext) -> vlaps_plugin_api::Result<MujocoWorld> {
     let config: Config = parse_plugin_config(&context.config_toml)?;
-    let world = MujocoWorld::new(config, PathBuf::from(context.base_dir.as_str()))?;
-    Ok(PluginInstance::WorldModel(WorldModel_TO::from_value(world, TD_Opaque)))
+    MujocoWorld::new(config, context.base_dir.clone()).map_err(plain)
 }
 
-export_plugin!(PluginKind::WorldModel, create);
+export_plugin!(WorldModel, create);
 
 #[cfg(test)]
 mod tests;

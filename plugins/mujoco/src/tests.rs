@@ -52,7 +52,7 @@ fn rotation_error(target: &[f64; 9], current: &[f64; 9]) -> [f64; 3] {
 }
 
 fn step(world: &mut MujocoWorld, action: &[f32]) -> StepOutcome {
-    world.step(RSlice::from_slice(action)).unwrap()
+    world.step(action).unwrap()
 }
 
 #[test]
@@ -128,15 +128,15 @@ fn restore_and_replay_is_bit_identical_over_200_control_steps() {
     step(&mut world, &random_actions(3, 20));
     world.restore(&saved).unwrap();
     let mut fork = match world.fork() {
-        RResult::ROk(f) => f,
-        RResult::RErr(e) => panic!("{e}"),
+        Ok(f) => f,
+        Err(e) => panic!("{e}"),
     };
     for (i, action) in actions.chunks(7).enumerate() {
         step(&mut world, action);
         assert_eq!(qpos_bits(&world), first[i], "qpos differs at control step {i}");
     }
-    fork.restore_state(RSlice::from_slice(&saved)).unwrap();
-    fork.step(RSlice::from_slice(&actions)).unwrap();
+    fork.restore_state(&saved).unwrap();
+    fork.step(&actions).unwrap();
     let forked = fork.save_state().unwrap();
     assert_eq!(forked.as_slice(), world.save().as_slice(), "the fork ends in another state");
     // A state is bytes, not a copy of mjData.
@@ -150,9 +150,9 @@ fn bad_states_and_actions_are_errors() {
     let mut wrong = world.save();
     wrong.truncate(wrong.len() - 8);
     assert!(world.restore(&wrong).unwrap_err().contains("does not fit"));
-    let err = world.step(RSlice::from_slice(&[0.0; 5])).unwrap_err();
+    let err = world.step(&[0.0; 5]).unwrap_err().to_string();
     assert!(err.contains("5 values") && err.contains("7-D"), "{err}");
-    let err = world.step(RSlice::from_slice(&[f32::NAN, 0., 0., 0., 0., 0., 0.])).unwrap_err();
+    let err = world.step(&[f32::NAN, 0., 0., 0., 0., 0., 0.]).unwrap_err().to_string();
     assert!(err.contains("not finite"), "{err}");
     assert!(world.reset_to(0, 1).unwrap_err().contains("out of range"));
 }
@@ -170,7 +170,8 @@ fn missing_and_malformed_scenes_are_clear_errors() {
         assert!(err.contains(needle) && err.contains(scene), "{err}");
     }
     let err = parse_plugin_config::<Config>("[[tasks]]\nname = \"t\"\nscene = \"s\"\ninstruction = \"\"\ngoal = [{ predicate = \"beside\", object = \"b\" }]\n")
-        .unwrap_err();
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("beside"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -197,7 +198,7 @@ fn an_unstable_simulation_is_reported_as_a_failed_step() {
     let mut world = MujocoWorld::new(parse_plugin_config(text).unwrap(), dir.clone()).unwrap();
     let outcome = step(&mut world, &[1e9, -1e9, 1e9, -1e9]);
     assert!(outcome.terminal && !outcome.success, "{outcome:?}");
-    let reason = outcome.failure.into_option().unwrap();
+    let reason = outcome.failure.unwrap();
     assert!(reason.contains("unstable"), "{reason}");
     // The world is still usable.
     world.reset_to(0, 0).unwrap();
@@ -367,34 +368,34 @@ fn bundle(name: &str) -> PathBuf {
 
 fn libero_world(root: &std::path::Path, selection: &str) -> Result<MujocoWorld, String> {
     let text = format!("libero = {selection}\nlibero_dir = \"{}\"\n", root.display());
-    MujocoWorld::new(parse_plugin_config(&text)?, repo())
+    MujocoWorld::new(parse_plugin_config(&text).map_err(|e| e.to_string())?, repo())
 }
 
 #[test]
 fn libero_tasks_are_selected_by_name_or_suite_with_their_episode_defaults() {
     let root = bundle("select");
     let world = libero_world(&root, "\"suite_a/*\"").unwrap();
-    let info = world.info();
+    let info = world.info().unwrap();
     let names: Vec<&str> = info.tasks.iter().map(|t| t.name.as_str()).collect();
     assert_eq!(names, ["suite_a/0", "suite_a/1"], "the unfinished suite_a/7 is not a task");
-    assert_eq!(info.tasks[1].defaults.max_steps.into_option(), Some(101));
-    assert_eq!(info.tasks[1].defaults.wait_steps.into_option(), Some(10));
-    assert_eq!(info.tasks[1].defaults.wait_action.clone().into_option().unwrap().as_slice(), &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]);
+    assert_eq!(info.tasks[1].defaults.max_steps, Some(101));
+    assert_eq!(info.tasks[1].defaults.wait_steps, Some(10));
+    assert_eq!(info.tasks[1].defaults.wait_action.clone().unwrap().as_slice(), &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]);
     assert_eq!(world.shared.config.observation.cameras.len(), 1, "cameras come from the bundle's world.toml");
 
     let one = libero_world(&root, "[\"suite_a/1\", \"suite_a/1\"]").unwrap();
-    assert_eq!(one.info().tasks.len(), 1, "a task named twice is loaded once");
+    assert_eq!(one.info().unwrap().tasks.len(), 1, "a task named twice is loaded once");
 
     // Each task has a digest of what it is made of: stable, and different for different tasks.
     let digest = |info: &WorldInfo, i: usize| info.tasks[i].digest.to_string();
     assert!(digest(&info, 0).starts_with("fnv1a64:"));
     assert_ne!(digest(&info, 0), digest(&info, 1));
-    assert_eq!(digest(&one.info(), 0), digest(&info, 1));
+    assert_eq!(digest(&one.info().unwrap(), 0), digest(&info, 1));
     let task = root.join("suite_a/1/task.toml");
     let text = std::fs::read_to_string(&task).unwrap();
     std::fs::write(&task, text.replace("max_steps = 101", "max_steps = 102")).unwrap();
     let changed = libero_world(&root, "\"suite_a/1\"").unwrap();
-    assert_ne!(digest(&changed.info(), 0), digest(&info, 1), "a re-exported task is a different task");
+    assert_ne!(digest(&changed.info().unwrap(), 0), digest(&info, 1), "a re-exported task is a different task");
 
     let errors = [
         ("\"suite_b/0\"", vec!["suite 'suite_b' is not exported", "suite_a"]),

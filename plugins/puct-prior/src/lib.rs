@@ -1,19 +1,15 @@
 //! `puct-prior`: the paper's selection rule (eq. 2), PUCT with Q = 0:
 //! `score_i = psi_i * sqrt(N) / (1 + n_i)`; visits then follow the prior.
+//! Exact ties go to the higher prior, then the lower index.
 
-use abi_stable::sabi_trait::TD_Opaque;
-use abi_stable::std_types::RSlice;
 use serde::Deserialize;
-use vlaps_plugin_api::{
-    argmax, export_plugin, parse_plugin_config, ChildStats, PluginContext, PluginInstance, PluginKind, SelectionRule,
-    SelectionRule_TO,
-};
+use vlaps_plugin_api::{argmax, export_plugin, parse_plugin_config, ChildStats, PluginContext, Result, SelectionRule};
 
 pub struct PuctPrior;
 
 impl SelectionRule for PuctPrior {
-    fn select(&self, children: RSlice<'_, ChildStats>, parent_visits: u32) -> u32 {
-        argmax(children.iter().map(|c| c.exploration(parent_visits)))
+    fn select(&self, children: &[ChildStats], parent_visits: u32) -> Result<usize> {
+        Ok(argmax(children, children.iter().map(|c| c.exploration(parent_visits))))
     }
 }
 
@@ -21,12 +17,12 @@ impl SelectionRule for PuctPrior {
 #[serde(deny_unknown_fields)]
 struct Config {}
 
-fn create(context: &PluginContext) -> Result<PluginInstance, String> {
+fn create(context: &PluginContext) -> Result<PuctPrior> {
     let _: Config = parse_plugin_config(&context.config_toml)?;
-    Ok(PluginInstance::Selection(SelectionRule_TO::from_value(PuctPrior, TD_Opaque)))
+    Ok(PuctPrior)
 }
 
-export_plugin!(PluginKind::Selection, create);
+export_plugin!(SelectionRule, create);
 
 #[cfg(test)]
 mod tests {
@@ -40,16 +36,23 @@ mod tests {
     fn ignores_values_and_follows_prior_over_visits() {
         // Scores with N = 9: 0.6*3/4 = 0.45, 0.3*3/1 = 0.9, 0.1*3/2 = 0.15.
         let children = [child(0.6, 3), child(0.3, 0), child(0.1, 1)];
-        assert_eq!(PuctPrior.select(RSlice::from_slice(&children), 9), 1);
+        assert_eq!(PuctPrior.select(&children, 9).unwrap(), 1);
         let children = [child(0.6, 1), child(0.3, 1), child(0.1, 1)];
-        assert_eq!(PuctPrior.select(RSlice::from_slice(&children), 3), 0);
+        assert_eq!(PuctPrior.select(&children, 3).unwrap(), 0);
+    }
+
+    #[test]
+    fn exact_ties_go_to_the_higher_prior_then_the_lower_index() {
+        // 0.2 * 2 / 1 = 0.4 = 0.4 * 2 / 2: the second child has the higher prior.
+        let children = [child(0.2, 0), child(0.4, 1), child(0.4, 1)];
+        assert_eq!(PuctPrior.select(&children, 4).unwrap(), 1);
     }
 
     #[test]
     fn visit_shares_approach_the_prior() {
         let mut children = [child(0.5, 1), child(0.3, 1), child(0.2, 1)];
         for n in 3..1000 {
-            let i = PuctPrior.select(RSlice::from_slice(&children), n) as usize;
+            let i = PuctPrior.select(&children, n).unwrap();
             children[i].visits += 1;
         }
         let shares: Vec<f64> = children.iter().map(|c| c.visits as f64 / 1000.0).collect();

@@ -1,22 +1,18 @@
-//! `puct-value`: value-augmented PUCT, as in the VLAPS reference code:
-//! `score_i = Q_i + c * psi_i * sqrt(N) / (1 + n_i)`, with `Q_i` the mean
-//! rollout return through child i (0 before its first visit).
+//! `puct-value`: value-augmented PUCT, `score_i = Q_i + c * psi_i * sqrt(N) / (1 + n_i)`,
+//! with `Q_i` the mean rollout return through child i measured from the parent
+//! (0 before its first visit). The VLAPS reference code uses c = 1.4 and takes
+//! Q from the child's own state; here c defaults to 1.0 (set `c = 1.4` to match).
 
-use abi_stable::sabi_trait::TD_Opaque;
-use abi_stable::std_types::RSlice;
 use serde::Deserialize;
-use vlaps_plugin_api::{
-    argmax, export_plugin, parse_plugin_config, ChildStats, PluginContext, PluginInstance, PluginKind, SelectionRule,
-    SelectionRule_TO,
-};
+use vlaps_plugin_api::{argmax, ensure, export_plugin, parse_plugin_config, ChildStats, PluginContext, Result, SelectionRule};
 
 pub struct PuctValue {
     pub c: f64,
 }
 
 impl SelectionRule for PuctValue {
-    fn select(&self, children: RSlice<'_, ChildStats>, parent_visits: u32) -> u32 {
-        argmax(children.iter().map(|c| c.mean_value() + self.c * c.exploration(parent_visits)))
+    fn select(&self, children: &[ChildStats], parent_visits: u32) -> Result<usize> {
+        Ok(argmax(children, children.iter().map(|c| c.mean_value() + self.c * c.exploration(parent_visits))))
     }
 }
 
@@ -32,15 +28,13 @@ fn default_c() -> f64 {
     1.0
 }
 
-fn create(context: &PluginContext) -> Result<PluginInstance, String> {
+fn create(context: &PluginContext) -> Result<PuctValue> {
     let config: Config = parse_plugin_config(&context.config_toml)?;
-    if !(config.c.is_finite() && config.c >= 0.0) {
-        return Err(format!("c must be a finite number >= 0, found {}", config.c));
-    }
-    Ok(PluginInstance::Selection(SelectionRule_TO::from_value(PuctValue { c: config.c }, TD_Opaque)))
+    ensure!(config.c.is_finite() && config.c >= 0.0, "c must be a finite number >= 0, found {}", config.c);
+    Ok(PuctValue { c: config.c })
 }
 
-export_plugin!(PluginKind::Selection, create);
+export_plugin!(SelectionRule, create);
 
 #[cfg(test)]
 mod tests {
@@ -53,14 +47,14 @@ mod tests {
             ChildStats { prior: 0.2, visits: 2, value_sum: 1.0 },
         ];
         // c = 1, N = 4: 0 + 0.8*2/3 = 0.533 vs 0.5 + 0.2*2/3 = 0.633.
-        assert_eq!(PuctValue { c: 1.0 }.select(RSlice::from_slice(&children), 4), 1);
+        assert_eq!(PuctValue { c: 1.0 }.select(&children, 4).unwrap(), 1);
         // c = 10: 5.33 vs 1.83; the prior wins.
-        assert_eq!(PuctValue { c: 10.0 }.select(RSlice::from_slice(&children), 4), 0);
+        assert_eq!(PuctValue { c: 10.0 }.select(&children, 4).unwrap(), 0);
     }
 
     #[test]
     fn rejects_a_negative_weight() {
-        let context = PluginContext { config_toml: "c = -1.0\n".into(), base_dir: ".".into() };
-        assert!(create(&context).err().unwrap().contains("c must be"));
+        let context = PluginContext { config_toml: "c = -1.0\n".into(), ..Default::default() };
+        assert!(create(&context).err().unwrap().to_string().contains("c must be"));
     }
 }

@@ -8,13 +8,8 @@
 //! `noise` and `drop_probability` it becomes an imperfect policy that fails
 //! alone, like a weak VLA; without them it is the demonstrator.
 
-use abi_stable::sabi_trait::TD_Opaque;
-use abi_stable::std_types::{RResult, RSlice, RStr, RString, RVec};
 use serde::Deserialize;
-use vlaps_plugin_api::{
-    export_plugin, parse_plugin_config, Observation, PluginContext, PluginInstance, PluginKind, Vla, VlaSpec,
-    Vla_TO,
-};
+use vlaps_plugin_api::{anyhow, ensure, export_plugin, parse_plugin_config, Observation, PluginContext, Result, Vla, VlaSpec};
 use vlaps_search::rng::Rng;
 
 #[derive(Debug, Clone, Deserialize)]
@@ -97,13 +92,13 @@ struct View {
 }
 
 impl ScriptedPickPlace {
-    pub fn new(config: Config) -> Result<Self, String> {
-        if config.chunk_len == 0 {
-            return Err("chunk_len must be at least 1".into());
-        }
-        if !(0.0..=1.0).contains(&config.drop_probability) {
-            return Err(format!("drop_probability must be in [0, 1], found {}", config.drop_probability));
-        }
+    pub fn new(config: Config) -> Result<Self> {
+        ensure!(config.chunk_len > 0, "chunk_len must be at least 1");
+        ensure!(
+            (0.0..=1.0).contains(&config.drop_probability),
+            "drop_probability must be in [0, 1], found {}",
+            config.drop_probability
+        );
         Ok(ScriptedPickPlace {
             object_key: format!("object_pos/{}", config.object),
             target_key: format!("object_pos/{}", config.target),
@@ -193,33 +188,25 @@ fn gaussian(rng: &mut Rng) -> f64 {
 }
 
 impl Vla for ScriptedPickPlace {
-    fn spec(&self) -> VlaSpec {
-        VlaSpec { chunk_len: self.config.chunk_len, action_dim: ACTION_DIM as u32, images: RVec::new() }
+    fn spec(&self) -> Result<VlaSpec> {
+        Ok(VlaSpec { chunk_len: self.config.chunk_len, action_dim: ACTION_DIM as u32, images: Vec::new() })
     }
 
-    fn predict(
-        &mut self,
-        observations: RSlice<'_, Observation>,
-        _instruction: RStr<'_>,
-        seed: u64,
-    ) -> RResult<RVec<f32>, RString> {
+    fn predict(&mut self, observations: &[Observation], _instruction: &str, seed: u64) -> Result<Vec<f32>> {
         let mut rng = Rng::new(seed);
         let mut out = Vec::with_capacity(observations.len() * self.config.chunk_len as usize * ACTION_DIM);
-        for observation in observations.iter() {
-            if let Err(e) = self.chunk(observation, &mut rng, &mut out) {
-                return RResult::RErr(e.into());
-            }
+        for observation in observations {
+            self.chunk(observation, &mut rng, &mut out).map_err(|e| anyhow!(e))?;
         }
-        RResult::ROk(out.into())
+        Ok(out)
     }
 }
 
-fn create(context: &PluginContext) -> Result<PluginInstance, String> {
-    let config: Config = parse_plugin_config(&context.config_toml)?;
-    Ok(PluginInstance::Vla(Vla_TO::from_value(ScriptedPickPlace::new(config)?, TD_Opaque)))
+fn create(context: &PluginContext) -> Result<ScriptedPickPlace> {
+    ScriptedPickPlace::new(parse_plugin_config(&context.config_toml)?)
 }
 
-export_plugin!(PluginKind::Vla, create);
+export_plugin!(Vla, create);
 
 #[cfg(test)]
 mod tests {
@@ -227,22 +214,21 @@ mod tests {
     use vlaps_plugin_api::NamedVector;
 
     fn observation(eef: [f32; 3], opening: f32, object: [f32; 3], target: [f32; 3]) -> Observation {
-        let v = |name: &str, values: Vec<f32>| NamedVector { name: name.into(), values: values.into() };
+        let v = |name: &str, values: Vec<f32>| NamedVector { name: name.into(), values };
         Observation {
-            images: RVec::new(),
+            images: Vec::new(),
             vectors: vec![
                 v("eef_pos", eef.to_vec()),
                 v("gripper_qpos", vec![opening / 2.0, -opening / 2.0]),
                 v("object_pos/cube", object.to_vec()),
                 v("object_pos/plate", target.to_vec()),
-            ]
-            .into(),
+            ],
         }
     }
 
     fn first_action(obs: &Observation) -> Vec<f32> {
         let mut expert = ScriptedPickPlace::new(parse_plugin_config("").unwrap()).unwrap();
-        let chunk = expert.predict(RSlice::from_slice(std::slice::from_ref(obs)), RStr::from_str(""), 0).unwrap();
+        let chunk = expert.predict(std::slice::from_ref(obs), "", 0).unwrap();
         assert_eq!(chunk.len(), 4 * 7);
         chunk[..7].to_vec()
     }
@@ -273,7 +259,7 @@ mod tests {
         // ...but held, so lifted, with a range that includes the can's width.
         let config = parse_plugin_config("held_opening = [0.01, 0.075]").unwrap();
         let mut expert = ScriptedPickPlace::new(config).unwrap();
-        let chunk = expert.predict(RSlice::from_slice(std::slice::from_ref(&obs)), RStr::from_str(""), 0).unwrap();
+        let chunk = expert.predict(std::slice::from_ref(&obs), "", 0).unwrap();
         assert!(chunk[2] > 0.0 && chunk[6] == 1.0, "{:?}", &chunk[..7]);
     }
 
@@ -281,7 +267,7 @@ mod tests {
     fn missing_object_vectors_are_named() {
         let mut expert = ScriptedPickPlace::new(parse_plugin_config("object = \"bowl\"").unwrap()).unwrap();
         let obs = observation([0.0; 3], 0.0, [0.0; 3], [0.0; 3]);
-        let err = expert.predict(RSlice::from_slice(&[obs]), RStr::from_str(""), 0).unwrap_err();
+        let err = expert.predict(&[obs], "", 0).unwrap_err().to_string();
         assert!(err.contains("object_pos/bowl"), "{err}");
     }
 }

@@ -5,7 +5,6 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use abi_stable::std_types::{RSlice, RStr};
 use vlaps_plugin_api::{parse_plugin_config, Image, NamedVector, Observation, Vla};
 use vlaps_plugin_torchscript::{Config, TorchVla};
 
@@ -15,7 +14,7 @@ fn main() {
         let config: Config =
             parse_plugin_config(&format!("model = \"configs/panda/policy/step_500/policy.pt\"\ncache = false\nthreads = {threads}")).unwrap();
         let mut vla = TorchVla::load(&config, &repo).unwrap();
-        let spec = vla.spec();
+        let spec = vla.spec().unwrap();
         let observation = |i: usize| Observation {
             images: spec
                 .images
@@ -30,7 +29,7 @@ fn main() {
         for batch in [1usize, 8, 32] {
             let observations: Vec<Observation> = (0..batch).map(observation).collect();
             let mut run = || {
-                vla.predict(RSlice::from_slice(&observations), RStr::from_str("put the red cube on the green plate"), 0).unwrap();
+                vla.predict(&observations, "put the red cube on the green plate", 0).unwrap();
             };
             run();
             let mut samples: Vec<f64> = (0..15)

@@ -25,14 +25,9 @@ use std::hash::{Hash, Hasher};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-use abi_stable::sabi_trait::TD_Opaque;
-use abi_stable::std_types::{RResult, RSlice, RStr, RString, RVec};
 use serde::Deserialize;
 use tch::{CModule, IValue, Kind, Tensor};
-use vlaps_plugin_api::{
-    export_plugin, parse_plugin_config, Counter, Observation, PluginContext, PluginInstance, PluginKind, Vla,
-    VlaSpec, Vla_TO,
-};
+use vlaps_plugin_api::{anyhow, export_plugin, parse_plugin_config, Counter, Observation, PluginContext, Vla, VlaSpec};
 use vlaps_search::Normalization;
 
 #[derive(Debug, Clone, Deserialize)]
@@ -263,24 +258,24 @@ fn first_line(text: &str) -> String {
 }
 
 impl Vla for TorchVla {
-    fn spec(&self) -> VlaSpec {
-        VlaSpec {
+    fn spec(&self) -> vlaps_plugin_api::Result<VlaSpec> {
+        Ok(VlaSpec {
             chunk_len: self.contract.chunk_len,
             action_dim: self.contract.action_dim,
-            images: self.contract.cameras.iter().map(|c| RString::from(c.name.as_str())).collect(),
-        }
+            images: self.contract.cameras.iter().map(|c| c.name.clone()).collect(),
+        })
     }
 
-    fn counters(&self) -> RVec<Counter> {
-        [("cache_hits", self.hits), ("cache_misses", self.misses), ("forward_calls", self.forwards)]
+    fn counters(&self) -> vlaps_plugin_api::Result<Vec<Counter>> {
+        Ok([("cache_hits", self.hits), ("cache_misses", self.misses), ("forward_calls", self.forwards)]
             .into_iter()
             .map(|(name, value)| Counter { name: name.into(), value })
-            .collect()
+            .collect())
     }
 
-    fn predict(&mut self, observations: RSlice<'_, Observation>, instruction: RStr<'_>, seed: u64) -> RResult<RVec<f32>, RString> {
+    fn predict(&mut self, observations: &[Observation], instruction: &str, seed: u64) -> vlaps_plugin_api::Result<Vec<f32>> {
         let chunk = (self.contract.chunk_len * self.contract.action_dim) as usize;
-        let keys: Vec<u64> = observations.iter().map(|o| Self::key(o, instruction.as_str())).collect();
+        let keys: Vec<u64> = observations.iter().map(|o| Self::key(o, instruction)).collect();
         let mut out = vec![0.0f32; observations.len() * chunk];
         let mut missing = Vec::new();
         for (i, key) in keys.iter().enumerate() {
@@ -295,10 +290,7 @@ impl Vla for TorchVla {
         if !missing.is_empty() {
             self.misses += missing.len() as u64;
             let batch: Vec<&Observation> = missing.iter().map(|&i| &observations[i]).collect();
-            let computed = match self.run(&batch, instruction.as_str(), seed) {
-                Ok(c) => c,
-                Err(e) => return RResult::RErr(format!("{}: {e}", self.model_path.display()).into()),
-            };
+            let computed = self.run(&batch, instruction, seed).map_err(|e| anyhow!("{}: {e}", self.model_path.display()))?;
             for (j, &i) in missing.iter().enumerate() {
                 let values = &computed[j * chunk..(j + 1) * chunk];
                 out[i * chunk..(i + 1) * chunk].copy_from_slice(values);
@@ -310,14 +302,13 @@ impl Vla for TorchVla {
                 }
             }
         }
-        RResult::ROk(out.into())
+        Ok(out)
     }
 }
 
-fn create(context: &PluginContext) -> Result<PluginInstance, String> {
+fn create(context: &PluginContext) -> vlaps_plugin_api::Result<TorchVla> {
     let config: Config = parse_plugin_config(&context.config_toml)?;
-    let vla = TorchVla::load(&config, Path::new(context.base_dir.as_str()))?;
-    Ok(PluginInstance::Vla(Vla_TO::from_value(vla, TD_Opaque)))
+    TorchVla::load(&config, &context.base_dir).map_err(|e| anyhow!(e))
 }
 
-export_plugin!(PluginKind::Vla, create);
+export_plugin!(Vla, create);

@@ -4,7 +4,6 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use abi_stable::std_types::{RSlice, RStr, RVec};
 use vlaps_plugin_api::{parse_plugin_config, Image, NamedVector, Observation, Vla};
 use vlaps_plugin_torchscript::{Config, TorchVla};
 
@@ -39,20 +38,20 @@ fn observation(brightness: u8, eef: [f32; 3]) -> Observation {
     }
 }
 
-fn predict(vla: &mut TorchVla, batch: &[Observation], instruction: &str) -> RVec<f32> {
-    vla.predict(RSlice::from_slice(batch), RStr::from_str(instruction), 0).unwrap()
+fn predict(vla: &mut TorchVla, batch: &[Observation], instruction: &str) -> Vec<f32> {
+    vla.predict(batch, instruction, 0).unwrap()
 }
 
 fn counter(vla: &TorchVla, name: &str) -> u64 {
-    vla.counters().iter().find(|c| c.name == name).map(|c| c.value).unwrap()
+    vla.counters().unwrap().iter().find(|c| c.name == name).map(|c| c.value).unwrap()
 }
 
 #[test]
 fn a_batch_is_one_forward_and_equals_single_predictions() {
     let mut vla = load("good", "cache = false").unwrap();
-    let spec = vla.spec();
+    let spec = vla.spec().unwrap();
     assert_eq!((spec.chunk_len, spec.action_dim), (4, 7));
-    assert_eq!(spec.images.as_slice(), &[abi_stable::std_types::RString::from("agentview")]);
+    assert_eq!(spec.images, vec!["agentview".to_string()]);
     let batch = [observation(10, [0.1, 0.2, 0.3]), observation(200, [-0.5, 0.0, 0.9]), observation(90, [0.0; 3])];
     let forwards = counter(&vla, "forward_calls");
     let together = predict(&mut vla, &batch, "pick up the cube");
@@ -102,11 +101,11 @@ fn contract_breaches_are_clear_errors() {
     let mut vla = load("good", "").unwrap();
     let mut small = observation(1, [0.0; 3]);
     small.images[0].height = 4;
-    let e = vla.predict(RSlice::from_slice(&[small]), RStr::from_str(""), 0).unwrap_err();
+    let e = vla.predict(&[small], "", 0).unwrap_err().to_string();
     assert!(e.contains("4x8") && e.contains("8x8"), "{e}");
     let mut blind = observation(1, [0.0; 3]);
-    blind.images = RVec::new();
-    let e = vla.predict(RSlice::from_slice(&[blind]), RStr::from_str(""), 0).unwrap_err();
+    blind.images = Vec::new();
+    let e = vla.predict(&[blind], "", 0).unwrap_err().to_string();
     assert!(e.contains("camera 'agentview'"), "{e}");
 }
 

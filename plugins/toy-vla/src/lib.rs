@@ -3,13 +3,8 @@
 //! goal and adds Gaussian noise to every action, so near hazards it often fails
 //! alone: the kind of slip VLAPS is meant to catch.
 
-use abi_stable::sabi_trait::TD_Opaque;
-use abi_stable::std_types::{RResult, RSlice, RStr, RString, RVec};
 use serde::Deserialize;
-use vlaps_plugin_api::{
-    export_plugin, parse_plugin_config, Observation, PluginContext, PluginInstance, PluginKind, Vla, VlaSpec,
-    Vla_TO,
-};
+use vlaps_plugin_api::{export_plugin, parse_plugin_config, ensure, Context, Observation, PluginContext, Result, Vla, VlaSpec};
 use vlaps_search::rng::Rng;
 
 #[derive(Debug, Clone, Deserialize)]
@@ -26,7 +21,23 @@ pub struct Config {
     /// Fault injection for tests: emit NaN actions.
     #[serde(default)]
     pub emit_nan: bool,
+    /// Fault injection for tests: `predict` panics, or never returns, on call
+    /// `at` (from 0) of one episode, which toy-world names in its observations.
+    pub panic_at_call: Option<Fault>,
+    pub hang_at_call: Option<Fault>,
 }
+
+/// One episode (task and initial state) and a call counted from its start.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Fault {
+    pub task: String,
+    pub init_state: u32,
+    pub at: u32,
+}
+
+/// What toy-world calls the vector that names its episode.
+const EPISODE_VECTOR_PREFIX: &str = "episode:";
 
 fn default_chunk_len() -> u32 {
     4
@@ -37,12 +48,20 @@ fn default_noise() -> f64 {
 
 pub struct ToyVla {
     config: Config,
+    /// The episode of the last call (task, initial state) and the calls made in it.
+    episode: Option<(String, u32)>,
+    calls_in_episode: u32,
 }
 
 impl ToyVla {
-    fn chunk(&self, observation: &Observation, rng: &mut Rng, out: &mut Vec<f32>) -> Result<(), String> {
+    pub fn new(config: Config) -> Result<Self> {
+        ensure!(config.chunk_len > 0, "chunk_len must be at least 1");
+        Ok(ToyVla { config, episode: None, calls_in_episode: 0 })
+    }
+
+    fn chunk(&self, observation: &Observation, rng: &mut Rng, out: &mut Vec<f32>) -> Result<()> {
         let vector = |name: &str| {
-            observation.vector(name).filter(|v| v.len() == 2).ok_or_else(|| {
+            observation.vector(name).filter(|v| v.len() == 2).with_context(|| {
                 format!("toy-vla needs the 2-D observation vector '{name}', which the world did not provide")
             })
         };
@@ -58,6 +77,31 @@ impl ToyVla {
         }
         Ok(())
     }
+
+    /// Counts calls per episode and fires the injected faults.
+    fn inject_faults(&mut self, observations: &[Observation]) {
+        let episode = observations.first().and_then(|o| {
+            let v = o.vectors.iter().find(|v| v.name.starts_with(EPISODE_VECTOR_PREFIX))?;
+            Some((v.name[EPISODE_VECTOR_PREFIX.len()..].to_string(), *v.values.first()? as u32))
+        });
+        if episode != self.episode {
+            self.episode = episode;
+            self.calls_in_episode = 0;
+        }
+        let call = self.calls_in_episode;
+        self.calls_in_episode += 1;
+        let strikes = |fault: &Option<Fault>| {
+            fault.as_ref().is_some_and(|f| f.at == call && self.episode == Some((f.task.clone(), f.init_state)))
+        };
+        if strikes(&self.config.panic_at_call) {
+            panic!("injected panic at call {call} of {:?}", self.episode);
+        }
+        if strikes(&self.config.hang_at_call) {
+            loop {
+                std::thread::sleep(std::time::Duration::from_secs(3600));
+            }
+        }
+    }
 }
 
 /// A standard normal sample (Box-Muller).
@@ -66,40 +110,26 @@ fn gaussian(rng: &mut Rng) -> f64 {
 }
 
 impl Vla for ToyVla {
-    fn spec(&self) -> VlaSpec {
-        VlaSpec {
-            chunk_len: self.config.chunk_len,
-            action_dim: 2,
-            images: self.config.images.iter().map(|s| RString::from(s.as_str())).collect(),
-        }
+    fn spec(&self) -> Result<VlaSpec> {
+        Ok(VlaSpec { chunk_len: self.config.chunk_len, action_dim: 2, images: self.config.images.clone() })
     }
 
-    fn predict(
-        &mut self,
-        observations: RSlice<'_, Observation>,
-        _instruction: RStr<'_>,
-        seed: u64,
-    ) -> RResult<RVec<f32>, RString> {
+    fn predict(&mut self, observations: &[Observation], _instruction: &str, seed: u64) -> Result<Vec<f32>> {
+        self.inject_faults(observations);
         let mut rng = Rng::new(seed);
         let mut out = Vec::with_capacity(observations.len() * self.config.chunk_len as usize * 2);
-        for observation in observations.iter() {
-            if let Err(e) = self.chunk(observation, &mut rng, &mut out) {
-                return RResult::RErr(e.into());
-            }
+        for observation in observations {
+            self.chunk(observation, &mut rng, &mut out)?;
         }
-        RResult::ROk(out.into())
+        Ok(out)
     }
 }
 
-fn create(context: &PluginContext) -> Result<PluginInstance, String> {
-    let config: Config = parse_plugin_config(&context.config_toml)?;
-    if config.chunk_len == 0 {
-        return Err("chunk_len must be at least 1".into());
-    }
-    Ok(PluginInstance::Vla(Vla_TO::from_value(ToyVla { config }, TD_Opaque)))
+fn create(context: &PluginContext) -> Result<ToyVla> {
+    ToyVla::new(parse_plugin_config(&context.config_toml)?)
 }
 
-export_plugin!(PluginKind::Vla, create);
+export_plugin!(Vla, create);
 
 #[cfg(test)]
 mod tests {
@@ -108,36 +138,56 @@ mod tests {
 
     fn observation(position: [f32; 2], goal: [f32; 2]) -> Observation {
         Observation {
-            images: RVec::new(),
+            images: Vec::new(),
             vectors: vec![
-                NamedVector { name: "agent_pos".into(), values: position.to_vec().into() },
-                NamedVector { name: "goal_pos".into(), values: goal.to_vec().into() },
-            ]
-            .into(),
+                NamedVector { name: "agent_pos".into(), values: position.to_vec() },
+                NamedVector { name: "goal_pos".into(), values: goal.to_vec() },
+            ],
         }
+    }
+
+    fn vla(config: &str) -> ToyVla {
+        ToyVla::new(parse_plugin_config(config).unwrap()).unwrap()
     }
 
     #[test]
     fn heads_for_the_goal_and_is_reproducible() {
-        let mut vla = ToyVla { config: parse_plugin_config("noise = 0.0").unwrap() };
+        let mut exact = vla("noise = 0.0");
         let batch = [observation([0.0, 0.0], [1.0, 0.0]), observation([0.0, 0.0], [0.0, -1.0])];
-        let out = vla.predict(RSlice::from_slice(&batch), RStr::from_str(""), 1).unwrap();
+        let out = exact.predict(&batch, "", 1).unwrap();
         assert_eq!(out.len(), 2 * 4 * 2);
         assert_eq!(&out[..2], &[1.0, 0.0]);
         assert_eq!(&out[8..10], &[0.0, -1.0]);
 
-        let mut noisy = ToyVla { config: parse_plugin_config("").unwrap() };
-        let a = noisy.predict(RSlice::from_slice(&batch), RStr::from_str(""), 5).unwrap();
-        let b = noisy.predict(RSlice::from_slice(&batch), RStr::from_str(""), 5).unwrap();
-        let c = noisy.predict(RSlice::from_slice(&batch), RStr::from_str(""), 6).unwrap();
+        let mut noisy = vla("");
+        let a = noisy.predict(&batch, "", 5).unwrap();
+        let b = noisy.predict(&batch, "", 5).unwrap();
+        let c = noisy.predict(&batch, "", 6).unwrap();
         assert_eq!(a, b);
         assert_ne!(a, c);
     }
 
     #[test]
     fn missing_vectors_are_an_error() {
-        let mut vla = ToyVla { config: parse_plugin_config("").unwrap() };
-        let err = vla.predict(RSlice::from_slice(&[Observation::default()]), RStr::from_str(""), 1).unwrap_err();
+        let err = vla("").predict(&[Observation::default()], "", 1).unwrap_err().to_string();
         assert!(err.contains("agent_pos"), "{err}");
+    }
+
+    #[test]
+    fn an_injected_panic_strikes_on_its_call_of_its_episode() {
+        let mut v = vla("panic_at_call = { task = \"pit\", init_state = 1, at = 2 }");
+        let in_episode = |task: &str, init: f32| {
+            let mut o = observation([0.0, 0.0], [1.0, 0.0]);
+            o.vectors.push(NamedVector { name: format!("episode:{task}"), values: vec![init] });
+            o
+        };
+        let (other, target) = (in_episode("pit", 0.0), in_episode("pit", 1.0));
+        for _ in 0..5 {
+            v.predict(std::slice::from_ref(&other), "", 0).unwrap();
+        }
+        v.predict(std::slice::from_ref(&target), "", 0).unwrap();
+        v.predict(std::slice::from_ref(&target), "", 0).unwrap();
+        let panic = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| v.predict(std::slice::from_ref(&target), "", 0)));
+        assert!(panic.is_err(), "call 2 of pit#1 panics");
     }
 }

@@ -7,12 +7,10 @@
 //! gets stuck, which is what makes search worth testing here, in microseconds
 //! per step and without MuJoCo.
 
-use abi_stable::sabi_trait::TD_Opaque;
-use abi_stable::std_types::{RResult, RSlice, RString, RVec};
 use serde::Deserialize;
 use vlaps_plugin_api::{
-    export_plugin, parse_plugin_config, Image, NamedVector, Observation, PluginContext, PluginInstance,
-    PluginKind, StepOutcome, TaskInfo, WorldInfo, WorldModel, WorldModelBox, WorldModel_TO,
+    bail, ensure, export_plugin, parse_plugin_config, CameraInfo, Context, Image, NamedVector, Observation, PluginContext,
+    Result, StepOutcome, TaskInfo, WorldInfo, WorldModel,
 };
 use vlaps_search::rng::Rng;
 
@@ -96,7 +94,26 @@ pub struct Config {
     pub image_size: u32,
     /// Fault injection for tests: the simulation "goes unstable" at this step of an episode.
     pub unstable_at_step: Option<u32>,
+    /// Fault injection for tests: `step` panics, aborts the process, or never
+    /// returns when a copy of the world reaches step `at` of one episode.
+    pub panic_at_step: Option<Fault>,
+    pub abort_at_step: Option<Fault>,
+    pub hang_at_step: Option<Fault>,
 }
+
+/// Where an injected fault strikes: one episode (task and initial state) and a
+/// step (for worlds) or call (for VLAs) counted from its start.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Fault {
+    pub task: String,
+    pub init_state: u32,
+    pub at: u32,
+}
+
+/// The observation vector that names the episode, `episode:<task>` = `[init_state]`,
+/// so that a fixture VLA can aim its faults at one episode too.
+pub const EPISODE_VECTOR_PREFIX: &str = "episode:";
 
 fn default_init_states() -> u32 {
     20
@@ -149,27 +166,27 @@ pub struct ToyWorld {
     config: Config,
     layouts: Vec<&'static Layout>,
     state: State,
+    /// The initial state of the current episode (forks share it).
+    init_state: u32,
 }
 
 impl ToyWorld {
-    pub fn new(config: Config) -> Result<Self, String> {
+    pub fn new(config: Config) -> Result<Self> {
         let layouts = match &config.tasks {
             None => LAYOUTS.iter().collect(),
             Some(names) => names
                 .iter()
                 .map(|name| {
-                    LAYOUTS.iter().find(|l| l.name == name).ok_or_else(|| {
+                    LAYOUTS.iter().find(|l| l.name == name).with_context(|| {
                         let known: Vec<_> = LAYOUTS.iter().map(|l| l.name).collect();
                         format!("unknown task '{name}' (toy-world has: {})", known.join(", "))
                     })
                 })
-                .collect::<Result<_, _>>()?,
+                .collect::<Result<_>>()?,
         };
-        if !(config.step_size > 0.0 && config.step_size < 1.0) {
-            return Err(format!("step_size must be in (0, 1), found {}", config.step_size));
-        }
+        ensure!(config.step_size > 0.0 && config.step_size < 1.0, "step_size must be in (0, 1), found {}", config.step_size);
         let state = State { task: 0, position: [0.0; 2], goal: [1.0; 2], steps: 0 };
-        let mut world = ToyWorld { config, layouts, state };
+        let mut world = ToyWorld { config, layouts, state, init_state: 0 };
         world.reset_to(0, 0)?;
         Ok(world)
     }
@@ -178,16 +195,17 @@ impl ToyWorld {
         self.layouts[self.state.task as usize]
     }
 
-    fn reset_to(&mut self, task: u32, init_state: u32) -> Result<(), String> {
-        let layout = *self.layouts.get(task as usize).ok_or_else(|| {
+    fn reset_to(&mut self, task: u32, init_state: u32) -> Result<()> {
+        let layout = *self.layouts.get(task as usize).with_context(|| {
             format!("task index {task} out of range (toy-world has {} tasks)", self.layouts.len())
         })?;
-        if init_state >= self.config.init_states {
-            return Err(format!(
-                "initial state {init_state} out of range (task '{}' has {})",
-                layout.name, self.config.init_states
-            ));
-        }
+        ensure!(
+            init_state < self.config.init_states,
+            "initial state {init_state} out of range (task '{}' has {})",
+            layout.name,
+            self.config.init_states
+        );
+        self.init_state = init_state;
         let mut rng = Rng::derive(init_state as u64, task as u64 + 1);
         let position = layout.starts.sample(&mut rng);
         let goal = layout.goals.sample(&mut rng);
@@ -233,105 +251,121 @@ impl ToyWorld {
                 pixels[(row * size + col) * 3..][..3].copy_from_slice(&rgb);
             }
         }
-        Image { name: CAMERA.into(), height: size as u32, width: size as u32, pixels: pixels.into() }
+        Image { name: CAMERA.into(), height: size as u32, width: size as u32, pixels }
+    }
+
+    fn strikes(&self, fault: &Option<Fault>) -> bool {
+        fault.as_ref().is_some_and(|f| {
+            f.task == self.layout().name && f.init_state == self.init_state && f.at == self.state.steps
+        })
+    }
+
+    /// The injected faults, checked before each action.
+    fn inject_faults(&self) {
+        let at = || format!("step {} of task {} initial state {}", self.state.steps, self.layout().name, self.init_state);
+        if self.strikes(&self.config.panic_at_step) {
+            panic!("injected panic at {}", at());
+        }
+        if self.strikes(&self.config.abort_at_step) {
+            eprintln!("toy-world: injected abort at {}", at());
+            std::process::abort();
+        }
+        if self.strikes(&self.config.hang_at_step) {
+            loop {
+                std::thread::sleep(std::time::Duration::from_secs(3600));
+            }
+        }
     }
 }
 
 impl WorldModel for ToyWorld {
-    fn info(&self) -> WorldInfo {
-        WorldInfo {
-            action_dim: 2,
-            tasks: self
-                .layouts
-                .iter()
-                .map(|l| TaskInfo {
-                    name: l.name.into(),
-                    instruction: l.instruction.into(),
-                    num_init_states: self.config.init_states,
-                    defaults: Default::default(),
-                    digest: RString::new(),
-                })
-                .collect(),
-        }
+    fn info(&self) -> Result<WorldInfo> {
+        let tasks = self
+            .layouts
+            .iter()
+            .map(|l| TaskInfo {
+                name: l.name.into(),
+                instruction: l.instruction.into(),
+                num_init_states: self.config.init_states,
+                ..TaskInfo::default()
+            })
+            .collect();
+        let size = self.config.image_size;
+        Ok(WorldInfo { action_dim: 2, tasks, cameras: vec![CameraInfo { name: CAMERA.into(), height: size, width: size }] })
     }
 
-    fn reset(&mut self, task: u32, init_state: u32) -> RResult<(), RString> {
-        self.reset_to(task, init_state).map_err(RString::from).into()
+    fn reset(&mut self, task: u32, init_state: u32) -> Result<()> {
+        self.reset_to(task, init_state)
     }
 
-    fn save_state(&self) -> RResult<RVec<u8>, RString> {
-        RResult::ROk(self.state.to_bytes().into())
+    fn save_state(&self) -> Result<Vec<u8>> {
+        Ok(self.state.to_bytes())
     }
 
-    fn restore_state(&mut self, state: RSlice<'_, u8>) -> RResult<(), RString> {
-        match State::from_bytes(&state) {
+    fn restore_state(&mut self, state: &[u8]) -> Result<()> {
+        match State::from_bytes(state) {
             Some(s) if (s.task as usize) < self.layouts.len() => {
                 self.state = s;
-                RResult::ROk(())
+                Ok(())
             }
-            _ => RResult::RErr(format!("not a toy-world state ({} bytes, expected {STATE_BYTES})", state.len()).into()),
+            _ => bail!("not a toy-world state ({} bytes, expected {STATE_BYTES})", state.len()),
         }
     }
 
-    fn step(&mut self, actions: RSlice<'_, f32>) -> RResult<StepOutcome, RString> {
-        if actions.len() % 2 != 0 {
-            return RResult::RErr(format!("{} values is not a whole number of 2-D actions", actions.len()).into());
-        }
+    fn step(&mut self, actions: &[f32]) -> Result<StepOutcome> {
+        ensure!(actions.len() % 2 == 0, "{} values is not a whole number of 2-D actions", actions.len());
         let mut executed = 0;
         for action in actions.chunks_exact(2) {
+            self.inject_faults();
             if self.config.unstable_at_step == Some(self.state.steps) {
-                return RResult::ROk(StepOutcome::failed(
-                    format!("simulation unstable: position became NaN at step {}", self.state.steps),
-                    executed,
-                ));
+                let reason = format!("simulation unstable: position became NaN at step {}", self.state.steps);
+                return Ok(StepOutcome::failed(reason, executed));
             }
             self.apply(action);
             executed += 1;
             let p = self.state.position;
             if self.layout().pits.iter().any(|pit| pit.contains(p)) {
-                return RResult::ROk(StepOutcome::failed("fell into a pit", executed));
+                return Ok(StepOutcome::failed("fell into a pit", executed));
             }
             let to_goal = ((p[0] - self.state.goal[0]).powi(2) + (p[1] - self.state.goal[1]).powi(2)).sqrt();
             if to_goal < GOAL_RADIUS {
-                return RResult::ROk(StepOutcome::succeeded(executed));
+                return Ok(StepOutcome::succeeded(executed));
             }
         }
-        RResult::ROk(StepOutcome::ongoing(executed))
+        Ok(StepOutcome::ongoing(executed))
     }
 
-    fn observe(&mut self, images: RSlice<'_, RString>) -> RResult<Observation, RString> {
+    fn observe(&mut self, images: &[String]) -> Result<Observation> {
+        let vector = |name: String, values: Vec<f32>| NamedVector { name, values };
         let mut observation = Observation {
-            images: RVec::new(),
+            images: Vec::new(),
             vectors: vec![
-                NamedVector { name: "agent_pos".into(), values: self.state.position.map(|v| v as f32).to_vec().into() },
-                NamedVector { name: "goal_pos".into(), values: self.state.goal.map(|v| v as f32).to_vec().into() },
-            ]
-            .into(),
+                vector("agent_pos".into(), self.state.position.map(|v| v as f32).to_vec()),
+                vector("goal_pos".into(), self.state.goal.map(|v| v as f32).to_vec()),
+                vector(format!("{EPISODE_VECTOR_PREFIX}{}", self.layout().name), vec![self.init_state as f32]),
+            ],
         };
-        for name in images.iter() {
-            if name != CAMERA {
-                return RResult::RErr(format!("toy-world has no camera '{name}' (it has: {CAMERA})").into());
-            }
+        for name in images {
+            ensure!(name == CAMERA, "toy-world has no camera '{name}' (it has: {CAMERA})");
             observation.images.push(self.render());
         }
-        RResult::ROk(observation)
+        Ok(observation)
     }
 
-    fn instruction(&self) -> RString {
-        self.layout().instruction.into()
+    fn instruction(&self) -> Result<String> {
+        Ok(self.layout().instruction.into())
     }
 
-    fn fork(&self) -> RResult<WorldModelBox, RString> {
-        RResult::ROk(WorldModel_TO::from_value(self.clone(), TD_Opaque))
+    fn fork(&self) -> Result<Box<dyn WorldModel>> {
+        Ok(Box::new(self.clone()))
     }
 }
 
-fn create(context: &PluginContext) -> Result<PluginInstance, String> {
-    let config: Config = parse_plugin_config(&context.config_toml)?;
-    Ok(PluginInstance::WorldModel(WorldModel_TO::from_value(ToyWorld::new(config)?, TD_Opaque)))
+fn create(context: &PluginContext) -> Result<ToyWorld> {
+    ToyWorld::new(parse_plugin_config(&context.config_toml)?)
 }
 
-export_plugin!(PluginKind::WorldModel, create);
+export_plugin!(WorldModel, create);
 
 #[cfg(test)]
 mod tests {
@@ -345,7 +379,7 @@ mod tests {
     fn walls_block_and_are_slid_along() {
         let mut w = world("tasks = [\"wall\"]");
         w.state.position = [0.43, 0.3];
-        w.step(RSlice::from_slice(&[1.0, 1.0])).unwrap();
+        w.step(&[1.0, 1.0]).unwrap();
         // x is blocked by the wall at 0.45; y still moves.
         assert_eq!(w.state.position[0], 0.43);
         assert!((w.state.position[1] - 0.33).abs() < 1e-12);
@@ -357,10 +391,10 @@ mod tests {
         w.reset_to(1, 3).unwrap();
         let saved = w.save_state().unwrap();
         let actions = [0.3f32, -0.2, 0.9, 0.1, -0.4, 0.8];
-        w.step(RSlice::from_slice(&actions)).unwrap();
+        w.step(&actions).unwrap();
         let after = w.state;
-        w.restore_state(saved.as_rslice()).unwrap();
-        w.step(RSlice::from_slice(&actions)).unwrap();
+        w.restore_state(&saved).unwrap();
+        w.step(&actions).unwrap();
         assert_eq!(w.state, after);
         let mut other = world("");
         other.reset_to(1, 3).unwrap();
@@ -371,35 +405,53 @@ mod tests {
     fn pit_fails_goal_succeeds_fault_reports() {
         let mut w = world("tasks = [\"pit\"]");
         w.state.position = [0.29, 0.5];
-        let outcome = w.step(RSlice::from_slice(&[1.0, 0.0, 1.0, 0.0])).unwrap();
+        let outcome = w.step(&[1.0, 0.0, 1.0, 0.0]).unwrap();
         assert!(outcome.terminal && !outcome.success && outcome.steps_executed == 1);
-        assert_eq!(outcome.failure.into_option().unwrap(), "fell into a pit");
+        assert_eq!(outcome.failure.unwrap(), "fell into a pit");
 
         w.state.position = [w.state.goal[0] - 0.06, w.state.goal[1]];
-        let outcome = w.step(RSlice::from_slice(&[1.0, 0.0, 1.0, 0.0])).unwrap();
+        let outcome = w.step(&[1.0, 0.0, 1.0, 0.0]).unwrap();
         assert!(outcome.success && outcome.reward == 1.0 && outcome.steps_executed == 1);
 
         let mut w = world("unstable_at_step = 2");
-        let outcome = w.step(RSlice::from_slice(&[0.0; 8])).unwrap();
+        let outcome = w.step(&[0.0; 8]).unwrap();
         assert_eq!(outcome.steps_executed, 2);
-        assert!(outcome.failure.into_option().unwrap().contains("unstable"));
+        assert!(outcome.failure.unwrap().contains("unstable"));
     }
 
     #[test]
-    fn renders_only_known_cameras() {
+    fn an_injected_panic_strikes_only_its_episode_and_step() {
+        let mut w = world("panic_at_step = { task = \"pit\", init_state = 2, at = 3 }");
+        w.reset(1, 1).unwrap();
+        w.step(&[0.0; 10]).unwrap();
+        w.reset(0, 2).unwrap();
+        w.step(&[0.0; 10]).unwrap();
+        w.reset(1, 2).unwrap();
+        w.step(&[0.0; 6]).unwrap();
+        let panic = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| w.step(&[0.0; 2]))).unwrap_err();
+        let message = vlaps_plugin_api::abi::panic_message(&*panic);
+        assert_eq!(message, "injected panic at step 3 of task pit initial state 2");
+    }
+
+    #[test]
+    fn renders_only_known_cameras_and_lists_them() {
         let mut w = world("image_size = 16");
-        let obs = w.observe(RSlice::from_slice(&["top".into()])).unwrap();
+        let obs = w.observe(&["top".into()]).unwrap();
         assert_eq!(obs.images[0].pixels.len(), 16 * 16 * 3);
         assert_eq!(obs.vector("agent_pos").unwrap().len(), 2);
-        let err = w.observe(RSlice::from_slice(&["wrist".into()])).unwrap_err();
+        assert_eq!(obs.vector("episode:corridor").unwrap(), &[0.0]);
+        let err = w.observe(&["wrist".into()]).unwrap_err().to_string();
         assert!(err.contains("no camera 'wrist'"));
+        assert_eq!(w.info().unwrap().cameras, vec![CameraInfo { name: "top".into(), height: 16, width: 16 }]);
     }
 
     #[test]
     fn bad_config_is_reported() {
-        let err = ToyWorld::new(parse_plugin_config("tasks = [\"maze\"]").unwrap()).unwrap_err();
+        let err = ToyWorld::new(parse_plugin_config("tasks = [\"maze\"]").unwrap()).unwrap_err().to_string();
         assert!(err.contains("unknown task 'maze'"), "{err}");
-        let err = parse_plugin_config::<Config>("step = 1").unwrap_err();
+        let err = parse_plugin_config::<Config>("step = 1").unwrap_err().to_string();
         assert!(err.contains("unknown field `step`"), "{err}");
+        let err = parse_plugin_config::<Config>("hang_at_step = { task = \"pit\", at = 1 }").unwrap_err().to_string();
+        assert!(err.contains("missing field `init_state`"), "{err}");
     }
 }

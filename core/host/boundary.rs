@@ -1,0 +1,161 @@
+//! The host's side of the plugin boundary: loaded plugin objects behind the
+//! plain traits the search core drives. Every call is timed by the worker's
+//! [`CallWatch`], so a watchdog can name a plugin that stopped answering, and
+//! every error names the plugin and the method.
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Result};
+use vlaps_plugin_api::abi::abi_stable::std_types::{RResult, RSlice, RStr, RString, RVec};
+use vlaps_plugin_api::abi::{
+    plain_counters, AbiChunkDistanceBox, AbiObservation, AbiSelectionRuleBox, AbiVlaBox, AbiWorldModelBox,
+};
+use vlaps_plugin_api::{
+    ChildStats, ChunkDistance, ChunkShape, Counter, Observation, SelectionRule, StepOutcome, Vla, VlaSpec, WorldInfo,
+    WorldModel,
+};
+
+use crate::plugins::PluginRecord;
+
+/// A plugin call under way on one worker thread.
+#[derive(Debug, Clone)]
+pub struct OpenCall {
+    pub plugin: Arc<PluginRecord>,
+    pub method: &'static str,
+    pub deadline: Instant,
+    pub timeout: Duration,
+}
+
+impl OpenCall {
+    pub fn describe_timeout(&self) -> String {
+        format!(
+            "{}, method `{}`: no answer within {} s ([{}] timeout_s); the call was abandoned",
+            self.plugin.describe(),
+            self.method,
+            self.timeout.as_secs_f64(),
+            self.plugin.section
+        )
+    }
+}
+
+/// What one worker is calling, if anything; read by the watchdog.
+#[derive(Debug, Default)]
+pub struct CallWatch {
+    open: Mutex<Option<OpenCall>>,
+}
+
+impl CallWatch {
+    /// The open call, if it has run past its deadline.
+    pub fn overdue(&self, now: Instant) -> Option<OpenCall> {
+        self.open.lock().unwrap_or_else(|e| e.into_inner()).clone().filter(|call| now >= call.deadline)
+    }
+
+    fn set(&self, call: Option<OpenCall>) {
+        *self.open.lock().unwrap_or_else(|e| e.into_inner()) = call;
+    }
+}
+
+/// Who a plugin object is, and the watch its calls report to.
+#[derive(Clone)]
+pub struct Boundary {
+    pub plugin: Arc<PluginRecord>,
+    pub timeout: Option<Duration>,
+    pub watch: Arc<CallWatch>,
+}
+
+impl Boundary {
+    fn call<T>(&self, method: &'static str, f: impl FnOnce() -> RResult<T, RString>) -> Result<T> {
+        if let Some(timeout) = self.timeout {
+            self.watch.set(Some(OpenCall { plugin: self.plugin.clone(), method, deadline: Instant::now() + timeout, timeout }));
+        }
+        let result = f();
+        if self.timeout.is_some() {
+            self.watch.set(None);
+        }
+        result.into_result().map_err(|message| anyhow!("{}, method `{method}`: {message}", self.plugin.describe()))
+    }
+}
+
+pub struct HostWorld {
+    pub inner: AbiWorldModelBox,
+    pub boundary: Boundary,
+}
+
+impl WorldModel for HostWorld {
+    fn info(&self) -> Result<WorldInfo> {
+        self.boundary.call("info", || self.inner.info()).map(Into::into)
+    }
+    fn reset(&mut self, task: u32, init_state: u32) -> Result<()> {
+        let inner = &mut self.inner;
+        self.boundary.call("reset", || inner.reset(task, init_state))
+    }
+    fn save_state(&self) -> Result<Vec<u8>> {
+        self.boundary.call("save_state", || self.inner.save_state()).map(RVec::into_vec)
+    }
+    fn restore_state(&mut self, state: &[u8]) -> Result<()> {
+        let inner = &mut self.inner;
+        self.boundary.call("restore_state", || inner.restore_state(RSlice::from_slice(state)))
+    }
+    fn step(&mut self, actions: &[f32]) -> Result<StepOutcome> {
+        let inner = &mut self.inner;
+        self.boundary.call("step", || inner.step(RSlice::from_slice(actions))).map(Into::into)
+    }
+    fn observe(&mut self, images: &[String]) -> Result<vlaps_plugin_api::Observation> {
+        let names: Vec<RString> = images.iter().map(|s| RString::from(s.as_str())).collect();
+        let inner = &mut self.inner;
+        self.boundary.call("observe", || inner.observe(RSlice::from_slice(&names))).map(|o| Observation::from(&o))
+    }
+    fn instruction(&self) -> Result<String> {
+        self.boundary.call("instruction", || self.inner.instruction()).map(RString::into_string)
+    }
+    fn fork(&self) -> Result<Box<dyn WorldModel>> {
+        let inner = self.boundary.call("fork", || self.inner.fork())?;
+        Ok(Box::new(HostWorld { inner, boundary: self.boundary.clone() }))
+    }
+}
+
+pub struct HostVla {
+    pub inner: AbiVlaBox,
+    pub boundary: Boundary,
+}
+
+impl Vla for HostVla {
+    fn spec(&self) -> Result<VlaSpec> {
+        self.boundary.call("spec", || self.inner.spec()).map(Into::into)
+    }
+    fn counters(&self) -> Result<Vec<Counter>> {
+        self.boundary.call("counters", || self.inner.counters()).map(plain_counters)
+    }
+    fn predict(&mut self, observations: &[Observation], instruction: &str, seed: u64) -> Result<Vec<f32>> {
+        let batch: Vec<AbiObservation> = observations.iter().map(AbiObservation::from).collect();
+        let inner = &mut self.inner;
+        self.boundary
+            .call("predict", || inner.predict(RSlice::from_slice(&batch), RStr::from_str(instruction), seed))
+            .map(RVec::into_vec)
+    }
+}
+
+pub struct HostDistance {
+    pub inner: AbiChunkDistanceBox,
+    pub boundary: Boundary,
+}
+
+impl ChunkDistance for HostDistance {
+    fn distances(&self, query: &[f32], chunks: &[f32], shape: ChunkShape) -> Result<Vec<f64>> {
+        self.boundary
+            .call("distances", || self.inner.distances(RSlice::from_slice(query), RSlice::from_slice(chunks), shape))
+            .map(RVec::into_vec)
+    }
+}
+
+pub struct HostSelection {
+    pub inner: AbiSelectionRuleBox,
+    pub boundary: Boundary,
+}
+
+impl SelectionRule for HostSelection {
+    fn select(&self, children: &[ChildStats], parent_visits: u32) -> Result<usize> {
+        self.boundary.call("select", || self.inner.select(RSlice::from_slice(children), parent_visits)).map(|i| i as usize)
+    }
+}
