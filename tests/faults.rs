@@ -1,0 +1,184 @@
+//! A host that survives its plugins: faults injected into the toy fixtures, each
+//! aimed at one episode (vla_only, corridor, initial state 3: the 4th of the
+//! plan), so that each test knows which episodes must be kept.
+
+mod common;
+
+use std::collections::BTreeSet;
+use std::path::Path;
+
+use common::{host, repo, scratch, toy_config, Output};
+
+/// The toy experiment cut to six VLA-only episodes of one task.
+fn run(out: &Path, extra: &[&str]) -> Output {
+    let out = out.to_str().unwrap().to_string();
+    let mut args = vec![
+        "--config".to_string(),
+        toy_config(),
+        "--out".into(),
+        out,
+        "--quiet".into(),
+        "--set".into(),
+        "experiment.modes=[\"vla_only\"]".into(),
+        "--set".into(),
+        "experiment.tasks=[\"corridor\"]".into(),
+        "--set".into(),
+        "experiment.init_states=\"0..6\"".into(),
+    ];
+    for e in extra {
+        args.push("--set".into());
+        args.push(e.to_string());
+    }
+    host(&args.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// The initial states of the episodes in `episodes.jsonl`, and of those with an error.
+fn kept(out: &Path) -> (BTreeSet<u64>, BTreeSet<u64>) {
+    let text = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap_or_default();
+    let records: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let all = records.iter().map(|r| r["init_state"].as_u64().unwrap()).collect();
+    let errored = records.iter().filter(|r| r["error"].is_string()).map(|r| r["init_state"].as_u64().unwrap()).collect();
+    (all, errored)
+}
+
+const TARGET: &str = "{ task = \"corridor\", init_state = 3, at = 2 }";
+const EPISODE: &str = "episode vla_only task \"corridor\" init state 3 seed 0";
+
+fn assert_names(output: &Output, needles: &[&str]) {
+    for needle in needles {
+        assert!(output.stderr.contains(needle), "missing {needle:?} in:\n{}", output.stderr);
+    }
+}
+
+#[test]
+fn a_panic_in_a_world_stops_the_run_the_same_way_every_time() {
+    let mut kept_sets = Vec::new();
+    for attempt in 0..3 {
+        let out = scratch(&format!("faults-panic-{attempt}"));
+        let result = run(&out, &["experiment.workers=2", &format!("world.config.panic_at_step={TARGET}")]);
+        assert_eq!(result.code, 1, "{}", result.stderr);
+        assert_names(
+            &result,
+            &[EPISODE, "plugin vlaps-plugin-toy-world", "method `step`", "panicked: injected panic at step 2", "the same command resumes it"],
+        );
+        assert!(!out.join("summary.json").exists(), "a stopped run writes no summary");
+        kept_sets.push(kept(&out).0);
+    }
+    // Every episode before the failed one is kept, none after it, whatever the timing.
+    assert_eq!(kept_sets, vec![BTreeSet::from([0, 1, 2]); 3]);
+}
+
+#[test]
+fn a_panic_in_a_vla_is_recorded_and_the_run_goes_on_with_continue() {
+    let out = scratch("faults-vla-continue");
+    let fault = [
+        "experiment.on_episode_error=\"continue\"",
+        "experiment.workers=2",
+        "vla.config.panic_at_call={ task = \"corridor\", init_state = 3, at = 1 }",
+    ];
+    let result = run(&out, &fault);
+    assert_eq!(result.code, 1, "{}", result.stderr);
+    assert_names(&result, &["1 episodes ended with a plugin error"]);
+    assert_eq!(kept(&out), (BTreeSet::from([0, 1, 2, 3, 4, 5]), BTreeSet::from([3])));
+    let records = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
+    let failed: serde_json::Value = records.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()).find(|r| r["error"].is_string()).unwrap();
+    let error = failed["error"].as_str().unwrap();
+    for needle in [EPISODE, "plugin vlaps-plugin-toy-vla", "method `predict`", "panicked: injected panic at call 1"] {
+        assert!(error.contains(needle), "missing {needle:?} in {error}");
+    }
+    let summary = common::summary(&out);
+    assert_eq!(summary["modes"]["vla_only"]["episodes"], 5, "{summary}");
+    assert_eq!(summary["modes"]["vla_only"]["errors"], 1, "{summary}");
+    // A resumed run tries the errored episode again (here it fails the same way).
+    let again = run(&out, &fault);
+    assert_eq!(again.code, 1);
+    let lines = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap().lines().count();
+    assert_eq!(lines, 7, "only the errored episode ran again");
+}
+
+#[test]
+fn a_plugin_that_aborts_the_process_loses_no_finished_episode() {
+    let out = scratch("faults-abort");
+    let result = run(&out, &["experiment.workers=1", &format!("world.config.abort_at_step={TARGET}")]);
+    assert!(![0, 1, 2].contains(&result.code), "the abort ends the process by signal: {}", result.code);
+    assert_names(&result, &["injected abort at step 2 of task corridor initial state 3"]);
+    assert_eq!(kept(&out).0, BTreeSet::from([0, 1, 2]));
+}
+
+#[test]
+fn a_hung_plugin_is_abandoned_after_its_timeout() {
+    let out = scratch("faults-hang-world");
+    let result = run(&out, &["experiment.workers=2", "world.timeout_s=1", &format!("world.config.hang_at_step={TARGET}")]);
+    assert_eq!(result.code, 1, "{}", result.stderr);
+    assert_names(&result, &[EPISODE, "plugin vlaps-plugin-toy-world", "method `step`", "no answer within 1 s ([world] timeout_s)"]);
+    assert_eq!(kept(&out).0, BTreeSet::from([0, 1, 2]));
+
+    // With continue, the hung episode is recorded and a new worker takes its place.
+    let out = scratch("faults-hang-vla");
+    let hang = ["experiment.workers=1", "experiment.on_episode_error=\"continue\"", "vla.timeout_s=1", "vla.config.hang_at_call={ task = \"corridor\", init_state = 3, at = 0 }"];
+    let result = run(&out, &hang);
+    assert_eq!(result.code, 1, "{}", result.stderr);
+    assert_eq!(kept(&out), (BTreeSet::from([0, 1, 2, 3, 4, 5]), BTreeSet::from([3])));
+    assert!(std::fs::read_to_string(out.join("episodes.jsonl")).unwrap().contains("method `predict`: no answer within 1 s"));
+}
+
+#[test]
+fn resuming_with_a_changed_plugin_library_is_refused() {
+    let out = scratch("faults-changed-plugin");
+    let library = out.join("libmy_vla.so");
+    let built = ["target/debug/libvlaps_plugin_toy_vla.so", "target/debug/deps/libvlaps_plugin_toy_vla.so"]
+        .iter()
+        .map(|p| repo().join(p))
+        .filter(|p| p.exists())
+        .max_by_key(|p| p.metadata().unwrap().modified().unwrap())
+        .expect("toy-vla is built");
+    std::fs::copy(built, &library).unwrap();
+    let plugin = format!("vla.plugin={}", library.display());
+    let first = run(&out.join("run"), &[&plugin]);
+    assert_eq!(first.code, 0, "{}", first.stderr);
+    let run_json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run/run.json")).unwrap()).unwrap();
+    let sha = run_json["variants"][0]["plugins"][1]["sha256"].as_str().unwrap().to_string();
+    assert_eq!(sha.len(), 64);
+
+    // The same version, rebuilt with other bytes.
+    let mut bytes = std::fs::read(&library).unwrap();
+    bytes.extend_from_slice(b"rebuilt");
+    std::fs::write(&library, bytes).unwrap();
+    let refused = run(&out.join("run"), &[&plugin]);
+    assert_eq!(refused.code, 2, "{}", refused.stderr);
+    assert_names(&refused, &["plugin vlaps-plugin-toy-vla", "changed since this run started", &sha[..12], "--allow-changed-plugins"]);
+    let allowed = host(&[
+        "--config", &toy_config(), "--out", out.join("run").to_str().unwrap(), "--allow-changed-plugins",
+        "--set", "experiment.modes=[\"vla_only\"]", "--set", "experiment.tasks=[\"corridor\"]",
+        "--set", "experiment.init_states=\"0..6\"", "--set", &plugin,
+    ]);
+    assert_eq!(allowed.code, 0, "{}", allowed.stderr);
+    assert_names(&allowed, &["warning: resuming with a changed plugin vlaps-plugin-toy-vla", "resuming: 6 of 6"]);
+}
+
+#[test]
+fn an_interrupted_run_exits_130_and_keeps_its_episodes() {
+    let out = scratch("faults-interrupt");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_vlaps-host"))
+        .args(["--config", &toy_config(), "--out", out.to_str().unwrap(), "--quiet"])
+        .args(["--set", "experiment.workers=1", "--set", "experiment.init_states=\"0..20\""])
+        .current_dir(repo())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait for the first finished episode, then interrupt.
+    let episodes = out.join("episodes.jsonl");
+    let start = std::time::Instant::now();
+    while std::fs::read_to_string(&episodes).map_or(true, |t| t.lines().count() < 2) {
+        assert!(start.elapsed().as_secs() < 60, "no episode finished within 60 s");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let status = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(status.success());
+    let output = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(130), "{stderr}");
+    assert!(stderr.contains("interrupted") && stderr.contains("the same command resumes the run"), "{stderr}");
+    let kept = std::fs::read_to_string(&episodes).unwrap().lines().count();
+    assert!(kept >= 2 && kept < 80, "{kept} episodes kept");
+}
