@@ -86,6 +86,15 @@ fn run_time_errors_stop_the_run_and_keep_finished_episodes() {
 }
 
 #[test]
+fn a_vla_reading_a_camera_the_world_lacks_is_refused_by_check() {
+    expect_error(
+        &["check", "--config", &toy_config(), "--set", "vla.config.images=[\"top\", \"wrist\"]"],
+        2,
+        &["toy.toml", "the VLA (vlaps-plugin-toy-vla) reads camera 'wrist'", "does not render (it offers: top)"],
+    );
+}
+
+#[test]
 fn library_errors_name_the_file_and_the_shapes() {
     let config = toy_config();
     expect_error(

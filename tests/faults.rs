@@ -159,18 +159,19 @@ fn resuming_with_a_changed_plugin_library_is_refused() {
 #[test]
 fn an_interrupted_run_exits_130_and_keeps_its_episodes() {
     let out = scratch("faults-interrupt");
+    // The VLA hangs in the 6th episode, so the run is surely still going when interrupted.
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_vlaps-host"))
         .args(["--config", &toy_config(), "--out", out.to_str().unwrap(), "--quiet"])
-        .args(["--set", "experiment.workers=1", "--set", "experiment.init_states=\"0..20\""])
+        .args(["--set", "experiment.workers=1", "--set", "experiment.modes=[\"vla_only\"]", "--set", "experiment.tasks=[\"corridor\"]"])
+        .args(["--set", "vla.config.hang_at_call={ task = \"corridor\", init_state = 5, at = 0 }"])
         .current_dir(repo())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    // Wait for the first finished episode, then interrupt.
     let episodes = out.join("episodes.jsonl");
     let start = std::time::Instant::now();
-    while std::fs::read_to_string(&episodes).map_or(true, |t| t.lines().count() < 2) {
-        assert!(start.elapsed().as_secs() < 60, "no episode finished within 60 s");
+    while std::fs::read_to_string(&episodes).map_or(true, |t| t.lines().count() < 5) {
+        assert!(start.elapsed().as_secs() < 60, "five episodes did not finish within 60 s");
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
     let status = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
@@ -178,7 +179,6 @@ fn an_interrupted_run_exits_130_and_keeps_its_episodes() {
     let output = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert_eq!(output.status.code(), Some(130), "{stderr}");
-    assert!(stderr.contains("interrupted") && stderr.contains("the same command resumes the run"), "{stderr}");
-    let kept = std::fs::read_to_string(&episodes).unwrap().lines().count();
-    assert!(kept >= 2 && kept < 80, "{kept} episodes kept");
+    assert!(stderr.contains("interrupted: 5 finished episodes are kept") && stderr.contains("the same command resumes the run"), "{stderr}");
+    assert_eq!(kept(&out).0, BTreeSet::from([0, 1, 2, 3, 4]));
 }

@@ -330,6 +330,9 @@ fn supervise(shared: &Arc<Shared>, workers: usize) -> bool {
     }
     loop {
         std::thread::sleep(WATCH_PERIOD);
+        if shared.sink().workers.values().all(|w| matches!(w, Worker::Done | Worker::Abandoned)) {
+            return false;
+        }
         if INTERRUPTED.load(Ordering::SeqCst) {
             let mut sink = shared.sink();
             sink.workers.values_mut().filter(|w| **w != Worker::Done).for_each(|w| *w = Worker::Abandoned);
@@ -347,9 +350,6 @@ fn supervise(shared: &Arc<Shared>, workers: usize) -> bool {
         }
         for _ in 0..replacements {
             spawn(&mut watches);
-        }
-        if shared.sink().workers.values().all(|w| matches!(w, Worker::Done | Worker::Abandoned)) {
-            return false;
         }
     }
 }

@@ -22,11 +22,15 @@ impl Problems {
 }
 
 pub fn validate(layered: &Layered, source: &Path) -> Result<ExperimentConfig, ConfigError> {
-    let raw: RawConfig = layered.table.clone().try_into().map_err(|e: toml::de::Error| ConfigError {
-        path: source.to_path_buf(),
-        kind: ErrorKind::Schema,
-        message: format!("after merging extends and overrides: {}", e.message().trim()),
-    })?;
+    // Each file was checked with its lines already; what fails here came from
+    // merging or an override, so the message names the key by its path.
+    let raw: RawConfig = serde_path_to_error::deserialize(toml::Value::Table(layered.table.clone())).map_err(
+        |e: serde_path_to_error::Error<toml::de::Error>| ConfigError {
+            path: source.to_path_buf(),
+            kind: ErrorKind::Schema,
+            message: format!("after merging extends and overrides: {}: {}", e.path(), e.inner().message().trim()),
+        },
+    )?;
     let mut problems = Problems(Vec::new());
     let config = build(raw, layered, source, &mut problems);
     match (config, problems.0.is_empty()) {

@@ -23,12 +23,23 @@ pub enum Normalization {
 }
 
 impl Normalization {
-    fn dims(&self) -> Option<usize> {
-        match self {
-            Normalization::Identity => None,
-            Normalization::Bounds { low, high } => Some(low.len().max(high.len())),
-            Normalization::ZScore { mean, std } => Some(mean.len().max(std.len())),
+    /// Checks that the stats have one finite value per action dimension each,
+    /// so that `normalize` and `denormalize` never index past them.
+    pub fn check(&self, action_dim: usize) -> Result<(), String> {
+        let (names, columns) = match self {
+            Normalization::Identity => return Ok(()),
+            Normalization::Bounds { low, high } => (["low", "high"], [low, high]),
+            Normalization::ZScore { mean, std } => (["mean", "std"], [mean, std]),
+        };
+        for (name, values) in names.iter().zip(columns) {
+            if values.len() != action_dim {
+                return Err(format!("normalization `{name}` has {} values but actions have {action_dim} dimensions", values.len()));
+            }
+            if let Some(bad) = values.iter().find(|v| !v.is_finite()) {
+                return Err(format!("normalization `{name}` holds a non-finite value ({bad})"));
+            }
         }
+        Ok(())
     }
 
     /// Offset and scale per dimension such that `normalized = (x - offset) / scale`.
@@ -93,15 +104,7 @@ impl ChunkLibrary {
                 normalized.len()
             ));
         }
-        if let Some(dims) = normalization.dims() {
-            if dims != shape.action_dim as usize {
-                return Err(format!(
-                    "{}: normalization stats have {dims} dimensions but chunks have {} action dimensions",
-                    source.display(),
-                    shape.action_dim
-                ));
-            }
-        }
+        normalization.check(shape.action_dim as usize).map_err(|e| format!("{}: {e}", source.display()))?;
         if let Some(i) = normalized.iter().position(|x| !x.is_finite()) {
             return Err(format!("{}: value {i} is not finite ({})", source.display(), normalized[i]));
         }
@@ -194,6 +197,21 @@ mod tests {
         let normalized = n.normalize(&chunk, 2);
         assert_eq!(normalized, vec![-1.0, -1.0, 1.0, 1.0, 0.0, 0.0]);
         assert_eq!(n.denormalize(&normalized, 2), chunk.to_vec());
+    }
+
+    #[test]
+    fn stats_of_the_wrong_length_are_refused_before_use() {
+        let short = Normalization::Bounds { low: vec![0.0, 0.0], high: vec![1.0] };
+        assert_eq!(short.check(2).unwrap_err(), "normalization `high` has 1 values but actions have 2 dimensions");
+        let wrong_dim = Normalization::ZScore { mean: vec![0.0; 3], std: vec![1.0; 3] };
+        assert!(wrong_dim.check(7).unwrap_err().contains("`mean` has 3 values but actions have 7"));
+        let nan = Normalization::ZScore { mean: vec![0.0], std: vec![f64::NAN] };
+        assert!(nan.check(1).unwrap_err().contains("non-finite"));
+        assert!(Normalization::Identity.check(7).is_ok());
+        let chunks = vec![0.0f32; 4];
+        let shape = ChunkShape { steps: 2, action_dim: 2 };
+        let err = ChunkLibrary::new(shape, chunks, short, "lib.npy".into()).unwrap_err();
+        assert!(err.starts_with("lib.npy: normalization `high`"), "{err}");
     }
 
     #[test]

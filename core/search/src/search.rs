@@ -667,6 +667,22 @@ mod tests {
     }
 
     #[test]
+    fn a_tiny_root_temperature_still_takes_the_most_visited_chunk() {
+        let mut f = fixture(None);
+        let mut s = settings();
+        s.temperature = 0.001; // (n)^(1/T) would overflow to inf for every candidate
+        with_tree(&mut f, &s, 40, |tree| {
+            let root = &tree.nodes[0];
+            let visits: Vec<u32> = root.candidates.iter().map(|c| c.child.map_or(0, |id| tree.nodes[id].visits)).collect();
+            let most = (0..visits.len()).max_by_key(|&i| (visits[i], std::cmp::Reverse(i))).unwrap();
+            let expected = root.candidates[most].actions.clone();
+            for _ in 0..20 {
+                assert_eq!(tree.root_choice(), expected, "visits {visits:?}");
+            }
+        });
+    }
+
+    #[test]
     fn a_simulated_success_returns_the_whole_plan() {
         let mut f = fixture(Some(1.5));
         let mut sim = Sim::new(&mut f.world).unwrap();

@@ -115,6 +115,11 @@ impl TorchVla {
         if contract.format != FORMAT {
             return Err(format!("{}: format \"{}\", expected \"{FORMAT}\"", contract_path.display(), contract.format));
         }
+        if let Some(normalization) = &contract.action_normalization {
+            normalization
+                .check(contract.action_dim as usize)
+                .map_err(|e| format!("{}: action_normalization: {e}", contract_path.display()))?;
+        }
         tch::set_num_threads(config.threads.max(1));
         let module = CModule::load(&model_path)
             .map_err(|e| format!("{}: not a loadable TorchScript model: {}", model_path.display(), first_line(&e.to_string())))?;

@@ -164,6 +164,40 @@ fn distinct_sample(n: usize, count: usize, rng: &mut Rng) -> Vec<usize> {
     indices
 }
 
+/// k-medoids++ seeding, as sklearn-extra's `init="k-medoids++"`: the first
+/// medoid at random, each next one the best of `2 + ln k` candidates drawn with
+/// probability proportional to the squared distance to the nearest medoid so far.
+fn kmedoids_plus_plus(matrix: &LowerTriangle<f32>, k: usize, rng: &mut Rng) -> Vec<usize> {
+    use kmedoids::arrayadapter::ArrayAdapter;
+    let n = matrix.len();
+    let squared = |i: usize, j: usize| (matrix.get(i, j) as f64).powi(2);
+    let mut medoids = vec![rng.below(n)];
+    let mut nearest: Vec<f64> = (0..n).map(|i| squared(i, medoids[0])).collect();
+    let trials = 2 + (k as f64).ln() as usize;
+    while medoids.len() < k {
+        let total: f64 = nearest.iter().sum();
+        let mut best: Option<(f64, usize, Vec<f64>)> = None;
+        for _ in 0..trials {
+            let candidate = if total > 0.0 { vlaps_search::sampling::sample_index(&nearest, rng) } else { rng.below(n) };
+            let updated: Vec<f64> = nearest.iter().enumerate().map(|(i, &d)| d.min(squared(i, candidate))).collect();
+            let potential: f64 = updated.iter().sum();
+            if best.as_ref().is_none_or(|(b, _, _)| potential < *b) {
+                best = Some((potential, candidate, updated));
+            }
+        }
+        let (_, chosen, updated) = best.expect("at least two trials");
+        if medoids.contains(&chosen) {
+            // Only when every remaining point coincides with a medoid: take any other.
+            let other = (0..n).find(|i| !medoids.contains(i)).expect("k <= n");
+            medoids.push(other);
+        } else {
+            medoids.push(chosen);
+            nearest = updated;
+        }
+    }
+    medoids
+}
+
 pub fn cluster(chunks: &Chunks, settings: &Settings) -> Result<Clustering> {
     let start = Instant::now();
     let (n, k) = (chunks.len(), settings.k);
@@ -185,15 +219,20 @@ pub fn cluster(chunks: &Chunks, settings: &Settings) -> Result<Clustering> {
                 .collect::<Vec<f32>>()
         });
         let matrix = LowerTriangle { n: subset_size, data: rows.concat() };
-        let mut medoids = distinct_sample(subset_size, k, &mut rng);
-        match settings.method {
+        let medoids = match settings.method {
             Method::FasterPam => {
+                let mut medoids = distinct_sample(subset_size, k, &mut rng);
                 let _: (f64, _, _, _) = kmedoids::fasterpam(&matrix, &mut medoids, settings.max_iter);
+                medoids
             }
             Method::Alternating => {
+                // From random medoids the alternating step stalls in worse optima
+                // (a loss of 1913 against sklearn-extra's 1832 on the reference's library).
+                let mut medoids = kmedoids_plus_plus(&matrix, k, &mut rng);
                 let _: (f64, _, _) = kmedoids::alternating(&matrix, &mut medoids, settings.max_iter);
+                medoids
             }
-        }
+        };
         let medoids: Vec<usize> = medoids.iter().map(|&m| subset[m]).collect();
         let loss = if subsets == 1 { f64::NAN } else { mean_loss(chunks, &medoids, settings.metric) };
         if best.as_ref().is_none_or(|(b, _)| loss < *b || b.is_nan()) {
@@ -227,6 +266,22 @@ mod tests {
             }
         }
         Chunks { steps: 1, action_dim: 2, data }
+    }
+
+    #[test]
+    fn kmedoids_plus_plus_seeds_one_medoid_per_group() {
+        let chunks = blobs();
+        let n = chunks.len();
+        let rows: Vec<f32> = (0..n)
+            .flat_map(|i| (0..i).map(move |j| (i, j)))
+            .map(|(i, j)| Metric::Euclidean.distance(chunks.chunk(i), chunks.chunk(j), chunks.action_dim) as f32)
+            .collect();
+        let matrix = LowerTriangle { n, data: rows };
+        for seed in 0..5 {
+            let mut groups: Vec<usize> = kmedoids_plus_plus(&matrix, 3, &mut Rng::new(seed)).iter().map(|m| m / 20).collect();
+            groups.sort();
+            assert_eq!(groups, vec![0, 1, 2], "seed {seed}");
+        }
     }
 
     #[test]
