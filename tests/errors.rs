@@ -41,7 +41,11 @@ fn config_errors_name_the_file_line_and_key() {
     let world_only = write(&dir, "world-only.toml", "[experiment]\nmodes = [\"vla_only\"]\n[world]\nplugin = \"toy-world\"\n");
     expect_error(&["--config", &world_only], 2, &["world-only.toml", "[vla] needs `plugin", "only `replay`"]);
     // A plugin's own table is checked by the plugin, and the host names the section.
-    expect_error(&["--config", &toy_config(), "--set", "world.config.speed=2"], 2, &["[world]", "unknown field `speed`"]);
+    expect_error(
+        &["--config", &toy_config(), "--set", "world.config.speed=2"],
+        2,
+        &["[world]", "unknown field `speed`", "world.config.speed given with --set; relative paths in [world.config] are relative to"],
+    );
 }
 
 #[test]
@@ -102,7 +106,11 @@ fn library_errors_name_the_file_and_the_shapes() {
         2,
         &["library.npy", "library chunks are 4 steps x 2 action dims, but the VLA produces 8 x 2"],
     );
-    expect_error(&["--config", &config, "--set", "library.path=missing.npy"], 2, &["missing.npy", "cannot read"]);
+    expect_error(
+        &["--config", &config, "--set", "library.path=missing.npy"],
+        2,
+        &["missing.npy", "cannot read", "library.path was given with --set: a relative path there is relative to the current directory"],
+    );
     expect_error(
         &["--config", &config, "--set", "search.chunk_steps=5"],
         2,

@@ -71,12 +71,14 @@ pub fn prepare(variant: &Variant) -> Result<Prepared> {
 }
 
 fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepared> {
-    let world = plugins::load("world", &config.world, PluginKind::WorldModel)?;
+    let load = |section: &str, spec: &vlaps_config::PluginSpec, kind| {
+        plugins::load(section, spec, kind).map_err(|e| anyhow::anyhow!("{e:#}{}", config.origin(&format!("{section}.plugin"))))
+    };
+    let world = load("world", &config.world, PluginKind::WorldModel)?;
     let vla_spec = config.vla.as_ref().context("[vla] needs `plugin = \"<built-in name or path>\"` (only `replay` runs without a VLA)")?;
-    let vla = plugins::load("vla", vla_spec, PluginKind::Vla)?;
-    let distance = config.distance.as_ref().map(|s| plugins::load("distance", s, PluginKind::Distance)).transpose()?;
-    let selection =
-        config.selection.as_ref().map(|s| plugins::load("selection", s, PluginKind::Selection)).transpose()?;
+    let vla = load("vla", vla_spec, PluginKind::Vla)?;
+    let distance = config.distance.as_ref().map(|s| load("distance", s, PluginKind::Distance)).transpose()?;
+    let selection = config.selection.as_ref().map(|s| load("selection", s, PluginKind::Selection)).transpose()?;
 
     let mut prepared = Prepared {
         name: variant.name.clone(),
@@ -91,7 +93,7 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         chunk_shape: ChunkShape { steps: 0, action_dim: 0 },
     };
     // One instance of each, to check that they start and fit together.
-    let instances = prepared.instances(&Arc::new(CallWatch::default()))?;
+    let instances = prepared.instances(&Arc::new(CallWatch::default())).map_err(|e| with_table_origin(config, e))?;
     let info = instances.world.info()?;
     let spec = instances.vla.spec()?;
     prepared.chunk_shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
@@ -124,7 +126,7 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         let spec = config.library.as_ref().expect("validation requires a library for vlaps");
         let library = ChunkLibrary::load(&spec.path, spec.stats.as_deref())
             .map_err(anyhow::Error::msg)
-            .context("[library]")?;
+            .with_context(|| format!("[library]{}{}", config.origin("library.path"), config.origin("library.stats")))?;
         library.check_matches(prepared.chunk_shape).map_err(anyhow::Error::msg).context("[library]")?;
         prepared.library = Some(library);
     }
@@ -160,6 +162,19 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         }
     }
     Ok(prepared)
+}
+
+/// A plugin's refusal of its table, with a note on the keys of that table given with `--set`.
+fn with_table_origin(config: &ExperimentConfig, error: anyhow::Error) -> anyhow::Error {
+    let text = format!("{error:#}");
+    let sections = [Some(("world", &config.world)), config.vla.as_ref().map(|v| ("vla", v)), config.distance.as_ref().map(|d| ("distance", d)), config.selection.as_ref().map(|s| ("selection", s))];
+    let notes: String = sections
+        .into_iter()
+        .flatten()
+        .filter(|(section, _)| text.starts_with(&format!("[{section}]")))
+        .map(|(section, spec)| config.plugin_table_origin(section, &spec.base_dir))
+        .collect();
+    anyhow::anyhow!("{text}{notes}")
 }
 
 /// The index of the world's task called `name`; the error lists the tasks it has.

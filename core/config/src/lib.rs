@@ -110,6 +110,43 @@ pub struct ExperimentConfig {
     pub library: Option<LibrarySpec>,
     pub search: SearchSettings,
     pub episode: EpisodeSettings,
+    /// Dotted keys given with `--set`, so that an error about a path can say
+    /// where the path came from and what it was relative to.
+    #[serde(skip)]
+    pub set_on_command_line: Vec<String>,
+}
+
+impl ExperimentConfig {
+    /// Where `key` came from, for error messages: "" when from a config file.
+    pub fn origin(&self, key: &str) -> String {
+        if !self.set_on_command_line.iter().any(|k| k == key) {
+            return String::new();
+        }
+        if is_cwd_relative_key(key) {
+            format!(" ({key} was given with --set: a relative path there is relative to the current directory)")
+        } else {
+            format!(" ({key} was given with --set)")
+        }
+    }
+
+    /// The note for a plugin's error when part of its table came from `--set`.
+    pub fn plugin_table_origin(&self, section: &str, base_dir: &Path) -> String {
+        let prefix = format!("{section}.config.");
+        let keys: Vec<&str> = self.set_on_command_line.iter().filter(|k| k.starts_with(&prefix)).map(String::as_str).collect();
+        if keys.is_empty() {
+            return String::new();
+        }
+        format!(
+            " ({} given with --set; relative paths in [{section}.config] are relative to {}, the directory of the config file that sets [{section}])",
+            keys.join(", "),
+            base_dir.display()
+        )
+    }
+}
+
+/// `--set` keys whose relative paths are taken against the current directory.
+fn is_cwd_relative_key(key: &str) -> bool {
+    matches!(key, "library.path" | "library.stats") || key.ends_with(".plugin")
 }
 
 /// One point of the `[sweep]` grid (the whole experiment when there is no sweep).
@@ -155,12 +192,13 @@ pub fn load(path: &Path, overrides: &[String]) -> Result<Experiment, ConfigError
             })?;
         }
         let name = names.join(", ");
-        let config = validate::validate(&variant, path).map_err(|mut e| {
+        let mut config = validate::validate(&variant, path).map_err(|mut e| {
             if !name.is_empty() {
                 e.message = format!("in sweep variant [{name}]: {}", e.message);
             }
             e
         })?;
+        config.set_on_command_line = overrides.iter().filter_map(|o| o.split_once('=')).map(|(k, _)| k.trim().to_string()).collect();
         variants.push(Variant { name, config, resolved: variant.table });
     }
     Ok(Experiment { source: path.to_path_buf(), variants })

@@ -138,6 +138,7 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
         library,
         search,
         episode,
+        set_on_command_line: Vec::new(),
     })
 }
 
