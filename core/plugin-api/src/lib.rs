@@ -35,7 +35,9 @@
 //! it was built against the same `0.x` (patch releases differ only in
 //! documentation and helpers, never in what crosses the boundary).
 #![allow(non_local_definitions)] // raised by every `#[sabi_trait]`
+#![warn(missing_docs)]
 
+#[allow(missing_docs)] // mirrors of the documented plain types
 pub mod abi;
 mod config;
 mod types;

@@ -9,9 +9,13 @@ use abi_stable::StableAbi;
 #[repr(u8)]
 #[derive(StableAbi, Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PluginKind {
+    /// Implements [`crate::WorldModel`].
     WorldModel,
+    /// Implements [`crate::Vla`].
     Vla,
+    /// Implements [`crate::ChunkDistance`].
     Distance,
+    /// Implements [`crate::SelectionRule`].
     Selection,
 }
 
@@ -51,9 +55,11 @@ pub struct WorldInfo {
 /// One camera a world can render.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct CameraInfo {
+    /// What [`VlaSpec::images`] and `observe` call it.
     pub name: String,
-    /// Rows and columns of the images `observe` returns for it.
+    /// Rows of the images `observe` returns for it.
     pub height: u32,
+    /// Columns of those images.
     pub width: u32,
 }
 
@@ -122,7 +128,9 @@ impl StepOutcome {
 pub struct Image {
     /// The camera's name, as in [`CameraInfo::name`].
     pub name: String,
+    /// Rows.
     pub height: u32,
+    /// Columns.
     pub width: u32,
     /// `height x width x 3` bytes, row-major, top row first.
     pub pixels: Vec<u8>,
@@ -131,7 +139,9 @@ pub struct Image {
 /// A named float vector of an observation (`eef_pos`, `gripper_qpos`, ...).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct NamedVector {
+    /// Unique within an observation.
     pub name: String,
+    /// Its values, in the world's units.
     pub values: Vec<f32>,
 }
 
@@ -145,10 +155,12 @@ pub struct Observation {
 }
 
 impl Observation {
+    /// The values of the vector called `name`.
     pub fn vector(&self, name: &str) -> Option<&[f32]> {
         self.vectors.iter().find(|v| v.name == name).map(|v| v.values.as_slice())
     }
 
+    /// The image of camera `name`.
     pub fn image(&self, name: &str) -> Option<&Image> {
         self.images.iter().find(|i| i.name == name)
     }
@@ -169,7 +181,9 @@ pub struct VlaSpec {
 #[repr(C)]
 #[derive(StableAbi, Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ChunkShape {
+    /// Actions per chunk (H).
     pub steps: u32,
+    /// Floats per action (A).
     pub action_dim: u32,
 }
 
@@ -179,6 +193,7 @@ impl ChunkShape {
         self.steps as usize * self.action_dim as usize
     }
 
+    /// Whether a chunk holds no floats.
     pub fn is_empty(self) -> bool {
         self.len() == 0
     }
@@ -231,6 +246,8 @@ pub fn argmax(children: &[ChildStats], scores: impl IntoIterator<Item = f64>) ->
 /// A named running total reported by a VLA (cache hits, forward passes).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Counter {
+    /// E.g. `forward_calls`.
     pub name: String,
+    /// The total so far.
     pub value: u64,
 }

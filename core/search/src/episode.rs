@@ -302,6 +302,66 @@ fn settle(real: &mut Sim<'_>, limits: &EpisodeLimits) -> Result<Option<StepOutco
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::{ConstantVla, LineWorld};
+    use vlaps_plugin_api::{ChunkShape, Observation, WorldInfo};
+
+    /// A line world whose every step takes 30 ms of wall time.
+    struct SlowWorld(LineWorld);
+
+    impl WorldModel for SlowWorld {
+        fn info(&self) -> vlaps_plugin_api::Result<WorldInfo> {
+            self.0.info()
+        }
+        fn reset(&mut self, task: u32, init_state: u32) -> vlaps_plugin_api::Result<()> {
+            self.0.reset(task, init_state)
+        }
+        fn save_state(&self) -> vlaps_plugin_api::Result<Vec<u8>> {
+            self.0.save_state()
+        }
+        fn restore_state(&mut self, state: &[u8]) -> vlaps_plugin_api::Result<()> {
+            self.0.restore_state(state)
+        }
+        fn step(&mut self, actions: &[f32]) -> vlaps_plugin_api::Result<StepOutcome> {
+            std::thread::sleep(Duration::from_millis(30));
+            self.0.step(actions)
+        }
+        fn observe(&mut self, images: &[String]) -> vlaps_plugin_api::Result<Observation> {
+            self.0.observe(images)
+        }
+        fn instruction(&self) -> vlaps_plugin_api::Result<String> {
+            self.0.instruction()
+        }
+        fn fork(&self) -> vlaps_plugin_api::Result<Box<dyn WorldModel>> {
+            Ok(Box::new(SlowWorld(self.0.clone())))
+        }
+    }
+
+    fn vla_only(world: &mut dyn WorldModel, settings: &EpisodeSettings) -> EpisodeOutcome {
+        let shape = ChunkShape { steps: 2, action_dim: 1 };
+        let mut vla = ConstantVla { chunk: vec![0.5, 0.5], shape };
+        let parts = EpisodeParts { real: world, vla: &mut vla, distance: None, selection: None, library: None };
+        let search = SearchSettings { chunk_steps: 2, ..SearchSettings::default() };
+        run_episode(Mode::VlaOnly, parts, &search, settings, 0, 0, 1).unwrap()
+    }
+
+    #[test]
+    fn a_success_after_the_time_limit_counts_as_the_time_limit() {
+        let settings = EpisodeSettings { time_limit: Some(Duration::from_millis(10)), ..EpisodeSettings::default() };
+        // The goal is reached by the first chunk, whose step ends 30 ms in: past the limit.
+        let late = vla_only(&mut SlowWorld(LineWorld::new(Some(0.9), 1)), &settings);
+        assert!(!late.success);
+        assert_eq!(late.failure.as_deref(), Some("episode time limit reached"));
+        let in_time = vla_only(&mut LineWorld::new(Some(0.9), 1), &EpisodeSettings::default());
+        assert!(in_time.success && in_time.failure.is_none());
+    }
+
+    #[test]
+    fn an_episode_that_runs_out_of_steps_says_so() {
+        let settings = EpisodeSettings { max_steps: Some(4), ..EpisodeSettings::default() };
+        let outcome = vla_only(&mut LineWorld::new(None, 1), &settings);
+        assert_eq!((outcome.success, outcome.steps), (false, 4));
+        assert_eq!(outcome.failure.as_deref(), Some("step limit"));
+    }
     #[test]
     fn limits_take_the_experiment_then_the_task_then_the_defaults() {
         let libero = EpisodeDefaults { max_steps: Some(280), wait_steps: Some(10), wait_action: Some(vec![0.0, 0.0, -1.0]) };
