@@ -6,6 +6,7 @@
 use serde::Deserialize;
 use vlaps_plugin_api::{export_plugin, parse_plugin_config, ensure, Context, Observation, PluginContext, Result, Vla, VlaSpec};
 use vlaps_search::rng::Rng;
+use vlaps_search::testing::Fault;
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -25,15 +26,6 @@ pub struct Config {
     /// `at` (from 0) of one episode, which toy-world names in its observations.
     pub panic_at_call: Option<Fault>,
     pub hang_at_call: Option<Fault>,
-}
-
-/// One episode (task and initial state) and a call counted from its start.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Fault {
-    pub task: String,
-    pub init_state: u32,
-    pub at: u32,
 }
 
 /// What toy-world calls the vector that names its episode.
@@ -91,7 +83,7 @@ impl ToyVla {
         let call = self.calls_in_episode;
         self.calls_in_episode += 1;
         let strikes = |fault: &Option<Fault>| {
-            fault.as_ref().is_some_and(|f| f.at == call && self.episode == Some((f.task.clone(), f.init_state)))
+            self.episode.as_ref().is_some_and(|(task, init_state)| Fault::strikes(fault, task, *init_state, call))
         };
         if strikes(&self.config.panic_at_call) {
             panic!("injected panic at call {call} of {:?}", self.episode);

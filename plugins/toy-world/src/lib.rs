@@ -13,6 +13,7 @@ use vlaps_plugin_api::{
     Result, StepOutcome, TaskInfo, WorldInfo, WorldModel,
 };
 use vlaps_search::rng::Rng;
+use vlaps_search::testing::Fault;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Rect {
@@ -99,16 +100,6 @@ pub struct Config {
     pub panic_at_step: Option<Fault>,
     pub abort_at_step: Option<Fault>,
     pub hang_at_step: Option<Fault>,
-}
-
-/// Where an injected fault strikes: one episode (task and initial state) and a
-/// step (for worlds) or call (for VLAs) counted from its start.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Fault {
-    pub task: String,
-    pub init_state: u32,
-    pub at: u32,
 }
 
 /// The observation vector that names the episode, `episode:<task>` = `[init_state]`,
@@ -255,9 +246,7 @@ impl ToyWorld {
     }
 
     fn strikes(&self, fault: &Option<Fault>) -> bool {
-        fault.as_ref().is_some_and(|f| {
-            f.task == self.layout().name && f.init_state == self.init_state && f.at == self.state.steps
-        })
+        Fault::strikes(fault, self.layout().name, self.init_state, self.state.steps)
     }
 
     /// The injected faults, checked before each action.
