@@ -160,7 +160,7 @@ fn resuming_with_a_changed_plugin_library_is_refused() {
 fn an_interrupted_run_exits_130_and_keeps_its_episodes() {
     let out = scratch("faults-interrupt");
     // The VLA hangs in the 6th episode, so the run is surely still going when interrupted.
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_vlaps-host"))
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_vlaps-host"))
         .args(["--config", &toy_config(), "--out", out.to_str().unwrap(), "--quiet"])
         .args(["--set", "experiment.workers=1", "--set", "experiment.modes=[\"vla_only\"]", "--set", "experiment.tasks=[\"corridor\"]"])
         .args(["--set", "vla.config.hang_at_call={ task = \"corridor\", init_state = 5, at = 0 }"])

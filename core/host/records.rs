@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
-use vlaps_search::EpisodeOutcome;
+use vlaps_search::{EpisodeOutcome, TimeProfile};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EpisodeRecord {
@@ -45,6 +45,9 @@ pub struct ModeSummary {
     pub mean_steps: f64,
     pub mean_vla_calls: f64,
     pub mean_search_time_s: f64,
+    /// Mean seconds per episode in the world's step, observe (rendering), the
+    /// VLA and the rest (the search core); batch sizes summed over episodes.
+    pub mean_profile: TimeProfile,
     /// Sums of the VLA plugin's counters over the episodes (cache hits and misses, ...).
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub vla_counters: BTreeMap<String, u64>,
@@ -85,6 +88,22 @@ fn summarize_mode<'a>(records: impl Iterator<Item = &'a EpisodeRecord>) -> ModeS
         mean_steps: mean(&|r| r.outcome.steps as f64),
         mean_vla_calls: mean(&|r| r.outcome.vla_calls as f64),
         mean_search_time_s: mean(&|r| r.outcome.search_time_s),
+        mean_profile: TimeProfile {
+            world_step_s: mean(&|r| r.outcome.profile.world_step_s),
+            observe_s: mean(&|r| r.outcome.profile.observe_s),
+            vla_s: mean(&|r| r.outcome.profile.vla_s),
+            search_core_s: mean(&|r| r.outcome.profile.search_core_s),
+            vla_batch_sizes: records
+                .iter()
+                .fold(BTreeMap::new(), |mut sums, r| {
+                    for (size, calls) in &r.outcome.profile.vla_batch_sizes {
+                        *sums.entry(*size).or_insert(0) += calls;
+                    }
+                    sums
+                })
+                .into_iter()
+                .collect(),
+        },
         vla_counters: records.iter().fold(BTreeMap::new(), |mut sums, r| {
             for (name, value) in &r.outcome.vla_counters {
                 *sums.entry(name.clone()).or_insert(0) += value;
@@ -122,13 +141,14 @@ pub fn summarize(records: &[EpisodeRecord], swept: bool) -> Summary {
 
 /// The summary as a text table in the shape of the paper's Table I.
 pub fn table(summary: &Summary) -> String {
-    let mut rows: Vec<[String; 6]> = vec![[
+    let mut rows: Vec<[String; 7]> = vec![[
         "variant".into(),
         "mode".into(),
         "episodes".into(),
         "success".into(),
         "runtime (s, successes)".into(),
         "VLA calls".into(),
+        "time: step/observe/VLA/core".into(),
     ]];
     let blocks: Vec<(&str, &BTreeMap<String, ModeSummary>)> = if summary.variants.is_empty() {
         vec![("-", &summary.modes)]
@@ -147,10 +167,11 @@ pub fn table(summary: &Summary) -> String {
                 format!("{:.1}% ({}/{})", 100.0 * s.success_rate, s.successes, s.episodes),
                 s.mean_runtime_s_success.map_or("-".into(), |t| format!("{t:.2}")),
                 format!("{:.1}", s.mean_vla_calls),
+                time_split(&s.mean_profile),
             ]);
         }
     }
-    let widths: Vec<usize> = (0..6).map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0)).collect();
+    let widths: Vec<usize> = (0..7).map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0)).collect();
     let mut out = String::new();
     for (i, row) in rows.iter().enumerate() {
         let cells: Vec<String> = row.iter().zip(&widths).map(|(cell, w)| format!("{cell:<w$}")).collect();
@@ -162,6 +183,16 @@ pub fn table(summary: &Summary) -> String {
         }
     }
     out
+}
+
+/// Shares of the time in percent, e.g. "48/12/31/9%".
+fn time_split(p: &TimeProfile) -> String {
+    let total = p.world_step_s + p.observe_s + p.vla_s + p.search_core_s;
+    if total <= 0.0 {
+        return "-".into();
+    }
+    let share = |x: f64| format!("{:.0}", 100.0 * x / total);
+    format!("{}/{}/{}/{}%", share(p.world_step_s), share(p.observe_s), share(p.vla_s), share(p.search_core_s))
 }
 
 /// A stable 64-bit FNV-1a hash as hex, for fingerprints that must not change
@@ -191,7 +222,13 @@ mod tests {
             reused: false,
             actions_file: None,
             error: None,
-            outcome: EpisodeOutcome { success, wall_time_s: wall, vla_calls: 4, ..Default::default() },
+            outcome: EpisodeOutcome {
+                success,
+                wall_time_s: wall,
+                vla_calls: 4,
+                profile: TimeProfile { world_step_s: wall / 2.0, observe_s: 0.0, vla_s: wall / 4.0, search_core_s: wall / 4.0, vla_batch_sizes: vec![(1, 3), (4, 1)] },
+                ..Default::default()
+            },
         }
     }
 
@@ -208,6 +245,9 @@ mod tests {
         let text = table(&summary);
         assert!(text.contains("66.7% (2/3)") && text.contains("3.00"), "{text}");
         assert!(text.find("vla_only").unwrap() < text.find("vlaps").unwrap());
+        assert!(text.contains("50/0/25/25%"), "{text}");
+        assert_eq!(vlaps.mean_profile.vla_batch_sizes, vec![(1, 9), (4, 3)]);
+        assert!((vlaps.mean_profile.world_step_s - (1.0 + 2.0 + 50.0) / 3.0).abs() < 1e-12);
     }
 
     #[test]

@@ -44,7 +44,7 @@ pub fn toy_config() -> String {
     repo().join("configs/toy.toml").display().to_string()
 }
 
-/// Episode records without the wall-clock fields, sorted by key.
+/// Episode records without the wall-clock fields (times and the time profile), sorted by key.
 pub fn records(out: &Path) -> Vec<serde_json::Value> {
     let text = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
     let mut records: Vec<serde_json::Value> = text
@@ -54,6 +54,7 @@ pub fn records(out: &Path) -> Vec<serde_json::Value> {
             let map = v.as_object_mut().unwrap();
             map.remove("wall_time_s");
             map.remove("search_time_s");
+            map.remove("profile");
             v
         })
         .collect();

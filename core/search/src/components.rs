@@ -4,6 +4,7 @@
 
 use std::collections::BTreeMap;
 use std::fmt;
+use std::time::{Duration, Instant};
 
 use vlaps_plugin_api::{ChunkShape, EpisodeDefaults, Observation, StepOutcome, Vla, WorldModel};
 
@@ -36,16 +37,22 @@ pub struct Sim<'a> {
     world: &'a mut dyn WorldModel,
     pub action_dim: usize,
     pub steps: u64,
+    /// Wall time inside `step`, and inside `observe` (rendering included).
+    pub step_time: Duration,
+    pub observe_time: Duration,
 }
 
 impl<'a> Sim<'a> {
     pub fn new(world: &'a mut dyn WorldModel) -> Result<Self, SearchError> {
         let action_dim = world.info().map_err(world_error)?.action_dim as usize;
-        Ok(Sim { world, action_dim, steps: 0 })
+        Ok(Sim { world, action_dim, steps: 0, step_time: Duration::ZERO, observe_time: Duration::ZERO })
     }
 
     pub fn step(&mut self, actions: &[f32]) -> Result<StepOutcome, SearchError> {
-        let outcome = self.world.step(actions).map_err(world_error)?;
+        let start = Instant::now();
+        let outcome = self.world.step(actions).map_err(world_error);
+        self.step_time += start.elapsed();
+        let outcome = outcome?;
         self.steps += outcome.steps_executed as u64;
         Ok(outcome)
     }
@@ -59,7 +66,10 @@ impl<'a> Sim<'a> {
     }
 
     pub fn observe(&mut self, images: &[String]) -> Result<Observation, SearchError> {
-        self.world.observe(images).map_err(world_error)
+        let start = Instant::now();
+        let observation = self.world.observe(images).map_err(world_error);
+        self.observe_time += start.elapsed();
+        observation
     }
 
     pub fn instruction(&self) -> Result<String, SearchError> {
@@ -88,13 +98,17 @@ pub struct Policy<'a> {
     pub shape: ChunkShape,
     pub images: Vec<String>,
     pub calls: u64,
+    /// Wall time inside `predict`.
+    pub predict_time: Duration,
+    /// How many calls had each batch size.
+    pub batch_sizes: BTreeMap<usize, u64>,
 }
 
 impl<'a> Policy<'a> {
     pub fn new(vla: &'a mut dyn Vla) -> Result<Self, SearchError> {
         let spec = vla.spec().map_err(vla_error)?;
         let shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
-        Ok(Policy { vla, shape, images: spec.images, calls: 0 })
+        Ok(Policy { vla, shape, images: spec.images, calls: 0, predict_time: Duration::ZERO, batch_sizes: BTreeMap::new() })
     }
 
     /// The plugin's running totals (cache hits and the like).
@@ -110,7 +124,11 @@ impl<'a> Policy<'a> {
         seed: u64,
     ) -> Result<Vec<Vec<f32>>, SearchError> {
         self.calls += 1;
-        let flat = self.vla.predict(observations, instruction, seed).map_err(vla_error)?;
+        *self.batch_sizes.entry(observations.len()).or_insert(0) += 1;
+        let start = Instant::now();
+        let flat = self.vla.predict(observations, instruction, seed).map_err(vla_error);
+        self.predict_time += start.elapsed();
+        let flat = flat?;
         let len = self.shape.len();
         if flat.len() != observations.len() * len {
             return Err(SearchError::Vla(format!(

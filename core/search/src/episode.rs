@@ -117,12 +117,46 @@ pub struct EpisodeOutcome {
     /// unless `[episode]` set them).
     #[serde(default)]
     pub limits: EpisodeLimits,
+    /// Where the wall time went.
+    #[serde(default)]
+    pub profile: TimeProfile,
     /// How much the VLA plugin's counters (cache hits, forward passes) grew.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub vla_counters: BTreeMap<String, u64>,
     /// Every action executed on the real world after the wait steps, row-major.
     #[serde(skip)]
     pub actions: Vec<f32>,
+}
+
+/// An episode's wall time by where it was spent, in seconds.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TimeProfile {
+    /// In the world's `step`, real and search copies together.
+    pub world_step_s: f64,
+    /// In the world's `observe`, rendering included.
+    pub observe_s: f64,
+    /// In the VLA's `predict`.
+    pub vla_s: f64,
+    /// Everything else: the tree, sampling, distances, selection, bookkeeping.
+    pub search_core_s: f64,
+    /// `(batch size, VLA calls with that size)`, by size.
+    #[serde(default)]
+    pub vla_batch_sizes: Vec<(usize, u64)>,
+}
+
+impl TimeProfile {
+    fn of(wall_s: f64, worlds: [&Sim<'_>; 2], policy: &Policy<'_>) -> Self {
+        let world_step_s = worlds.iter().map(|w| w.step_time.as_secs_f64()).sum();
+        let observe_s = worlds.iter().map(|w| w.observe_time.as_secs_f64()).sum();
+        let vla_s = policy.predict_time.as_secs_f64();
+        TimeProfile {
+            world_step_s,
+            observe_s,
+            vla_s,
+            search_core_s: (wall_s - world_step_s - observe_s - vla_s).max(0.0),
+            vla_batch_sizes: policy.batch_sizes.iter().map(|(&size, &calls)| (size, calls)).collect(),
+        }
+    }
 }
 
 pub fn run_episode(
@@ -154,6 +188,7 @@ pub fn run_episode(
         result.failure = outcome.failure;
         result.success = outcome.success;
         result.wall_time_s = start.elapsed().as_secs_f64();
+        result.profile = TimeProfile::of(result.wall_time_s, [&real, &sim], &policy);
         return Ok(result);
     }
 
@@ -223,6 +258,7 @@ pub fn run_episode(
         .collect();
     result.sim_steps = sim.steps;
     result.wall_time_s = start.elapsed().as_secs_f64();
+    result.profile = TimeProfile::of(result.wall_time_s, [&real, &sim], &policy);
     Ok(result)
 }
 

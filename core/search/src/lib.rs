@@ -14,6 +14,6 @@ mod search;
 pub mod testing;
 
 pub use components::{Policy, SearchError, Sim};
-pub use episode::{record_episode, run_episode, EpisodeLimits, EpisodeOutcome, EpisodeParts, EpisodeSettings, Mode, Recording, DEFAULT_MAX_STEPS};
+pub use episode::{record_episode, run_episode, EpisodeLimits, EpisodeOutcome, EpisodeParts, EpisodeSettings, Mode, Recording, TimeProfile, DEFAULT_MAX_STEPS};
 pub use library::{ChunkLibrary, Normalization};
 pub use search::{search, Decision, Prior, Proposal, RolloutPolicy, SearchParts, SearchSettings, SearchStats};

@@ -157,13 +157,15 @@ impl MujocoWorld {
         a.action.clear();
         a.action.extend(action.iter().map(|&x| x as f64));
         for substep in 0..a.scene.substeps {
-            a.data.forward();
+            // robosuite runs mj_forward, the controller, then mj_step; mj_step1,
+            // the controller, mj_step2 computes the same in one pass instead of two.
+            let before = Self::warnings(&a.data);
+            a.data.step1();
             if substep == 0 {
                 a.controller.set_goal(&a.data, &a.action);
             }
             a.controller.apply(&mut a.data, &a.action);
-            let before = Self::warnings(&a.data);
-            a.data.step();
+            a.data.step2();
             if Self::warnings(&a.data) > before || a.data.qpos().iter().any(|q| !q.is_finite()) {
                 return Some(format!(
                     "simulation unstable at t = {:.3} s: MuJoCo reported bad accelerations or positions (the state was reset by MuJoCo)",

@@ -26,6 +26,17 @@ pub struct Config {
     /// `at` (from 0) of one episode, which toy-world names in its observations.
     pub panic_at_call: Option<Fault>,
     pub hang_at_call: Option<Fault>,
+    /// Models a VLA served on a GPU: every `predict` sleeps `per_call_ms` plus
+    /// `per_item_ms` per observation of the batch (e.g. 30 ms + 1 ms per item).
+    pub latency: Option<Latency>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Latency {
+    pub per_call_ms: f64,
+    #[serde(default)]
+    pub per_item_ms: f64,
 }
 
 /// What toy-world calls the vector that names its episode.
@@ -48,6 +59,10 @@ pub struct ToyVla {
 impl ToyVla {
     pub fn new(config: Config) -> Result<Self> {
         ensure!(config.chunk_len > 0, "chunk_len must be at least 1");
+        if let Some(l) = config.latency {
+            let valid = |ms: f64| ms.is_finite() && ms >= 0.0;
+            ensure!(valid(l.per_call_ms) && valid(l.per_item_ms), "latency: milliseconds must be finite and >= 0, found {l:?}");
+        }
         Ok(ToyVla { config, episode: None, calls_in_episode: 0 })
     }
 
@@ -108,6 +123,10 @@ impl Vla for ToyVla {
 
     fn predict(&mut self, observations: &[Observation], _instruction: &str, seed: u64) -> Result<Vec<f32>> {
         self.inject_faults(observations);
+        if let Some(l) = self.config.latency {
+            let ms = l.per_call_ms + l.per_item_ms * observations.len() as f64;
+            std::thread::sleep(std::time::Duration::from_secs_f64(ms / 1e3));
+        }
         let mut rng = Rng::new(seed);
         let mut out = Vec::with_capacity(observations.len() * self.config.chunk_len as usize * 2);
         for observation in observations {
@@ -157,6 +176,15 @@ mod tests {
         let c = noisy.predict(&batch, "", 6).unwrap();
         assert_eq!(a, b);
         assert_ne!(a, c);
+    }
+
+    #[test]
+    fn latency_leaves_the_chunks_alone_and_is_checked() {
+        let batch = vec![observation([0.0, 0.0], [1.0, 0.0]); 4];
+        let served = vla("latency = { per_call_ms = 1, per_item_ms = 0.5 }").predict(&batch, "", 3).unwrap();
+        assert_eq!(served, vla("").predict(&batch, "", 3).unwrap());
+        let err = ToyVla::new(parse_plugin_config("latency = { per_call_ms = -1 }").unwrap()).err().unwrap().to_string();
+        assert!(err.contains("latency"), "{err}");
     }
 
     #[test]
