@@ -288,9 +288,7 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
         let first = &shared.jobs[stop_at][0];
         let error = sink.failures.remove(&stop_at).expect("a failure is recorded for the job that stopped the run");
         return Err(failed(anyhow!(
-            "{}
-the run stopped at episode {} of the plan ({} {}#{} seed {}); {}, and the same command resumes it",
-            format!("{error:#}"),
+            "{error:#}\nthe run stopped at episode {} of the plan ({} {}#{} seed {}); {}, and the same command resumes it",
             stop_at + 1,
             first.mode.name(),
             first.task,
