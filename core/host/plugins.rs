@@ -216,10 +216,6 @@ fn describe_load_error(path: &Path, error: LibraryError) -> anyhow::Error {
         LibraryError::GetSymbolError { .. } => {
             anyhow!("{path} is not a vlaps plugin: it exports no abi_stable root module (use vlaps_plugin_api::export_plugin!)")
         }
-        LibraryError::IncompatibleVersionNumber { expected_version, actual_version, .. } => anyhow!(
-            "{path}: plugin built against vlaps-plugin-api {actual_version}, this host has {expected_version}: \
-             rebuild the plugin against vlaps-plugin-api {API_VERSION}"
-        ),
         LibraryError::AbiInstability(detail) => {
             let detail = if VERBOSE.load(Ordering::Relaxed) {
                 format!("\n\nabi_stable's layout report:\n{detail}")
