@@ -4,6 +4,7 @@
 //! every error names the plugin and the method.
 
 use std::sync::{Arc, Mutex};
+use std::thread::ThreadId;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
@@ -39,20 +40,25 @@ impl OpenCall {
     }
 }
 
-/// What one worker is calling, if anything; read by the watchdog.
+/// What one worker is calling, if anything, by thread (its search's world
+/// copies call from threads of their own); read by the watchdog.
 #[derive(Debug, Default)]
 pub struct CallWatch {
-    open: Mutex<Option<OpenCall>>,
+    open: Mutex<Vec<(ThreadId, OpenCall)>>,
 }
 
 impl CallWatch {
-    /// The open call, if it has run past its deadline.
+    /// An open call that has run past its deadline, if any.
     pub fn overdue(&self, now: Instant) -> Option<OpenCall> {
-        self.open.lock().unwrap_or_else(|e| e.into_inner()).clone().filter(|call| now >= call.deadline)
+        let open = self.open.lock().unwrap_or_else(|e| e.into_inner());
+        open.iter().map(|(_, call)| call).find(|call| now >= call.deadline).cloned()
     }
 
     fn set(&self, call: Option<OpenCall>) {
-        *self.open.lock().unwrap_or_else(|e| e.into_inner()) = call;
+        let thread = std::thread::current().id();
+        let mut open = self.open.lock().unwrap_or_else(|e| e.into_inner());
+        open.retain(|(t, _)| *t != thread);
+        open.extend(call.map(|call| (thread, call)));
     }
 }
 

@@ -45,8 +45,8 @@ pub struct ModeSummary {
     pub mean_steps: f64,
     pub mean_vla_calls: f64,
     pub mean_search_time_s: f64,
-    /// Mean seconds per episode in the world's step, observe (rendering), the
-    /// VLA and the rest (the search core); batch sizes summed over episodes.
+    /// Mean seconds per episode by where they went (see `TimeProfile`); batch
+    /// sizes summed over episodes.
     pub mean_profile: TimeProfile,
     /// Sums of the VLA plugin's counters over the episodes (cache hits and misses, ...).
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
@@ -89,9 +89,11 @@ fn summarize_mode<'a>(records: impl Iterator<Item = &'a EpisodeRecord>) -> ModeS
         mean_vla_calls: mean(&|r| r.outcome.vla_calls as f64),
         mean_search_time_s: mean(&|r| r.outcome.search_time_s),
         mean_profile: TimeProfile {
+            world_s: mean(&|r| r.outcome.profile.world_s),
             world_step_s: mean(&|r| r.outcome.profile.world_step_s),
             observe_s: mean(&|r| r.outcome.profile.observe_s),
             vla_s: mean(&|r| r.outcome.profile.vla_s),
+            vla_wait_s: mean(&|r| r.outcome.profile.vla_wait_s),
             search_core_s: mean(&|r| r.outcome.profile.search_core_s),
             vla_batch_sizes: records
                 .iter()
@@ -139,39 +141,53 @@ pub fn summarize(records: &[EpisodeRecord], swept: bool) -> Summary {
     summary
 }
 
-/// The summary as a text table in the shape of the paper's Table I.
+/// The summary as text: a table in the shape of the paper's Table I, then
+/// where the time of a mean episode went.
 pub fn table(summary: &Summary) -> String {
-    let mut rows: Vec<[String; 7]> = vec![[
-        "variant".into(),
-        "mode".into(),
-        "episodes".into(),
-        "success".into(),
-        "runtime (s, successes)".into(),
-        "VLA calls".into(),
-        "time: step/observe/VLA/core".into(),
-    ]];
     let blocks: Vec<(&str, &BTreeMap<String, ModeSummary>)> = if summary.variants.is_empty() {
         vec![("-", &summary.modes)]
     } else {
         summary.variants.iter().map(|(name, v)| (name.as_str(), &v.modes)).collect()
     };
+    let header = |cells: &[&str]| cells.iter().map(|c| c.to_string()).collect::<Vec<_>>();
+    let mut results = vec![header(&["variant", "mode", "episodes", "success", "runtime (s, successes)", "VLA calls", "VLA batch"])];
+    let mut times = vec![header(&["variant", "mode", "wall s", "world s", "(step", "observe)", "VLA s", "VLA wait s", "core s"])];
     for (variant, modes) in blocks {
         // VLA-only first, as the paper lists the baseline before VLAPS.
         let mut ordered: Vec<(&String, &ModeSummary)> = modes.iter().collect();
         ordered.sort_by_key(|(m, _)| *m != "vla_only");
         for (mode, s) in ordered {
-            rows.push([
+            let p = &s.mean_profile;
+            results.push(vec![
                 variant.to_string(),
                 mode.clone(),
                 if s.errors == 0 { s.episodes.to_string() } else { format!("{} (+{} errors)", s.episodes, s.errors) },
                 format!("{:.1}% ({}/{})", 100.0 * s.success_rate, s.successes, s.episodes),
                 s.mean_runtime_s_success.map_or("-".into(), |t| format!("{t:.2}")),
                 format!("{:.1}", s.mean_vla_calls),
-                time_split(&s.mean_profile),
+                mean_batch(&p.vla_batch_sizes).map_or("-".into(), |b| format!("{b:.1}")),
             ]);
+            let wall = p.world_s + p.vla_s + p.search_core_s;
+            let cells = [wall, p.world_s, p.world_step_s, p.observe_s, p.vla_s, p.vla_wait_s, p.search_core_s];
+            times.push([variant.to_string(), mode.clone()].into_iter().chain(cells.iter().map(|t| seconds(*t))).collect());
         }
     }
-    let widths: Vec<usize> = (0..7).map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0)).collect();
+    format!("{}\nTime per episode (means; step and observe are thread time over all world copies):\n{}", render(&results), render(&times))
+}
+
+fn seconds(t: f64) -> String {
+    if t >= 100.0 { format!("{t:.0}") } else if t >= 1.0 { format!("{t:.2}") } else { format!("{t:.4}") }
+}
+
+/// Items per VLA call, over calls.
+fn mean_batch(sizes: &[(usize, u64)]) -> Option<f64> {
+    let calls: u64 = sizes.iter().map(|(_, c)| c).sum();
+    (calls > 0).then(|| sizes.iter().map(|(s, c)| (*s as u64 * c) as f64).sum::<f64>() / calls as f64)
+}
+
+/// Left-aligned columns under a dashed rule.
+fn render(rows: &[Vec<String>]) -> String {
+    let widths: Vec<usize> = (0..rows[0].len()).map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0)).collect();
     let mut out = String::new();
     for (i, row) in rows.iter().enumerate() {
         let cells: Vec<String> = row.iter().zip(&widths).map(|(cell, w)| format!("{cell:<w$}")).collect();
@@ -183,16 +199,6 @@ pub fn table(summary: &Summary) -> String {
         }
     }
     out
-}
-
-/// Shares of the time in percent, e.g. "48/12/31/9%".
-fn time_split(p: &TimeProfile) -> String {
-    let total = p.world_step_s + p.observe_s + p.vla_s + p.search_core_s;
-    if total <= 0.0 {
-        return "-".into();
-    }
-    let share = |x: f64| format!("{:.0}", 100.0 * x / total);
-    format!("{}/{}/{}/{}%", share(p.world_step_s), share(p.observe_s), share(p.vla_s), share(p.search_core_s))
 }
 
 /// A stable 64-bit FNV-1a hash as hex, for fingerprints that must not change
@@ -226,7 +232,7 @@ mod tests {
                 success,
                 wall_time_s: wall,
                 vla_calls: 4,
-                profile: TimeProfile { world_step_s: wall / 2.0, observe_s: 0.0, vla_s: wall / 4.0, search_core_s: wall / 4.0, vla_batch_sizes: vec![(1, 3), (4, 1)] },
+                profile: TimeProfile { world_s: wall / 2.0, world_step_s: wall / 2.0, observe_s: 0.0, vla_s: wall / 4.0, search_core_s: wall / 4.0, vla_batch_sizes: vec![(1, 3), (4, 1)], ..Default::default() },
                 ..Default::default()
             },
         }
@@ -245,7 +251,10 @@ mod tests {
         let text = table(&summary);
         assert!(text.contains("66.7% (2/3)") && text.contains("3.00"), "{text}");
         assert!(text.find("vla_only").unwrap() < text.find("vlaps").unwrap());
-        assert!(text.contains("50/0/25/25%"), "{text}");
+        // 12 calls of 21 items in all; a mean episode of (2 + 4 + 100) / 3 s, half of it in the world.
+        assert!(text.lines().any(|l| l.starts_with("-        vlaps") && l.ends_with("1.8")), "{text}");
+        let times = text.lines().find(|l| l.starts_with("-") && l.contains("35.33")).expect("a time row for vlaps");
+        assert_eq!(times.split_whitespace().collect::<Vec<_>>()[2..5], ["35.33", "17.67", "17.67"], "{text}");
         assert_eq!(vlaps.mean_profile.vla_batch_sizes, vec![(1, 9), (4, 3)]);
         assert!((vlaps.mean_profile.world_step_s - (1.0 + 2.0 + 50.0) / 3.0).abs() < 1e-12);
     }

@@ -22,7 +22,7 @@ use serde::Serialize;
 use serde_json::json;
 use vlaps_config::OnEpisodeError;
 use vlaps_search::rng::Rng;
-use vlaps_search::{run_episode, EpisodeOutcome, EpisodeParts, Mode, SearchError};
+use vlaps_search::{run_episode, EpisodeOutcome, EpisodeParts, Mode, SearchError, SearchSettings};
 
 use crate::boundary::CallWatch;
 use crate::plugins::PluginRecord;
@@ -62,7 +62,8 @@ pub fn plan(prepared: &[Prepared]) -> Vec<Planned> {
             let depends_on = match mode {
                 Mode::VlaOnly => shared,
                 Mode::Vlaps => json!({
-                    "shared": shared, "search": &c.search, "library": &c.library,
+                    // The thread count changes how fast, never what, the search finds.
+                    "shared": shared, "search": SearchSettings { threads: 1, ..c.search.clone() }, "library": &c.library,
                     "distance": &c.distance, "selection": &c.selection,
                     "versions": p.plugin_records().iter().map(|r| r.version.clone()).collect::<Vec<_>>(),
                 }),

@@ -81,6 +81,10 @@ pub struct RawSearch {
     pub stop_on_success: Option<bool>,
     pub temperature: Option<f64>,
     pub decision_time_s: Option<f64>,
+    pub parallel_leaves: Option<u32>,
+    pub virtual_loss: Option<u32>,
+    pub threads: Option<u32>,
+    pub reuse_tree: Option<bool>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]

@@ -207,10 +207,16 @@ fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> Searc
         stop_on_success: raw.stop_on_success.unwrap_or(d.stop_on_success),
         temperature: raw.temperature.unwrap_or(d.temperature),
         decision_time: seconds("search.decision_time_s", raw.decision_time_s, d.decision_time, problems),
+        parallel_leaves: raw.parallel_leaves.unwrap_or(d.parallel_leaves),
+        virtual_loss: raw.virtual_loss.unwrap_or(d.virtual_loss),
+        threads: raw.threads.unwrap_or(d.threads),
+        reuse_tree: raw.reuse_tree.unwrap_or(d.reuse_tree),
     };
     problems.require(s.candidates >= 1, "search.candidates", "at least 1", s.candidates);
     problems.require(s.chunk_steps >= 1, "search.chunk_steps", "at least 1", s.chunk_steps);
     problems.require(s.expansions_per_iteration >= 1, "search.expansions_per_iteration", "at least 1", s.expansions_per_iteration);
+    problems.require(s.parallel_leaves >= 1, "search.parallel_leaves", "at least 1", s.parallel_leaves);
+    problems.require(s.threads >= 1, "search.threads", "at least 1", s.threads);
     for (key, value) in [("search.alpha_beta", s.alpha_beta), ("search.alpha_psi", s.alpha_psi), ("search.temperature", s.temperature)] {
         problems.require(value.is_finite() && value >= 0.0, key, "a finite number >= 0", value);
     }

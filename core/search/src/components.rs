@@ -102,13 +102,16 @@ pub struct Policy<'a> {
     pub predict_time: Duration,
     /// How many calls had each batch size.
     pub batch_sizes: BTreeMap<usize, u64>,
+    /// Summed over rollouts: how long each one's observation waited for the
+    /// rest of its batch before the query went out.
+    pub batch_wait: Duration,
 }
 
 impl<'a> Policy<'a> {
     pub fn new(vla: &'a mut dyn Vla) -> Result<Self, SearchError> {
         let spec = vla.spec().map_err(vla_error)?;
         let shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
-        Ok(Policy { vla, shape, images: spec.images, calls: 0, predict_time: Duration::ZERO, batch_sizes: BTreeMap::new() })
+        Ok(Policy { vla, shape, images: spec.images, calls: 0, predict_time: Duration::ZERO, batch_sizes: BTreeMap::new(), batch_wait: Duration::ZERO })
     }
 
     /// The plugin's running totals (cache hits and the like).

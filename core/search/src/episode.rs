@@ -11,6 +11,7 @@ use crate::components::{world_error, Policy, SearchError, Sim};
 use crate::library::ChunkLibrary;
 use crate::rng::Rng;
 use crate::search::{search, SearchParts, SearchSettings};
+use crate::worlds::Worlds;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -110,6 +111,13 @@ pub struct EpisodeOutcome {
     pub sim_steps: u64,
     pub nodes: u64,
     pub max_depth: u32,
+    /// With `search.reuse_tree`: root visits carried over between decisions,
+    /// and decisions whose carried tree was rebuilt because its root state
+    /// was not the real world's.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub reused_visits: u64,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub reuse_rejected: u32,
     /// Why the episode ended without success: "step limit", "episode time limit
     /// reached", or what the world reported.
     pub failure: Option<String>,
@@ -131,12 +139,19 @@ pub struct EpisodeOutcome {
 /// An episode's wall time by where it was spent, in seconds.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct TimeProfile {
-    /// In the world's `step`, real and search copies together.
+    /// Waiting for world work: the real world's calls and the search copies' batches.
+    pub world_s: f64,
+    /// Inside the worlds' `step`, summed over the real world and every search
+    /// copy: thread time, above `world_s` when copies run concurrently.
     pub world_step_s: f64,
-    /// In the world's `observe`, rendering included.
+    /// Inside the worlds' `observe` (rendering included), summed the same way.
     pub observe_s: f64,
-    /// In the VLA's `predict`.
+    /// Inside the VLA's `predict`.
     pub vla_s: f64,
+    /// Summed over rollouts: how long each observation waited for the rest of
+    /// its batch before the VLA query went out.
+    #[serde(default)]
+    pub vla_wait_s: f64,
     /// Everything else: the tree, sampling, distances, selection, bookkeeping.
     pub search_core_s: f64,
     /// `(batch size, VLA calls with that size)`, by size.
@@ -145,15 +160,17 @@ pub struct TimeProfile {
 }
 
 impl TimeProfile {
-    fn of(wall_s: f64, worlds: [&Sim<'_>; 2], policy: &Policy<'_>) -> Self {
-        let world_step_s = worlds.iter().map(|w| w.step_time.as_secs_f64()).sum();
-        let observe_s = worlds.iter().map(|w| w.observe_time.as_secs_f64()).sum();
+    fn of(wall_s: f64, real: &Sim<'_>, search: Option<&Worlds<'_>>, policy: &Policy<'_>) -> Self {
+        let real_s = (real.step_time + real.observe_time).as_secs_f64();
+        let world_s = real_s + search.map_or(0.0, |w| w.wall_time.as_secs_f64());
         let vla_s = policy.predict_time.as_secs_f64();
         TimeProfile {
-            world_step_s,
-            observe_s,
+            world_s,
+            world_step_s: (real.step_time + search.map_or(Duration::ZERO, Worlds::step_time)).as_secs_f64(),
+            observe_s: (real.observe_time + search.map_or(Duration::ZERO, Worlds::observe_time)).as_secs_f64(),
             vla_s,
-            search_core_s: (wall_s - world_step_s - observe_s - vla_s).max(0.0),
+            vla_wait_s: policy.batch_wait.as_secs_f64(),
+            search_core_s: (wall_s - world_s - vla_s).max(0.0),
             vla_batch_sizes: policy.batch_sizes.iter().map(|(&size, &calls)| (size, calls)).collect(),
         }
     }
@@ -174,10 +191,15 @@ pub fn run_episode(
     let mut result = EpisodeOutcome::default();
 
     parts.real.reset(task, init_state).map_err(world_error)?;
-    let mut sim_world = parts.real.fork().map_err(world_error)?;
+    // The search's world copies, forked once the real world is reset.
+    let copies = if mode == Mode::Vlaps { search_settings.threads.max(1) } else { 0 };
+    let mut forks = (0..copies).map(|_| parts.real.fork().map_err(world_error)).collect::<Result<Vec<_>, _>>()?;
     let mut real = Sim::new(parts.real)?;
-    let mut sim = Sim::new(sim_world.as_mut())?;
     let mut policy = Policy::new(parts.vla)?;
+    let mut worlds = match copies {
+        0 => None,
+        _ => Some(Worlds::new(forks.iter_mut().map(|f| f.as_mut() as &mut dyn WorldModel).collect(), policy.images.clone())?),
+    };
     let counters_before = policy.counters()?;
     let a = real.action_dim;
     let instruction = real.instruction()?;
@@ -188,10 +210,11 @@ pub fn run_episode(
         result.failure = outcome.failure;
         result.success = outcome.success;
         result.wall_time_s = start.elapsed().as_secs_f64();
-        result.profile = TimeProfile::of(result.wall_time_s, [&real, &sim], &policy);
+        result.profile = TimeProfile::of(result.wall_time_s, &real, worlds.as_ref(), &policy);
         return Ok(result);
     }
 
+    let mut carried = None;
     while result.steps < limits.max_steps {
         if deadline.is_some_and(|d| Instant::now() >= d) {
             result.failure = Some(TIME_LIMIT.into());
@@ -204,13 +227,17 @@ pub fn run_episode(
                 chunk[..(search_settings.chunk_steps as usize * a).min(chunk.len())].to_vec()
             }
             Mode::Vlaps => {
-                let (Some(distance), Some(selection), Some(library)) = (parts.distance, parts.selection, parts.library)
+                let (Some(distance), Some(selection), Some(library), Some(worlds)) =
+                    (parts.distance, parts.selection, parts.library, worlds.as_mut())
                 else {
                     return Err(SearchError::Setup("mode vlaps needs a distance, a selection rule and a library".into()));
                 };
-                let parts = SearchParts { sim: &mut sim, policy: &mut policy, distance, selection, library };
-                let decision = search(parts, search_settings, real.save()?, &mut rng, deadline)?;
+                let parts = SearchParts { worlds, policy: &mut policy, distance, selection, library };
+                let decision = search(parts, search_settings, real.save()?, carried.take(), &mut rng, deadline)?;
+                carried = decision.carry;
                 result.search_time_s += decision.stats.elapsed_s;
+                result.reused_visits += decision.stats.reused_visits as u64;
+                result.reuse_rejected += decision.stats.reuse_rejected as u32;
                 result.solved_decisions += decision.solved as u32;
                 result.nodes += decision.stats.nodes as u64;
                 result.max_depth = result.max_depth.max(decision.stats.max_depth);
@@ -256,10 +283,14 @@ pub fn run_episode(
             (name, value.saturating_sub(before))
         })
         .collect();
-    result.sim_steps = sim.steps;
+    result.sim_steps = worlds.as_ref().map_or(0, Worlds::steps);
     result.wall_time_s = start.elapsed().as_secs_f64();
-    result.profile = TimeProfile::of(result.wall_time_s, [&real, &sim], &policy);
+    result.profile = TimeProfile::of(result.wall_time_s, &real, worlds.as_ref(), &policy);
     Ok(result)
+}
+
+fn is_zero<T: Default + PartialEq>(value: &T) -> bool {
+    *value == T::default()
 }
 
 /// One episode of the VLA alone, observed after every action: a demonstration.

@@ -5,10 +5,11 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 use vlaps_plugin_api::{ChildStats, ChunkDistance, Observation, SelectionRule};
 
-use crate::components::{Policy, SearchError, Sim};
+use crate::components::{Policy, SearchError};
 use crate::library::ChunkLibrary;
 use crate::rng::Rng;
 use crate::sampling;
+use crate::worlds::{WorldJob, Worlds};
 
 /// How candidates are drawn from the library (beta).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -69,6 +70,17 @@ pub struct SearchSettings {
     pub temperature: f64,
     /// Wall-clock limit per decision.
     pub decision_time: Option<Duration>,
+    /// Leaves selected per batch (B), each under the virtual loss of those
+    /// before it; their children are simulated concurrently and their VLA
+    /// queries sent together. Results depend on it; 1 is the sequential search.
+    pub parallel_leaves: u32,
+    /// Virtual visits (each a return of 0) added on the path of every leaf
+    /// selected but not yet backed up, steering the batch's later selections elsewhere.
+    pub virtual_loss: u32,
+    /// World copies the search runs on, one thread each. Results never depend on it.
+    pub threads: u32,
+    /// Start the next decision from the subtree under the executed chunk.
+    pub reuse_tree: bool,
 }
 
 impl Default for SearchSettings {
@@ -93,13 +105,17 @@ impl Default for SearchSettings {
             stop_on_success: true,
             temperature: 0.0,
             decision_time: None,
+            parallel_leaves: 1,
+            virtual_loss: 1,
+            threads: 1,
+            reuse_tree: false,
         }
     }
 }
 
 /// The plugins one search runs on.
 pub struct SearchParts<'a, 'b> {
-    pub sim: &'a mut Sim<'b>,
+    pub worlds: &'a mut Worlds<'b>,
     pub policy: &'a mut Policy<'b>,
     pub distance: &'a dyn ChunkDistance,
     pub selection: &'a dyn SelectionRule,
@@ -109,20 +125,36 @@ pub struct SearchParts<'a, 'b> {
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct SearchStats {
     pub iterations: u32,
+    /// Batches of leaves expanded together (iterations / `parallel_leaves` or more).
+    pub batches: u32,
     pub nodes: usize,
     pub max_depth: u32,
     pub vla_calls: u64,
     pub sim_steps: u64,
     pub elapsed_s: f64,
+    /// Root visits carried over from the previous decision's tree.
+    pub reused_visits: u32,
+    /// A carried-over tree was offered but its root state was not the real
+    /// world's, so the tree was rebuilt.
+    pub reuse_rejected: bool,
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct Decision {
     /// Actions to execute, row-major `[n, action_dim]`.
     pub actions: Vec<f32>,
     /// The actions reach a simulated success.
     pub solved: bool,
     pub stats: SearchStats,
+    /// With `reuse_tree`, the subtree below the executed chunk, for the next decision.
+    pub carry: Option<CarriedTree>,
+}
+
+/// The subtree under the executed root chunk. The next search starts from it
+/// if its root state is exactly the real world's state after the execution.
+#[derive(Debug, Clone)]
+pub struct CarriedTree {
+    nodes: Vec<Node>,
 }
 
 /// One of a node's k candidate chunks. Its prior and its child travel together,
@@ -148,21 +180,48 @@ struct Node {
     /// Return of the rollout from this node (0 for terminal nodes).
     leaf_value: f64,
     visits: u32,
+    /// Visits of leaves below that are selected but not yet backed up, each
+    /// counted as a return of 0 (the virtual loss).
+    virtual_visits: u32,
     /// Sum of returns through this node, measured from its parent's state.
     value_sum: f64,
     /// The VLA's chunk here (empty for terminal nodes).
     vla_chunk: Vec<f32>,
     candidates: Vec<Candidate>,
-    /// Candidate indices in descending prior order; `expanded` of them have children.
+    /// Candidate indices in descending prior order; `expanded` of them are
+    /// taken (their children exist, or are being made in the current batch).
     expansion_order: Vec<usize>,
     expanded: usize,
 }
 
-/// Runs one search from `root_state`.
+impl Node {
+    fn new(state: Vec<u8>, depth: u32, parent: Option<(usize, usize)>) -> Self {
+        Node {
+            state,
+            depth,
+            parent,
+            edge_reward: 0.0,
+            edge_steps: 0,
+            terminal: false,
+            leaf_value: 0.0,
+            visits: 0,
+            virtual_visits: 0,
+            value_sum: 0.0,
+            vla_chunk: Vec::new(),
+            candidates: Vec::new(),
+            expansion_order: Vec::new(),
+            expanded: 0,
+        }
+    }
+}
+
+/// Runs one search from `root_state`, starting from `carried` if it is given
+/// and its root state is `root_state`.
 pub fn search(
     parts: SearchParts<'_, '_>,
     settings: &SearchSettings,
     root_state: Vec<u8>,
+    carried: Option<CarriedTree>,
     rng: &mut Rng,
     deadline: Option<Instant>,
 ) -> Result<Decision, SearchError> {
@@ -171,51 +230,82 @@ pub fn search(
         (Some(a), Some(b)) => Some(a.min(b)),
         (a, b) => a.or(b),
     };
-    let (sim_steps_before, vla_calls_before) = (parts.sim.steps, parts.policy.calls);
+    let (sim_steps_before, vla_calls_before) = (parts.worlds.steps(), parts.policy.calls);
+    parts.worlds.forget();
+    let instruction = parts.worlds.instruction()?;
     let mut tree = Tree { parts, settings, rng, nodes: Vec::new(), solution: None, deadline: decision_deadline };
-    tree.parts.sim.restore(&root_state)?;
-    let observation = tree.parts.sim.observe(&tree.parts.policy.images)?;
-    let instruction = tree.parts.sim.instruction()?;
-    let vla_chunk = tree.vla_chunks(&[observation], &instruction)?.remove(0);
-    tree.nodes.push(Node {
-        state: root_state,
-        depth: 0,
-        parent: None,
-        edge_reward: 0.0,
-        edge_steps: 0,
-        terminal: false,
-        leaf_value: 0.0,
-        visits: 0,
-        value_sum: 0.0,
-        vla_chunk: Vec::new(),
-        candidates: Vec::new(),
-        expansion_order: Vec::new(),
-        expanded: 0,
-    });
-    tree.set_candidates(0, vla_chunk)?;
+    let mut stats = SearchStats::default();
+    match carried {
+        Some(carried) if carried.nodes[0].state == root_state => {
+            stats.reused_visits = carried.nodes[0].visits;
+            tree.nodes = carried.nodes;
+        }
+        carried => {
+            stats.reuse_rejected = carried.is_some();
+            let observation = tree.parts.worlds.observe_at(&root_state)?;
+            let vla_chunk = tree.vla_chunks(vec![observation], &instruction)?.remove(0);
+            tree.nodes.push(Node::new(root_state, 0, None));
+            tree.set_candidates(0, vla_chunk)?;
+        }
+    }
 
-    let mut iterations = 0;
-    while iterations < settings.iterations && !tree.out_of_time() {
+    while stats.iterations < settings.iterations && !tree.out_of_time() {
         if settings.stop_on_success && tree.solution.is_some() {
             break;
         }
-        tree.iterate(&instruction)?;
-        iterations += 1;
+        let leaves = settings.parallel_leaves.max(1).min(settings.iterations - stats.iterations);
+        stats.iterations += tree.iterate(leaves, &instruction)?;
+        stats.batches += 1;
     }
 
-    let stats = SearchStats {
-        iterations,
-        nodes: tree.nodes.len(),
-        max_depth: tree.nodes.iter().map(|n| n.depth).max().unwrap_or(0),
-        vla_calls: tree.parts.policy.calls - vla_calls_before,
-        sim_steps: tree.parts.sim.steps - sim_steps_before,
-        elapsed_s: start.elapsed().as_secs_f64(),
+    stats.nodes = tree.nodes.len();
+    stats.max_depth = tree.nodes.iter().map(|n| n.depth).max().unwrap_or(0);
+    stats.vla_calls = tree.parts.policy.calls - vla_calls_before;
+    stats.sim_steps = tree.parts.worlds.steps() - sim_steps_before;
+    stats.elapsed_s = start.elapsed().as_secs_f64();
+    let (actions, solved, carry) = match tree.solution.take() {
+        Some(plan) => (plan, true, None),
+        None => {
+            let chosen = tree.root_choice();
+            let actions = tree.root_actions(chosen);
+            let carry = chosen.filter(|_| settings.reuse_tree).and_then(|i| tree.subtree(i));
+            (actions, false, carry)
+        }
     };
-    let (actions, solved) = match tree.solution.take() {
-        Some(plan) => (plan, true),
-        None => (tree.root_choice(), false),
-    };
-    Ok(Decision { actions, solved, stats })
+    Ok(Decision { actions, solved, stats, carry })
+}
+
+/// What one selection down the tree found.
+enum Selected {
+    /// A terminal or depth-limited leaf, backed up on the spot.
+    BackedUp,
+    /// A node with candidates left: these are expanded in this batch.
+    Expand { node: usize, candidates: Vec<usize> },
+    /// A node whose last children are still being made in this batch: the
+    /// batch ends here, one selection short.
+    Collision,
+}
+
+/// A new child made in a batch, and what its evaluation has reached.
+struct NewChild {
+    id: usize,
+    /// Its index in the batch: the world copy that made it (`slot % copies`)
+    /// also plays its rollout.
+    slot: usize,
+    rollout: Option<Rollout>,
+}
+
+/// A rollout in progress.
+struct Rollout {
+    state: Vec<u8>,
+    /// The chunk to play next (`None` once it ended).
+    chunk: Option<Vec<f32>>,
+    executed: Vec<f32>,
+    value: f64,
+    discount: f64,
+    steps: u32,
+    /// Its value is final (`false`: still playing, or cut short and not backed up).
+    finished: bool,
 }
 
 struct Tree<'p, 'a, 'b> {
@@ -234,12 +324,17 @@ impl Tree<'_, '_, '_> {
     }
 
     fn action_dim(&self) -> usize {
-        self.parts.sim.action_dim
+        self.parts.worlds.action_dim()
     }
 
-    fn vla_chunks(&mut self, observations: &[Observation], instruction: &str) -> Result<Vec<Vec<f32>>, SearchError> {
+    fn solved(&self) -> bool {
+        self.settings.stop_on_success && self.solution.is_some()
+    }
+
+    /// One batched VLA query, with one seed from the search's stream.
+    fn vla_chunks(&mut self, observations: Vec<Observation>, instruction: &str) -> Result<Vec<Vec<f32>>, SearchError> {
         let seed = self.rng.next_u64();
-        self.parts.policy.chunks(observations, instruction, seed)
+        self.parts.policy.chunks(&observations, instruction, seed)
     }
 
     /// Draws node `id`'s candidates around its VLA chunk and sets their prior.
@@ -299,17 +394,49 @@ impl Tree<'_, '_, '_> {
         Ok(())
     }
 
-    /// Selection down to a leaf, expansion, rollouts, backup.
-    fn iterate(&mut self, instruction: &str) -> Result<(), SearchError> {
+    /// Up to `leaves` selections, each under the virtual loss of the ones
+    /// before; then the batch's expansions, rollouts and backups. Returns the
+    /// number of selections made (the iterations done).
+    fn iterate(&mut self, leaves: u32, instruction: &str) -> Result<u32, SearchError> {
+        let mut selections = 0;
+        let mut expand = Vec::new();
+        while selections < leaves {
+            match self.select_leaf()? {
+                Selected::BackedUp => {}
+                Selected::Expand { node, candidates } => {
+                    self.add_virtual_loss(node, self.settings.virtual_loss as i64);
+                    expand.push((node, candidates));
+                }
+                Selected::Collision => break,
+            }
+            selections += 1;
+        }
+        if !expand.is_empty() {
+            let result = self.expand(&expand, instruction);
+            for &(node, _) in &expand {
+                self.add_virtual_loss(node, -(self.settings.virtual_loss as i64));
+            }
+            result?;
+        }
+        Ok(selections)
+    }
+
+    fn select_leaf(&mut self) -> Result<Selected, SearchError> {
         let mut id = 0;
         loop {
             let node = &self.nodes[id];
             if node.terminal || node.depth >= self.settings.max_depth || node.candidates.is_empty() {
                 self.backup(id, node.leaf_value);
-                return Ok(());
+                return Ok(Selected::BackedUp);
             }
             if node.expanded < node.candidates.len() {
-                return self.expand(id, instruction);
+                let end = (node.expanded + self.settings.expansions_per_iteration.max(1) as usize).min(node.candidates.len());
+                let candidates = node.expansion_order[node.expanded..end].to_vec();
+                self.nodes[id].expanded = end;
+                return Ok(Selected::Expand { node: id, candidates });
+            }
+            if node.candidates.iter().any(|c| c.child.is_none()) {
+                return Ok(Selected::Collision);
             }
             id = self.select(id)?;
         }
@@ -322,134 +449,163 @@ impl Tree<'_, '_, '_> {
             .iter()
             .map(|c| {
                 let child = &self.nodes[c.child.expect("select runs on fully expanded nodes")];
-                ChildStats { prior: c.prior, visits: child.visits, value_sum: child.value_sum }
+                ChildStats { prior: c.prior, visits: child.visits + child.virtual_visits, value_sum: child.value_sum }
             })
             .collect();
-        let chosen = self.parts.selection.select(&stats, node.visits).map_err(|e| SearchError::Selection(format!("{e:#}")))?;
+        let parent_visits = node.visits + node.virtual_visits;
+        let chosen = self.parts.selection.select(&stats, parent_visits).map_err(|e| SearchError::Selection(format!("{e:#}")))?;
         node.candidates
             .get(chosen)
             .and_then(|c| c.child)
             .ok_or_else(|| SearchError::Selection(format!("chose child {chosen} of {}", stats.len())))
     }
 
-    fn expand(&mut self, parent: usize, instruction: &str) -> Result<(), SearchError> {
-        let a = self.action_dim();
-        let take = self.settings.chunk_steps as usize * a;
-        let batch = {
-            let node = &self.nodes[parent];
-            let end = (node.expanded + self.settings.expansions_per_iteration.max(1) as usize)
-                .min(node.candidates.len());
-            node.expansion_order[node.expanded..end].to_vec()
-        };
-        self.nodes[parent].expanded += batch.len();
+    /// Adds `amount` virtual visits (or removes them, if negative) on the path from the root to `id`.
+    fn add_virtual_loss(&mut self, id: usize, amount: i64) {
+        let mut current = Some(id);
+        while let Some(i) = current {
+            let node = &mut self.nodes[i];
+            node.virtual_visits = (node.virtual_visits as i64 + amount) as u32;
+            current = node.parent.map(|(p, _)| p);
+        }
+    }
 
-        let mut children = Vec::with_capacity(batch.len());
+    /// Makes the children of every selected leaf on the world copies, asks the
+    /// VLA for all of them in one query, rolls them out in lockstep, and backs
+    /// them up in batch order.
+    fn expand(&mut self, leaves: &[(usize, Vec<usize>)], instruction: &str) -> Result<(), SearchError> {
+        let take = self.settings.chunk_steps as usize * self.action_dim();
+        let mut jobs = Vec::new();
+        for (parent, candidates) in leaves {
+            for &candidate in candidates {
+                let actions = &self.nodes[*parent].candidates[candidate].actions;
+                let job = WorldJob {
+                    line: self.nodes.len() + jobs.len(),
+                    state: self.nodes[*parent].state.clone(),
+                    actions: actions[..take.min(actions.len())].to_vec(),
+                    observe_below: Some(u32::MAX),
+                };
+                jobs.push((jobs.len(), job));
+            }
+        }
+        let made = self.parts.worlds.run(jobs)?;
+
+        let mut children = Vec::with_capacity(made.len());
         let mut observations = Vec::new();
-        for &candidate in &batch {
-            let state = self.nodes[parent].state.clone();
-            self.parts.sim.restore(&state)?;
-            let actions = &self.nodes[parent].candidates[candidate].actions;
-            let outcome = self.parts.sim.step(&actions[..take.min(actions.len())])?;
-            let child = self.nodes.len();
-            self.nodes.push(Node {
-                state: self.parts.sim.save()?,
-                depth: self.nodes[parent].depth + 1,
-                parent: Some((parent, candidate)),
-                edge_reward: outcome.reward,
-                edge_steps: outcome.steps_executed,
-                terminal: outcome.terminal || outcome.success,
-                leaf_value: 0.0,
-                visits: 0,
-                value_sum: 0.0,
-                vla_chunk: Vec::new(),
-                candidates: Vec::new(),
-                expansion_order: Vec::new(),
-                expanded: 0,
-            });
-            self.nodes[parent].candidates[candidate].child = Some(child);
-            if outcome.success {
-                self.offer_solution(self.plan_to(child));
-            } else if !outcome.terminal {
-                observations.push(self.parts.sim.observe(&self.parts.policy.images)?);
+        let edges = leaves.iter().flat_map(|(parent, candidates)| candidates.iter().map(move |&c| (*parent, c)));
+        for (slot, ((parent, candidate), result)) in edges.zip(made).enumerate() {
+            let id = self.nodes.len();
+            let mut node = Node::new(result.state, self.nodes[parent].depth + 1, Some((parent, candidate)));
+            node.edge_reward = result.outcome.reward;
+            node.edge_steps = result.outcome.steps_executed;
+            node.terminal = result.outcome.terminal || result.outcome.success;
+            self.nodes.push(node);
+            self.nodes[parent].candidates[candidate].child = Some(id);
+            if result.outcome.success {
+                self.offer_solution(self.plan_to(id));
             }
-            children.push(child);
+            observations.extend(result.observation.filter(|_| !self.nodes[id].terminal));
+            children.push(NewChild { id, slot, rollout: None });
         }
 
-        // One batched VLA query for every new non-terminal child.
-        let mut vla_chunks = if observations.is_empty() {
-            Vec::new()
-        } else {
-            self.vla_chunks(&observations, instruction)?
-        }
-        .into_iter();
-        for &child in &children {
-            if !self.nodes[child].terminal {
+        if !self.solved() {
+            // One batched VLA query for every new non-terminal child.
+            let mut vla_chunks = if observations.is_empty() { Vec::new() } else { self.vla_chunks(observations, instruction)? }.into_iter();
+            for child in children.iter_mut() {
+                if self.nodes[child.id].terminal {
+                    continue;
+                }
                 let chunk = vla_chunks.next().expect("one chunk per observation");
-                self.set_candidates(child, chunk)?;
-                if self.settings.stop_on_success && self.solution.is_some() {
-                    break;
-                }
-                match self.rollout(child)? {
-                    Some(value) => self.nodes[child].leaf_value = value,
-                    // Cut short by the deadline: its value would be a guess, so it is not backed up.
-                    None => continue,
-                }
+                self.set_candidates(child.id, chunk.clone())?;
+                child.rollout = Some(Rollout {
+                    state: self.nodes[child.id].state.clone(),
+                    chunk: Some(chunk),
+                    executed: Vec::new(),
+                    value: 0.0,
+                    discount: 1.0,
+                    steps: 0,
+                    finished: self.settings.rollout == RolloutPolicy::None,
+                });
             }
-            self.backup(child, self.nodes[child].leaf_value);
+            self.rollouts(&mut children, instruction)?;
+        }
+
+        for child in &children {
+            match &child.rollout {
+                None if self.nodes[child.id].terminal => self.backup(child.id, 0.0),
+                Some(rollout) if rollout.finished => {
+                    self.nodes[child.id].leaf_value = rollout.value;
+                    self.backup(child.id, rollout.value);
+                }
+                // Cut short by the deadline or by a solution elsewhere in the
+                // batch: its value would be a guess, so it is not backed up.
+                _ => {}
+            }
         }
         Ok(())
     }
 
-    /// Plays the rollout policy from `id`'s state; returns the discounted return,
-    /// or `None` when the deadline cut the rollout short.
-    fn rollout(&mut self, id: usize) -> Result<Option<f64>, SearchError> {
+    /// Plays the rollout policy from every new child at once: each round steps
+    /// all unfinished rollouts concurrently, then asks the VLA for all their
+    /// next chunks in one query.
+    fn rollouts(&mut self, children: &mut [NewChild], instruction: &str) -> Result<(), SearchError> {
         let s = self.settings;
-        if s.rollout == RolloutPolicy::None {
-            return Ok(Some(0.0));
-        }
         let a = self.action_dim();
-        let state = self.nodes[id].state.clone();
-        self.parts.sim.restore(&state)?;
-        let instruction = self.parts.sim.instruction()?;
-        let mut executed: Vec<f32> = Vec::new();
-        let mut value = 0.0;
-        let mut discount = 1.0;
-        let mut steps = 0u32;
-        let mut next_chunk = Some(self.nodes[id].vla_chunk.clone());
-        while steps < s.max_rollout_steps {
-            if self.out_of_time() {
-                return Ok(None);
+        loop {
+            let playing: Vec<usize> =
+                (0..children.len()).filter(|&i| children[i].rollout.as_ref().is_some_and(|r| !r.finished)).collect();
+            if playing.is_empty() || self.out_of_time() || self.solved() {
+                return Ok(());
             }
-            let chunk = match s.rollout {
-                RolloutPolicy::Vla => match next_chunk.take() {
-                    Some(chunk) => chunk,
-                    None => {
-                        let observation = self.parts.sim.observe(&self.parts.policy.images)?;
-                        self.vla_chunks(&[observation], &instruction)?.remove(0)
-                    }
-                },
-                _ => {
-                    let i = self.rng.below(self.parts.library.len());
-                    self.parts.library.actions(i).to_vec()
+            let (mut jobs, mut played) = (Vec::with_capacity(playing.len()), Vec::with_capacity(playing.len()));
+            for &i in &playing {
+                let child = &mut children[i];
+                let rollout = child.rollout.as_mut().expect("playing rollouts exist");
+                let chunk = match s.rollout {
+                    RolloutPolicy::Vla => rollout.chunk.take().expect("a playing VLA rollout has its next chunk"),
+                    _ => self.parts.library.actions(self.rng.below(self.parts.library.len())).to_vec(),
+                };
+                let n = (s.chunk_steps.min(s.max_rollout_steps - rollout.steps) as usize * a).min(chunk.len());
+                let observe_below = (s.rollout == RolloutPolicy::Vla).then(|| s.max_rollout_steps - rollout.steps);
+                let job = WorldJob { line: child.id, state: std::mem::take(&mut rollout.state), actions: chunk[..n].to_vec(), observe_below };
+                jobs.push((child.slot, job));
+                played.push(chunk);
+            }
+            let results = self.parts.worlds.run(jobs)?;
+
+            let mut waiting = Vec::new();
+            for ((&i, result), chunk) in playing.iter().zip(results).zip(played) {
+                let id = children[i].id;
+                let rollout = children[i].rollout.as_mut().expect("playing rollouts exist");
+                let outcome = result.outcome;
+                let executed = outcome.steps_executed as usize * a;
+                rollout.executed.extend_from_slice(&chunk[..executed]);
+                rollout.value += rollout.discount * outcome.reward;
+                rollout.discount *= s.gamma.powi(outcome.steps_executed as i32);
+                rollout.steps += outcome.steps_executed;
+                rollout.state = result.state;
+                let ended = outcome.success || outcome.terminal || outcome.steps_executed == 0 || rollout.steps >= s.max_rollout_steps;
+                if outcome.success {
+                    let mut plan = self.plan_to(id);
+                    plan.extend_from_slice(&rollout.executed);
+                    self.offer_solution(plan);
                 }
-            };
-            let n = (s.chunk_steps.min(s.max_rollout_steps - steps) as usize * a).min(chunk.len());
-            let outcome = self.parts.sim.step(&chunk[..n])?;
-            executed.extend_from_slice(&chunk[..outcome.steps_executed as usize * a]);
-            value += discount * outcome.reward;
-            discount *= s.gamma.powi(outcome.steps_executed as i32);
-            steps += outcome.steps_executed;
-            if outcome.success {
-                let mut plan = self.plan_to(id);
-                plan.extend_from_slice(&executed);
-                self.offer_solution(plan);
-                break;
+                if ended {
+                    rollout.finished = true;
+                } else if let Some(observation) = result.observation {
+                    waiting.push((i, observation, result.finished));
+                }
             }
-            if outcome.terminal || outcome.steps_executed == 0 {
-                break;
+            if self.solved() || waiting.is_empty() {
+                continue;
+            }
+            let sent = Instant::now();
+            self.parts.policy.batch_wait += waiting.iter().map(|(_, _, ready)| sent.duration_since(*ready)).sum::<Duration>();
+            let (slots, observations): (Vec<usize>, Vec<Observation>) = waiting.into_iter().map(|(i, o, _)| (i, o)).unzip();
+            for (i, chunk) in slots.into_iter().zip(self.vla_chunks(observations, instruction)?) {
+                children[i].rollout.as_mut().expect("playing rollouts exist").chunk = Some(chunk);
             }
         }
-        Ok(Some(value))
     }
 
     /// Adds `value` (a return from `id`'s state onward) to `id` and its ancestors.
@@ -485,17 +641,16 @@ impl Tree<'_, '_, '_> {
         }
     }
 
-    /// The root chunk to execute without a solution: by visit counts, with temperature.
-    fn root_choice(&mut self) -> Vec<f32> {
+    /// The root candidate to execute without a solution, by visit counts with
+    /// temperature; `None` when no child was visited.
+    fn root_choice(&mut self) -> Option<usize> {
         let root = &self.nodes[0];
-        let a = self.parts.sim.action_dim;
-        let take = self.settings.chunk_steps as usize * a;
         let visits: Vec<f64> = root
             .candidates
             .iter()
             .map(|c| c.child.map_or(0.0, |child| self.nodes[child].visits as f64))
             .collect();
-        let chosen = if visits.iter().all(|v| *v == 0.0) {
+        if visits.iter().all(|v| *v == 0.0) {
             None
         } else if self.settings.temperature <= 0.0 {
             // Most visited; ties go to the higher prior, then the lower index.
@@ -510,12 +665,57 @@ impl Tree<'_, '_, '_> {
             let most = visits.iter().cloned().fold(0.0, f64::max);
             let weights: Vec<f64> = visits.iter().map(|v| (v / most).powf(1.0 / self.settings.temperature)).collect();
             Some(sampling::sample_index(&weights, self.rng))
-        };
+        }
+    }
+
+    /// The first `chunk_steps` actions of root candidate `chosen` (the VLA's chunk if none).
+    fn root_actions(&self, chosen: Option<usize>) -> Vec<f32> {
+        let root = &self.nodes[0];
+        let take = self.settings.chunk_steps as usize * self.action_dim();
         let chunk = match chosen {
             Some(i) => &root.candidates[i].actions,
             None => &root.vla_chunk,
         };
         chunk[..take.min(chunk.len())].to_vec()
+    }
+
+    /// The subtree under root candidate `chosen`, renumbered with its root at 0;
+    /// `None` if that child has no candidates to search from.
+    fn subtree(&self, chosen: usize) -> Option<CarriedTree> {
+        let top = self.nodes[0].candidates[chosen].child?;
+        if self.nodes[top].terminal || self.nodes[top].candidates.is_empty() {
+            return None;
+        }
+        // Breadth first, so that every parent is numbered before its children.
+        let mut order = vec![top];
+        let mut renumbered = std::collections::HashMap::from([(top, 0usize)]);
+        let mut next = 0;
+        while next < order.len() {
+            for c in &self.nodes[order[next]].candidates {
+                if let Some(child) = c.child {
+                    renumbered.insert(child, order.len());
+                    order.push(child);
+                }
+            }
+            next += 1;
+        }
+        let nodes = order
+            .iter()
+            .map(|&old| {
+                let mut node = self.nodes[old].clone();
+                node.depth -= 1;
+                node.parent = node.parent.filter(|_| old != top).map(|(p, c)| (renumbered[&p], c));
+                for c in &mut node.candidates {
+                    c.child = c.child.map(|child| renumbered[&child]);
+                }
+                if old == top {
+                    // The new root: its edge is now the past.
+                    (node.edge_reward, node.edge_steps) = (0.0, 0);
+                }
+                node
+            })
+            .collect();
+        Some(CarriedTree { nodes })
     }
 }
 
@@ -566,20 +766,15 @@ mod tests {
 
     /// Runs `iterations` of a tree by hand and hands it to `inspect`.
     fn with_tree(f: &mut Fixture, settings: &SearchSettings, iterations: u32, inspect: impl FnOnce(&mut Tree)) {
-        let mut sim = Sim::new(&mut f.world).unwrap();
+        let mut worlds = Worlds::new(vec![&mut f.world], Vec::new()).unwrap();
         let mut policy = Policy::new(&mut f.vla).unwrap();
         let mut rng = Rng::new(9);
-        let parts = SearchParts { sim: &mut sim, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
+        let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
         let mut tree = Tree { parts, settings, rng: &mut rng, nodes: Vec::new(), solution: None, deadline: None };
-        let root_state = 0.0f64.to_le_bytes().to_vec();
-        tree.nodes.push(Node {
-            state: root_state, depth: 0, parent: None, edge_reward: 0.0, edge_steps: 0, terminal: false,
-            leaf_value: 0.0, visits: 0, value_sum: 0.0, vla_chunk: Vec::new(), candidates: Vec::new(),
-            expansion_order: Vec::new(), expanded: 0,
-        });
+        tree.nodes.push(Node::new(0.0f64.to_le_bytes().to_vec(), 0, None));
         tree.set_candidates(0, vec![0.3, 0.3]).unwrap();
         for _ in 0..iterations {
-            tree.iterate("go right").unwrap();
+            tree.iterate(1, "go right").unwrap();
         }
         inspect(&mut tree);
     }
@@ -677,7 +872,8 @@ mod tests {
             let most = (0..visits.len()).max_by_key(|&i| (visits[i], std::cmp::Reverse(i))).unwrap();
             let expected = root.candidates[most].actions.clone();
             for _ in 0..20 {
-                assert_eq!(tree.root_choice(), expected, "visits {visits:?}");
+                let chosen = tree.root_choice();
+                assert_eq!(tree.root_actions(chosen), expected, "visits {visits:?}");
             }
         });
     }
@@ -685,10 +881,10 @@ mod tests {
     #[test]
     fn a_simulated_success_returns_the_whole_plan() {
         let mut f = fixture(Some(1.5));
-        let mut sim = Sim::new(&mut f.world).unwrap();
+        let mut worlds = Worlds::new(vec![&mut f.world], Vec::new()).unwrap();
         let mut policy = Policy::new(&mut f.vla).unwrap();
-        let parts = SearchParts { sim: &mut sim, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
-        let decision = search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), &mut Rng::new(1), None).unwrap();
+        let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
+        let decision = search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(1), None).unwrap();
         assert!(decision.solved);
         let reached: f32 = decision.actions.iter().sum();
         assert!(reached as f64 >= 1.5, "plan reaches {reached}");
@@ -703,10 +899,10 @@ mod tests {
     fn without_success_the_most_visited_root_chunk_is_returned_and_runs_repeat() {
         let run = |seed: u64| {
             let mut f = fixture(None);
-            let mut sim = Sim::new(&mut f.world).unwrap();
+            let mut worlds = Worlds::new(vec![&mut f.world], Vec::new()).unwrap();
             let mut policy = Policy::new(&mut f.vla).unwrap();
-            let parts = SearchParts { sim: &mut sim, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
-            search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), &mut Rng::new(seed), None).unwrap()
+            let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
+            search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(seed), None).unwrap()
         };
         let a = run(3);
         assert!(!a.solved);
@@ -715,5 +911,72 @@ mod tests {
         assert_eq!(a.actions, vec![0.3, 0.3]);
         assert_eq!(a.actions, run(3).actions);
         assert_eq!(a.stats.nodes, run(3).stats.nodes);
+    }
+
+    #[test]
+    fn a_batch_selects_distinct_leaves_under_the_virtual_loss() {
+        let mut f = fixture(None);
+        let s = SearchSettings { max_rollout_steps: 4, ..settings() };
+        with_tree(&mut f, &s, 0, |tree| {
+            assert_eq!(tree.iterate(3, "go right").unwrap(), 3);
+            let root = &tree.nodes[0];
+            assert_eq!((root.expanded, tree.nodes.len()), (3, 4), "three root candidates in one batch");
+            assert_eq!(root.visits, 3);
+            assert!(tree.nodes.iter().all(|n| n.virtual_visits == 0), "virtual visits are gone after the batch");
+            // One query for the three children, then one for the three rollouts'
+            // second chunk (rollouts of 4 steps, 2 per chunk).
+            assert_eq!(tree.parts.policy.batch_sizes.get(&3), Some(&2), "{:?}", tree.parts.policy.batch_sizes);
+        });
+    }
+
+    #[test]
+    fn a_fully_taken_node_ends_the_batch_early() {
+        let mut f = fixture(None);
+        with_tree(&mut f, &settings(), 0, |tree| {
+            // Four candidates: a batch of six takes all four, then meets their pending children.
+            assert_eq!(tree.iterate(6, "go right").unwrap(), 4);
+            assert_eq!(tree.iterate(6, "go right").unwrap(), 6, "nothing is pending at a batch's start");
+        });
+    }
+
+    #[test]
+    fn world_copies_change_nothing_the_search_finds() {
+        let run = |copies: usize| {
+            let mut f = fixture(Some(4.0));
+            let mut forks: Vec<LineWorld> = (0..copies).map(|_| f.world.clone()).collect();
+            let mut worlds = Worlds::new(forks.iter_mut().map(|w| w as &mut dyn WorldModel).collect(), Vec::new()).unwrap();
+            let mut policy = Policy::new(&mut f.vla).unwrap();
+            let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
+            let s = SearchSettings { parallel_leaves: 3, max_rollout_steps: 6, max_depth: 8, ..settings() };
+            let d = search(parts, &s, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(5), None).unwrap();
+            (d.actions, d.solved, d.stats.nodes, d.stats.sim_steps, d.stats.vla_calls, d.stats.iterations)
+        };
+        let one = run(1);
+        assert!(one.1, "the goal is reachable");
+        assert_eq!(one, run(2));
+        assert_eq!(one, run(3));
+    }
+
+    #[test]
+    fn the_carried_subtree_is_rooted_at_the_executed_child() {
+        let mut f = fixture(None);
+        let s = SearchSettings { reuse_tree: true, ..settings() };
+        with_tree(&mut f, &s, 30, |tree| {
+            let chosen = tree.root_choice().unwrap();
+            let child = tree.nodes[0].candidates[chosen].child.unwrap();
+            let carried = tree.subtree(chosen).unwrap();
+            let root = &carried.nodes[0];
+            assert_eq!((root.parent, root.depth, root.visits), (None, 0, tree.nodes[child].visits));
+            assert_eq!(root.state, tree.nodes[child].state);
+            // Every carried child points back at its renumbered parent, one level deeper.
+            for (id, node) in carried.nodes.iter().enumerate() {
+                for (i, c) in node.candidates.iter().enumerate() {
+                    if let Some(c) = c.child {
+                        assert_eq!(carried.nodes[c].parent, Some((id, i)));
+                        assert_eq!(carried.nodes[c].depth, node.depth + 1);
+                    }
+                }
+            }
+        });
     }
 }

@@ -1,0 +1,177 @@
+//! The search world and its forks: batches of world jobs run concurrently, one
+//! thread per world copy, with results in job order so that nothing a search
+//! computes depends on the number of threads.
+
+use std::time::{Duration, Instant};
+
+use vlaps_plugin_api::{Observation, StepOutcome, WorldModel};
+
+use crate::components::{SearchError, Sim};
+
+/// One unit of world work: restore a state, apply actions, save the state, and
+/// observe if the episode goes on.
+#[derive(Debug, Clone)]
+pub struct WorldJob {
+    /// Which line of play this job continues (a tree node's id). A world that
+    /// ran the same line last is already in `state` and skips the restore.
+    pub line: usize,
+    pub state: Vec<u8>,
+    pub actions: Vec<f32>,
+    /// Observe after stepping if the step ended nothing and executed fewer
+    /// than this many actions (`u32::MAX`: whenever the episode goes on).
+    pub observe_below: Option<u32>,
+}
+
+#[derive(Debug, Clone)]
+pub struct WorldResult {
+    pub outcome: StepOutcome,
+    /// The state after the step.
+    pub state: Vec<u8>,
+    pub observation: Option<Observation>,
+    /// When the job finished, for the time its observation waited on the batch.
+    pub finished: Instant,
+}
+
+/// The search's world copies. Job `i` of a batch runs on copy `slot % copies`
+/// where `slot` is given by the caller, so a line of play that keeps its slot
+/// keeps its world and never needs a restore.
+pub struct Worlds<'a> {
+    sims: Vec<Sim<'a>>,
+    /// The line of play each copy holds (its last job's), if any.
+    holding: Vec<Option<usize>>,
+    images: Vec<String>,
+    /// Wall time the search waited for world work.
+    pub wall_time: Duration,
+}
+
+impl<'a> Worlds<'a> {
+    /// `copies` must hold at least one world, all in the same task; `images`
+    /// are the cameras observations render.
+    pub fn new(copies: Vec<&'a mut dyn WorldModel>, images: Vec<String>) -> Result<Self, SearchError> {
+        if copies.is_empty() {
+            return Err(SearchError::Setup("a search needs at least one world copy".into()));
+        }
+        let sims = copies.into_iter().map(Sim::new).collect::<Result<Vec<_>, _>>()?;
+        let holding = vec![None; sims.len()];
+        Ok(Worlds { sims, holding, images, wall_time: Duration::ZERO })
+    }
+
+    pub fn copies(&self) -> usize {
+        self.sims.len()
+    }
+
+    pub fn action_dim(&self) -> usize {
+        self.sims[0].action_dim
+    }
+
+    /// Actions simulated, over all copies.
+    pub fn steps(&self) -> u64 {
+        self.sims.iter().map(|s| s.steps).sum()
+    }
+
+    /// Thread time inside `step` and inside `observe`, over all copies.
+    pub fn step_time(&self) -> Duration {
+        self.sims.iter().map(|s| s.step_time).sum()
+    }
+
+    pub fn observe_time(&self) -> Duration {
+        self.sims.iter().map(|s| s.observe_time).sum()
+    }
+
+    pub fn instruction(&self) -> Result<String, SearchError> {
+        self.sims[0].instruction()
+    }
+
+    /// Forgets which line of play each copy holds: line ids are node ids, which
+    /// a new tree numbers afresh.
+    pub fn forget(&mut self) {
+        self.holding.iter_mut().for_each(|h| *h = None);
+    }
+
+    /// The observation at `state`, on the first copy.
+    pub fn observe_at(&mut self, state: &[u8]) -> Result<Observation, SearchError> {
+        let start = Instant::now();
+        self.holding[0] = None;
+        let sim = &mut self.sims[0];
+        let observation = sim.restore(state).and_then(|()| sim.observe(&self.images));
+        self.wall_time += start.elapsed();
+        observation
+    }
+
+    /// Runs `jobs` (each with its slot) and returns their results in job order.
+    /// The first error in job order is returned, whichever thread met it first.
+    pub fn run(&mut self, jobs: Vec<(usize, WorldJob)>) -> Result<Vec<WorldResult>, SearchError> {
+        let start = Instant::now();
+        let copies = self.sims.len();
+        let mut queues: Vec<Vec<(usize, WorldJob)>> = vec![Vec::new(); copies];
+        for (order, (slot, job)) in jobs.into_iter().enumerate() {
+            queues[slot % copies].push((order, job));
+        }
+        let images = &self.images;
+        let mut results: Vec<(usize, Result<WorldResult, SearchError>)> = Vec::new();
+        let busy = queues.iter().filter(|q| !q.is_empty()).count();
+        let work = self.sims.iter_mut().zip(self.holding.iter_mut()).zip(queues);
+        if busy <= 1 {
+            for ((sim, holding), queue) in work {
+                results.extend(run_queue(sim, holding, queue, images));
+            }
+        } else {
+            std::thread::scope(|scope| {
+                let mut handles = Vec::new();
+                let mut own = None;
+                for ((sim, holding), queue) in work.filter(|(_, q)| !q.is_empty()) {
+                    if own.is_none() {
+                        own = Some((sim, holding, queue));
+                    } else {
+                        handles.push(scope.spawn(move || run_queue(sim, holding, queue, images)));
+                    }
+                }
+                if let Some((sim, holding, queue)) = own {
+                    results.extend(run_queue(sim, holding, queue, images));
+                }
+                for handle in handles {
+                    // A panic in a world thread is re-raised here, in the episode's own thread.
+                    results.extend(handle.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)));
+                }
+            });
+        }
+        results.sort_by_key(|(order, _)| *order);
+        self.wall_time += start.elapsed();
+        results.into_iter().map(|(_, result)| result).collect()
+    }
+}
+
+/// One copy's jobs, in order; after an error the rest are skipped.
+fn run_queue(
+    sim: &mut Sim<'_>,
+    holding: &mut Option<usize>,
+    queue: Vec<(usize, WorldJob)>,
+    images: &[String],
+) -> Vec<(usize, Result<WorldResult, SearchError>)> {
+    let mut results = Vec::with_capacity(queue.len());
+    for (order, job) in queue {
+        let result = run_job(sim, holding, job, images);
+        let failed = result.is_err();
+        results.push((order, result));
+        if failed {
+            *holding = None;
+            break;
+        }
+    }
+    results
+}
+
+fn run_job(sim: &mut Sim<'_>, holding: &mut Option<usize>, job: WorldJob, images: &[String]) -> Result<WorldResult, SearchError> {
+    if *holding != Some(job.line) {
+        sim.restore(&job.state)?;
+    }
+    *holding = Some(job.line);
+    let outcome = sim.step(&job.actions)?;
+    let state = sim.save()?;
+    let ongoing = !outcome.success && !outcome.terminal;
+    let observation = match job.observe_below {
+        Some(limit) if ongoing && outcome.steps_executed < limit => Some(sim.observe(images)?),
+        _ => None,
+    };
+    Ok(WorldResult { outcome, state, observation, finished: Instant::now() })
+}

@@ -1,0 +1,91 @@
+//! The batched search through the real host and plugins: what it finds depends
+//! on `parallel_leaves` and the seed only, one leaf per batch is the sequential
+//! search, batches reach the VLA as batches, and trees carry over between decisions.
+
+mod common;
+use common::{host, records, repo, scratch, toy_config};
+
+fn run(name: &str, config: &str, sets: &[&str]) -> Vec<serde_json::Value> {
+    let out = scratch(name);
+    let mut args = vec!["--config", config, "--out", out.to_str().unwrap(), "--quiet"];
+    for set in sets {
+        args.extend(["--set", set]);
+    }
+    let result = host(&args);
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    records(&out)
+}
+
+fn without_fingerprints(mut records: Vec<serde_json::Value>) -> Vec<serde_json::Value> {
+    for r in &mut records {
+        r.as_object_mut().unwrap().remove("fingerprint");
+    }
+    records
+}
+
+#[test]
+fn one_leaf_per_batch_reproduces_the_sequential_search() {
+    // Written by the sequential search (the commit before batches existed) with
+    // `vlaps-host --config configs/toy.toml`, without fingerprints and wall-clock fields.
+    let golden: Vec<serde_json::Value> = std::fs::read_to_string(repo().join("tests/data/toy-sequential.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let now = without_fingerprints(run("sequential-b1", &toy_config(), &["search.parallel_leaves=1"]));
+    assert_eq!(now.len(), 80);
+    assert_eq!(now, golden);
+}
+
+#[test]
+fn the_thread_count_changes_nothing_but_the_time() {
+    let toy = toy_config();
+    let sets = ["search.parallel_leaves=4", "experiment.init_states=\"0..8\""];
+    let one = run("threads-toy-1", &toy, &[&sets[..], &["search.threads=1"]].concat());
+    let two = run("threads-toy-2", &toy, &[&sets[..], &["search.threads=2"]].concat());
+    assert_eq!(one.len(), 32);
+    assert_eq!(one, two, "fingerprints included: threads are not part of an experiment's identity");
+
+    // Real physics: world copies on two threads, rollouts moving between copies.
+    let panda = repo().join("configs/panda-scripted.toml").display().to_string();
+    let sets = ["experiment.init_states=[0]", "experiment.modes=[\"vlaps\"]", "search.iterations=12", "episode.max_steps=24", "search.parallel_leaves=3"];
+    let one = run("threads-mujoco-1", &panda, &[&sets[..], &["search.threads=1"]].concat());
+    let two = run("threads-mujoco-2", &panda, &[&sets[..], &["search.threads=2"]].concat());
+    assert!(one[0]["sim_steps"].as_u64().unwrap() > 100, "{}", one[0]);
+    assert_eq!(one, two);
+}
+
+#[test]
+fn a_batch_of_leaves_reaches_the_vla_as_one_query() {
+    let out = scratch("batch-sizes");
+    let config = toy_config();
+    let args = ["--config", &config, "--out", out.to_str().unwrap(), "--quiet", "--set", "search.parallel_leaves=4", "--set", "experiment.modes=[\"vlaps\"]"];
+    assert_eq!(host(&args).code, 0);
+    let text = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
+    let mut sizes = std::collections::BTreeMap::new();
+    for line in text.lines() {
+        let record: serde_json::Value = serde_json::from_str(line).unwrap();
+        for pair in record["profile"]["vla_batch_sizes"].as_array().unwrap() {
+            *sizes.entry(pair[0].as_u64().unwrap()).or_insert(0) += pair[1].as_u64().unwrap();
+        }
+    }
+    assert!(sizes.keys().all(|&size| (1..=4).contains(&size)), "{sizes:?}");
+    assert!(sizes.get(&4).copied().unwrap_or(0) > 0, "full batches of 4: {sizes:?}");
+}
+
+#[test]
+fn a_reused_tree_carries_its_visits_and_a_mismatched_one_is_rebuilt() {
+    let toy = toy_config();
+    // Few iterations, so that some decisions find no solution and execute a root chunk.
+    let reused = run("reuse-on", &toy, &["search.reuse_tree=true", "experiment.modes=[\"vlaps\"]", "search.iterations=5"]);
+    let carried: u64 = reused.iter().map(|r| r["reused_visits"].as_u64().unwrap_or(0)).sum();
+    assert!(carried > 0, "no visits carried over");
+    assert!(reused.iter().all(|r| r.get("reuse_rejected").is_none()), "the toy world is deterministic: every carried root matches");
+
+    // Executing one action of each two-action chunk leaves the real world
+    // short of the carried root's state, so every carried tree is rebuilt.
+    let short = run("reuse-short", &toy, &["search.reuse_tree=true", "experiment.modes=[\"vlaps\"]", "search.iterations=5", "episode.replan_steps=1"]);
+    let rejected: u64 = short.iter().map(|r| r["reuse_rejected"].as_u64().unwrap_or(0)).sum();
+    assert!(rejected > 0);
+    assert!(short.iter().all(|r| r.get("reused_visits").is_none()));
+}
