@@ -23,18 +23,40 @@ fn without_fingerprints(mut records: Vec<serde_json::Value>) -> Vec<serde_json::
     records
 }
 
-#[test]
-fn one_leaf_per_batch_reproduces_the_sequential_search() {
-    // Written by the sequential search (the commit before batches existed) with
-    // `vlaps-host --config configs/toy.toml`, without fingerprints and wall-clock fields.
-    let golden: Vec<serde_json::Value> = std::fs::read_to_string(repo().join("tests/data/toy-sequential.jsonl"))
+/// Asserts that `now` has the records of `golden` (a file in tests/data written
+/// by the sequential search, the commit before batches existed, without
+/// fingerprints and wall-clock fields), fields added since aside.
+fn assert_same_as_before(now: Vec<serde_json::Value>, golden: &str) {
+    let golden: Vec<serde_json::Value> = std::fs::read_to_string(repo().join("tests/data").join(golden))
         .unwrap()
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    let now = without_fingerprints(run("sequential-b1", &toy_config(), &["search.parallel_leaves=1"]));
-    assert_eq!(now.len(), 80);
-    assert_eq!(now, golden);
+    let now = without_fingerprints(now);
+    assert_eq!(now.len(), golden.len());
+    for (now, before) in now.iter().zip(&golden) {
+        let before = before.as_object().unwrap();
+        let now: serde_json::Map<_, _> =
+            now.as_object().unwrap().iter().filter(|(k, _)| before.contains_key(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
+        assert_eq!(&now, before);
+    }
+}
+
+#[test]
+fn one_leaf_per_batch_reproduces_the_sequential_search() {
+    // Written with `vlaps-host --config configs/toy.toml`.
+    assert_same_as_before(run("sequential-b1", &toy_config(), &["search.parallel_leaves=1"]), "toy-sequential.jsonl");
+}
+
+/// Needs the exported LIBERO task (`tools/libero/setup libero_object/0`); CI
+/// runs it after the export: `cargo test --release --test parallel -- --ignored`.
+#[test]
+#[ignore]
+fn one_leaf_per_batch_reproduces_the_sequential_search_on_the_quickstart() {
+    // Written with the sets below (two initial states, 20 iterations, VLAPS only).
+    let config = repo().join("configs/quickstart.toml").display().to_string();
+    let sets = ["experiment.init_states=[0, 2]", "search.iterations=20", "experiment.modes=[\"vlaps\"]", "episode.time_limit_s=inf", "search.parallel_leaves=1"];
+    assert_same_as_before(run("sequential-quickstart", &config, &sets), "quickstart-sequential.jsonl");
 }
 
 #[test]

@@ -151,7 +151,7 @@ pub fn table(summary: &Summary) -> String {
     };
     let header = |cells: &[&str]| cells.iter().map(|c| c.to_string()).collect::<Vec<_>>();
     let mut results = vec![header(&["variant", "mode", "episodes", "success", "runtime (s, successes)", "VLA calls", "VLA batch"])];
-    let mut times = vec![header(&["variant", "mode", "wall s", "world s", "(step", "observe)", "VLA s", "VLA wait s", "core s"])];
+    let mut times = vec![header(&["variant", "mode", "wall", "world", "(step", "observe)", "VLA", "VLA wait", "core"])];
     for (variant, modes) in blocks {
         // VLA-only first, as the paper lists the baseline before VLAPS.
         let mut ordered: Vec<(&String, &ModeSummary)> = modes.iter().collect();
@@ -175,8 +175,15 @@ pub fn table(summary: &Summary) -> String {
     format!("{}\nTime per episode (means; step and observe are thread time over all world copies):\n{}", render(&results), render(&times))
 }
 
+/// A duration with its unit, 3 or 4 digits: "12.34 s", "5.2 ms", "310 us".
 fn seconds(t: f64) -> String {
-    if t >= 100.0 { format!("{t:.0}") } else if t >= 1.0 { format!("{t:.2}") } else { format!("{t:.4}") }
+    if t >= 1.0 {
+        format!("{t:.2} s")
+    } else if t >= 1e-3 {
+        format!("{:.1} ms", t * 1e3)
+    } else {
+        format!("{:.0} us", t * 1e6)
+    }
 }
 
 /// Items per VLA call, over calls.
@@ -254,7 +261,7 @@ mod tests {
         // 12 calls of 21 items in all; a mean episode of (2 + 4 + 100) / 3 s, half of it in the world.
         assert!(text.lines().any(|l| l.starts_with("-        vlaps") && l.ends_with("1.8")), "{text}");
         let times = text.lines().find(|l| l.starts_with("-") && l.contains("35.33")).expect("a time row for vlaps");
-        assert_eq!(times.split_whitespace().collect::<Vec<_>>()[2..5], ["35.33", "17.67", "17.67"], "{text}");
+        assert_eq!(times.split_whitespace().collect::<Vec<_>>()[2..8], ["35.33", "s", "17.67", "s", "17.67", "s"], "{text}");
         assert_eq!(vlaps.mean_profile.vla_batch_sizes, vec![(1, 9), (4, 3)]);
         assert!((vlaps.mean_profile.world_step_s - (1.0 + 2.0 + 50.0) / 3.0).abs() < 1e-12);
     }

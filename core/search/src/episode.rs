@@ -111,6 +111,9 @@ pub struct EpisodeOutcome {
     pub sim_steps: u64,
     pub nodes: u64,
     pub max_depth: u32,
+    /// Search iterations over all decisions.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub iterations: u64,
     /// With `search.reuse_tree`: root visits carried over between decisions,
     /// and decisions whose carried tree was rebuilt because its root state
     /// was not the real world's.
@@ -240,6 +243,7 @@ pub fn run_episode(
                 result.reuse_rejected += decision.stats.reuse_rejected as u32;
                 result.solved_decisions += decision.solved as u32;
                 result.nodes += decision.stats.nodes as u64;
+                result.iterations += decision.stats.iterations as u64;
                 result.max_depth = result.max_depth.max(decision.stats.max_depth);
                 decision.actions
             }

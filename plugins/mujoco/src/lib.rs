@@ -152,7 +152,7 @@ impl MujocoWorld {
 
     /// One control step: `substeps` physics steps under one action.
     /// Returns why the simulation failed, if it did.
-    fn control_step(&mut self, action: &[f32]) -> Option<String> {
+    fn control_step(&mut self, action: &[f32], mut trace: Option<&mut Vec<f64>>) -> Option<String> {
         let a = &mut self.active;
         a.action.clear();
         a.action.extend(action.iter().map(|&x| x as f64));
@@ -165,6 +165,9 @@ impl MujocoWorld {
                 a.controller.set_goal(&a.data, &a.action);
             }
             a.controller.apply(&mut a.data, &a.action);
+            if let Some(trace) = trace.as_deref_mut() {
+                trace.extend_from_slice(a.data.ctrl());
+            }
             a.data.step2();
             if Self::warnings(&a.data) > before || a.data.qpos().iter().any(|q| !q.is_finite()) {
                 return Some(format!(
@@ -175,6 +178,36 @@ impl MujocoWorld {
         }
         a.derived_current = true;
         None
+    }
+
+    /// Control steps of `actions` (row-major) from the current state, returning
+    /// the controls of every substep: what `bare_mj_steps` replays.
+    #[doc(hidden)]
+    pub fn control_trace(&mut self, actions: &[f32]) -> Vec<f64> {
+        let mut trace = Vec::new();
+        for action in actions.chunks_exact(self.active.controller.action_dim()) {
+            self.control_step(action, Some(&mut trace));
+        }
+        trace
+    }
+
+    /// Bare `mj_step`s from the current state with the controls of a
+    /// `control_trace`, without the controller or any check: the same physics
+    /// as those control steps, the baseline of `cargo bench -p vlaps-plugin-mujoco`.
+    #[doc(hidden)]
+    pub fn bare_mj_steps(&mut self, trace: &[f64]) {
+        let nu = self.active.data.ctrl().len();
+        for ctrl in trace.chunks_exact(nu) {
+            self.active.data.ctrl_mut().copy_from_slice(ctrl);
+            self.active.data.step();
+        }
+        self.active.derived_current = false;
+    }
+
+    /// Physics substeps per control step.
+    #[doc(hidden)]
+    pub fn substeps(&self) -> usize {
+        self.active.scene.substeps as usize
     }
 
     fn ensure_derived(&mut self) {
@@ -357,7 +390,7 @@ impl WorldModel for MujocoWorld {
         }
         let mut executed = 0;
         for action in actions.chunks_exact(dim) {
-            if let Some(reason) = self.control_step(action) {
+            if let Some(reason) = self.control_step(action, None) {
                 return Ok(StepOutcome::failed(reason, executed));
             }
             executed += 1;
