@@ -14,6 +14,7 @@ compare ratios within a table, not across machines. Success rates come with N.
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -33,15 +34,18 @@ BENCHES = {
     "latency": (TOY, ['experiment.modes=["vlaps"]', 'experiment.init_states="0..3"', *FIXED_WORK,
                       "vla.config.latency={ per_call_ms = 30, per_item_ms = 1 }"],
                 [(f"B={b}", [f"search.parallel_leaves={b}"]) for b in (1, 4, 16)]),
-    "success": (QUICKSTART, ['experiment.modes=["vlaps"]', "episode.time_limit_s=inf"],
+    # The quickstart's own budgets, its 300 s per episode included: without it a
+    # miss runs to the step limit, an hour on this machine.
+    "success": (QUICKSTART, ['experiment.modes=["vlaps"]'],
                 [(f"B={b}", [f"search.parallel_leaves={b}"]) for b in (1, 2, 4)]),
-    "reuse": (QUICKSTART, ['experiment.modes=["vlaps"]', "episode.time_limit_s=inf"],
+    "reuse": (QUICKSTART, ['experiment.modes=["vlaps"]'],
               [("reuse_tree=false", ["search.reuse_tree=false"]), ("reuse_tree=true", ["search.reuse_tree=true"])]),
 }
 
 
 def run(name, config, sets, workers):
     out = REPO / "target" / "bench" / name
+    shutil.rmtree(out, ignore_errors=True)  # a fresh run, never a resume
     args = [str(HOST), "--config", str(config), "--out", str(out), "--quiet", "--set", f"experiment.workers={workers}"]
     for s in sets:
         args += ["--set", s]
@@ -68,6 +72,7 @@ def row(label, records):
         "items / VLA call": f"{items / max(calls, 1):.1f}",
         "sim steps / episode": f"{sum(r['sim_steps'] for r in records) / n:.0f}",
         "reused visits": str(sum(r.get("reused_visits", 0) for r in records)),
+        "time-limit misses": str(sum(r.get("failure") == "episode time limit reached" for r in records)),
     } | ({"iterations": str(iterations)} if iterations else {})
 
 

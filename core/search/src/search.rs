@@ -253,8 +253,8 @@ pub fn search(
         if settings.stop_on_success && tree.solution.is_some() {
             break;
         }
-        let leaves = settings.parallel_leaves.max(1).min(settings.iterations - stats.iterations);
-        stats.iterations += tree.iterate(leaves, &instruction)?;
+        let leaves = settings.parallel_leaves.max(1) as usize;
+        stats.iterations += tree.iterate(leaves, settings.iterations - stats.iterations, &instruction)?;
         stats.batches += 1;
     }
 
@@ -394,13 +394,15 @@ impl Tree<'_, '_, '_> {
         Ok(())
     }
 
-    /// Up to `leaves` selections, each under the virtual loss of the ones
-    /// before; then the batch's expansions, rollouts and backups. Returns the
-    /// number of selections made (the iterations done).
-    fn iterate(&mut self, leaves: u32, instruction: &str) -> Result<u32, SearchError> {
+    /// Selections, each under the virtual loss of the ones before, until
+    /// `leaves` leaves are to be expanded or `iterations` selections are made;
+    /// then the batch's expansions, rollouts and backups. A selection that
+    /// ends at a terminal or depth-limited leaf is backed up on the spot and
+    /// fills no slot of the batch. Returns the selections made (the iterations done).
+    fn iterate(&mut self, leaves: usize, iterations: u32, instruction: &str) -> Result<u32, SearchError> {
         let mut selections = 0;
         let mut expand = Vec::new();
-        while selections < leaves {
+        while selections < iterations && expand.len() < leaves {
             match self.select_leaf()? {
                 Selected::BackedUp => {}
                 Selected::Expand { node, candidates } => {
@@ -774,7 +776,7 @@ mod tests {
         tree.nodes.push(Node::new(0.0f64.to_le_bytes().to_vec(), 0, None));
         tree.set_candidates(0, vec![0.3, 0.3]).unwrap();
         for _ in 0..iterations {
-            tree.iterate(1, "go right").unwrap();
+            tree.iterate(1, 1, "go right").unwrap();
         }
         inspect(&mut tree);
     }
@@ -918,7 +920,7 @@ mod tests {
         let mut f = fixture(None);
         let s = SearchSettings { max_rollout_steps: 4, ..settings() };
         with_tree(&mut f, &s, 0, |tree| {
-            assert_eq!(tree.iterate(3, "go right").unwrap(), 3);
+            assert_eq!(tree.iterate(3, 10, "go right").unwrap(), 3);
             let root = &tree.nodes[0];
             assert_eq!((root.expanded, tree.nodes.len()), (3, 4), "three root candidates in one batch");
             assert_eq!(root.visits, 3);
@@ -934,8 +936,9 @@ mod tests {
         let mut f = fixture(None);
         with_tree(&mut f, &settings(), 0, |tree| {
             // Four candidates: a batch of six takes all four, then meets their pending children.
-            assert_eq!(tree.iterate(6, "go right").unwrap(), 4);
-            assert_eq!(tree.iterate(6, "go right").unwrap(), 6, "nothing is pending at a batch's start");
+            assert_eq!(tree.iterate(6, 10, "go right").unwrap(), 4);
+            assert_eq!(tree.iterate(6, 10, "go right").unwrap(), 6, "nothing is pending at a batch's start");
+            assert_eq!(tree.iterate(6, 2, "go right").unwrap(), 2, "the iteration budget bounds a batch");
         });
     }
 

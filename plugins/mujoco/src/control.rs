@@ -17,7 +17,7 @@ use mujoco_rs::mujoco_c::{mj_jacSite, mjData, mjModel};
 use mujoco_rs::prelude::*;
 
 use crate::config::{ControllerConfig, GripperConfig};
-use crate::linalg::SymmetricPinv;
+use crate::linalg::SpdInverse;
 
 type Data = MjData<std::sync::Arc<MjModel>>;
 
@@ -132,9 +132,9 @@ struct OscWorkspace {
     jbar: Mat<f64>,
     nullspace: Mat<f64>,
     posture: Vec<f64>,
-    pinv_arm: SymmetricPinv,
-    pinv_6: SymmetricPinv,
-    pinv_3: SymmetricPinv,
+    inverse_arm: SpdInverse,
+    inverse_6: SpdInverse,
+    inverse_3: SpdInverse,
 }
 
 impl OscWorkspace {
@@ -160,9 +160,9 @@ impl OscWorkspace {
             jbar: Mat::zeros(n, 6),
             nullspace: Mat::zeros(n, n),
             posture: vec![0.0; n],
-            pinv_arm: SymmetricPinv::new(n),
-            pinv_6: SymmetricPinv::new(6),
-            pinv_3: SymmetricPinv::new(3),
+            inverse_arm: SpdInverse::new(n),
+            inverse_6: SpdInverse::new(6),
+            inverse_3: SpdInverse::new(3),
         }
     }
 }
@@ -508,13 +508,14 @@ impl Osc {
         let ws = &mut self.ws;
         let arm = &ws.arm;
 
-        // Operational-space inertia (robosuite's opspace_matrices).
-        ws.pinv_arm.compute(arm.mass.as_ref(), ws.mass_inv.as_mut());
+        // Operational-space inertia (robosuite's opspace_matrices: inv(M), then pinv of
+        // the task-space inverses, which for these positive definite matrices are inverses).
+        ws.inverse_arm.compute(arm.mass.as_ref(), ws.mass_inv.as_mut());
         matmul(ws.j_minv.as_mut(), Accum::Replace, arm.jacobian.as_ref(), ws.mass_inv.as_ref(), 1.0, Par::Seq);
         matmul(ws.lambda_inv.as_mut(), Accum::Replace, ws.j_minv.as_ref(), arm.jacobian.transpose(), 1.0, Par::Seq);
-        ws.pinv_6.compute(ws.lambda_inv.as_ref(), ws.lambda.as_mut());
-        ws.pinv_3.compute(ws.lambda_inv.as_ref().submatrix(0, 0, 3, 3), ws.lambda_pos.as_mut());
-        ws.pinv_3.compute(ws.lambda_inv.as_ref().submatrix(3, 3, 3, 3), ws.lambda_ori.as_mut());
+        ws.inverse_6.compute(ws.lambda_inv.as_ref(), ws.lambda.as_mut());
+        ws.inverse_3.compute(ws.lambda_inv.as_ref().submatrix(0, 0, 3, 3), ws.lambda_pos.as_mut());
+        ws.inverse_3.compute(ws.lambda_inv.as_ref().submatrix(3, 3, 3, 3), ws.lambda_ori.as_mut());
         // Jbar = M^-1 J^T Lambda; N = I - Jbar J.
         matmul(ws.jbar.as_mut(), Accum::Replace, ws.j_minv.transpose(), ws.lambda.as_ref(), 1.0, Par::Seq);
         matmul(ws.nullspace.as_mut(), Accum::Replace, ws.jbar.as_ref(), arm.jacobian.as_ref(), -1.0, Par::Seq);
