@@ -45,7 +45,7 @@ fn assert_same_as_before(now: Vec<serde_json::Value>, golden: &str) {
 #[test]
 fn one_leaf_per_batch_reproduces_the_sequential_search() {
     // Written with `vlaps-host --config configs/toy.toml`.
-    assert_same_as_before(run("sequential-b1", &toy_config(), &["search.parallel_leaves=1"]), "toy-sequential.jsonl");
+    assert_same_as_before(run("sequential-b1", &toy_config(), &["search.parallel_leaves=1", "search.reuse_tree=false"]), "toy-sequential.jsonl");
 }
 
 /// Needs the exported LIBERO task (`tools/libero/setup libero_object/0`); CI
@@ -55,7 +55,7 @@ fn one_leaf_per_batch_reproduces_the_sequential_search() {
 fn one_leaf_per_batch_reproduces_the_sequential_search_on_the_quickstart() {
     // Written with the sets below (two initial states, 20 iterations, VLAPS only).
     let config = repo().join("configs/quickstart.toml").display().to_string();
-    let sets = ["experiment.init_states=[0, 2]", "search.iterations=20", "experiment.modes=[\"vlaps\"]", "episode.time_limit_s=inf", "search.parallel_leaves=1"];
+    let sets = ["experiment.init_states=[0, 2]", "search.iterations=20", "experiment.modes=[\"vlaps\"]", "episode.time_limit_s=inf", "search.parallel_leaves=1", "search.reuse_tree=false"];
     assert_same_as_before(run("sequential-quickstart", &config, &sets), "quickstart-sequential.jsonl");
 }
 
@@ -98,15 +98,17 @@ fn a_batch_of_leaves_reaches_the_vla_as_one_query() {
 #[test]
 fn a_reused_tree_carries_its_visits_and_a_mismatched_one_is_rebuilt() {
     let toy = toy_config();
+    let off = run("reuse-off", &toy, &["search.reuse_tree=false", "experiment.modes=[\"vlaps\"]", "search.iterations=5"]);
+    assert!(off.iter().all(|r| r.get("reused_visits").is_none() && r.get("reuse_rejected").is_none()));
     // Few iterations, so that some decisions find no solution and execute a root chunk.
-    let reused = run("reuse-on", &toy, &["search.reuse_tree=true", "experiment.modes=[\"vlaps\"]", "search.iterations=5"]);
+    let reused = run("reuse-on", &toy, &[ "experiment.modes=[\"vlaps\"]", "search.iterations=5"]);
     let carried: u64 = reused.iter().map(|r| r["reused_visits"].as_u64().unwrap_or(0)).sum();
     assert!(carried > 0, "no visits carried over");
     assert!(reused.iter().all(|r| r.get("reuse_rejected").is_none()), "the toy world is deterministic: every carried root matches");
 
     // Executing one action of each two-action chunk leaves the real world
     // short of the carried root's state, so every carried tree is rebuilt.
-    let short = run("reuse-short", &toy, &["search.reuse_tree=true", "experiment.modes=[\"vlaps\"]", "search.iterations=5", "episode.replan_steps=1"]);
+    let short = run("reuse-short", &toy, &[ "experiment.modes=[\"vlaps\"]", "search.iterations=5", "episode.replan_steps=1"]);
     let rejected: u64 = short.iter().map(|r| r["reuse_rejected"].as_u64().unwrap_or(0)).sum();
     assert!(rejected > 0);
     assert!(short.iter().all(|r| r.get("reused_visits").is_none()));

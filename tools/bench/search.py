@@ -43,8 +43,10 @@ BENCHES = {
 }
 
 
-def run(name, config, sets, workers):
+def run(name, config, sets, workers, tabulate_only=False):
     out = REPO / "target" / "bench" / name
+    if tabulate_only:
+        return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     shutil.rmtree(out, ignore_errors=True)  # a fresh run, never a resume
     args = [str(HOST), "--config", str(config), "--out", str(out), "--quiet", "--set", f"experiment.workers={workers}"]
     for s in sets:
@@ -71,9 +73,10 @@ def row(label, records):
         "VLA calls / episode": f"{calls / n:.0f}",
         "items / VLA call": f"{items / max(calls, 1):.1f}",
         "sim steps / episode": f"{sum(r['sim_steps'] for r in records) / n:.0f}",
-        "reused visits": str(sum(r.get("reused_visits", 0) for r in records)),
+        "reused visits / episode": f"{sum(r.get('reused_visits', 0) for r in records) / n:.0f}",
         "time-limit misses": str(sum(r.get("failure") == "episode time limit reached" for r in records)),
-    } | ({"iterations": str(iterations)} if iterations else {})
+        "iterations / episode": f"{iterations / n:.0f}",
+    }
 
 
 def main():
@@ -81,17 +84,18 @@ def main():
     parser.add_argument("bench", choices=sorted(BENCHES))
     parser.add_argument("--set", action="append", default=[], help="KEY=VALUE for every variant")
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--tabulate", action="store_true", help="print the table of the last run without running")
     args = parser.parse_args()
     if not HOST.exists():
         sys.exit(f"{HOST} is missing: cargo build --release --workspace")
     config, common, variants = BENCHES[args.bench]
-    rows = [row(label, run(f"{args.bench}-{label}", config, common + sets + args.set, args.workers)) for label, sets in variants]
+    rows = [row(label, run(f"{args.bench}-{label}", config, common + sets + args.set, args.workers, args.tabulate)) for label, sets in variants]
     columns = list(rows[0])
     widths = [max(len(c), *(len(r[c]) for r in rows)) for c in columns]
-    print("  ".join(c.ljust(w) for c, w in zip(columns, widths)))
+    print("  ".join(c.ljust(w) for c, w in zip(columns, widths)).rstrip())
     print("  ".join("-" * w for w in widths))
     for r in rows:
-        print("  ".join(r[c].ljust(w) for c, w in zip(columns, widths)))
+        print("  ".join(r[c].ljust(w) for c, w in zip(columns, widths)).rstrip())
     base = float(rows[0]["wall s / episode"])
     for r in rows[1:]:
         print(f"{r['variant']}: {base / float(r['wall s / episode']):.2f}x faster per episode than {rows[0]['variant']}, "

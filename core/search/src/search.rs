@@ -79,12 +79,14 @@ pub struct SearchSettings {
     pub virtual_loss: u32,
     /// World copies the search runs on, one thread each. Results never depend on it.
     pub threads: u32,
-    /// Start the next decision from the subtree under the executed chunk.
+    /// Start the next decision from the subtree under the executed chunk (on
+    /// by default: as successful and faster on the quickstart, see docs/benchmarks.md).
     pub reuse_tree: bool,
 }
 
 impl Default for SearchSettings {
-    /// The paper's values (section V-A).
+    /// The paper's values (section V-A), and this project's for what the paper
+    /// does not set (batching, threads, tree reuse).
     fn default() -> Self {
         SearchSettings {
             iterations: 300,
@@ -108,7 +110,7 @@ impl Default for SearchSettings {
             parallel_leaves: 1,
             virtual_loss: 1,
             threads: 1,
-            reuse_tree: false,
+            reuse_tree: true,
         }
     }
 }
