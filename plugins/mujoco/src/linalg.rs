@@ -83,8 +83,9 @@ impl SpdInverse {
         let largest = (0..n).map(|i| a[(i, i)].abs()).fold(0.0, f64::max);
         for j in 0..n {
             let d = a[(j, j)] - (0..j).map(|k| l[j * n + k] * l[j * n + k]).sum::<f64>();
-            // numpy's pinv cut-off: what is below 1e-15 of the largest counts as zero.
-            if !(d > 1e-15 * largest) {
+            // numpy's pinv cut-off: what is below 1e-15 of the largest counts as
+            // zero; a NaN pivot (non-finite input) goes the same way.
+            if d.is_nan() || d <= 1e-15 * largest {
                 return self.fallback.compute(a, out);
             }
             let diagonal = d.sqrt();
