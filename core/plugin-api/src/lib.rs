@@ -67,7 +67,10 @@ pub trait WorldModel: Send {
     /// Everything needed to resume from the current state, as bytes.
     fn save_state(&self) -> Result<Vec<u8>>;
 
-    /// Restores a state produced by `save_state` of this world or one of its forks.
+    /// Restores a state produced by `save_state` of this world or one of its
+    /// forks. Stepping from a restored state must give what stepping on from
+    /// the saved one would have, bit for bit: the search moves lines of play
+    /// between world copies.
     fn restore_state(&mut self, state: &[u8]) -> Result<()>;
 
     /// Applies `actions` (row-major, `actions.len() / action_dim` actions) until they
@@ -81,7 +84,8 @@ pub trait WorldModel: Send {
     /// The language instruction of the current task.
     fn instruction(&self) -> Result<String>;
 
-    /// An independent copy in the same state, for another worker or for search.
+    /// An independent copy in the same state, for another worker or for search;
+    /// copies may step at the same time on different threads (`search.threads`).
     fn fork(&self) -> Result<Box<dyn WorldModel>>;
 }
 

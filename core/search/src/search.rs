@@ -945,6 +945,21 @@ mod tests {
     }
 
     #[test]
+    fn a_selection_ending_at_a_terminal_leaf_fills_no_slot_of_the_batch() {
+        // Every child reaches the goal, so every child is terminal.
+        let mut f = fixture(Some(0.15));
+        let s = SearchSettings { stop_on_success: false, ..settings() };
+        with_tree(&mut f, &s, 0, |tree| {
+            assert_eq!(tree.iterate(4, 10, "go right").unwrap(), 4, "four root children, one batch");
+            let nodes = tree.nodes.len();
+            // Now every selection ends at a terminal child: the batch goes on to the iteration budget.
+            assert_eq!(tree.iterate(4, 10, "go right").unwrap(), 10);
+            assert_eq!(tree.nodes.len(), nodes, "nothing expanded");
+            assert_eq!(tree.nodes[0].visits, 14);
+        });
+    }
+
+    #[test]
     fn world_copies_change_nothing_the_search_finds() {
         let run = |copies: usize| {
             let mut f = fixture(Some(4.0));
