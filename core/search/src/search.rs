@@ -127,8 +127,6 @@ pub struct SearchParts<'a, 'b> {
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct SearchStats {
     pub iterations: u32,
-    /// Batches of leaves expanded together (iterations / `parallel_leaves` or more).
-    pub batches: u32,
     pub nodes: usize,
     pub max_depth: u32,
     pub vla_calls: u64,
@@ -251,13 +249,9 @@ pub fn search(
         }
     }
 
-    while stats.iterations < settings.iterations && !tree.out_of_time() {
-        if settings.stop_on_success && tree.solution.is_some() {
-            break;
-        }
+    while stats.iterations < settings.iterations && !tree.out_of_time() && !tree.solved() {
         let leaves = settings.parallel_leaves.max(1) as usize;
         stats.iterations += tree.iterate(leaves, settings.iterations - stats.iterations, &instruction)?;
-        stats.batches += 1;
     }
 
     stats.nodes = tree.nodes.len();
@@ -300,7 +294,7 @@ struct NewChild {
 /// A rollout in progress.
 struct Rollout {
     state: Vec<u8>,
-    /// The chunk to play next (`None` once it ended).
+    /// The chunk to play next (`None` while its VLA query is outstanding).
     chunk: Option<Vec<f32>>,
     executed: Vec<f32>,
     value: f64,
