@@ -23,6 +23,21 @@ fn without_fingerprints(mut records: Vec<serde_json::Value>) -> Vec<serde_json::
     records
 }
 
+/// The torchscript plugin's own cache counters of the golden files, in the
+/// host's words: its cache replaced the plugin's (on one episode per worker,
+/// as the golden runs had, the two count alike).
+fn with_host_cache_counts(mut records: Vec<serde_json::Value>) -> Vec<serde_json::Value> {
+    for r in &mut records {
+        let r = r.as_object_mut().unwrap();
+        let Some(counters) = r.remove("vla_counters") else { continue };
+        let (hits, misses) = (counters["cache_hits"].as_u64().unwrap(), counters["cache_misses"].as_u64().unwrap());
+        assert_eq!(counters["forward_calls"], misses, "one observation per forward in the sequential search");
+        r.insert("vla_chunks".into(), (hits + misses).into());
+        r.insert("vla_cache_hits".into(), hits.into());
+    }
+    records
+}
+
 /// Asserts that `now` has the records of `golden` (a file in tests/data written
 /// by the sequential search, the commit before batches existed, without
 /// fingerprints and wall-clock fields), fields added since aside.
@@ -32,6 +47,7 @@ fn assert_same_as_before(now: Vec<serde_json::Value>, golden: &str) {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
+    let golden = with_host_cache_counts(golden);
     let now = without_fingerprints(now);
     assert_eq!(now.len(), golden.len());
     for (now, before) in now.iter().zip(&golden) {

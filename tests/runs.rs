@@ -241,13 +241,14 @@ fn the_panda_experiment_runs_the_trained_torchscript_policy() {
     let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
     assert_eq!(info["variants"][0]["plugins"][1]["name"], "vlaps-plugin-torchscript");
     let summary = summary(&out);
-    let counters = &summary["modes"]["vlaps"]["vla_counters"];
-    let (hits, misses) = (counters["cache_hits"].as_u64().unwrap(), counters["cache_misses"].as_u64().unwrap());
-    assert!(misses > 0, "{summary}");
-    // Every chunk the search asked for was either computed or found in the cache.
-    let vla_calls = summary["modes"]["vlaps"]["mean_vla_calls"].as_f64().unwrap();
-    assert!((hits + misses) as f64 >= vla_calls, "{summary}");
-    assert!(counters["forward_calls"].as_u64().unwrap() <= misses, "{summary}");
+    // The host's cache answers the observations the search sees again (the root's,
+    // for one): the VLA computes fewer chunks than it is asked for.
+    let vlaps = &summary["modes"]["vlaps"];
+    let (asked, computed) = (vlaps["mean_vla_chunks"].as_f64().unwrap(), vlaps["mean_vla_computed"].as_f64().unwrap());
+    assert!(computed > 0.0 && computed < asked, "{summary}");
+    // What it computed is what reached it, in batches (one episode: means are totals).
+    let batches = vlaps["mean_profile"]["vla_batch_sizes"].as_array().unwrap();
+    assert_eq!(computed, batches.iter().map(|b| b[0].as_u64().unwrap() * b[1].as_u64().unwrap()).sum::<u64>() as f64, "{summary}");
 }
 
 #[test]

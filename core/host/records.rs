@@ -44,11 +44,15 @@ pub struct ModeSummary {
     pub mean_runtime_s_success: Option<f64>,
     pub mean_steps: f64,
     pub mean_vla_calls: f64,
+    /// Mean chunks asked of the VLA, and of those the ones it computed
+    /// (cache misses: its real forward work).
+    pub mean_vla_chunks: f64,
+    pub mean_vla_computed: f64,
     pub mean_search_time_s: f64,
     /// Mean seconds per episode by where they went (see `TimeProfile`); batch
     /// sizes summed over episodes.
     pub mean_profile: TimeProfile,
-    /// Sums of the VLA plugin's counters over the episodes (cache hits and misses, ...).
+    /// Sums of the VLA plugin's own counters over the episodes.
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub vla_counters: BTreeMap<String, u64>,
 }
@@ -87,6 +91,8 @@ fn summarize_mode<'a>(records: impl Iterator<Item = &'a EpisodeRecord>) -> ModeS
             .then(|| successes.iter().map(|r| r.outcome.wall_time_s).sum::<f64>() / successes.len() as f64),
         mean_steps: mean(&|r| r.outcome.steps as f64),
         mean_vla_calls: mean(&|r| r.outcome.vla_calls as f64),
+        mean_vla_chunks: mean(&|r| r.outcome.vla_chunks as f64),
+        mean_vla_computed: mean(&|r| (r.outcome.vla_chunks - r.outcome.vla_cache_hits) as f64),
         mean_search_time_s: mean(&|r| r.outcome.search_time_s),
         mean_profile: TimeProfile {
             world_s: mean(&|r| r.outcome.profile.world_s),
@@ -150,7 +156,7 @@ pub fn table(summary: &Summary) -> String {
         summary.variants.iter().map(|(name, v)| (name.as_str(), &v.modes)).collect()
     };
     let header = |cells: &[&str]| cells.iter().map(|c| c.to_string()).collect::<Vec<_>>();
-    let mut results = vec![header(&["variant", "mode", "episodes", "success", "runtime (s, successes)", "VLA calls", "VLA batch"])];
+    let mut results = vec![header(&["variant", "mode", "episodes", "success", "runtime (s, successes)", "VLA chunks (computed)", "VLA batch"])];
     let mut times = vec![header(&["variant", "mode", "wall", "world", "(step", "observe)", "VLA", "VLA wait", "core"])];
     for (variant, modes) in blocks {
         // VLA-only first, as the paper lists the baseline before VLAPS.
@@ -164,7 +170,7 @@ pub fn table(summary: &Summary) -> String {
                 if s.errors == 0 { s.episodes.to_string() } else { format!("{} (+{} errors)", s.episodes, s.errors) },
                 format!("{:.1}% ({}/{})", 100.0 * s.success_rate, s.successes, s.episodes),
                 s.mean_runtime_s_success.map_or("-".into(), |t| format!("{t:.2}")),
-                format!("{:.1}", s.mean_vla_calls),
+                format!("{:.1} ({:.1})", s.mean_vla_chunks, s.mean_vla_computed),
                 mean_batch(&p.vla_batch_sizes).map_or("-".into(), |b| format!("{b:.1}")),
             ]);
             let wall = p.world_s + p.vla_s + p.search_core_s;

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Writes tiny TorchScript models for the torchscript plugin's tests: a good
-one (tensor output and dict output), and ones that break the contract in each
+one (tensor output and dict output), a stochastic one, and ones that break the contract in each
 way the plugin must report (NaN actions, wrong output shape, wrong inputs,
 a file that is not TorchScript).
 
@@ -53,6 +53,14 @@ class Nan(Good):
         return self.actions(images, state, instruction) * float("nan")
 
 
+class Stochastic(Good):
+    """Adds noise from libtorch's generator, which the plugin seeds per call."""
+
+    def forward(self, images: List[torch.Tensor], state: torch.Tensor, instruction: List[str]) -> torch.Tensor:
+        actions = self.actions(images, state, instruction)
+        return torch.clamp(actions + 0.1 * torch.randn_like(actions), -1.0, 1.0)
+
+
 class WrongShape(nn.Module):
     def forward(self, images: List[torch.Tensor], state: torch.Tensor, instruction: List[str]) -> torch.Tensor:
         return torch.zeros(state.shape[0], 3, 7)
@@ -69,7 +77,7 @@ def save(directory: str, name: str, model: nn.Module):
     torch.manual_seed(0)
     torch.jit.script(model.eval()).save(os.path.join(directory, f"{name}.pt"))
     with open(os.path.join(directory, f"{name}.json"), "w") as f:
-        json.dump(CONTRACT, f)
+        json.dump(dict(CONTRACT, stochastic=isinstance(model, Stochastic)), f)
 
 
 def main():
@@ -77,7 +85,7 @@ def main():
     os.makedirs(directory, exist_ok=True)
     torch.manual_seed(0)
     for name, model in [("good", Good()), ("dict", DictOut()), ("nan", Nan()), ("wrong_shape", WrongShape()),
-                        ("wrong_inputs", WrongInputs())]:
+                        ("wrong_inputs", WrongInputs()), ("stochastic", Stochastic())]:
         save(directory, name, model)
     with open(os.path.join(directory, "corrupt.pt"), "wb") as f:
         f.write(b"PK\x03\x04 this is not a TorchScript archive")

@@ -95,4 +95,5 @@ pub struct RawEpisode {
     pub wait_action: Option<Vec<f32>>,
     pub replan_steps: Option<u32>,
     pub time_limit_s: Option<f64>,
+    pub vla_cache: Option<bool>,
 }

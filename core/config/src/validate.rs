@@ -235,6 +235,7 @@ fn episode_settings(raw: crate::raw::RawEpisode, problems: &mut Problems) -> Epi
         wait_action: raw.wait_action.or(d.wait_action),
         replan_steps: raw.replan_steps.or(d.replan_steps),
         time_limit: seconds("episode.time_limit_s", raw.time_limit_s, d.time_limit, problems),
+        vla_cache: raw.vla_cache.unwrap_or(d.vla_cache),
     };
     if let Some(m) = e.max_steps {
         problems.require(m >= 1, "episode.max_steps", "at least 1", m);

@@ -102,6 +102,7 @@ pub struct AbiVlaSpec {
     pub chunk_len: u32,
     pub action_dim: u32,
     pub images: RVec<RString>,
+    pub deterministic: bool,
 }
 
 #[repr(C)]
@@ -235,13 +236,13 @@ impl From<&AbiObservation> for Observation {
 
 impl From<VlaSpec> for AbiVlaSpec {
     fn from(s: VlaSpec) -> Self {
-        AbiVlaSpec { chunk_len: s.chunk_len, action_dim: s.action_dim, images: strings(&s.images) }
+        AbiVlaSpec { chunk_len: s.chunk_len, action_dim: s.action_dim, images: strings(&s.images), deterministic: s.deterministic }
     }
 }
 
 impl From<AbiVlaSpec> for VlaSpec {
     fn from(s: AbiVlaSpec) -> Self {
-        VlaSpec { chunk_len: s.chunk_len, action_dim: s.action_dim, images: plain_strings(&s.images) }
+        VlaSpec { chunk_len: s.chunk_len, action_dim: s.action_dim, images: plain_strings(&s.images), deterministic: s.deterministic }
     }
 }
 

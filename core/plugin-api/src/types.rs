@@ -175,6 +175,10 @@ pub struct VlaSpec {
     pub action_dim: u32,
     /// Camera names the policy reads; the world renders only these.
     pub images: Vec<String>,
+    /// The chunks depend on the observations and the instruction alone, never
+    /// on the seed or on earlier calls: the host may then answer a repeated
+    /// observation from its cache (`episode.vla_cache`). Leave it false if unsure.
+    pub deterministic: bool,
 }
 
 /// The shape of one action chunk: `steps` actions of `action_dim` floats.

@@ -26,7 +26,7 @@ fn bench_search(c: &mut Criterion) {
             let mut vla = ConstantVla { chunk: vec![0.01; shape.len()], shape };
             b.iter(|| {
                 let mut worlds = Worlds::new(vec![&mut world], Vec::new()).unwrap();
-                let mut policy = Policy::new(&mut vla).unwrap();
+                let mut policy = Policy::new(&mut vla, false).unwrap();
                 let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &distance, selection: &selection, library: &library };
                 search(parts, settings, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(1), None).unwrap()
             })

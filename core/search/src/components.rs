@@ -2,7 +2,9 @@
 //! turn plugin errors into [`SearchError`], validate what comes back, and count
 //! the work done.
 
-use std::collections::BTreeMap;
+use std::collections::hash_map::DefaultHasher;
+use std::collections::{BTreeMap, HashMap};
+use std::hash::{Hash, Hasher};
 use std::fmt;
 use std::time::{Duration, Instant};
 
@@ -92,15 +94,23 @@ fn vla_error(error: anyhow::Error) -> SearchError {
     SearchError::Vla(format!("{error:#}"))
 }
 
-/// A VLA whose every chunk is checked for shape and finiteness.
+/// A VLA whose every chunk is checked for shape and finiteness, with the
+/// episode's cache of chunks for observations seen before.
 pub struct Policy<'a> {
     vla: &'a mut dyn Vla,
     pub shape: ChunkShape,
     pub images: Vec<String>,
+    /// Queries made (a batch counts once), whether or not the cache answered them.
     pub calls: u64,
+    /// Chunks asked for, and how many of them the cache answered; the rest
+    /// the VLA computed.
+    pub chunks_requested: u64,
+    pub cache_hits: u64,
+    /// `None` when off (`episode.vla_cache = false`) or when the VLA is not deterministic.
+    cache: Option<HashMap<u64, Vec<f32>>>,
     /// Wall time inside `predict`.
     pub predict_time: Duration,
-    /// How many calls had each batch size.
+    /// How many `predict` calls had each batch size (cache hits not included).
     pub batch_sizes: BTreeMap<usize, u64>,
     /// Summed over rollouts: how long each one's observation waited for the
     /// rest of its batch before the query went out.
@@ -108,18 +118,32 @@ pub struct Policy<'a> {
 }
 
 impl<'a> Policy<'a> {
-    pub fn new(vla: &'a mut dyn Vla) -> Result<Self, SearchError> {
+    /// A policy for one episode; `cache` asks for the chunk cache, which only a
+    /// VLA that declares itself deterministic gets.
+    pub fn new(vla: &'a mut dyn Vla, cache: bool) -> Result<Self, SearchError> {
         let spec = vla.spec().map_err(vla_error)?;
         let shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
-        Ok(Policy { vla, shape, images: spec.images, calls: 0, predict_time: Duration::ZERO, batch_sizes: BTreeMap::new(), batch_wait: Duration::ZERO })
+        Ok(Policy {
+            vla,
+            shape,
+            images: spec.images,
+            calls: 0,
+            chunks_requested: 0,
+            cache_hits: 0,
+            cache: (cache && spec.deterministic).then(HashMap::new),
+            predict_time: Duration::ZERO,
+            batch_sizes: BTreeMap::new(),
+            batch_wait: Duration::ZERO,
+        })
     }
 
-    /// The plugin's running totals (cache hits and the like).
+    /// The plugin's own running totals.
     pub fn counters(&self) -> Result<BTreeMap<String, u64>, SearchError> {
         Ok(self.vla.counters().map_err(vla_error)?.into_iter().map(|c| (c.name, c.value)).collect())
     }
 
-    /// One chunk per observation, in the world's action space.
+    /// One chunk per observation, in the world's action space: cached chunks
+    /// where the cache has them, one `predict` for all the others.
     pub fn chunks(
         &mut self,
         observations: &[Observation],
@@ -127,6 +151,34 @@ impl<'a> Policy<'a> {
         seed: u64,
     ) -> Result<Vec<Vec<f32>>, SearchError> {
         self.calls += 1;
+        self.chunks_requested += observations.len() as u64;
+        let keys: Vec<u64> = match self.cache {
+            Some(_) => observations.iter().map(|o| cache_key(o, instruction)).collect(),
+            None => Vec::new(),
+        };
+        let mut chunks: Vec<Option<Vec<f32>>> = match &self.cache {
+            Some(cache) => keys.iter().map(|k| cache.get(k).cloned()).collect(),
+            None => vec![None; observations.len()],
+        };
+        let missing: Vec<usize> = (0..chunks.len()).filter(|&i| chunks[i].is_none()).collect();
+        self.cache_hits += (observations.len() - missing.len()) as u64;
+        if !missing.is_empty() {
+            let batch: Vec<Observation> = match missing.len() == observations.len() {
+                true => observations.to_vec(),
+                false => missing.iter().map(|&i| observations[i].clone()).collect(),
+            };
+            let computed = self.predict(&batch, instruction, seed)?;
+            for (&i, chunk) in missing.iter().zip(computed) {
+                if let Some(cache) = &mut self.cache {
+                    cache.insert(keys[i], chunk.clone());
+                }
+                chunks[i] = Some(chunk);
+            }
+        }
+        Ok(chunks.into_iter().map(|c| c.expect("every chunk was cached or computed")).collect())
+    }
+
+    fn predict(&mut self, observations: &[Observation], instruction: &str, seed: u64) -> Result<Vec<Vec<f32>>, SearchError> {
         *self.batch_sizes.entry(observations.len()).or_insert(0) += 1;
         let start = Instant::now();
         let flat = self.vla.predict(observations, instruction, seed).map_err(vla_error);
@@ -154,5 +206,76 @@ impl<'a> Policy<'a> {
             )));
         }
         Ok(flat.chunks(len).map(<[f32]>::to_vec).collect())
+    }
+}
+
+/// A hash of exactly what the VLA is given for one chunk.
+fn cache_key(observation: &Observation, instruction: &str) -> u64 {
+    let mut hasher = DefaultHasher::new();
+    instruction.hash(&mut hasher);
+    for image in &observation.images {
+        (image.name.as_str(), image.height, image.width, image.pixels.as_slice()).hash(&mut hasher);
+    }
+    for vector in &observation.vectors {
+        vector.name.hash(&mut hasher);
+        vector.values.iter().for_each(|x| x.to_bits().hash(&mut hasher));
+    }
+    hasher.finish()
+}
+
+#[cfg(test)]
+mod tests {
+    use vlaps_plugin_api::{NamedVector, Result, VlaSpec};
+
+    use super::*;
+
+    /// Echoes the first value of vector `x` in every action and counts what it computed.
+    struct Echo {
+        deterministic: bool,
+        computed: Vec<usize>,
+    }
+
+    impl Vla for Echo {
+        fn spec(&self) -> Result<VlaSpec> {
+            Ok(VlaSpec { chunk_len: 2, action_dim: 1, images: Vec::new(), deterministic: self.deterministic })
+        }
+        fn predict(&mut self, observations: &[Observation], _: &str, _: u64) -> Result<Vec<f32>> {
+            self.computed.push(observations.len());
+            Ok(observations.iter().flat_map(|o| [o.vector("x").unwrap()[0]; 2]).collect())
+        }
+    }
+
+    fn at(x: f32) -> Observation {
+        Observation { images: Vec::new(), vectors: vec![NamedVector { name: "x".into(), values: vec![x] }] }
+    }
+
+    #[test]
+    fn a_deterministic_vla_computes_each_observation_once_per_episode() {
+        let mut vla = Echo { deterministic: true, computed: Vec::new() };
+        let mut policy = Policy::new(&mut vla, true).unwrap();
+        assert_eq!(policy.chunks(&[at(1.0), at(2.0)], "go", 0).unwrap(), vec![vec![1.0; 2], vec![2.0; 2]]);
+        // Only the new observation reaches the VLA, and answers keep their order.
+        assert_eq!(policy.chunks(&[at(2.0), at(3.0), at(1.0)], "go", 1).unwrap(), vec![vec![2.0; 2], vec![3.0; 2], vec![1.0; 2]]);
+        // The instruction is part of the key.
+        policy.chunks(&[at(1.0)], "stop", 2).unwrap();
+        // A fully cached query makes no call.
+        policy.chunks(&[at(3.0)], "go", 3).unwrap();
+        assert_eq!((policy.calls, policy.chunks_requested, policy.cache_hits), (4, 7, 3));
+        assert_eq!(policy.batch_sizes, BTreeMap::from([(1, 2), (2, 1)]));
+        drop(policy);
+        assert_eq!(vla.computed, vec![2, 1, 1]);
+    }
+
+    #[test]
+    fn a_stochastic_vla_or_a_cache_turned_off_computes_every_chunk() {
+        for (deterministic, cache) in [(false, true), (true, false)] {
+            let mut vla = Echo { deterministic, computed: Vec::new() };
+            let mut policy = Policy::new(&mut vla, cache).unwrap();
+            policy.chunks(&[at(1.0), at(1.0)], "go", 0).unwrap();
+            policy.chunks(&[at(1.0)], "go", 1).unwrap();
+            assert_eq!(policy.cache_hits, 0);
+            drop(policy);
+            assert_eq!(vla.computed, vec![2, 1]);
+        }
     }
 }

@@ -44,6 +44,19 @@ pub struct EpisodeSettings {
     pub replan_steps: Option<u32>,
     /// Wall-clock limit per episode (the paper: 600 s per task).
     pub time_limit: Option<Duration>,
+    /// Answer repeated observations of a deterministic VLA from a cache kept
+    /// for the episode. Left out of what is recorded while on, as it changes
+    /// no action, only the count of forward passes.
+    #[serde(default = "yes", skip_serializing_if = "is_true")]
+    pub vla_cache: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+fn is_true(value: &bool) -> bool {
+    *value
 }
 
 pub const DEFAULT_MAX_STEPS: u32 = 300;
@@ -58,6 +71,7 @@ impl Default for EpisodeSettings {
             wait_action: None,
             replan_steps: None,
             time_limit: Some(Duration::from_secs(600)),
+            vla_cache: true,
         }
     }
 }
@@ -106,7 +120,13 @@ pub struct EpisodeOutcome {
     pub decisions: u32,
     /// Decisions whose search found a simulated success.
     pub solved_decisions: u32,
+    /// VLA queries (a batch counts once), chunks they asked for, and how many
+    /// of those the episode's cache answered: the VLA computed the rest.
     pub vla_calls: u64,
+    #[serde(default)]
+    pub vla_chunks: u64,
+    #[serde(default)]
+    pub vla_cache_hits: u64,
     /// Actions simulated in the search world.
     pub sim_steps: u64,
     pub nodes: u64,
@@ -131,7 +151,7 @@ pub struct EpisodeOutcome {
     /// Where the wall time went.
     #[serde(default)]
     pub profile: TimeProfile,
-    /// How much the VLA plugin's counters (cache hits, forward passes) grew.
+    /// How much the VLA plugin's own counters (reconnections, ...) grew.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub vla_counters: BTreeMap<String, u64>,
     /// Every action executed on the real world after the wait steps, row-major.
@@ -198,7 +218,7 @@ pub fn run_episode(
     let copies = if mode == Mode::Vlaps { search_settings.threads.max(1) } else { 0 };
     let mut forks = (0..copies).map(|_| parts.real.fork().map_err(world_error)).collect::<Result<Vec<_>, _>>()?;
     let mut real = Sim::new(parts.real)?;
-    let mut policy = Policy::new(parts.vla)?;
+    let mut policy = Policy::new(parts.vla, settings.vla_cache)?;
     let mut worlds = match copies {
         0 => None,
         _ => Some(Worlds::new(forks.iter_mut().map(|f| f.as_mut() as &mut dyn WorldModel).collect(), policy.images.clone())?),
@@ -279,6 +299,8 @@ pub fn run_episode(
         result.failure = Some("step limit".into());
     }
     result.vla_calls = policy.calls;
+    result.vla_chunks = policy.chunks_requested;
+    result.vla_cache_hits = policy.cache_hits;
     result.vla_counters = policy
         .counters()?
         .into_iter()
@@ -323,7 +345,7 @@ pub fn record_episode(
     real.reset(task, init_state).map_err(world_error)?;
     let mut rng = Rng::new(seed);
     let mut real = Sim::new(real)?;
-    let mut policy = Policy::new(vla)?;
+    let mut policy = Policy::new(vla, settings.vla_cache)?;
     let a = real.action_dim;
     let instruction = real.instruction()?;
     let mut images = policy.images.clone();

@@ -765,7 +765,7 @@ mod tests {
     /// Runs `iterations` of a tree by hand and hands it to `inspect`.
     fn with_tree(f: &mut Fixture, settings: &SearchSettings, iterations: u32, inspect: impl FnOnce(&mut Tree)) {
         let mut worlds = Worlds::new(vec![&mut f.world], Vec::new()).unwrap();
-        let mut policy = Policy::new(&mut f.vla).unwrap();
+        let mut policy = Policy::new(&mut f.vla, false).unwrap();
         let mut rng = Rng::new(9);
         let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
         let mut tree = Tree { parts, settings, rng: &mut rng, nodes: Vec::new(), solution: None, deadline: None };
@@ -880,7 +880,7 @@ mod tests {
     fn a_simulated_success_returns_the_whole_plan() {
         let mut f = fixture(Some(1.5));
         let mut worlds = Worlds::new(vec![&mut f.world], Vec::new()).unwrap();
-        let mut policy = Policy::new(&mut f.vla).unwrap();
+        let mut policy = Policy::new(&mut f.vla, false).unwrap();
         let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
         let decision = search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(1), None).unwrap();
         assert!(decision.solved);
@@ -898,7 +898,7 @@ mod tests {
         let run = |seed: u64| {
             let mut f = fixture(None);
             let mut worlds = Worlds::new(vec![&mut f.world], Vec::new()).unwrap();
-            let mut policy = Policy::new(&mut f.vla).unwrap();
+            let mut policy = Policy::new(&mut f.vla, false).unwrap();
             let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
             search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(seed), None).unwrap()
         };
@@ -959,7 +959,7 @@ mod tests {
             let mut f = fixture(Some(4.0));
             let mut forks: Vec<LineWorld> = (0..copies).map(|_| f.world.clone()).collect();
             let mut worlds = Worlds::new(forks.iter_mut().map(|w| w as &mut dyn WorldModel).collect(), Vec::new()).unwrap();
-            let mut policy = Policy::new(&mut f.vla).unwrap();
+            let mut policy = Policy::new(&mut f.vla, false).unwrap();
             let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
             let s = SearchSettings { parallel_leaves: 3, max_rollout_steps: 6, max_depth: 8, ..settings() };
             let d = search(parts, &s, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(5), None).unwrap();

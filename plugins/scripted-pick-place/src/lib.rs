@@ -189,7 +189,12 @@ fn gaussian(rng: &mut Rng) -> f64 {
 
 impl Vla for ScriptedPickPlace {
     fn spec(&self) -> Result<VlaSpec> {
-        Ok(VlaSpec { chunk_len: self.config.chunk_len, action_dim: ACTION_DIM as u32, images: Vec::new() })
+        Ok(VlaSpec {
+            chunk_len: self.config.chunk_len,
+            action_dim: ACTION_DIM as u32,
+            images: Vec::new(),
+            deterministic: self.config.noise == 0.0 && self.config.drop_probability == 0.0,
+        })
     }
 
     fn predict(&mut self, observations: &[Observation], _instruction: &str, seed: u64) -> Result<Vec<f32>> {

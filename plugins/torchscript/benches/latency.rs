@@ -1,4 +1,4 @@
-//! Inference latency of the shipped checkpoint at batch 1, 8 and 32, cache off:
+//! Inference latency of the shipped checkpoint at batch 1, 8 and 32:
 //!
 //!     cargo bench -p vlaps-plugin-torchscript
 
@@ -12,7 +12,7 @@ fn main() {
     let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
     for threads in [1, 2] {
         let config: Config =
-            parse_plugin_config(&format!("model = \"configs/panda/policy/step_500/policy.pt\"\ncache = false\nthreads = {threads}")).unwrap();
+            parse_plugin_config(&format!("model = \"configs/panda/policy/step_500/policy.pt\"\nthreads = {threads}")).unwrap();
         let mut vla = TorchVla::load(&config, &repo).unwrap();
         let spec = vla.spec().unwrap();
         let observation = |i: usize| Observation {

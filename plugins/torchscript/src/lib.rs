@@ -19,15 +19,12 @@
 //! space (or a dict holding them under `"actions"`), which the plugin maps back
 //! to the world's action space with `action_normalization`.
 
-use std::collections::hash_map::DefaultHasher;
-use std::collections::HashMap;
-use std::hash::{Hash, Hasher};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use serde::Deserialize;
 use tch::{CModule, IValue, Kind, Tensor};
-use vlaps_plugin_api::{anyhow, export_plugin, parse_plugin_config, Counter, Observation, PluginContext, Vla, VlaSpec};
+use vlaps_plugin_api::{anyhow, export_plugin, parse_plugin_config, Observation, PluginContext, Vla, VlaSpec};
 use vlaps_search::Normalization;
 
 #[derive(Debug, Clone, Deserialize)]
@@ -38,21 +35,10 @@ pub struct Config {
     /// libtorch intra-op threads.
     #[serde(default = "default_threads")]
     pub threads: i32,
-    /// Reuse chunks for observations seen before (deterministic models only).
-    #[serde(default = "default_true")]
-    pub cache: bool,
-    #[serde(default = "default_cache_size")]
-    pub cache_size: usize,
 }
 
 fn default_threads() -> i32 {
     1
-}
-fn default_true() -> bool {
-    true
-}
-fn default_cache_size() -> usize {
-    200_000
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -95,11 +81,6 @@ pub struct TorchVla {
     module: CModule,
     contract: Contract,
     model_path: PathBuf,
-    cache: Option<HashMap<u64, Vec<f32>>>,
-    cache_size: usize,
-    hits: u64,
-    misses: u64,
-    forwards: u64,
 }
 
 impl TorchVla {
@@ -123,16 +104,7 @@ impl TorchVla {
         tch::set_num_threads(config.threads.max(1));
         let module = CModule::load(&model_path)
             .map_err(|e| format!("{}: not a loadable TorchScript model: {}", model_path.display(), first_line(&e.to_string())))?;
-        let mut vla = TorchVla {
-            module,
-            cache: (config.cache && !contract.stochastic).then(HashMap::new),
-            cache_size: config.cache_size,
-            contract,
-            model_path,
-            hits: 0,
-            misses: 0,
-            forwards: 0,
-        };
+        let mut vla = TorchVla { module, contract, model_path };
         vla.probe()?;
         Ok(vla)
     }
@@ -168,7 +140,6 @@ impl TorchVla {
     }
 
     fn forward(&mut self, images: Vec<Tensor>, state: Tensor, instructions: Vec<String>) -> Result<Tensor, String> {
-        self.forwards += 1;
         let inputs = [IValue::TensorList(images), IValue::Tensor(state), IValue::StringList(instructions)];
         let output = tch::no_grad(|| self.module.forward_is(&inputs)).map_err(|e| first_line(&e.to_string()))?;
         match output {
@@ -182,22 +153,6 @@ impl TorchVla {
                 .ok_or_else(|| "the model returned a dict without an \"actions\" tensor".to_string()),
             other => Err(format!("the model returned {other:?}, expected a tensor or a dict with \"actions\"")),
         }
-    }
-
-    fn key(observation: &Observation, instruction: &str) -> u64 {
-        let mut hasher = DefaultHasher::new();
-        instruction.hash(&mut hasher);
-        for image in observation.images.iter() {
-            image.name.as_str().hash(&mut hasher);
-            image.pixels.as_slice().hash(&mut hasher);
-        }
-        for v in observation.vectors.iter() {
-            v.name.as_str().hash(&mut hasher);
-            for x in v.values.iter() {
-                x.to_bits().hash(&mut hasher);
-            }
-        }
-        hasher.finish()
     }
 
     fn inputs(&self, batch: &[&Observation]) -> Result<(Vec<Tensor>, Tensor), String> {
@@ -268,46 +223,13 @@ impl Vla for TorchVla {
             chunk_len: self.contract.chunk_len,
             action_dim: self.contract.action_dim,
             images: self.contract.cameras.iter().map(|c| c.name.clone()).collect(),
+            deterministic: !self.contract.stochastic,
         })
     }
 
-    fn counters(&self) -> vlaps_plugin_api::Result<Vec<Counter>> {
-        Ok([("cache_hits", self.hits), ("cache_misses", self.misses), ("forward_calls", self.forwards)]
-            .into_iter()
-            .map(|(name, value)| Counter { name: name.into(), value })
-            .collect())
-    }
-
     fn predict(&mut self, observations: &[Observation], instruction: &str, seed: u64) -> vlaps_plugin_api::Result<Vec<f32>> {
-        let chunk = (self.contract.chunk_len * self.contract.action_dim) as usize;
-        let keys: Vec<u64> = observations.iter().map(|o| Self::key(o, instruction)).collect();
-        let mut out = vec![0.0f32; observations.len() * chunk];
-        let mut missing = Vec::new();
-        for (i, key) in keys.iter().enumerate() {
-            match self.cache.as_ref().and_then(|c| c.get(key)) {
-                Some(cached) => {
-                    out[i * chunk..(i + 1) * chunk].copy_from_slice(cached);
-                    self.hits += 1;
-                }
-                None => missing.push(i),
-            }
-        }
-        if !missing.is_empty() {
-            self.misses += missing.len() as u64;
-            let batch: Vec<&Observation> = missing.iter().map(|&i| &observations[i]).collect();
-            let computed = self.run(&batch, instruction, seed).map_err(|e| anyhow!("{}: {e}", self.model_path.display()))?;
-            for (j, &i) in missing.iter().enumerate() {
-                let values = &computed[j * chunk..(j + 1) * chunk];
-                out[i * chunk..(i + 1) * chunk].copy_from_slice(values);
-                if let Some(cache) = &mut self.cache {
-                    if cache.len() >= self.cache_size {
-                        cache.clear();
-                    }
-                    cache.insert(keys[i], values.to_vec());
-                }
-            }
-        }
-        Ok(out)
+        let batch: Vec<&Observation> = observations.iter().collect();
+        self.run(&batch, instruction, seed).map_err(|e| anyhow!("{}: {e}", self.model_path.display()))
     }
 }
 

@@ -42,20 +42,14 @@ fn predict(vla: &mut TorchVla, batch: &[Observation], instruction: &str) -> Vec<
     vla.predict(batch, instruction, 0).unwrap()
 }
 
-fn counter(vla: &TorchVla, name: &str) -> u64 {
-    vla.counters().unwrap().iter().find(|c| c.name == name).map(|c| c.value).unwrap()
-}
-
 #[test]
-fn a_batch_is_one_forward_and_equals_single_predictions() {
-    let mut vla = load("good", "cache = false").unwrap();
+fn a_batch_equals_single_predictions() {
+    let mut vla = load("good", "").unwrap();
     let spec = vla.spec().unwrap();
     assert_eq!((spec.chunk_len, spec.action_dim), (4, 7));
     assert_eq!(spec.images, vec!["agentview".to_string()]);
     let batch = [observation(10, [0.1, 0.2, 0.3]), observation(200, [-0.5, 0.0, 0.9]), observation(90, [0.0; 3])];
-    let forwards = counter(&vla, "forward_calls");
     let together = predict(&mut vla, &batch, "pick up the cube");
-    assert_eq!(counter(&vla, "forward_calls"), forwards + 1);
     assert_eq!(together.len(), 3 * 28);
     for (i, o) in batch.iter().enumerate() {
         let alone = predict(&mut vla, std::slice::from_ref(o), "pick up the cube");
@@ -72,12 +66,9 @@ fn a_batch_is_one_forward_and_equals_single_predictions() {
 }
 
 #[test]
-fn repeated_observations_hit_the_cache() {
-    let mut vla = load("good", "").unwrap();
-    let a = predict(&mut vla, &[observation(10, [0.1, 0.2, 0.3])], "go");
-    let b = predict(&mut vla, &[observation(10, [0.1, 0.2, 0.3]), observation(11, [0.1, 0.2, 0.3])], "go");
-    assert_eq!(a.as_slice(), &b[..28]);
-    assert_eq!((counter(&vla, "cache_hits"), counter(&vla, "cache_misses")), (1, 2));
+fn the_contract_says_whether_the_host_may_cache() {
+    assert!(load("good", "").unwrap().spec().unwrap().deterministic);
+    assert!(!load("stochastic", "").unwrap().spec().unwrap().deterministic);
 }
 
 #[test]

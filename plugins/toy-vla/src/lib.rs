@@ -118,7 +118,13 @@ fn gaussian(rng: &mut Rng) -> f64 {
 
 impl Vla for ToyVla {
     fn spec(&self) -> Result<VlaSpec> {
-        Ok(VlaSpec { chunk_len: self.config.chunk_len, action_dim: 2, images: self.config.images.clone() })
+        Ok(VlaSpec {
+            chunk_len: self.config.chunk_len,
+            action_dim: 2,
+            images: self.config.images.clone(),
+            // Injected faults count calls, which a cache would change.
+            deterministic: self.config.noise == 0.0 && self.config.panic_at_call.is_none() && self.config.hang_at_call.is_none(),
+        })
     }
 
     fn predict(&mut self, observations: &[Observation], _instruction: &str, seed: u64) -> Result<Vec<f32>> {
