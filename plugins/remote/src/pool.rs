@@ -1,0 +1,243 @@
+//! Websocket connections to policy servers, used as openpi's protocol allows:
+//! one request, one response, one at a time per connection. Requests of one
+//! call are spread over the pool and run concurrently; a connection that fails
+//! is reopened with bounded retries and exponential backoff.
+
+use std::net::{TcpStream, ToSocketAddrs};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use rmpv::Value;
+use tungstenite::client::IntoClientRequest;
+use tungstenite::http::HeaderValue;
+use tungstenite::protocol::WebSocketConfig;
+use tungstenite::{Message, WebSocket};
+
+use crate::wire;
+
+/// How connections behave.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    pub api_key: Option<String>,
+    /// For one response (and for the metadata frame after connecting).
+    pub timeout: Duration,
+    pub connect_timeout: Duration,
+    /// Reconnections after a failure before the call gives up.
+    pub retries: u32,
+    /// Waited before the first retry, doubled before each next one.
+    pub backoff: Duration,
+}
+
+/// Why one attempt failed.
+#[derive(Debug)]
+enum Failure {
+    /// The connection broke, was refused or timed out: worth another attempt.
+    Transport(String),
+    /// The server answered with an error (a text frame): final.
+    Server(String),
+}
+
+struct Connection {
+    url: String,
+    socket: Option<WebSocket<TcpStream>>,
+}
+
+impl Connection {
+    fn open(&mut self, settings: &Settings) -> Result<Value, Failure> {
+        self.socket = None;
+        let mut request = self
+            .url
+            .as_str()
+            .into_client_request()
+            .map_err(|e| Failure::Server(format!("not a websocket URL (expected ws://host:port): {e}")))?;
+        if request.uri().scheme_str() != Some("ws") {
+            return Err(Failure::Server("only ws:// URLs are supported (put a TLS proxy in front for wss://)".into()));
+        }
+        if let Some(key) = &settings.api_key {
+            let value = HeaderValue::from_str(&format!("Api-Key {key}"))
+                .map_err(|_| Failure::Server("api_key holds characters a header cannot carry".into()))?;
+            request.headers_mut().insert("Authorization", value);
+        }
+        let host = request.uri().host().unwrap_or("").trim_matches(['[', ']']).to_string();
+        let port = request.uri().port_u16().unwrap_or(80);
+        let addresses: Vec<_> = (host.as_str(), port)
+            .to_socket_addrs()
+            .map_err(|e| Failure::Transport(format!("cannot resolve {host}:{port}: {e}")))?
+            .collect();
+        let mut last_error = format!("{host}:{port} resolves to no address");
+        let mut stream = None;
+        for address in addresses {
+            match TcpStream::connect_timeout(&address, settings.connect_timeout) {
+                Ok(s) => {
+                    stream = Some(s);
+                    break;
+                }
+                Err(e) => last_error = format!("cannot connect: {e}"),
+            }
+        }
+        let stream = stream.ok_or(Failure::Transport(last_error))?;
+        stream.set_nodelay(true).map_err(io_failure)?;
+        stream.set_read_timeout(Some(settings.timeout)).map_err(io_failure)?;
+        stream.set_write_timeout(Some(settings.timeout)).map_err(io_failure)?;
+        // openpi's client: no compression (tungstenite has none), no size limits.
+        let config = WebSocketConfig::default().max_message_size(None).max_frame_size(None);
+        let (socket, _) = tungstenite::client::client_with_config(request, stream, Some(config))
+            .map_err(|e| Failure::Transport(format!("websocket handshake failed: {e}")))?;
+        self.socket = Some(socket);
+        // The server's first frame is its metadata.
+        let metadata = self.receive(settings).map_err(|f| match f {
+            Failure::Transport(m) => Failure::Transport(format!("waiting for the server's metadata frame: {m}")),
+            other => other,
+        })?;
+        Ok(metadata)
+    }
+
+    fn receive(&mut self, settings: &Settings) -> Result<Value, Failure> {
+        let socket = self.socket.as_mut().ok_or_else(|| Failure::Transport("not connected".into()))?;
+        loop {
+            match socket.read() {
+                Ok(Message::Binary(bytes)) => {
+                    return wire::decode(&bytes).map_err(|e| Failure::Server(format!("the server sent a frame that is {e}")));
+                }
+                Ok(Message::Text(text)) => {
+                    // openpi's server sends its traceback as text, then closes with 1011.
+                    self.socket = None;
+                    return Err(Failure::Server(format!("the server reported an error:\n{}", text.as_str().trim_end())));
+                }
+                Ok(Message::Close(frame)) => {
+                    self.socket = None;
+                    let why = frame.map_or("no close frame".to_string(), |f| format!("code {}: {}", u16::from(f.code), f.reason.as_str()));
+                    return Err(Failure::Transport(format!("the server closed the connection ({why})")));
+                }
+                Ok(_) => continue, // ping, pong: tungstenite answers pings itself
+                Err(tungstenite::Error::Io(e)) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                    self.socket = None;
+                    return Err(Failure::Transport(format!("no answer within timeout_s = {}", settings.timeout.as_secs_f64())));
+                }
+                Err(e) => {
+                    self.socket = None;
+                    return Err(Failure::Transport(format!("the connection failed: {e}")));
+                }
+            }
+        }
+    }
+
+    fn exchange(&mut self, request: &[u8], settings: &Settings) -> Result<Value, Failure> {
+        let socket = self.socket.as_mut().ok_or_else(|| Failure::Transport("not connected".into()))?;
+        if let Err(e) = socket.send(Message::Binary(request.to_vec().into())) {
+            self.socket = None;
+            return Err(Failure::Transport(format!("sending failed: {e}")));
+        }
+        self.receive(settings)
+    }
+}
+
+fn io_failure(e: std::io::Error) -> Failure {
+    Failure::Transport(e.to_string())
+}
+
+/// The connections of one worker, over one or more server replicas.
+pub struct Pool {
+    connections: Vec<Connection>,
+    settings: Settings,
+    /// The first server's metadata frame.
+    pub metadata: Value,
+    pub reconnections: AtomicU64,
+    pub requests: AtomicU64,
+}
+
+impl Pool {
+    /// `connections` connections, assigned to `urls` in turn, all opened now
+    /// so that a wrong address fails at start-up.
+    pub fn open(urls: &[String], connections: usize, settings: Settings) -> Result<Pool, String> {
+        let mut pool = Pool {
+            connections: (0..connections).map(|i| Connection { url: urls[i % urls.len()].clone(), socket: None }).collect(),
+            settings,
+            metadata: Value::Nil,
+            reconnections: AtomicU64::new(0),
+            requests: AtomicU64::new(0),
+        };
+        for i in 0..pool.connections.len() {
+            let metadata = pool.connect(i)?;
+            if i == 0 {
+                pool.metadata = metadata;
+            }
+        }
+        Ok(pool)
+    }
+
+    fn connect(&mut self, i: usize) -> Result<Value, String> {
+        let (settings, connection) = (&self.settings, &mut self.connections[i]);
+        with_retries(settings, &self.reconnections, || connection.open(settings))
+            .map_err(|e| format!("{}: {e}", connection.url))
+    }
+
+    /// Sends every request and returns the responses in order, each with the
+    /// URL that answered it. `describe(i)` says what request `i` carried, for errors.
+    pub fn call(&mut self, requests: &[Vec<u8>], describe: &(dyn Fn(usize) -> String + Sync)) -> Result<Vec<(String, Value)>, String> {
+        self.requests.fetch_add(requests.len() as u64, Ordering::Relaxed);
+        let n = self.connections.len();
+        let settings = &self.settings;
+        let reconnections = &self.reconnections;
+        let mut answers: Vec<Option<Result<(String, Value), String>>> = (0..requests.len()).map(|_| None).collect();
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = self
+                .connections
+                .iter_mut()
+                .enumerate()
+                .map(|(c, connection)| {
+                    scope.spawn(move || {
+                        let mut mine = Vec::new();
+                        for i in (c..requests.len()).step_by(n) {
+                            let answer = with_retries(settings, reconnections, || {
+                                if connection.socket.is_none() {
+                                    connection.open(settings)?;
+                                }
+                                connection.exchange(&requests[i], settings)
+                            })
+                            .map(|v| (connection.url.clone(), v))
+                            .map_err(|e| format!("{}: {e}; sent {}", connection.url, describe(i)));
+                            let failed = answer.is_err();
+                            mine.push((i, answer));
+                            if failed {
+                                break;
+                            }
+                        }
+                        mine
+                    })
+                })
+                .collect();
+            for handle in handles {
+                for (i, answer) in handle.join().expect("a pool thread does not panic") {
+                    answers[i] = Some(answer);
+                }
+            }
+        });
+        // A request left unsent follows a failed one on its connection, whose
+        // error comes first in this order.
+        answers.into_iter().flatten().collect()
+    }
+}
+
+/// Runs `attempt`, reopening after transport failures up to `settings.retries`
+/// times with doubling waits; a server error ends it at once.
+fn with_retries(settings: &Settings, reconnections: &AtomicU64, mut attempt: impl FnMut() -> Result<Value, Failure>) -> Result<Value, String> {
+    let mut wait = settings.backoff;
+    let mut tries = 0;
+    loop {
+        match attempt() {
+            Ok(value) => return Ok(value),
+            Err(Failure::Server(message)) => return Err(message),
+            Err(Failure::Transport(message)) if tries >= settings.retries => {
+                let attempts = settings.retries + 1;
+                return Err(format!("{message} (after {attempts} attempt{})", if attempts == 1 { "" } else { "s" }));
+            }
+            Err(Failure::Transport(_)) => {
+                std::thread::sleep(wait);
+                wait *= 2;
+                tries += 1;
+                reconnections.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+}
