@@ -287,6 +287,15 @@ impl Controller {
         arm + self.gripper.is_some() as usize
     }
 
+    /// Where the arm's joints are in qpos, if the law drives an arm.
+    pub fn arm_qpos(&self) -> Option<&[usize]> {
+        match &self.law {
+            Law::Osc(o) => Some(&o.arm.qpos),
+            Law::JointPosition(j) => Some(&j.arm.qpos),
+            Law::Ctrl { .. } => None,
+        }
+    }
+
     /// The controlled site, if the law has one (for end-effector observations).
     pub fn site(&self) -> Option<usize> {
         match &self.law {

@@ -232,10 +232,24 @@ impl MujocoWorld {
             vectors.push(vector("eef_pos", pos.to_vec()));
             vectors.push(vector("eef_quat", wxyz_to_xyzw(quat).to_vec()));
             vectors.push(vector("eef_axis_angle", axis_angle(quat).to_vec()));
+            vectors.push(vector("robot0_eef_pos", pos.to_vec()));
+        }
+        // LIBERO's (robosuite's) own keys, so that a policy trained on its
+        // datasets sees the numbers it was trained on.
+        if let Some(hand) = a.scene.libero.hand {
+            vectors.push(vector("robot0_eef_quat", wxyz_to_xyzw(a.data.xquat()[hand]).to_vec()));
+        }
+        if let Some(arm) = a.controller.arm_qpos() {
+            vectors.push(vector("robot0_joint_pos", arm.iter().map(|&i| a.data.qpos()[i]).collect()));
         }
         if let Some(gripper) = &a.controller.gripper {
             let qpos: Vec<f64> = gripper.joints(&model).iter().map(|&i| a.data.qpos()[i]).collect();
-            vectors.push(vector("gripper_qpos", qpos));
+            vectors.push(vector("gripper_qpos", qpos.clone()));
+            vectors.push(vector("robot0_gripper_qpos", qpos));
+        }
+        for (name, body) in &a.scene.libero.objects {
+            vectors.push(vector(&format!("{name}_pos"), a.data.xpos()[*body].to_vec()));
+            vectors.push(vector(&format!("{name}_quat"), wxyz_to_xyzw(a.data.xquat()[*body]).to_vec()));
         }
         if self.shared.config.observation.joints {
             vectors.push(vector("qpos", a.data.qpos().to_vec()));

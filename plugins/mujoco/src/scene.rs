@@ -24,6 +24,8 @@ pub struct Scene {
     pub goal: Goal,
     pub cameras: Vec<Camera>,
     pub objects: Vec<(String, usize)>,
+    /// What LIBERO's env observes under robosuite's names.
+    pub libero: LiberoBodies,
     pub hidden_geom_groups: Vec<usize>,
     pub substeps: u32,
 }
@@ -113,6 +115,34 @@ impl Scene {
         if let Some(bad) = hidden_geom_groups.iter().find(|&&g| g >= mujoco_rs::mujoco_c::mjNGROUP as usize) {
             return Err(format!("observation.hidden_geom_groups: {bad} is not a geom group (0..{})", mujoco_rs::mujoco_c::mjNGROUP));
         }
-        Ok(Scene { model: Arc::new(model), init_states, goal, cameras, objects, hidden_geom_groups, substeps })
+        let libero = LiberoBodies::find(&model);
+        Ok(Scene { model: Arc::new(model), init_states, goal, cameras, objects, libero, hidden_geom_groups, substeps })
+    }
+}
+
+/// The bodies behind LIBERO's observation keys: robosuite's `robot0_eef_quat`
+/// is the orientation of the hand body (not of the grip site), and each movable
+/// object's `<name>_pos` / `<name>_quat` is the pose of its root body, named
+/// `<name>_main` by robosuite's object models.
+#[derive(Debug, Clone, Default)]
+pub struct LiberoBodies {
+    pub hand: Option<usize>,
+    pub objects: Vec<(String, usize)>,
+}
+
+impl LiberoBodies {
+    pub fn find(model: &MjModel) -> LiberoBodies {
+        let hand = model.name_to_id(MjtObjBase::mjOBJ_BODY, "robot0_right_hand");
+        let free = |body: usize| {
+            let (first, count) = (model.body_jntadr()[body], model.body_jntnum()[body]);
+            (first..first + count).any(|j| j >= 0 && model.jnt_type()[j as usize] == MjtJoint::mjJNT_FREE)
+        };
+        let objects = (0..model.ffi().nbody as usize)
+            .filter_map(|body| {
+                let name = model.id_to_name(MjtObjBase::mjOBJ_BODY, body)?.strip_suffix("_main")?;
+                free(body).then(|| (name.to_string(), body))
+            })
+            .collect();
+        LiberoBodies { hand, objects }
     }
 }

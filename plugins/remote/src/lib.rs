@@ -10,7 +10,8 @@
 //!
 //! A server whose metadata holds `"vlaps_batch": {"max": N}` takes a batch of
 //! up to N observations per request (arrays with a leading batch dimension, a
-//! list of prompts) and answers actions of shape (B, T, A): see docs/serving.md.
+//! list of prompts, and `"vlaps_batch": B`) and answers actions of shape
+//! (B, T, A): see docs/serving.md.
 
 pub mod image;
 pub mod pool;
@@ -167,6 +168,9 @@ impl RemoteVla {
         for group in groups {
             let members: Vec<&Observation> = group.iter().collect();
             let mut fields = self.layout.request(&members, instruction, self.batch_max.is_some())?;
+            if self.batch_max.is_some() {
+                fields.push(("vlaps_batch".into(), Field::Int(group.len() as i64)));
+            }
             if let Some(key) = &self.config.seed_key {
                 fields.push((key.clone(), Field::Int(seed as i64)));
             }
