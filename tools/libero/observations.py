@@ -7,16 +7,19 @@ and each object's `<name>_pos` / `<name>_quat`). For each task, the same
 initial state and actions (LIBERO's wait steps, then smooth random actions) go
 through LIBERO's env and through `vlaps-host replay`, and the observation dict
 LIBERO's env returns after each step is compared key by key with the world's
-vectors after the same step. As in LIBERO, those are read after the last
-physics substep without a new forward pass (robosuite's convention, which the
-world reproduces), so the comparison also checks when they are taken; the
-two simulations themselves agree to ~0.02 mm (tools/libero/fidelity.py).
+vectors after the same step, and LIBERO's images (`agentview_image`,
+`robot0_eye_in_hand_image`, bottom row first) with the world's cameras of those
+names. robosuite's observables sample on their own clock, one substep before
+the end of a step for LIBERO, which the world reproduces
+(`observation.robosuite_sampling`), so this also checks when they are taken.
 
     python tools/libero/observations.py libero_object/0 libero_goal/0 ... [--steps 60]
 
-Exit status 1 if a key is missing on either side or differs by more than
---tolerance (above the simulations' drift and float32 rounding, below the
-one-substep lag of a fresh forward pass, ~2e-4).
+Exit status 1 if a key is missing on either side, differs by more than
+--tolerance (float32 rounding; reading the state after the last substep
+instead would differ by ~2e-4), or more than --image-share of an image's
+pixels differ by more than --image-levels of 255 (states that agree to 1e-7
+still move an edge across a pixel centre now and then).
 """
 
 import argparse
@@ -34,18 +37,24 @@ import rust_world
 ROBOT_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "robot0_joint_pos"]
 
 
-def check(suite, index, init_state, steps, seed, host, workdir):
-    """Largest difference per key over the steps, and the keys only one side has."""
+def check(suite, index, init_state, steps, seed, size, image_levels, host, workdir):
+    """Largest difference per key over the steps (images: the largest share
+    of pixels off by more than `image_levels` of 255), and the keys only one side has."""
     actions = fidelity.random_actions(steps, seed)
     actions[: libero_env.WAIT_STEPS] = libero_env.WAIT_ACTION
     actions = actions.astype(np.float32)
     path = workdir / "actions.npy"
     np.save(path, actions)
     trace = workdir / "trace.jsonl"
-    rust_world.replay(host, f"{suite}/{index}", path, trace, "--init-state", str(init_state))
+    cameras = [f"{c}_image" for c in libero_env.CAMERAS]
+    sizes = "{ " + ", ".join(f"{c} = [{size}, {size}]" for c in libero_env.CAMERAS) + " }"
+    images = workdir / "images"
+    rust_world.replay(host, f"{suite}/{index}", path, trace, "--init-state", str(init_state), "--cameras", ",".join(cameras),
+                      "--set", f"world.config.observation.cameras={sizes}", *rust_world.fast_render_option(False),
+                      "--images", str(images))
     rows = [json.loads(line) for line in trace.read_text().splitlines()]
 
-    env, _, init_states = libero_env.make(suite, index, cameras=False, seed=seed)
+    env, _, init_states = libero_env.make(suite, index, cameras=True, size=size, seed=seed)
     observations = [env.set_init_state(init_states[init_state])]
     for action in actions:
         observations.append(env.step(action.astype(np.float64))[0])
@@ -54,8 +63,12 @@ def check(suite, index, init_state, steps, seed, host, workdir):
     keys = ROBOT_KEYS + object_keys
     rust_objects = {k for k in rows[0]["vectors"] if k.endswith(("_pos", "_quat")) and not k.startswith(("robot0_", "object_", "eef_"))}
     missing = sorted(set(object_keys) ^ rust_objects) + [k for k in ROBOT_KEYS if k not in rows[0]["vectors"]]
-    worst = {k: 0.0 for k in keys}
-    for observation, row in zip(observations, rows):
+    worst = {k: 0.0 for k in keys + cameras}
+    for t, (observation, row) in enumerate(zip(observations, rows)):
+        for camera in cameras:
+            ours = np.load(images / f"{t}_{camera}.npy")
+            off = np.max(np.abs(observation[camera].astype(np.int16) - ours), axis=2) > image_levels
+            worst[camera] = max(worst[camera], float(np.mean(off)))
         for key in keys:
             if key in row["vectors"] and key in observation:
                 theirs, ours = np.asarray(observation[key], np.float64), np.asarray(row["vectors"][key], np.float64)
@@ -71,16 +84,20 @@ def main():
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--init-state", type=int, default=0)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--tolerance", type=float, default=5e-5)
+    parser.add_argument("--tolerance", type=float, default=1e-6)
+    parser.add_argument("--image-levels", type=int, default=2)
+    parser.add_argument("--image-share", type=float, default=0.02)
+    parser.add_argument("--size", type=int, default=128, help="camera images, size x size (LIBERO's default)")
     parser.add_argument("--host", type=Path, default=rust_world.HOST)
     args = parser.parse_args()
     failed = False
-    print(f"{'task':<18} {'key':<34} {'max |LIBERO - world|':>20}")
+    print(f"{'task':<18} {'key':<34} {'max |LIBERO - world|':>20}   (images: share of pixels off by > --image-levels)")
     with tempfile.TemporaryDirectory() as tmp:
         for suite, index in libero_env.select(args.tasks):
-            worst, missing = check(suite, index, args.init_state, args.steps, args.seed, args.host, Path(tmp))
+            worst, missing = check(suite, index, args.init_state, args.steps, args.seed, args.size, args.image_levels, args.host, Path(tmp))
             for key, difference in worst.items():
-                flag = "" if difference <= args.tolerance else "  MISSED"
+                limit = args.image_share if key.endswith("_image") else args.tolerance
+                flag = "" if difference <= limit else "  MISSED"
                 failed |= bool(flag)
                 print(f"{suite + '/' + str(index):<18} {key:<34} {difference:>20.2e}{flag}", flush=True)
             for key in missing:

@@ -257,4 +257,9 @@ pub struct ObservationConfig {
     pub joints: bool,
     /// Geom groups not drawn (robosuite hides group 0, the collision geoms).
     pub hidden_geom_groups: Option<Vec<usize>>,
+    /// Take LIBERO's observation vectors (`robot0_*`, `<object>_pos`, ...) and
+    /// the camera images when robosuite's observables sample them: at the
+    /// first substep of each sampling period, not after the last substep
+    /// (see `sampling.rs`). Default: on for LIBERO bundles, off otherwise.
+    pub robosuite_sampling: Option<bool>,
 }

@@ -12,6 +12,7 @@ mod libero;
 mod linalg;
 mod predicates;
 mod render;
+mod sampling;
 mod scene;
 
 use std::path::PathBuf;
@@ -26,10 +27,13 @@ use vlaps_plugin_api::{
 
 pub use config::Config;
 use control::Controller;
+use sampling::Clock;
 use scene::{InitStates, Scene};
 
 const STATE_SPEC: u32 = MjtState::mjSTATE_FULLPHYSICS as u32 | MjtState::mjSTATE_WARMSTART as u32;
 const STATE_MAGIC: u32 = 0x4a4d_4c56; // "VLMJ"
+/// LIBERO's observation key of a camera's image: `agentview` -> `agentview_image`.
+const LIBERO_IMAGE_SUFFIX: &str = "_image";
 
 type Data = MjData<Arc<MjModel>>;
 
@@ -55,6 +59,10 @@ impl Shared {
     }
 }
 
+fn vector(name: &str, values: Vec<f64>) -> NamedVector {
+    NamedVector { name: name.into(), values: values.into_iter().map(|v| v as f32).collect() }
+}
+
 /// The task being simulated.
 struct Active {
     task: usize,
@@ -64,11 +72,87 @@ struct Active {
     /// Whether positions and contacts match the state (false after a restore).
     derived_current: bool,
     action: Vec<f64>,
+    /// With `observation.robosuite_sampling`: what robosuite's clock sampled last.
+    sample: Option<Sample>,
+}
+
+/// LIBERO's observations as robosuite's clock last took them.
+struct Sample {
+    clock: Clock,
+    /// The LIBERO-named vectors at that substep.
+    vectors: Vec<NamedVector>,
+    /// qpos at the start of that substep: the kinematics its sensors and
+    /// cameras saw (mj_step integrates after computing them).
+    qpos: Vec<f64>,
+    /// Where images of the sampled kinematics are rendered; made on first use.
+    scratch: Option<Data>,
 }
 
 pub struct MujocoWorld {
     shared: Arc<Shared>,
     active: Active,
+}
+
+impl Active {
+    /// robosuite's `robot0_eef_pos` (the grip site), `robot0_eef_quat` (the
+    /// hand body, xyzw), `robot0_joint_pos`, `robot0_gripper_qpos`, and each
+    /// movable object's `<name>_pos` and `<name>_quat`, from the data as it is.
+    fn libero_vectors(&self) -> Vec<NamedVector> {
+        let (data, model) = (&self.data, &self.scene.model);
+        let mut vectors = Vec::new();
+        if let Some(site) = self.controller.site() {
+            vectors.push(vector("robot0_eef_pos", data.site_xpos()[site].to_vec()));
+        }
+        if let Some(hand) = self.scene.libero.hand {
+            vectors.push(vector("robot0_eef_quat", wxyz_to_xyzw(data.xquat()[hand]).to_vec()));
+        }
+        if let Some(arm) = self.controller.arm_qpos() {
+            vectors.push(vector("robot0_joint_pos", arm.iter().map(|&i| data.qpos()[i]).collect()));
+        }
+        if let Some(gripper) = &self.controller.gripper {
+            vectors.push(vector("robot0_gripper_qpos", gripper.joints(model).iter().map(|&i| data.qpos()[i]).collect()));
+        }
+        for (name, body) in &self.scene.libero.objects {
+            vectors.push(vector(&format!("{name}_pos"), data.xpos()[*body].to_vec()));
+            vectors.push(vector(&format!("{name}_quat"), wxyz_to_xyzw(data.xquat()[*body]).to_vec()));
+        }
+        vectors
+    }
+
+    /// The current (fresh) state as robosuite's forced update samples it.
+    fn take_sample(&mut self) {
+        if self.sample.is_some() {
+            let (vectors, qpos) = (self.libero_vectors(), self.data.qpos().to_vec());
+            let sample = self.sample.as_mut().expect("checked");
+            (sample.vectors, sample.qpos) = (vectors, qpos);
+        }
+    }
+
+    /// The sample's part of a saved state: the clock, the vectors' values, qpos.
+    fn save_sample(&self, out: &mut Vec<f64>) {
+        if let Some(sample) = &self.sample {
+            sample.clock.save(out);
+            out.extend(sample.vectors.iter().flat_map(|v| v.values.iter().map(|&x| x as f64)));
+            out.extend_from_slice(&sample.qpos);
+        }
+    }
+
+    fn sample_len(&self) -> usize {
+        self.sample.as_ref().map_or(0, |s| 2 + s.vectors.iter().map(|v| v.values.len()).sum::<usize>() + s.qpos.len())
+    }
+
+    fn load_sample(&mut self, mut state: &[f64]) {
+        if let Some(sample) = &mut self.sample {
+            sample.clock.load(state);
+            state = &state[2..];
+            for v in &mut sample.vectors {
+                let (values, rest) = state.split_at(v.values.len());
+                v.values.iter_mut().zip(values).for_each(|(x, &y)| *x = y as f32);
+                state = rest;
+            }
+            sample.qpos.copy_from_slice(state);
+        }
+    }
 }
 
 impl MujocoWorld {
@@ -99,7 +183,16 @@ impl MujocoWorld {
         let controller = Controller::new(&scene.model, &shared.controller)
             .map_err(|e| format!("task '{}' controller: {e}", shared.config.tasks[task].name))?;
         let data = MjData::new(scene.model.clone());
-        Ok(Active { task, scene, data, controller, derived_current: false, action: Vec::new() })
+        let sample = shared.config.observation.robosuite_sampling.unwrap_or(false).then(|| {
+            let timestep = scene.model.opt().timestep;
+            // robosuite samples at the control frequency.
+            let control_hz = (1.0 / (scene.substeps as f64 * timestep)).round();
+            Sample { clock: Clock::new(1.0 / control_hz, timestep), vectors: Vec::new(), qpos: Vec::new(), scratch: None }
+        });
+        let mut active = Active { task, scene, data, controller, derived_current: false, action: Vec::new(), sample };
+        active.data.forward();
+        active.take_sample();
+        Ok(active)
     }
 
     fn switch_to(&mut self, task: usize) -> Result<(), String> {
@@ -139,6 +232,10 @@ impl MujocoWorld {
         a.data.forward();
         a.controller.reset(&a.data);
         a.derived_current = true;
+        if let Some(sample) = &mut a.sample {
+            sample.clock.reset();
+        }
+        a.take_sample();
         Ok(())
     }
 
@@ -160,6 +257,11 @@ impl MujocoWorld {
             // robosuite runs mj_forward, the controller, then mj_step; mj_step1,
             // the controller, mj_step2 computes the same in one pass instead of two.
             let before = Self::warnings(&a.data);
+            let sampled = a.sample.as_mut().is_some_and(|s| s.clock.tick());
+            if sampled {
+                let qpos = a.data.qpos().to_vec();
+                a.sample.as_mut().expect("ticked").qpos = qpos;
+            }
             a.data.step1();
             if substep == 0 {
                 a.controller.set_goal(&a.data, &a.action);
@@ -174,6 +276,11 @@ impl MujocoWorld {
                     "simulation unstable at t = {:.3} s: MuJoCo reported bad accelerations or positions (the state was reset by MuJoCo)",
                     a.data.time()
                 ));
+            }
+            if sampled {
+                // After mj_step2: qpos integrated, kinematics still those of
+                // the substep's start, as robosuite's sensors read them.
+                a.sample.as_mut().expect("ticked").vectors = a.libero_vectors();
             }
         }
         a.derived_current = true;
@@ -221,10 +328,6 @@ impl MujocoWorld {
         self.ensure_derived();
         let a = &mut self.active;
         let model = a.scene.model.clone();
-        let vector = |name: &str, values: Vec<f64>| NamedVector {
-            name: name.into(),
-            values: values.into_iter().map(|v| v as f32).collect(),
-        };
         let mut vectors = Vec::new();
         if let Some(site) = a.controller.site() {
             let pos = a.data.site_xpos()[site];
@@ -232,24 +335,17 @@ impl MujocoWorld {
             vectors.push(vector("eef_pos", pos.to_vec()));
             vectors.push(vector("eef_quat", wxyz_to_xyzw(quat).to_vec()));
             vectors.push(vector("eef_axis_angle", axis_angle(quat).to_vec()));
-            vectors.push(vector("robot0_eef_pos", pos.to_vec()));
-        }
-        // LIBERO's (robosuite's) own keys, so that a policy trained on its
-        // datasets sees the numbers it was trained on.
-        if let Some(hand) = a.scene.libero.hand {
-            vectors.push(vector("robot0_eef_quat", wxyz_to_xyzw(a.data.xquat()[hand]).to_vec()));
-        }
-        if let Some(arm) = a.controller.arm_qpos() {
-            vectors.push(vector("robot0_joint_pos", arm.iter().map(|&i| a.data.qpos()[i]).collect()));
         }
         if let Some(gripper) = &a.controller.gripper {
             let qpos: Vec<f64> = gripper.joints(&model).iter().map(|&i| a.data.qpos()[i]).collect();
-            vectors.push(vector("gripper_qpos", qpos.clone()));
-            vectors.push(vector("robot0_gripper_qpos", qpos));
+            vectors.push(vector("gripper_qpos", qpos));
         }
-        for (name, body) in &a.scene.libero.objects {
-            vectors.push(vector(&format!("{name}_pos"), a.data.xpos()[*body].to_vec()));
-            vectors.push(vector(&format!("{name}_quat"), wxyz_to_xyzw(a.data.xquat()[*body]).to_vec()));
+        // LIBERO's (robosuite's) own keys, so that a policy trained on its
+        // datasets sees the numbers it was trained on: as robosuite's clock
+        // sampled them, or now.
+        match &a.sample {
+            Some(sample) => vectors.extend(sample.vectors.iter().cloned()),
+            None => vectors.extend(a.libero_vectors()),
         }
         if self.shared.config.observation.joints {
             vectors.push(vector("qpos", a.data.qpos().to_vec()));
@@ -261,11 +357,33 @@ impl MujocoWorld {
         }
         let mut rendered = Vec::new();
         for name in images {
-            let camera = a.scene.cameras.iter().find(|c| c.name == name.as_str()).ok_or_else(|| {
+            // With robosuite's clock, `<camera>_image` is LIBERO's own key: the
+            // same render in OpenGL's order, bottom row first, as LIBERO returns it.
+            let (base, libero_order) = match name.strip_suffix(LIBERO_IMAGE_SUFFIX).filter(|_| a.sample.is_some()) {
+                Some(base) => (base, true),
+                None => (name.as_str(), false),
+            };
+            let camera = a.scene.cameras.iter().find(|c| c.name == base).ok_or_else(|| {
                 let known: Vec<&str> = a.scene.cameras.iter().map(|c| c.name.as_str()).collect();
                 format!("camera '{name}' is not in observation.cameras (configured: {})", if known.is_empty() { "none".into() } else { known.join(", ") })
             })?;
-            let pixels = render::render(&mut a.data, camera, &a.scene.hidden_geom_groups)?;
+            let pixels = match &mut a.sample {
+                Some(sample) => {
+                    let scratch = sample.scratch.get_or_insert_with(|| MjData::new(model.clone()));
+                    scratch.qpos_mut().copy_from_slice(&sample.qpos);
+                    scratch.mocap_pos_mut().copy_from_slice(a.data.mocap_pos());
+                    scratch.mocap_quat_mut().copy_from_slice(a.data.mocap_quat());
+                    scratch.kinematics();
+                    scratch.com_pos();
+                    scratch.camlight();
+                    render::render(scratch, camera, &a.scene.hidden_geom_groups)?
+                }
+                None => render::render(&mut a.data, camera, &a.scene.hidden_geom_groups)?,
+            };
+            let pixels = match libero_order {
+                true => pixels.chunks_exact(camera.width as usize * 3).rev().flatten().copied().collect(),
+                false => pixels,
+            };
             rendered.push(Image { name: name.clone(), height: camera.height, width: camera.width, pixels });
         }
         Ok(Observation { images: rendered, vectors })
@@ -278,6 +396,7 @@ impl MujocoWorld {
         let mut values = vec![0.0; physics_len];
         a.data.read_state_into(STATE_SPEC, &mut values);
         a.controller.save(&mut values);
+        a.save_sample(&mut values);
         let mut bytes = Vec::with_capacity(12 + values.len() * 8);
         bytes.extend_from_slice(&STATE_MAGIC.to_le_bytes());
         bytes.extend_from_slice(&(a.task as u32).to_le_bytes());
@@ -296,13 +415,15 @@ impl MujocoWorld {
         let (task, physics_len) = (word(1).unwrap_or(0) as usize, word(2).unwrap_or(0) as usize);
         self.switch_to(task)?;
         let a = &mut self.active;
-        let expected = a.scene.model.state_size(STATE_SPEC) + a.controller.state_len();
+        let expected = a.scene.model.state_size(STATE_SPEC) + a.controller.state_len() + a.sample_len();
         let values: Vec<f64> = bytes[12..].chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap())).collect();
         if physics_len != a.scene.model.state_size(STATE_SPEC) || values.len() != expected {
             return Err(format!("a saved state of {} values does not fit this scene ({expected} expected)", values.len()));
         }
         a.data.set_state(&values[..physics_len], STATE_SPEC).map_err(|e| format!("restoring the MuJoCo state: {e}"))?;
-        a.controller.load(&values[physics_len..]);
+        let controller_len = a.controller.state_len();
+        a.controller.load(&values[physics_len..physics_len + controller_len]);
+        a.load_sample(&values[physics_len + controller_len..]);
         a.derived_current = false;
         Ok(())
     }
@@ -377,7 +498,10 @@ impl WorldModel for MujocoWorld {
             .scene
             .cameras
             .iter()
-            .map(|c| CameraInfo { name: c.name.clone(), height: c.height, width: c.width })
+            .flat_map(|c| {
+                let libero = self.active.sample.is_some().then(|| format!("{}{LIBERO_IMAGE_SUFFIX}", c.name));
+                std::iter::once(c.name.clone()).chain(libero).map(|name| CameraInfo { name, height: c.height, width: c.width })
+            })
             .collect();
         Ok(WorldInfo { action_dim, tasks, cameras })
     }

@@ -104,5 +104,7 @@ pub fn expand(config: &mut Config, base_dir: &Path) -> Result<(), String> {
     if observation.hidden_geom_groups.is_none() {
         observation.hidden_geom_groups = world.observation.hidden_geom_groups;
     }
+    // A LIBERO policy was trained on observations taken by robosuite's clock.
+    observation.robosuite_sampling.get_or_insert(true);
     Ok(())
 }

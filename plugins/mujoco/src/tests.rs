@@ -428,3 +428,36 @@ fn robosuite_reset_cache_sets_the_first_goal_from_the_rest_pose() {
     assert!(fresh < 1e-3, "without the cache a zero action holds the pose: moved {fresh} m");
     assert!(stale > 5e-3, "with the cache the first goal is the rest pose's: moved {stale} m");
 }
+
+#[test]
+fn robosuites_clock_takes_liberos_observations_one_substep_early_and_restores_with_the_state() {
+    let cameras = "[observation]\nrobosuite_sampling = true\ncameras = { agentview = [24, 32] }";
+    let mut world = panda(cameras);
+    let vector = |world: &mut MujocoWorld, name: &str| world.observation(&[]).unwrap().vector(name).unwrap().to_vec();
+    // At a reset the sample is the fresh state.
+    assert_eq!(vector(&mut world, "robot0_eef_pos"), vector(&mut world, "eef_pos"));
+    for _ in 0..3 {
+        step(&mut world, &[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]);
+    }
+    // Moving, the sample (one substep before the end) lags the state.
+    let (sampled, now) = (vector(&mut world, "robot0_eef_pos"), vector(&mut world, "eef_pos"));
+    assert!(sampled[0] < now[0] && now[0] - sampled[0] < 1e-3, "{sampled:?} {now:?}");
+    // The sample is part of the saved state.
+    let saved = world.save_state().unwrap();
+    let before = world.observation(&["agentview".into()]).unwrap();
+    step(&mut world, &[0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+    world.restore_state(&saved).unwrap();
+    let after = world.observation(&["agentview".into(), "agentview_image".into()]).unwrap();
+    // (The world's own vectors are recomputed after a restore; LIBERO's come with the state.)
+    let libero = |o: &Observation| o.vectors.iter().filter(|v| v.name.starts_with("robot0_")).cloned().collect::<Vec<_>>();
+    assert_eq!(libero(&before).len(), 3);
+    assert_eq!(libero(&before), libero(&after));
+    assert_eq!(before.images[0], after.images[0]);
+    // LIBERO's own image key: the same picture, bottom row first.
+    let (image, libero) = (&after.images[0], &after.images[1]);
+    let rows: Vec<&[u8]> = image.pixels.chunks(32 * 3).rev().collect();
+    assert_eq!(rows.concat(), libero.pixels);
+    assert!(world.info().unwrap().cameras.iter().any(|c| c.name == "agentview_image"));
+    // Without the clock, no such camera.
+    assert!(panda("").info().unwrap().cameras.iter().all(|c| !c.name.ends_with("_image")));
+}
