@@ -10,12 +10,16 @@
 //! Both plugins are loaded from their libraries, as `vlaps-host` loads them.
 //! Needs the torch venv (tools/setup). Medians over repeated calls.
 
+#[path = "../tests/common/policy_server.rs"]
+mod policy_server;
+
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
+use std::time::Instant;
 
 use abi_stable::std_types::{RSlice, RStr};
 use vlaps_plugin_api::abi::{AbiContext, AbiObservation, AbiVlaBox, PluginInstance, VlapsPluginRef};
+use policy_server::{python, Server};
 use vlaps_plugin_api::{Image, NamedVector, Observation};
 
 fn repo() -> PathBuf {
@@ -32,45 +36,6 @@ fn load_vla(plugin: &str, config_toml: &str) -> AbiVlaBox {
         Ok(PluginInstance::Vla(vla)) => vla,
         Ok(_) => panic!("{plugin} is not a VLA plugin"),
         Err(e) => panic!("{plugin}: {e}"),
-    }
-}
-
-fn python() -> PathBuf {
-    repo().join(".deps/torch-venv/bin/python")
-}
-
-/// tools/serve on a free port; killed when dropped.
-struct Server(Child, u16);
-
-impl Server {
-    fn start(model: &Path, scratch: &Path) -> Server {
-        let port_file = scratch.join("port");
-        let _ = std::fs::remove_file(&port_file);
-        let child = Command::new(python())
-            .arg(repo().join("tools/serve/serve.py"))
-            .arg("--torchscript")
-            .arg(model)
-            .args(["--batch-max", "32", "--port", "0", "--port-file"])
-            .arg(&port_file)
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("the torch venv's python (tools/setup)");
-        let start = Instant::now();
-        loop {
-            if let Ok(port) = std::fs::read_to_string(&port_file) {
-                return Server(child, port.trim().parse().unwrap());
-            }
-            assert!(start.elapsed() < Duration::from_secs(120), "tools/serve did not start");
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
     }
 }
 
@@ -97,11 +62,11 @@ impl Model {
         }
     }
 
-    fn remote_config(&self, port: u16, connections: usize, batch: bool) -> String {
+    fn remote_config(&self, url: &str, connections: usize, batch: bool) -> String {
         let images: Vec<String> = self.cameras.iter().map(|c| format!("{{ key = \"observation/images/{c}\", camera = \"{c}\" }}")).collect();
         let vectors: Vec<String> = self.vectors.iter().map(|(n, _)| format!("\"{n}\"")).collect();
         format!(
-            "url = \"ws://127.0.0.1:{port}\"\nconnections = {connections}\nbatch = {batch}\nchunk_len = {}\naction_dim = 7\n\
+            "url = \"{url}\"\nconnections = {connections}\nbatch = {batch}\nchunk_len = {}\naction_dim = 7\n\
              images = [{}]\nstate = [{{ key = \"observation/state\", vectors = [{}] }}]\n",
             self.chunk_len,
             images.join(", "),
@@ -148,9 +113,10 @@ fn main() {
     ];
     println!("{:<32} {:>5}  {:>11}  {:>14}  {:>14}  {:>14}  {:>10}", "observation", "batch", "in process", "remote batched", "remote 1 conn", "remote 4 conn", "overhead");
     for model in &models {
-        let server = Server::start(&model.path, &scratch);
+        let model_path = model.path.display().to_string();
+        let server = Server::start("tools/serve/serve.py", &["--torchscript", &model_path, "--batch-max", "32"], &scratch);
         let mut local = load_vla("torchscript", &format!("model = \"{}\"", model.path.display()));
-        let remote = |connections: usize, batch: bool| load_vla("remote", &model.remote_config(server.1, connections, batch));
+        let remote = |connections: usize, batch: bool| load_vla("remote", &model.remote_config(&server.url(), connections, batch));
         let (mut batched, mut single, mut pooled) = (remote(1, true), remote(1, false), remote(4, false));
         for batch in [1usize, 8, 32] {
             let observations: Vec<Observation> = (0..batch).map(|i| model.observation(i)).collect();

@@ -4,58 +4,13 @@
 //! with openpi-client (tools/setup).
 
 mod common;
+#[path = "common/policy_server.rs"]
+mod policy_server;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
 
 use common::{host, records, repo, scratch, summary, toy_config};
-
-fn python() -> PathBuf {
-    repo().join(".deps/torch-venv/bin/python")
-}
-
-/// A policy server on a free port, stopped when dropped.
-struct Server {
-    child: Child,
-    port: u16,
-}
-
-impl Server {
-    fn start(script: &str, args: &[&str], dir: &Path) -> Server {
-        let port_file = dir.join(format!("port-{}", std::process::id()));
-        let _ = std::fs::remove_file(&port_file);
-        let mut command = Command::new(python());
-        command.arg(repo().join(script)).args(args).arg("--port-file").arg(&port_file);
-        if script.ends_with("serve.py") {
-            command.args(["--port", "0"]);
-        }
-        let child = command.stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("the torch venv's python runs (tools/setup)");
-        let mut server = Server { child, port: 0 };
-        let start = Instant::now();
-        while server.port == 0 {
-            if let Ok(text) = std::fs::read_to_string(&port_file) {
-                server.port = text.trim().parse().unwrap();
-            } else if let Ok(Some(status)) = server.child.try_wait() {
-                panic!("{script} exited before listening: {status}");
-            } else {
-                assert!(start.elapsed() < Duration::from_secs(120), "{script} did not start listening");
-                std::thread::sleep(Duration::from_millis(100));
-            }
-        }
-        server
-    }
-
-    fn url(&self) -> String {
-        format!("ws://127.0.0.1:{}", self.port)
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
+use policy_server::{python, Server};
 
 fn run(name: &str, config: &str, sets: &[String]) -> (common::Output, PathBuf) {
     let out = scratch(name);

@@ -152,13 +152,15 @@ impl<'a> Policy<'a> {
     ) -> Result<Vec<Vec<f32>>, SearchError> {
         self.calls += 1;
         self.chunks_requested += observations.len() as u64;
-        let keys: Vec<u64> = match self.cache {
-            Some(_) => observations.iter().map(|o| cache_key(o, instruction)).collect(),
-            None => Vec::new(),
-        };
-        let mut chunks: Vec<Option<Vec<f32>>> = match &self.cache {
-            Some(cache) => keys.iter().map(|k| cache.get(k).cloned()).collect(),
-            None => vec![None; observations.len()],
+        let (keys, mut chunks): (Vec<u64>, Vec<Option<Vec<f32>>>) = match &self.cache {
+            Some(cache) => observations
+                .iter()
+                .map(|o| {
+                    let key = cache_key(o, instruction);
+                    (key, cache.get(&key).cloned())
+                })
+                .unzip(),
+            None => (Vec::new(), vec![None; observations.len()]),
         };
         let missing: Vec<usize> = (0..chunks.len()).filter(|&i| chunks[i].is_none()).collect();
         self.cache_hits += (observations.len() - missing.len()) as u64;

@@ -185,17 +185,21 @@ impl RemoteVla {
         let actions = wire::entry(response, "actions")
             .ok_or_else(|| format!("the response has no \"actions\" ({})", wire::summarize(response)))?;
         let actions = wire::decode_array(actions).map_err(|e| format!("\"actions\": {e}"))?;
-        let shape_wanted = match batched {
-            true => format!("({observations}, T >= {}, A > {})", self.config.chunk_len, self.dims.iter().max().unwrap()),
-            false => format!("(T >= {}, A > {})", self.config.chunk_len, self.dims.iter().max().unwrap()),
+        let wrong_shape = || {
+            let max_dim = self.dims.iter().max().expect("action_dim >= 1");
+            let wanted = match batched {
+                true => format!("({observations}, T >= {}, A > {max_dim})", self.config.chunk_len),
+                false => format!("(T >= {}, A > {max_dim})", self.config.chunk_len),
+            };
+            format!("\"actions\" has shape {:?}, expected {wanted}", actions.shape)
         };
         let (rows, width) = match (batched, actions.shape.as_slice()) {
             (true, &[b, t, a]) if b == observations => (t, a),
             (false, &[t, a]) => (t, a),
-            _ => return Err(format!("\"actions\" has shape {:?}, expected {shape_wanted}", actions.shape)),
+            _ => return Err(wrong_shape()),
         };
         if rows < self.config.chunk_len as usize || self.dims.iter().any(|&d| d >= width) {
-            return Err(format!("\"actions\" has shape {:?}, expected {shape_wanted}", actions.shape));
+            return Err(wrong_shape());
         }
         let mut chunk = Vec::with_capacity(observations * self.config.chunk_len as usize * self.dims.len());
         for b in 0..observations {

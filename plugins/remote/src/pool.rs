@@ -176,43 +176,46 @@ impl Pool {
     /// URL that answered it. `describe(i)` says what request `i` carried, for errors.
     pub fn call(&mut self, requests: &[Vec<u8>], describe: &(dyn Fn(usize) -> String + Sync)) -> Result<Vec<(String, Value)>, String> {
         self.requests.fetch_add(requests.len() as u64, Ordering::Relaxed);
-        let n = self.connections.len();
-        let settings = &self.settings;
-        let reconnections = &self.reconnections;
-        let mut answers: Vec<Option<Result<(String, Value), String>>> = (0..requests.len()).map(|_| None).collect();
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = self
-                .connections
-                .iter_mut()
-                .enumerate()
-                .map(|(c, connection)| {
-                    scope.spawn(move || {
-                        let mut mine = Vec::new();
-                        for i in (c..requests.len()).step_by(n) {
-                            let answer = with_retries(settings, reconnections, || {
-                                if connection.socket.is_none() {
-                                    connection.open(settings)?;
-                                }
-                                connection.exchange(&requests[i], settings)
-                            })
-                            .map(|v| (connection.url.clone(), v))
-                            .map_err(|e| format!("{}: {e}; sent {}", connection.url, describe(i)));
-                            let failed = answer.is_err();
-                            mine.push((i, answer));
-                            if failed {
-                                break;
-                            }
-                        }
-                        mine
-                    })
+        // Request i goes to connection i % busy; only a call with work for
+        // several connections pays for threads.
+        let busy = self.connections.len().min(requests.len());
+        let (settings, reconnections) = (&self.settings, &self.reconnections);
+        let send = |c: usize, connection: &mut Connection| {
+            let mut answered = Vec::new();
+            for i in (c..requests.len()).step_by(busy) {
+                let answer = with_retries(settings, reconnections, || {
+                    if connection.socket.is_none() {
+                        connection.open(settings)?;
+                    }
+                    connection.exchange(&requests[i], settings)
                 })
-                .collect();
-            for handle in handles {
-                for (i, answer) in handle.join().expect("a pool thread does not panic") {
-                    answers[i] = Some(answer);
+                .map(|v| (connection.url.clone(), v))
+                .map_err(|e| format!("{}: {e}; sent {}", connection.url, describe(i)));
+                let failed = answer.is_err();
+                answered.push((i, answer));
+                if failed {
+                    break;
                 }
             }
-        });
+            answered
+        };
+        let answered: Vec<(usize, Result<(String, Value), String>)> = match busy {
+            0 => Vec::new(),
+            1 => send(0, &mut self.connections[0]),
+            _ => std::thread::scope(|scope| {
+                let send = &send;
+                let handles: Vec<_> = self.connections[..busy]
+                    .iter_mut()
+                    .enumerate()
+                    .map(|(c, connection)| scope.spawn(move || send(c, connection)))
+                    .collect();
+                handles.into_iter().flat_map(|h| h.join().expect("a pool thread does not panic")).collect()
+            }),
+        };
+        let mut answers: Vec<Option<Result<(String, Value), String>>> = (0..requests.len()).map(|_| None).collect();
+        for (i, answer) in answered {
+            answers[i] = Some(answer);
+        }
         // A request left unsent follows a failed one on its connection, whose
         // error comes first in this order.
         answers.into_iter().flatten().collect()
