@@ -126,9 +126,11 @@ fn a_hung_plugin_is_abandoned_after_its_timeout() {
 fn resuming_with_a_changed_plugin_library_is_refused() {
     let out = scratch("faults-changed-plugin");
     let library = out.join("libmy_vla.so");
-    let built = ["target/debug/libvlaps_plugin_toy_vla.so", "target/debug/deps/libvlaps_plugin_toy_vla.so"]
+    // Built by this test run's profile, beside the host binary.
+    let profile = Path::new(env!("CARGO_BIN_EXE_vlaps-host")).parent().unwrap().to_path_buf();
+    let built = ["libvlaps_plugin_toy_vla.so", "deps/libvlaps_plugin_toy_vla.so"]
         .iter()
-        .map(|p| repo().join(p))
+        .map(|p| profile.join(p))
         .filter(|p| p.exists())
         .max_by_key(|p| p.metadata().unwrap().modified().unwrap())
         .expect("toy-vla is built");

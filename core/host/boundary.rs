@@ -10,10 +10,11 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Result};
 use vlaps_plugin_api::abi::abi_stable::std_types::{RResult, RSlice, RStr, RString, RVec};
 use vlaps_plugin_api::abi::{
-    plain_counters, AbiChunkDistanceBox, AbiObservation, AbiSelectionRuleBox, AbiVlaBox, AbiWorldModelBox,
+    plain_counters, AbiChunkDistanceBox, AbiObservation, AbiPortableState, AbiSelectionRuleBox, AbiVlaBox, AbiWorldModelBox,
 };
 use vlaps_plugin_api::{
-    ChildStats, ChunkDistance, ChunkShape, Counter, Observation, SelectionRule, StepOutcome, Vla, VlaSpec, WorldInfo,
+    ChildStats, ChunkDistance, ChunkShape, Counter, Observation, Perturbation, PortableState, SelectionRule, StepOutcome, Vla,
+    VlaSpec, WorldInfo,
     WorldModel,
 };
 
@@ -118,6 +119,18 @@ impl WorldModel for HostWorld {
     fn fork(&self) -> Result<Box<dyn WorldModel>> {
         let inner = self.boundary.call("fork", || self.inner.fork())?;
         Ok(Box::new(HostWorld { inner, boundary: self.boundary.clone() }))
+    }
+    fn export_state(&self) -> Result<PortableState> {
+        self.boundary.call("export_state", || self.inner.export_state()).map(|s| PortableState::from(&s))
+    }
+    fn import_state(&mut self, state: &PortableState) -> Result<()> {
+        let state = AbiPortableState::from(state);
+        let inner = &mut self.inner;
+        self.boundary.call("import_state", || inner.import_state(&state))
+    }
+    fn perturb(&mut self, perturbation: &Perturbation, seed: u64) -> Result<()> {
+        let inner = &mut self.inner;
+        self.boundary.call("perturb", || inner.perturb(perturbation.into(), seed))
     }
 }
 

@@ -16,19 +16,24 @@ pub struct Prepared {
     pub name: String,
     pub config: ExperimentConfig,
     pub resolved: toml::Table,
+    /// The search world (and the real one without `real_world`).
     pub world: LoadedPlugin,
+    pub real_world: Option<LoadedPlugin>,
     pub vla: LoadedPlugin,
     pub distance: Option<LoadedPlugin>,
     pub selection: Option<LoadedPlugin>,
     pub library: Option<ChunkLibrary>,
-    /// Selected tasks with their index in the world's task list.
+    /// Selected tasks with their index in the task list of the world episodes
+    /// execute in (`real_world`, else `world`).
     pub tasks: Vec<(u32, TaskInfo)>,
+    /// With `real_world`: each selected task's index in the search world's list.
+    pub search_tasks: Vec<u32>,
     pub chunk_shape: ChunkShape,
 }
 
 impl Prepared {
     pub fn plugin_records(&self) -> Vec<PluginRecord> {
-        [Some(&self.world), Some(&self.vla), self.distance.as_ref(), self.selection.as_ref()]
+        [Some(&self.world), self.real_world.as_ref(), Some(&self.vla), self.distance.as_ref(), self.selection.as_ref()]
             .into_iter()
             .flatten()
             .map(|p| p.record.clone())
@@ -47,6 +52,7 @@ impl Prepared {
     pub fn instances(&self, watch: &Arc<CallWatch>) -> Result<Instances> {
         Ok(Instances {
             world: self.world.world(watch)?,
+            real_world: self.real_world.as_ref().map(|w| w.world(watch)).transpose()?,
             vla: self.vla.vla(watch)?,
             distance: self.distance.as_ref().map(|d| d.distance(watch)).transpose()?,
             selection: self.selection.as_ref().map(|s| s.selection(watch)).transpose()?,
@@ -57,6 +63,7 @@ impl Prepared {
 /// One worker's plugin objects for one variant.
 pub struct Instances {
     pub world: Box<dyn WorldModel>,
+    pub real_world: Option<Box<dyn WorldModel>>,
     pub vla: Box<dyn Vla>,
     pub distance: Option<Box<dyn ChunkDistance>>,
     pub selection: Option<Box<dyn SelectionRule>>,
@@ -75,6 +82,7 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         plugins::load(section, spec, kind).map_err(|e| anyhow::anyhow!("{e:#}{}", config.origin(&format!("{section}.plugin"))))
     };
     let world = load("world", &config.world, PluginKind::WorldModel)?;
+    let real_world = config.real_world.as_ref().map(|s| load("real_world", s, PluginKind::WorldModel)).transpose()?;
     let vla_spec = config.vla.as_ref().context("[vla] needs `plugin = \"<built-in name or path>\"` (only `replay` runs without a VLA)")?;
     let vla = load("vla", vla_spec, PluginKind::Vla)?;
     let distance = config.distance.as_ref().map(|s| load("distance", s, PluginKind::Distance)).transpose()?;
@@ -85,35 +93,45 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         config: config.clone(),
         resolved: variant.resolved.clone(),
         world,
+        real_world,
         vla,
         distance,
         selection,
         library: None,
         tasks: Vec::new(),
+        search_tasks: Vec::new(),
         chunk_shape: ChunkShape { steps: 0, action_dim: 0 },
     };
     // One instance of each, to check that they start and fit together.
     let instances = prepared.instances(&Arc::new(CallWatch::default())).map_err(|e| with_table_origin(config, e))?;
-    let info = instances.world.info()?;
+    let search_info = instances.world.info()?;
+    // Episodes execute in the real world: its tasks, limits and cameras count.
+    let (info, executing) = match &instances.real_world {
+        Some(real) => (real.info()?, prepared.real_world.as_ref().expect("instances follow the plugins")),
+        None => (search_info.clone(), &prepared.world),
+    };
     let spec = instances.vla.spec()?;
     prepared.chunk_shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
-    if spec.action_dim != info.action_dim {
-        bail!(
-            "the VLA ({}) produces {}-D actions but the world model ({}) takes {}-D actions",
-            prepared.vla.record.name,
-            spec.action_dim,
-            prepared.world.record.name,
-            info.action_dim
-        );
-    }
-    if let Some(missing) = spec.images.iter().find(|c| !info.cameras.iter().any(|w| &w.name == *c)) {
-        let offered: Vec<&str> = info.cameras.iter().map(|c| c.name.as_str()).collect();
-        bail!(
-            "the VLA ({}) reads camera '{missing}', which the world model ({}) does not render (it offers: {})",
-            prepared.vla.record.name,
-            prepared.world.record.name,
-            if offered.is_empty() { "no cameras".to_string() } else { offered.join(", ") }
-        );
+    let worlds = [(&info, executing)].into_iter().chain(prepared.real_world.is_some().then_some((&search_info, &prepared.world)));
+    for (world_info, world) in worlds {
+        if spec.action_dim != world_info.action_dim {
+            bail!(
+                "the VLA ({}) produces {}-D actions but the world model ({}) takes {}-D actions",
+                prepared.vla.record.name,
+                spec.action_dim,
+                world.record.name,
+                world_info.action_dim
+            );
+        }
+        if let Some(missing) = spec.images.iter().find(|c| !world_info.cameras.iter().any(|w| &w.name == *c)) {
+            let offered: Vec<&str> = world_info.cameras.iter().map(|c| c.name.as_str()).collect();
+            bail!(
+                "the VLA ({}) reads camera '{missing}', which the world model ({}) does not render (it offers: {})",
+                prepared.vla.record.name,
+                world.record.name,
+                if offered.is_empty() { "no cameras".to_string() } else { offered.join(", ") }
+            );
+        }
     }
     if config.search.chunk_steps > spec.chunk_len {
         bail!(
@@ -143,6 +161,25 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
     };
     if prepared.tasks.is_empty() {
         bail!("the world model offers no tasks to run");
+    }
+    if prepared.real_world.is_some() {
+        prepared.search_tasks = prepared
+            .tasks
+            .iter()
+            .map(|(_, task)| {
+                let i = find_task(&search_info, &task.name).context("[real_world]: the search world [world] must have every task it runs")?;
+                let theirs = &search_info.tasks[i];
+                if theirs.num_init_states != task.num_init_states {
+                    bail!(
+                        "task \"{}\" has {} initial states in [real_world] but {} in [world]: they must be the same task",
+                        task.name,
+                        task.num_init_states,
+                        theirs.num_init_states
+                    );
+                }
+                Ok(i as u32)
+            })
+            .collect::<Result<_>>()?;
     }
     for (_, task) in &prepared.tasks {
         let limits = config.episode.limits(&task.defaults, info.action_dim as usize);

@@ -55,6 +55,23 @@ pub struct ModeSummary {
     /// Sums of the VLA plugin's own counters over the episodes.
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub vla_counters: BTreeMap<String, u64>,
+    /// With a `[real_world]`: the search world's verdicts beside the real world's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model: Option<ModelSummary>,
+}
+
+/// How the search world's verdicts on the executed plans held in the real world.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct ModelSummary {
+    /// Episodes the search world counted as successes, and their share.
+    pub successes: usize,
+    pub success_rate: f64,
+    /// Of those, the ones that succeeded in the real world too.
+    pub transferred: usize,
+    /// `transferred / successes`: the transfer rate.
+    pub transfer_rate: Option<f64>,
+    /// Episodes whose real outcome the model did not predict (either way).
+    pub disagreements: usize,
 }
 
 #[derive(Debug, Clone, Default, Serialize, PartialEq)]
@@ -118,7 +135,24 @@ fn summarize_mode<'a>(records: impl Iterator<Item = &'a EpisodeRecord>) -> ModeS
             }
             sums
         }),
+        model: summarize_model(&records),
     }
+}
+
+fn summarize_model(records: &[&EpisodeRecord]) -> Option<ModelSummary> {
+    let verdicts: Vec<(bool, bool)> = records.iter().filter_map(|r| r.outcome.model_success.map(|m| (m, r.outcome.success))).collect();
+    if verdicts.is_empty() {
+        return None;
+    }
+    let successes = verdicts.iter().filter(|(model, _)| *model).count();
+    let transferred = verdicts.iter().filter(|(model, real)| *model && *real).count();
+    Some(ModelSummary {
+        successes,
+        success_rate: successes as f64 / verdicts.len() as f64,
+        transferred,
+        transfer_rate: (successes > 0).then(|| transferred as f64 / successes as f64),
+        disagreements: verdicts.iter().filter(|(model, real)| model != real).count(),
+    })
 }
 
 fn by_mode<'a>(records: &[&'a EpisodeRecord]) -> BTreeMap<String, ModeSummary> {
@@ -150,15 +184,11 @@ pub fn summarize(records: &[EpisodeRecord], swept: bool) -> Summary {
 /// The summary as text: a table in the shape of the paper's Table I, then
 /// where the time of a mean episode went.
 pub fn table(summary: &Summary) -> String {
-    let blocks: Vec<(&str, &BTreeMap<String, ModeSummary>)> = if summary.variants.is_empty() {
-        vec![("-", &summary.modes)]
-    } else {
-        summary.variants.iter().map(|(name, v)| (name.as_str(), &v.modes)).collect()
-    };
+    let blocks = blocks_of(summary);
     let header = |cells: &[&str]| cells.iter().map(|c| c.to_string()).collect::<Vec<_>>();
     let mut results = vec![header(&["variant", "mode", "episodes", "success", "runtime (s, successes)", "VLA chunks (computed)", "VLA batch"])];
     let mut times = vec![header(&["variant", "mode", "wall", "world", "(step", "observe)", "VLA", "VLA wait", "core"])];
-    for (variant, modes) in blocks {
+    for (variant, modes) in &blocks {
         // VLA-only first, as the paper lists the baseline before VLAPS.
         let mut ordered: Vec<(&String, &ModeSummary)> = modes.iter().collect();
         ordered.sort_by_key(|(m, _)| *m != "vla_only");
@@ -178,7 +208,34 @@ pub fn table(summary: &Summary) -> String {
             times.push([variant.to_string(), mode.clone()].into_iter().chain(cells.iter().map(|t| seconds(*t))).collect());
         }
     }
-    format!("{}\nTime per episode (means; step and observe are thread time over all world copies):\n{}", render(&results), render(&times))
+    let mut text = format!("{}\nTime per episode (means; step and observe are thread time over all world copies):\n{}", render(&results), render(&times));
+    let mut models = vec![header(&["variant", "mode", "real world", "search world", "transfer (model successes that held)", "disagreements"])];
+    for (variant, modes) in &blocks {
+        for (mode, s) in modes.iter() {
+            if let Some(m) = &s.model {
+                models.push(vec![
+                    variant.to_string(),
+                    mode.clone(),
+                    format!("{:.1}% ({}/{})", 100.0 * s.success_rate, s.successes, s.episodes),
+                    format!("{:.1}% ({}/{})", 100.0 * m.success_rate, m.successes, s.episodes),
+                    m.transfer_rate.map_or("-".into(), |t| format!("{:.1}% ({}/{})", 100.0 * t, m.transferred, m.successes)),
+                    m.disagreements.to_string(),
+                ]);
+            }
+        }
+    }
+    if models.len() > 1 {
+        text.push_str(&format!("\nThe real world against the search world's verdicts on the same executed actions:\n{}", render(&models)));
+    }
+    text
+}
+
+fn blocks_of(summary: &Summary) -> Vec<(&str, &BTreeMap<String, ModeSummary>)> {
+    if summary.variants.is_empty() {
+        vec![("-", &summary.modes)]
+    } else {
+        summary.variants.iter().map(|(name, v)| (name.as_str(), &v.modes)).collect()
+    }
 }
 
 /// A duration with its unit, 3 or 4 digits: "12.34 s", "5.2 ms", "310 us".

@@ -22,7 +22,7 @@ use serde::Serialize;
 use serde_json::json;
 use vlaps_config::OnEpisodeError;
 use vlaps_search::rng::Rng;
-use vlaps_search::{run_episode, EpisodeOutcome, EpisodeParts, Mode, SearchError, SearchSettings};
+use vlaps_search::{run_episode, EpisodeOutcome, EpisodeParts, Mode, ModelWorld, SearchError, SearchSettings};
 
 use crate::boundary::CallWatch;
 use crate::plugins::PluginRecord;
@@ -55,10 +55,13 @@ pub fn plan(prepared: &[Prepared]) -> Vec<Planned> {
         for &mode in &c.modes {
             // Only what the outcome depends on: a VLA-only episode ignores the search
             // settings, so sweep variants that differ only there share it.
-            let shared = json!({
+            let mut shared = json!({
                 "world": &c.world, "vla": &c.vla, "episode": &c.episode, "chunk_steps": c.search.chunk_steps,
                 "versions": [&p.world.record.version, &p.vla.record.version],
             });
+            if let (Some(spec), Some(real)) = (&c.real_world, &p.real_world) {
+                shared["real_world"] = json!({"spec": spec, "version": &real.record.version});
+            }
             let depends_on = match mode {
                 Mode::VlaOnly => shared,
                 Mode::Vlaps => json!({
@@ -431,7 +434,14 @@ fn run_planned(prepared: &[Prepared], p: &Planned, cache: &mut HashMap<usize, In
         Mode::Vlaps => (instances.distance.as_deref(), instances.selection.as_deref(), variant.library.as_ref()),
         Mode::VlaOnly => (None, None, None),
     };
-    let parts = EpisodeParts { real: instances.world.as_mut(), vla: instances.vla.as_mut(), distance, selection, library };
+    let (real, model) = match instances.real_world.as_mut() {
+        Some(real) => {
+            let position = variant.tasks.iter().position(|(i, _)| *i == p.task_index).expect("planned tasks are selected tasks");
+            (real.as_mut(), Some(ModelWorld { world: instances.world.as_mut(), task: variant.search_tasks[position] }))
+        }
+        None => (instances.world.as_mut(), None),
+    };
+    let parts = EpisodeParts { real, model, vla: instances.vla.as_mut(), distance, selection, library };
     // The episode's stream depends on its seed, task and initial state only, so
     // both modes face the same episodes.
     let stream = (p.task_index as u64) << 32 | p.init_state as u64;

@@ -9,7 +9,7 @@ use crate::raw::RawConfig;
 use crate::{ConfigError, ErrorKind};
 
 /// Sections whose tables go to a plugin, with the directory its paths are relative to.
-pub const PLUGIN_SECTIONS: [&str; 4] = ["world", "vla", "distance", "selection"];
+pub const PLUGIN_SECTIONS: [&str; 5] = ["world", "real_world", "vla", "distance", "selection"];
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Layered {

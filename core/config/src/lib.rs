@@ -101,7 +101,12 @@ pub struct ExperimentConfig {
     pub save_actions: bool,
     #[serde(skip)]
     pub on_episode_error: OnEpisodeError,
+    /// The search world; also the world episodes execute in unless `real_world` is given.
     pub world: PluginSpec,
+    /// The world episodes execute in (LIBERO's own env, a robot): at every
+    /// decision its state is handed to `world`, where the search runs.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub real_world: Option<PluginSpec>,
     /// Needed to run episodes; `vlaps-host replay` uses the world alone.
     pub vla: Option<PluginSpec>,
     /// Needed by mode `vlaps` only.

@@ -10,6 +10,8 @@ pub struct RawConfig {
     pub extends: Option<String>,
     pub experiment: Option<RawExperiment>,
     pub world: Option<RawPlugin>,
+    /// The world episodes execute in, when it is not the search world `[world]`.
+    pub real_world: Option<RawPlugin>,
     pub vla: Option<RawPlugin>,
     pub distance: Option<RawPlugin>,
     pub selection: Option<RawPlugin>,
@@ -85,6 +87,19 @@ pub struct RawSearch {
     pub virtual_loss: Option<u32>,
     pub threads: Option<u32>,
     pub reuse_tree: Option<bool>,
+    pub verify: Option<RawVerify>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawVerify {
+    pub copies: Option<u32>,
+    pub min_successes: Option<u32>,
+    pub qpos: Option<f64>,
+    pub qvel: Option<f64>,
+    pub friction: Option<f64>,
+    pub mass: Option<f64>,
+    pub damping: Option<f64>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]

@@ -4,7 +4,8 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use vlaps_search::{EpisodeSettings, Mode, Prior, Proposal, RolloutPolicy, SearchSettings};
+use vlaps_plugin_api::Perturbation;
+use vlaps_search::{EpisodeSettings, Mode, Prior, Proposal, RolloutPolicy, SearchSettings, VerifySettings};
 
 use crate::layers::{parent_dir, Layered};
 use crate::raw::{RawConfig, RawInitStates, RawPlugin};
@@ -99,6 +100,7 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
         }
     };
     let world = plugin("world", raw.world, problems, true);
+    let real_world = plugin("real_world", raw.real_world, problems, false);
     let vla = plugin("vla", raw.vla, problems, false);
     let distance = plugin("distance", raw.distance, problems, vlaps);
     let selection = plugin("selection", raw.selection, problems, vlaps);
@@ -132,6 +134,7 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
             problems,
         ),
         world: world?,
+        real_world,
         vla,
         distance,
         selection,
@@ -211,6 +214,7 @@ fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> Searc
         virtual_loss: raw.virtual_loss.unwrap_or(d.virtual_loss),
         threads: raw.threads.unwrap_or(d.threads),
         reuse_tree: raw.reuse_tree.unwrap_or(d.reuse_tree),
+        verify: raw.verify.map(|v| verify_settings(v, problems)),
     };
     problems.require(s.candidates >= 1, "search.candidates", "at least 1", s.candidates);
     problems.require(s.chunk_steps >= 1, "search.chunk_steps", "at least 1", s.chunk_steps);
@@ -225,6 +229,32 @@ fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> Searc
     }
     problems.require(s.gamma > 0.0 && s.gamma <= 1.0, "search.gamma", "in (0, 1]", s.gamma);
     s
+}
+
+fn verify_settings(raw: crate::raw::RawVerify, problems: &mut Problems) -> VerifySettings {
+    let copies = raw.copies.unwrap_or(0);
+    problems.require(copies >= 1, "search.verify.copies", "at least 1 perturbed copy", copies);
+    let min_successes = raw.min_successes.unwrap_or(copies);
+    problems.require(
+        min_successes <= copies,
+        "search.verify.min_successes",
+        &format!("at most search.verify.copies ({copies})"),
+        min_successes,
+    );
+    let p = Perturbation {
+        qpos: raw.qpos.unwrap_or(0.0),
+        qvel: raw.qvel.unwrap_or(0.0),
+        friction: raw.friction.unwrap_or(0.0),
+        mass: raw.mass.unwrap_or(0.0),
+        damping: raw.damping.unwrap_or(0.0),
+    };
+    for (key, value) in [("qpos", p.qpos), ("qvel", p.qvel)] {
+        problems.require(value.is_finite() && value >= 0.0, &format!("search.verify.{key}"), "a standard deviation >= 0", value);
+    }
+    for (key, value) in [("friction", p.friction), ("mass", p.mass), ("damping", p.damping)] {
+        problems.require((0.0..1.0).contains(&value), &format!("search.verify.{key}"), "a relative half-width in [0, 1)", value);
+    }
+    VerifySettings { copies, min_successes, perturbation: p }
 }
 
 fn episode_settings(raw: crate::raw::RawEpisode, problems: &mut Problems) -> EpisodeSettings {

@@ -112,6 +112,55 @@ pub struct AbiCounter {
     pub value: u64,
 }
 
+#[repr(C)]
+#[derive(StableAbi, Debug, Clone)]
+pub struct AbiStateField {
+    pub name: RString,
+    pub values: RVec<f64>,
+}
+
+#[repr(C)]
+#[derive(StableAbi, Debug, Clone)]
+pub struct AbiPortableState {
+    pub fields: RVec<AbiStateField>,
+}
+
+#[repr(C)]
+#[derive(StableAbi, Debug, Clone, Copy)]
+pub struct AbiPerturbation {
+    pub qpos: f64,
+    pub qvel: f64,
+    pub friction: f64,
+    pub mass: f64,
+    pub damping: f64,
+}
+
+impl From<&PortableState> for AbiPortableState {
+    fn from(s: &PortableState) -> Self {
+        let field = |f: &StateField| AbiStateField { name: f.name.as_str().into(), values: f.values.as_slice().into() };
+        AbiPortableState { fields: s.fields.iter().map(field).collect() }
+    }
+}
+
+impl From<&AbiPortableState> for PortableState {
+    fn from(s: &AbiPortableState) -> Self {
+        let field = |f: &AbiStateField| StateField { name: f.name.to_string(), values: f.values.to_vec() };
+        PortableState { fields: s.fields.iter().map(field).collect() }
+    }
+}
+
+impl From<&Perturbation> for AbiPerturbation {
+    fn from(p: &Perturbation) -> Self {
+        AbiPerturbation { qpos: p.qpos, qvel: p.qvel, friction: p.friction, mass: p.mass, damping: p.damping }
+    }
+}
+
+impl From<AbiPerturbation> for Perturbation {
+    fn from(p: AbiPerturbation) -> Self {
+        Perturbation { qpos: p.qpos, qvel: p.qvel, friction: p.friction, mass: p.mass, damping: p.damping }
+    }
+}
+
 fn strings(values: &[String]) -> RVec<RString> {
     values.iter().map(|s| RString::from(s.as_str())).collect()
 }
@@ -255,8 +304,11 @@ pub trait AbiWorldModel: Send {
     fn step(&mut self, actions: RSlice<'_, f32>) -> RResult<AbiStepOutcome, RString>;
     fn observe(&mut self, images: RSlice<'_, RString>) -> RResult<AbiObservation, RString>;
     fn instruction(&self) -> RResult<RString, RString>;
-    #[sabi(last_prefix_field)]
     fn fork(&self) -> RResult<AbiWorldModelBox, RString>;
+    fn export_state(&self) -> RResult<AbiPortableState, RString>;
+    fn import_state(&mut self, state: &AbiPortableState) -> RResult<(), RString>;
+    #[sabi(last_prefix_field)]
+    fn perturb(&mut self, perturbation: AbiPerturbation, seed: u64) -> RResult<(), RString>;
 }
 
 #[sabi_trait]
@@ -408,6 +460,15 @@ impl<T: WorldModel + 'static> AbiWorldModel for Guarded<T> {
     }
     fn fork(&self) -> RResult<AbiWorldModelBox, RString> {
         guard(|| self.0.fork().map(|copy| AbiWorldModel_TO::from_value(Guarded(copy), TD_Opaque)))
+    }
+    fn export_state(&self) -> RResult<AbiPortableState, RString> {
+        guard(|| self.0.export_state().map(|s| AbiPortableState::from(&s)))
+    }
+    fn import_state(&mut self, state: &AbiPortableState) -> RResult<(), RString> {
+        guard(|| self.0.import_state(&state.into()))
+    }
+    fn perturb(&mut self, perturbation: AbiPerturbation, seed: u64) -> RResult<(), RString> {
+        guard(|| self.0.perturb(&perturbation.into(), seed))
     }
 }
 

@@ -40,6 +40,7 @@
 #[allow(missing_docs)] // mirrors of the documented plain types
 pub mod abi;
 mod config;
+pub mod rng;
 mod types;
 
 pub use anyhow::{anyhow, bail, ensure, Context, Error};
@@ -51,6 +52,16 @@ pub type Result<T, E = anyhow::Error> = std::result::Result<T, E>;
 
 /// The interface version the host and plugins of this build agree on.
 pub const API_VERSION: &str = env!("CARGO_PKG_VERSION");
+
+/// What a world's `step` checks first: `actions` holds whole actions of
+/// `action_dim` floats, all finite. The error says which rule was broken.
+pub fn check_actions(actions: &[f32], action_dim: usize) -> Result<()> {
+    ensure!(actions.len() % action_dim == 0, "{} values is not a whole number of {action_dim}-D actions", actions.len());
+    if let Some(bad) = actions.iter().find(|x| !x.is_finite()) {
+        bail!("action value {bad} is not finite");
+    }
+    Ok(())
+}
 
 /// A simulator of the task: the world model VLAPS searches in.
 ///
@@ -87,6 +98,27 @@ pub trait WorldModel: Send {
     /// An independent copy in the same state, for another worker or for search;
     /// copies may step at the same time on different threads (`search.threads`).
     fn fork(&self) -> Result<Box<dyn WorldModel>>;
+
+    /// The current state as named arrays that another world of the same scene
+    /// can [`import_state`](WorldModel::import_state): needed of a
+    /// `[real_world]`, whose state is handed to the search world at every decision.
+    fn export_state(&self) -> Result<PortableState> {
+        bail!("this world model cannot export its state (export_state is not implemented)")
+    }
+
+    /// Takes over a state exported by another world of the same task, which
+    /// `reset` has selected. Needed of a search world that has a `[real_world]`.
+    fn import_state(&mut self, state: &PortableState) -> Result<()> {
+        let _ = state;
+        bail!("this world model cannot import a state (import_state is not implemented)")
+    }
+
+    /// Applies `perturbation` to this copy's current state and physics, with
+    /// its random draws made from `seed`. Needed for `search.verify`.
+    fn perturb(&mut self, perturbation: &Perturbation, seed: u64) -> Result<()> {
+        let _ = (perturbation, seed);
+        bail!("this world model cannot perturb its state (perturb is not implemented)")
+    }
 }
 
 /// A vision-language-action policy: observations and an instruction in, chunks out.
@@ -142,6 +174,15 @@ impl<W: WorldModel + ?Sized> WorldModel for Box<W> {
     }
     fn fork(&self) -> Result<Box<dyn WorldModel>> {
         (**self).fork()
+    }
+    fn export_state(&self) -> Result<PortableState> {
+        (**self).export_state()
+    }
+    fn import_state(&mut self, state: &PortableState) -> Result<()> {
+        (**self).import_state(state)
+    }
+    fn perturb(&mut self, perturbation: &Perturbation, seed: u64) -> Result<()> {
+        (**self).perturb(perturbation, seed)
     }
 }
 

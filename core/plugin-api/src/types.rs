@@ -247,6 +247,73 @@ pub fn argmax(children: &[ChildStats], scores: impl IntoIterator<Item = f64>) ->
     best.map_or(0, |(i, _)| i)
 }
 
+/// A world's state as named arrays of f64, in a form another implementation
+/// of the same scene can import: how a real world hands its state to the
+/// search world at every decision. The names are the world's; MuJoCo worlds
+/// use the ones in docs/plugins.md ("qpos", "qvel", "controller/gripper", ...).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PortableState {
+    /// Unique names, in the world's order.
+    pub fields: Vec<StateField>,
+}
+
+/// One array of a [`PortableState`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct StateField {
+    /// E.g. `qpos`.
+    pub name: String,
+    /// Its values.
+    pub values: Vec<f64>,
+}
+
+impl PortableState {
+    /// The values of the field called `name`.
+    pub fn get(&self, name: &str) -> Option<&[f64]> {
+        self.fields.iter().find(|f| f.name == name).map(|f| f.values.as_slice())
+    }
+
+    /// The values of `name`, which must hold `len` numbers.
+    pub fn expect(&self, name: &str, len: usize) -> crate::Result<&[f64]> {
+        let values = self.get(name).ok_or_else(|| anyhow::anyhow!("the state has no field '{name}'"))?;
+        anyhow::ensure!(values.len() == len, "state field '{name}' holds {} values, this world expects {len}", values.len());
+        Ok(values)
+    }
+
+    /// Adds (or replaces) the field `name`.
+    pub fn set(&mut self, name: &str, values: Vec<f64>) {
+        match self.fields.iter_mut().find(|f| f.name == name) {
+            Some(field) => field.values = values,
+            None => self.fields.push(StateField { name: name.into(), values }),
+        }
+    }
+}
+
+/// Random changes a world copy applies to its state and physics, for
+/// searching under uncertainty (`search.verify`). Zero changes nothing.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Perturbation {
+    /// Standard deviation of Gaussian noise added to each joint position
+    /// (m or rad; quaternions are left alone).
+    pub qpos: f64,
+    /// Standard deviation of Gaussian noise added to each joint velocity.
+    pub qvel: f64,
+    /// Relative half-widths: each friction coefficient, mass (with its
+    /// inertia) and joint damping is scaled by a factor drawn from
+    /// `[1 - x, 1 + x]`, independently per geom, body and joint.
+    pub friction: f64,
+    /// See `friction`.
+    pub mass: f64,
+    /// See `friction`.
+    pub damping: f64,
+}
+
+impl Perturbation {
+    /// Whether it changes the physics parameters (not only the state).
+    pub fn touches_physics(&self) -> bool {
+        self.friction != 0.0 || self.mass != 0.0 || self.damping != 0.0
+    }
+}
+
 /// A named running total reported by a VLA (cache hits, forward passes).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Counter {

@@ -8,7 +8,7 @@ use std::hash::{Hash, Hasher};
 use std::fmt;
 use std::time::{Duration, Instant};
 
-use vlaps_plugin_api::{ChunkShape, EpisodeDefaults, Observation, StepOutcome, Vla, WorldModel};
+use vlaps_plugin_api::{ChunkShape, EpisodeDefaults, Observation, PortableState, StepOutcome, Vla, WorldModel};
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum SearchError {
@@ -76,6 +76,25 @@ impl<'a> Sim<'a> {
 
     pub fn instruction(&self) -> Result<String, SearchError> {
         self.world.instruction().map_err(world_error)
+    }
+
+    pub fn fork(&self) -> Result<Box<dyn WorldModel>, SearchError> {
+        self.world.fork().map_err(world_error)
+    }
+
+    /// Exporting and importing count as stepping: world work on the way to the next step.
+    pub fn export(&mut self) -> Result<PortableState, SearchError> {
+        let start = Instant::now();
+        let state = self.world.export_state().map_err(world_error);
+        self.step_time += start.elapsed();
+        state
+    }
+
+    pub fn import(&mut self, state: &PortableState) -> Result<(), SearchError> {
+        let start = Instant::now();
+        let imported = self.world.import_state(state).map_err(world_error);
+        self.step_time += start.elapsed();
+        imported
     }
 
     pub fn task_defaults(&self, task: u32) -> Result<EpisodeDefaults, SearchError> {

@@ -10,7 +10,7 @@ use vlaps_plugin_api::{ChunkDistance, EpisodeDefaults, SelectionRule, StepOutcom
 use crate::components::{world_error, Policy, SearchError, Sim};
 use crate::library::ChunkLibrary;
 use crate::rng::Rng;
-use crate::search::{search, SearchParts, SearchSettings};
+use crate::search::{search, CarriedTree, SearchParts, SearchSettings};
 use crate::worlds::Worlds;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -99,10 +99,16 @@ impl EpisodeSettings {
     }
 }
 
-/// The plugins an episode runs on. The search runs in a fork of `real`, made
-/// after the reset, so the real world is only ever stepped by executed plans.
+/// The plugins an episode runs on. The search runs in forks of `model`, or of
+/// `real` without one, made after the reset, so the real world is only ever
+/// stepped by executed plans.
 pub struct EpisodeParts<'a> {
+    /// The world the episode executes in: its outcome is the episode's.
     pub real: &'a mut dyn WorldModel,
+    /// A search world apart from the real one (`[real_world]` experiments):
+    /// given the real world's state at every decision, and asked what each
+    /// executed segment would do, for the model's own verdict.
+    pub model: Option<ModelWorld<'a>>,
     pub vla: &'a mut dyn Vla,
     /// The search's parts, needed in mode `vlaps` only.
     pub distance: Option<&'a dyn ChunkDistance>,
@@ -110,9 +116,25 @@ pub struct EpisodeParts<'a> {
     pub library: Option<&'a ChunkLibrary>,
 }
 
+/// The search world of an episode whose real world is another.
+pub struct ModelWorld<'a> {
+    pub world: &'a mut dyn WorldModel,
+    /// The episode's task, by its index in this world's task list.
+    pub task: u32,
+}
+
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeOutcome {
     pub success: bool,
+    /// With a separate search world: whether, stepping each executed segment
+    /// from the real world's state, it reached the goal (the model's verdict
+    /// on the executed plan, beside the real world's `success`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_success: Option<bool>,
+    /// Executed segments whose outcome (goal reached or not) the search
+    /// world predicted otherwise than the real world had it.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub model_disagreements: u32,
     /// Control steps executed on the real world (wait steps excluded).
     pub steps: u32,
     pub wall_time_s: f64,
@@ -141,6 +163,14 @@ pub struct EpisodeOutcome {
     pub reused_visits: u64,
     #[serde(default, skip_serializing_if = "is_zero")]
     pub reuse_rejected: u32,
+    /// With `search.verify`: simulated successes checked on perturbed copies,
+    /// those refused, and the actions those checks simulated.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub plans_verified: u32,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub plans_refused: u32,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub verify_steps: u64,
     /// Why the episode ended without success: "step limit", "episode time limit
     /// reached", or what the world reported.
     pub failure: Option<String>,
@@ -183,14 +213,17 @@ pub struct TimeProfile {
 }
 
 impl TimeProfile {
-    fn of(wall_s: f64, real: &Sim<'_>, search: Option<&Worlds<'_>>, policy: &Policy<'_>) -> Self {
-        let real_s = (real.step_time + real.observe_time).as_secs_f64();
+    /// `real` is the real world and, with a separate search world, that world too.
+    fn of(wall_s: f64, real: &[&Sim<'_>], search: Option<&Worlds<'_>>, policy: &Policy<'_>) -> Self {
+        let step_time: Duration = real.iter().map(|s| s.step_time).sum();
+        let observe_time: Duration = real.iter().map(|s| s.observe_time).sum();
+        let real_s = (step_time + observe_time).as_secs_f64();
         let world_s = real_s + search.map_or(0.0, |w| w.wall_time.as_secs_f64());
         let vla_s = policy.predict_time.as_secs_f64();
         TimeProfile {
             world_s,
-            world_step_s: (real.step_time + search.map_or(Duration::ZERO, Worlds::step_time)).as_secs_f64(),
-            observe_s: (real.observe_time + search.map_or(Duration::ZERO, Worlds::observe_time)).as_secs_f64(),
+            world_step_s: (step_time + search.map_or(Duration::ZERO, Worlds::step_time)).as_secs_f64(),
+            observe_s: (observe_time + search.map_or(Duration::ZERO, Worlds::observe_time)).as_secs_f64(),
             vla_s,
             vla_wait_s: policy.batch_wait.as_secs_f64(),
             search_core_s: (wall_s - world_s - vla_s).max(0.0),
@@ -214,10 +247,24 @@ pub fn run_episode(
     let mut result = EpisodeOutcome::default();
 
     parts.real.reset(task, init_state).map_err(world_error)?;
-    // The search's world copies, forked once the real world is reset.
+    let mut model = match parts.model {
+        Some(m) => {
+            m.world.reset(m.task, init_state).map_err(world_error)?;
+            Some(Sim::new(m.world)?)
+        }
+        None => None,
+    };
+    // The search's world copies, forked once the worlds are reset.
     let copies = if mode == Mode::Vlaps { search_settings.threads.max(1) } else { 0 };
-    let mut forks = (0..copies).map(|_| parts.real.fork().map_err(world_error)).collect::<Result<Vec<_>, _>>()?;
+    let fork = |_| match &model {
+        Some(m) => m.fork(),
+        None => parts.real.fork().map_err(world_error),
+    };
+    let mut forks = (0..copies).map(fork).collect::<Result<Vec<_>, _>>()?;
     let mut real = Sim::new(parts.real)?;
+    if model.is_some() {
+        result.model_success = Some(false);
+    }
     let mut policy = Policy::new(parts.vla, settings.vla_cache)?;
     let mut worlds = match copies {
         0 => None,
@@ -233,11 +280,11 @@ pub fn run_episode(
         result.failure = outcome.failure;
         result.success = outcome.success;
         result.wall_time_s = start.elapsed().as_secs_f64();
-        result.profile = TimeProfile::of(result.wall_time_s, &real, worlds.as_ref(), &policy);
+        result.profile = TimeProfile::of(result.wall_time_s, &[&real], worlds.as_ref(), &policy);
         return Ok(result);
     }
 
-    let mut carried = None;
+    let mut carried: Option<CarriedTree> = None;
     while result.steps < limits.max_steps {
         if deadline.is_some_and(|d| Instant::now() >= d) {
             result.failure = Some(TIME_LIMIT.into());
@@ -255,8 +302,18 @@ pub fn run_episode(
                 else {
                     return Err(SearchError::Setup("mode vlaps needs a distance, a selection rule and a library".into()));
                 };
+                let root = match model.as_mut() {
+                    Some(model) => {
+                        let root = sync(&mut real, model)?;
+                        if let Some(tree) = carried.as_mut() {
+                            tree.reanchor(root.clone());
+                        }
+                        root
+                    }
+                    None => real.save()?,
+                };
                 let parts = SearchParts { worlds, policy: &mut policy, distance, selection, library };
-                let decision = search(parts, search_settings, real.save()?, carried.take(), &mut rng, deadline)?;
+                let decision = search(parts, search_settings, root, carried.take(), &mut rng, deadline)?;
                 carried = decision.carry;
                 result.search_time_s += decision.stats.elapsed_s;
                 result.reused_visits += decision.stats.reused_visits as u64;
@@ -265,6 +322,9 @@ pub fn run_episode(
                 result.nodes += decision.stats.nodes as u64;
                 result.iterations += decision.stats.iterations as u64;
                 result.max_depth = result.max_depth.max(decision.stats.max_depth);
+                result.plans_verified += decision.stats.plans_verified;
+                result.plans_refused += decision.stats.plans_refused;
+                result.verify_steps += decision.stats.verify_steps;
                 decision.actions
             }
         };
@@ -274,7 +334,22 @@ pub fn run_episode(
             limit = limit.min(replan as usize);
         }
         plan.truncate(limit * a);
+        let predicted = match model.as_mut() {
+            Some(model) => {
+                if mode == Mode::VlaOnly {
+                    sync(&mut real, model)?;
+                }
+                Some(model.step(&plan)?)
+            }
+            None => None,
+        };
         let outcome = real.step(&plan)?;
+        if let Some(predicted) = predicted {
+            if predicted.success {
+                result.model_success = Some(true);
+            }
+            result.model_disagreements += (predicted.success != outcome.success) as u32;
+        }
         result.actions.extend_from_slice(&plan[..outcome.steps_executed as usize * a]);
         result.steps += outcome.steps_executed;
         if outcome.success {
@@ -311,7 +386,8 @@ pub fn run_episode(
         .collect();
     result.sim_steps = worlds.as_ref().map_or(0, Worlds::steps);
     result.wall_time_s = start.elapsed().as_secs_f64();
-    result.profile = TimeProfile::of(result.wall_time_s, &real, worlds.as_ref(), &policy);
+    let executing: Vec<&Sim<'_>> = std::iter::once(&real).chain(model.as_ref()).collect();
+    result.profile = TimeProfile::of(result.wall_time_s, &executing, worlds.as_ref(), &policy);
     Ok(result)
 }
 
@@ -382,6 +458,13 @@ pub fn record_episode(
     Ok(recording)
 }
 
+/// Gives the search world the real world's state; the search world's saved
+/// state of it, the root of a search.
+fn sync(real: &mut Sim<'_>, model: &mut Sim<'_>) -> Result<Vec<u8>, SearchError> {
+    model.import(&real.export()?)?;
+    model.save()
+}
+
 /// The wait steps; the outcome if the episode ended during them.
 fn settle(real: &mut Sim<'_>, limits: &EpisodeLimits) -> Result<Option<StepOutcome>, SearchError> {
     if limits.wait_steps == 0 {
@@ -432,7 +515,7 @@ mod tests {
     fn vla_only(world: &mut dyn WorldModel, settings: &EpisodeSettings) -> EpisodeOutcome {
         let shape = ChunkShape { steps: 2, action_dim: 1 };
         let mut vla = ConstantVla { chunk: vec![0.5, 0.5], shape };
-        let parts = EpisodeParts { real: world, vla: &mut vla, distance: None, selection: None, library: None };
+        let parts = EpisodeParts { real: world, model: None, vla: &mut vla, distance: None, selection: None, library: None };
         let search = SearchSettings { chunk_steps: 2, ..SearchSettings::default() };
         run_episode(Mode::VlaOnly, parts, &search, settings, 0, 0, 1).unwrap()
     }

@@ -8,14 +8,17 @@
 mod components;
 mod episode;
 mod library;
-pub mod rng;
+pub use vlaps_plugin_api::rng;
 pub mod sampling;
 mod search;
 pub mod testing;
 mod worlds;
 
 pub use components::{Policy, SearchError, Sim};
-pub use episode::{record_episode, run_episode, EpisodeLimits, EpisodeOutcome, EpisodeParts, EpisodeSettings, Mode, Recording, TimeProfile, DEFAULT_MAX_STEPS};
+pub use episode::{
+    record_episode, run_episode, EpisodeLimits, EpisodeOutcome, EpisodeParts, EpisodeSettings, Mode, ModelWorld, Recording, TimeProfile,
+    DEFAULT_MAX_STEPS,
+};
 pub use library::{ChunkLibrary, Normalization};
-pub use search::{search, CarriedTree, Decision, Prior, Proposal, RolloutPolicy, SearchParts, SearchSettings, SearchStats};
+pub use search::{search, CarriedTree, Decision, Prior, Proposal, RolloutPolicy, SearchParts, SearchSettings, SearchStats, VerifySettings};
 pub use worlds::{WorldJob, WorldResult, Worlds};

@@ -3,7 +3,7 @@
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
-use vlaps_plugin_api::{ChildStats, ChunkDistance, Observation, SelectionRule};
+use vlaps_plugin_api::{ChildStats, ChunkDistance, Observation, Perturbation, SelectionRule};
 
 use crate::components::{Policy, SearchError};
 use crate::library::ChunkLibrary;
@@ -82,6 +82,22 @@ pub struct SearchSettings {
     /// Start the next decision from the subtree under the executed chunk (on
     /// by default: as successful and faster on the quickstart, see docs/benchmarks.md).
     pub reuse_tree: bool,
+    /// Accept a simulated success only if its actions also succeed from
+    /// perturbed copies of the root state (`[search.verify]`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub verify: Option<VerifySettings>,
+}
+
+/// `search.verify`: a plan that reaches the goal in simulation is a solution
+/// only if, replayed open loop from `copies` perturbed copies of the root
+/// state, it reaches the goal in at least `min_successes` of them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct VerifySettings {
+    pub copies: u32,
+    pub min_successes: u32,
+    /// What each copy's `perturb` is given (its keys sit beside `copies`).
+    #[serde(flatten)]
+    pub perturbation: Perturbation,
 }
 
 impl Default for SearchSettings {
@@ -111,6 +127,7 @@ impl Default for SearchSettings {
             virtual_loss: 1,
             threads: 1,
             reuse_tree: true,
+            verify: None,
         }
     }
 }
@@ -137,6 +154,11 @@ pub struct SearchStats {
     /// A carried-over tree was offered but its root state was not the real
     /// world's, so the tree was rebuilt.
     pub reuse_rejected: bool,
+    /// With `search.verify`: simulated successes checked, those refused, and
+    /// the actions simulated on the perturbed copies.
+    pub plans_verified: u32,
+    pub plans_refused: u32,
+    pub verify_steps: u64,
 }
 
 #[derive(Debug, Clone)]
@@ -155,6 +177,16 @@ pub struct Decision {
 #[derive(Debug, Clone)]
 pub struct CarriedTree {
     nodes: Vec<Node>,
+}
+
+impl CarriedTree {
+    /// Moves the tree's root to `state`, the real world's state as the search
+    /// world took it over, so that the tree is reused although the real world
+    /// never matches the model to the bit. Deeper nodes keep the states the
+    /// model predicted from the old root.
+    pub fn reanchor(&mut self, state: Vec<u8>) {
+        self.nodes[0].state = state;
+    }
 }
 
 /// One of a node's k candidate chunks. Its prior and its child travel together,
@@ -233,7 +265,7 @@ pub fn search(
     let (sim_steps_before, vla_calls_before) = (parts.worlds.steps(), parts.policy.calls);
     parts.worlds.forget();
     let instruction = parts.worlds.instruction()?;
-    let mut tree = Tree { parts, settings, rng, nodes: Vec::new(), solution: None, deadline: decision_deadline };
+    let mut tree = Tree { parts, settings, rng, nodes: Vec::new(), solution: None, deadline: decision_deadline, verification: SearchStats::default() };
     let mut stats = SearchStats::default();
     match carried {
         Some(carried) if carried.nodes[0].state == root_state => {
@@ -259,6 +291,9 @@ pub fn search(
     stats.vla_calls = tree.parts.policy.calls - vla_calls_before;
     stats.sim_steps = tree.parts.worlds.steps() - sim_steps_before;
     stats.elapsed_s = start.elapsed().as_secs_f64();
+    stats.plans_verified = tree.verification.plans_verified;
+    stats.plans_refused = tree.verification.plans_refused;
+    stats.verify_steps = tree.verification.verify_steps;
     let (actions, solved, carry) = match tree.solution.take() {
         Some(plan) => (plan, true, None),
         None => {
@@ -312,6 +347,8 @@ struct Tree<'p, 'a, 'b> {
     /// The shortest simulated plan to success found so far.
     solution: Option<Vec<f32>>,
     deadline: Option<Instant>,
+    /// `plans_verified`, `plans_refused` and `verify_steps` so far.
+    verification: SearchStats,
 }
 
 impl Tree<'_, '_, '_> {
@@ -500,7 +537,7 @@ impl Tree<'_, '_, '_> {
             self.nodes.push(node);
             self.nodes[parent].candidates[candidate].child = Some(id);
             if result.outcome.success {
-                self.offer_solution(self.plan_to(id));
+                self.offer_solution(self.plan_to(id))?;
             }
             observations.extend(result.observation.filter(|_| !self.nodes[id].terminal));
             children.push(NewChild { id, slot, rollout: None });
@@ -586,7 +623,7 @@ impl Tree<'_, '_, '_> {
                 if outcome.success {
                     let mut plan = self.plan_to(id);
                     plan.extend_from_slice(&rollout.executed);
-                    self.offer_solution(plan);
+                    self.offer_solution(plan)?;
                 }
                 if ended {
                     rollout.finished = true;
@@ -633,10 +670,24 @@ impl Tree<'_, '_, '_> {
         edges.into_iter().rev().flatten().copied().collect()
     }
 
-    fn offer_solution(&mut self, plan: Vec<f32>) {
-        if self.solution.as_ref().is_none_or(|best| plan.len() < best.len()) {
-            self.solution = Some(plan);
+    /// Takes `plan` (from the root) as the solution if it is the shortest so
+    /// far and, with `search.verify`, holds on enough perturbed copies.
+    fn offer_solution(&mut self, plan: Vec<f32>) -> Result<(), SearchError> {
+        if self.solution.as_ref().is_some_and(|best| plan.len() >= best.len()) {
+            return Ok(());
         }
+        if let Some(verify) = self.settings.verify {
+            let seeds: Vec<u64> = (0..verify.copies).map(|_| self.rng.next_u64()).collect();
+            let checks = self.parts.worlds.replay_perturbed(&self.nodes[0].state, &plan, &verify.perturbation, &seeds)?;
+            self.verification.plans_verified += 1;
+            self.verification.verify_steps += checks.iter().map(|c| c.steps_executed as u64).sum::<u64>();
+            if (checks.iter().filter(|c| c.success).count() as u32) < verify.min_successes {
+                self.verification.plans_refused += 1;
+                return Ok(());
+            }
+        }
+        self.solution = Some(plan);
+        Ok(())
     }
 
     /// The root candidate to execute without a solution, by visit counts with
@@ -768,7 +819,7 @@ mod tests {
         let mut policy = Policy::new(&mut f.vla, false).unwrap();
         let mut rng = Rng::new(9);
         let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
-        let mut tree = Tree { parts, settings, rng: &mut rng, nodes: Vec::new(), solution: None, deadline: None };
+        let mut tree = Tree { parts, settings, rng: &mut rng, nodes: Vec::new(), solution: None, deadline: None, verification: SearchStats::default() };
         tree.nodes.push(Node::new(0.0f64.to_le_bytes().to_vec(), 0, None));
         tree.set_candidates(0, vec![0.3, 0.3]).unwrap();
         for _ in 0..iterations {

@@ -4,9 +4,9 @@
 
 use std::time::{Duration, Instant};
 
-use vlaps_plugin_api::{Observation, StepOutcome, WorldModel};
+use vlaps_plugin_api::{Observation, Perturbation, StepOutcome, WorldModel};
 
-use crate::components::{SearchError, Sim};
+use crate::components::{world_error, SearchError, Sim};
 
 /// One unit of world work: restore a state, apply actions, save the state, and
 /// observe if the episode goes on.
@@ -96,6 +96,38 @@ impl<'a> Worlds<'a> {
         let observation = sim.restore(state).and_then(|()| sim.observe(&self.images));
         self.wall_time += start.elapsed();
         observation
+    }
+
+    /// Replays `actions` from `state` on one fresh fork per seed, each
+    /// perturbed with its seed, the forks spread over the copies' threads;
+    /// the outcomes in seed order. Forks, so the copies' physics stay unperturbed.
+    pub fn replay_perturbed(&mut self, state: &[u8], actions: &[f32], perturbation: &Perturbation, seeds: &[u64]) -> Result<Vec<StepOutcome>, SearchError> {
+        let start = Instant::now();
+        let mut forks = Vec::with_capacity(seeds.len());
+        for i in 0..seeds.len() {
+            forks.push(self.sims[i % self.sims.len()].fork()?);
+        }
+        let check = |fork: &mut Box<dyn WorldModel>, seed: u64| -> Result<StepOutcome, SearchError> {
+            fork.restore_state(state).and_then(|()| fork.perturb(perturbation, seed)).and_then(|()| fork.step(actions)).map_err(world_error)
+        };
+        let copies = self.sims.len().min(seeds.len()).max(1);
+        let mut outcomes: Vec<(usize, Result<StepOutcome, SearchError>)> = Vec::with_capacity(seeds.len());
+        std::thread::scope(|scope| {
+            let mut queues: Vec<Vec<(usize, &mut Box<dyn WorldModel>)>> = (0..copies).map(|_| Vec::new()).collect();
+            for (i, fork) in forks.iter_mut().enumerate() {
+                queues[i % copies].push((i, fork));
+            }
+            let handles: Vec<_> = queues
+                .into_iter()
+                .map(|queue| scope.spawn(move || queue.into_iter().map(|(i, fork)| (i, check(fork, seeds[i]))).collect::<Vec<_>>()))
+                .collect();
+            for handle in handles {
+                outcomes.extend(handle.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)));
+            }
+        });
+        outcomes.sort_by_key(|(i, _)| *i);
+        self.wall_time += start.elapsed();
+        outcomes.into_iter().map(|(_, outcome)| outcome).collect()
     }
 
     /// Runs `jobs` (each with its slot) and returns their results in job order.

@@ -29,6 +29,25 @@ pub struct Config {
     /// No shadows and no multisampling: 10-20x faster frames on a software renderer.
     #[serde(default = "default_true")]
     pub fast_render: bool,
+    /// Scales every friction coefficient, mass (with its inertia) and joint
+    /// damping of the scenes: a deliberately wrong model, e.g. `{ mass = 1.2 }`
+    /// for a search world whose objects are 20% too heavy.
+    #[serde(default)]
+    pub physics_scale: PhysicsScale,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PhysicsScale {
+    pub friction: f64,
+    pub mass: f64,
+    pub damping: f64,
+}
+
+impl Default for PhysicsScale {
+    fn default() -> Self {
+        PhysicsScale { friction: 1.0, mass: 1.0, damping: 1.0 }
+    }
 }
 
 fn default_control_period() -> f64 {

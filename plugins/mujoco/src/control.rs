@@ -16,6 +16,8 @@ use faer::{Accum, Mat, Par};
 use mujoco_rs::mujoco_c::{mj_jacSite, mjData, mjModel};
 use mujoco_rs::prelude::*;
 
+use vlaps_plugin_api::PortableState;
+
 use crate::config::{ControllerConfig, GripperConfig};
 use crate::linalg::SpdInverse;
 
@@ -345,6 +347,42 @@ impl Controller {
         if let Some(g) = &self.gripper {
             out.extend_from_slice(&g.current);
         }
+    }
+
+    /// Its state as named fields of a portable state (see `portable.rs`).
+    pub fn export(&self, state: &mut PortableState) {
+        match &self.law {
+            Law::Osc(o) => {
+                state.set("controller/goal_pos", o.goal_pos.to_vec());
+                state.set("controller/goal_ori", o.goal_ori.to_vec());
+                state.set("controller/stale", vec![o.stale as u8 as f64]);
+            }
+            Law::JointPosition(j) => state.set("controller/joint_goal", j.goal.clone()),
+            Law::Ctrl { .. } => {}
+        }
+        if let Some(g) = &self.gripper {
+            state.set("controller/gripper", g.current.clone());
+        }
+    }
+
+    pub fn import(&mut self, state: &PortableState) -> vlaps_plugin_api::Result<()> {
+        match &mut self.law {
+            Law::Osc(o) => {
+                o.goal_pos.copy_from_slice(state.expect("controller/goal_pos", 3)?);
+                o.goal_ori.copy_from_slice(state.expect("controller/goal_ori", 9)?);
+                o.stale = state.expect("controller/stale", 1)?[0] != 0.0;
+            }
+            Law::JointPosition(j) => {
+                let n = j.goal.len();
+                j.goal.copy_from_slice(state.expect("controller/joint_goal", n)?);
+            }
+            Law::Ctrl { .. } => {}
+        }
+        if let Some(g) = &mut self.gripper {
+            let n = g.current.len();
+            g.current.copy_from_slice(state.expect("controller/gripper", n)?);
+        }
+        Ok(())
     }
 
     pub fn state_len(&self) -> usize {

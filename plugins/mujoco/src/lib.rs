@@ -10,6 +10,7 @@ mod config;
 mod control;
 mod libero;
 mod linalg;
+mod portable;
 mod predicates;
 mod render;
 mod sampling;
@@ -21,8 +22,8 @@ use std::sync::{Arc, OnceLock};
 use mujoco_rs::mujoco_c::mju_mat2Quat;
 use mujoco_rs::prelude::*;
 use vlaps_plugin_api::{
-    anyhow, bail, export_plugin, parse_plugin_config, CameraInfo, EpisodeDefaults, Image, NamedVector, Observation, PluginContext,
-    StepOutcome, TaskInfo, WorldInfo, WorldModel,
+    anyhow, check_actions, export_plugin, parse_plugin_config, CameraInfo, EpisodeDefaults, Image, NamedVector, Observation, Perturbation,
+    PluginContext, PortableState, StepOutcome, TaskInfo, WorldInfo, WorldModel,
 };
 
 pub use config::Config;
@@ -179,7 +180,11 @@ impl MujocoWorld {
     }
 
     fn activate(shared: &Arc<Shared>, task: usize) -> Result<Active, String> {
-        let scene = shared.scene(task)?;
+        Self::activate_scene(shared, task, shared.scene(task)?)
+    }
+
+    /// Task `task` simulated on `scene` (its shared scene, or a perturbed copy).
+    fn activate_scene(shared: &Arc<Shared>, task: usize, scene: Arc<Scene>) -> Result<Active, String> {
         let controller = Controller::new(&scene.model, &shared.controller)
             .map_err(|e| format!("task '{}' controller: {e}", shared.config.tasks[task].name))?;
         let data = MjData::new(scene.model.clone());
@@ -520,12 +525,7 @@ impl WorldModel for MujocoWorld {
 
     fn step(&mut self, actions: &[f32]) -> vlaps_plugin_api::Result<StepOutcome> {
         let dim = self.active.controller.action_dim();
-        if actions.len() % dim != 0 {
-            bail!("{} values is not a whole number of {dim}-D actions", actions.len());
-        }
-        if let Some(bad) = actions.iter().find(|x| !x.is_finite()) {
-            bail!("action value {bad} is not finite");
-        }
+        check_actions(actions, dim)?;
         let mut executed = 0;
         for action in actions.chunks_exact(dim) {
             if let Some(reason) = self.control_step(action, None) {
@@ -547,11 +547,24 @@ impl WorldModel for MujocoWorld {
         Ok(self.shared.config.tasks[self.active.task].instruction.clone())
     }
 
+    /// A copy of a perturbed world has the unperturbed physics.
     fn fork(&self) -> vlaps_plugin_api::Result<Box<dyn WorldModel>> {
         let active = MujocoWorld::activate(&self.shared, self.active.task).map_err(plain)?;
         let mut world = MujocoWorld { shared: self.shared.clone(), active };
         world.restore(&self.save()).map_err(plain)?;
         Ok(Box::new(world))
+    }
+
+    fn export_state(&self) -> vlaps_plugin_api::Result<PortableState> {
+        Ok(self.export())
+    }
+
+    fn import_state(&mut self, state: &PortableState) -> vlaps_plugin_api::Result<()> {
+        self.import(state)
+    }
+
+    fn perturb(&mut self, perturbation: &Perturbation, seed: u64) -> vlaps_plugin_api::Result<()> {
+        self.perturb_copy(perturbation, seed).map_err(plain)
     }
 }
 

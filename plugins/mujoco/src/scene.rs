@@ -5,7 +5,8 @@ use std::sync::Arc;
 
 use mujoco_rs::prelude::*;
 
-use crate::config::{Config, TaskConfig};
+use crate::config::{Config, PhysicsScale, TaskConfig};
+use crate::portable::{scale_physics, Quantity};
 use crate::control::find;
 use crate::predicates::Goal;
 
@@ -18,6 +19,7 @@ pub struct Camera {
 }
 
 /// What every copy of a task's world shares.
+#[derive(Clone)]
 pub struct Scene {
     pub model: Arc<MjModel>,
     pub init_states: InitStates,
@@ -37,6 +39,13 @@ pub enum InitStates {
     Rows { path: PathBuf, width: usize, rows: Vec<f64> },
     /// One state: this keyframe, or the model's defaults.
     Keyframe(Option<String>),
+}
+
+impl Scene {
+    /// The same scene simulated with another model (perturbed physics).
+    pub fn with_model(&self, model: MjModel) -> Scene {
+        Scene { model: Arc::new(model), ..self.clone() }
+    }
 }
 
 impl InitStates {
@@ -72,6 +81,17 @@ impl Scene {
             return Err(format!("task '{}': scene file not found: {}", task.name, path.display()));
         }
         let mut model = MjModel::from_xml(&path).map_err(|e| format!("{}: MuJoCo cannot load this scene: {e}", path.display()))?;
+        let scale = config.physics_scale;
+        if scale != PhysicsScale::default() {
+            if [scale.friction, scale.mass, scale.damping].iter().any(|&x| !(x.is_finite() && x > 0.0)) {
+                return Err(format!("physics_scale: factors must be positive numbers, found {scale:?}"));
+            }
+            scale_physics(&mut model, |quantity| match quantity {
+                Quantity::Friction => scale.friction,
+                Quantity::Mass => scale.mass,
+                Quantity::Damping => scale.damping,
+            });
+        }
         let timestep = model.opt().timestep;
         let substeps = config.substeps.unwrap_or_else(|| (config.control_period / timestep).round().max(1.0) as u32);
 

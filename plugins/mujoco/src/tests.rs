@@ -461,3 +461,88 @@ fn robosuites_clock_takes_liberos_observations_one_substep_early_and_restores_wi
     // Without the clock, no such camera.
     assert!(panda("").info().unwrap().cameras.iter().all(|c| !c.name.ends_with("_image")));
 }
+
+#[test]
+fn an_imported_state_continues_as_the_exporting_world_does_bit_for_bit() {
+    let cameras = "[observation]\nrobosuite_sampling = true\ncameras = { agentview = [24, 32] }";
+    let mut real = panda(cameras);
+    step(&mut real, &random_actions(4, 25));
+    let exported = real.export_state().unwrap();
+    assert_eq!(exported.get("controller/goal_pos").map(<[f64]>::len), Some(3));
+    // Another world, reset elsewhere, takes the state over.
+    let mut search = panda(cameras);
+    step(&mut search, &random_actions(5, 3));
+    search.import_state(&exported).unwrap();
+    // What a LIBERO policy reads: robosuite's sampled vectors and the images.
+    let libero = |w: &mut MujocoWorld| {
+        let o = w.observation(&["agentview_image".into()]).unwrap();
+        (o.images, o.vectors.into_iter().filter(|v| v.name.starts_with("robot0_")).collect::<Vec<_>>())
+    };
+    let seen = libero(&mut real);
+    assert_eq!(seen.1.len(), 3);
+    assert!(libero(&mut search) == seen, "the imported world observes otherwise");
+    let actions = random_actions(6, 60);
+    for (i, action) in actions.chunks(7).enumerate() {
+        assert_eq!(step(&mut real, action), step(&mut search, action));
+        assert_eq!(qpos_bits(&search), qpos_bits(&real), "qpos differs at control step {i}");
+    }
+    assert_eq!(search.save(), real.save());
+    // A state that does not fit says which field.
+    let mut short = exported.clone();
+    short.set("qvel", vec![0.0; 2]);
+    let error = search.import_state(&short).unwrap_err().to_string();
+    assert!(error.contains("'qvel' holds 2 values"), "{error}");
+    let mut missing = exported;
+    missing.fields.retain(|f| f.name != "controller/gripper");
+    assert!(search.import_state(&missing).unwrap_err().to_string().contains("no field 'controller/gripper'"));
+}
+
+#[test]
+fn perturbations_are_seeded_and_as_large_as_asked() {
+    let mut world = panda("");
+    step(&mut world, &random_actions(7, 5));
+    let saved = world.save();
+    let qpos = |w: &MujocoWorld| w.active.data.qpos().to_vec();
+    let before = qpos(&world);
+    let jitter = Perturbation { qpos: 1e-3, ..Perturbation::default() };
+    world.perturb(&jitter, 11).unwrap();
+    let once = qpos(&world);
+    let deltas: Vec<f64> = once.iter().zip(&before).map(|(a, b)| a - b).collect();
+    let rms = (deltas.iter().map(|d| d * d).sum::<f64>() / deltas.len() as f64).sqrt();
+    assert!(rms > 2e-4 && rms < 3e-3, "rms {rms}");
+    world.restore(&saved).unwrap();
+    world.perturb(&jitter, 11).unwrap();
+    assert_eq!(qpos(&world), once, "the same seed perturbs the same way");
+    world.restore(&saved).unwrap();
+    world.perturb(&jitter, 12).unwrap();
+    assert_ne!(qpos(&world), once);
+    // Physics: masses move within the half-width, the shared scene does not.
+    world.restore(&saved).unwrap();
+    let masses = |w: &MujocoWorld| w.active.scene.model.body_mass().to_vec();
+    let nominal = masses(&world);
+    world.perturb(&Perturbation { mass: 0.2, ..Perturbation::default() }, 3).unwrap();
+    let ratios: Vec<f64> = masses(&world).iter().zip(&nominal).skip(1).filter(|(_, n)| **n > 0.0).map(|(m, n)| m / n).collect();
+    assert!(ratios.iter().all(|r| (0.8..=1.2).contains(r)) && ratios.iter().any(|r| (r - 1.0).abs() > 0.01), "{ratios:?}");
+    assert_eq!(qpos(&world), qpos(&{ let mut w = panda(""); w.restore(&saved).unwrap(); w }), "physics alone leave the state");
+    assert_eq!(masses(&panda("")), nominal);
+}
+
+#[test]
+fn physics_scale_makes_a_deliberately_wrong_model() {
+    let nominal = panda("").active.scene.model.body_mass().to_vec();
+    let text = std::fs::read_to_string(repo().join("configs/panda.toml")).unwrap();
+    let table: toml::Table = text.parse().unwrap();
+    let mut world = table["world"]["config"].as_table().unwrap().clone();
+    world.insert("physics_scale".into(), toml::Value::Table([("mass".to_string(), toml::Value::Float(1.2))].into_iter().collect()));
+    let config: Config = parse_plugin_config(&toml::to_string(&world).unwrap()).unwrap();
+    let heavy = MujocoWorld::new(config, repo().join("configs")).unwrap().active.scene.model.body_mass().to_vec();
+    for (h, n) in heavy.iter().zip(&nominal).skip(1) {
+        assert!((h - 1.2 * n).abs() <= 1e-12 * n.max(1.0), "{h} vs {n}");
+    }
+    let text = "physics_scale = { mass = -1 }\n[[tasks]]\nname = \"t\"\nscene = \"configs/panda/scene.xml\"\ninstruction = \"\"\ngoal = []";
+    let error = match MujocoWorld::new(parse_plugin_config(text).unwrap(), repo()) {
+        Ok(mut world) => world.reset(0, 0).unwrap_err().to_string(),
+        Err(error) => error,
+    };
+    assert!(error.contains("physics_scale: factors must be positive"), "{error}");
+}

@@ -16,7 +16,6 @@
 pub mod image;
 pub mod pool;
 pub mod request;
-pub mod wire;
 
 use std::sync::atomic::Ordering;
 use std::time::Duration;
@@ -27,8 +26,8 @@ use vlaps_search::Normalization;
 
 use crate::pool::{Pool, Settings};
 use crate::request::{ImageInput, Layout, StateInput};
-use crate::wire::Field;
-use rmpv::Value;
+use vlaps_wire::{self as wire, Field};
+use vlaps_wire::Value;
 
 /// `[vla.config]` of `plugin = "remote"`.
 #[derive(Debug, Clone, Deserialize)]
@@ -229,6 +228,7 @@ fn describe(fields: &[(String, Field)], observations: usize, batched: bool) -> S
             Field::Text(t) => format!("{key} \"{t}\""),
             Field::Texts(ts) => format!("{key} [{} str]", ts.len()),
             Field::Int(i) => format!("{key} {i}"),
+            Field::Map(entries) => format!("{key} {{{} entries}}", entries.len()),
         })
         .collect();
     let what = match (batched, observations) {

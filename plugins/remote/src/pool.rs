@@ -7,13 +7,13 @@ use std::net::{TcpStream, ToSocketAddrs};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
-use rmpv::Value;
+use vlaps_wire::Value;
 use tungstenite::client::IntoClientRequest;
 use tungstenite::http::HeaderValue;
 use tungstenite::protocol::WebSocketConfig;
 use tungstenite::{Message, WebSocket};
 
-use crate::wire;
+use vlaps_wire as wire;
 
 /// How connections behave.
 #[derive(Debug, Clone)]

@@ -6,7 +6,7 @@ use serde::Deserialize;
 use vlaps_plugin_api::Observation;
 
 use crate::image::Rgb;
-use crate::wire::{Array, Dtype, Field};
+use vlaps_wire::{Array, Dtype, Field};
 
 /// One image entry of the request.
 #[derive(Debug, Clone, Deserialize)]

@@ -5,12 +5,15 @@
 //! along them); pits end the episode as a failure; reaching the goal disc is a
 //! sparse success with reward 1. A goal-seeking policy that ignores the walls
 //! gets stuck, which is what makes search worth testing here, in microseconds
-//! per step and without MuJoCo.
+//! per step and without MuJoCo. Its "physics" is the step size: `perturb`
+//! jitters the position (`qpos`) and scales a copy's step (`friction`), and
+//! its portable state (`position`, `goal`, `steps`, `task`) lets one toy world
+//! be the real world of another.
 
 use serde::Deserialize;
 use vlaps_plugin_api::{
-    bail, ensure, export_plugin, parse_plugin_config, CameraInfo, Context, Image, NamedVector, Observation, PluginContext,
-    Result, StepOutcome, TaskInfo, WorldInfo, WorldModel,
+    bail, ensure, export_plugin, parse_plugin_config, CameraInfo, Context, Image, NamedVector, Observation, Perturbation,
+    PluginContext, PortableState, Result, StepOutcome, TaskInfo, WorldInfo, WorldModel,
 };
 use vlaps_search::rng::Rng;
 use vlaps_search::testing::Fault;
@@ -157,6 +160,8 @@ pub struct ToyWorld {
     config: Config,
     layouts: Vec<&'static Layout>,
     state: State,
+    /// This copy's step size (`step_size`, unless perturbed).
+    step_size: f64,
     /// The initial state of the current episode (forks share it).
     init_state: u32,
 }
@@ -177,7 +182,8 @@ impl ToyWorld {
         };
         ensure!(config.step_size > 0.0 && config.step_size < 1.0, "step_size must be in (0, 1), found {}", config.step_size);
         let state = State { task: 0, position: [0.0; 2], goal: [1.0; 2], steps: 0 };
-        let mut world = ToyWorld { config, layouts, state, init_state: 0 };
+        let step_size = config.step_size;
+        let mut world = ToyWorld { config, layouts, state, step_size, init_state: 0 };
         world.reset_to(0, 0)?;
         Ok(world)
     }
@@ -212,7 +218,7 @@ impl ToyWorld {
     fn apply(&mut self, action: &[f32]) {
         for axis in 0..2 {
             let mut next = self.state.position;
-            next[axis] += self.config.step_size * (action[axis] as f64).clamp(-1.0, 1.0);
+            next[axis] += self.step_size * (action[axis] as f64).clamp(-1.0, 1.0);
             if !self.blocked(next) {
                 self.state.position = next;
             }
@@ -346,7 +352,33 @@ impl WorldModel for ToyWorld {
     }
 
     fn fork(&self) -> Result<Box<dyn WorldModel>> {
-        Ok(Box::new(self.clone()))
+        Ok(Box::new(ToyWorld { step_size: self.config.step_size, ..self.clone() }))
+    }
+
+    fn export_state(&self) -> Result<PortableState> {
+        let mut state = PortableState::default();
+        state.set("position", self.state.position.to_vec());
+        state.set("goal", self.state.goal.to_vec());
+        state.set("steps", vec![self.state.steps as f64]);
+        state.set("task", vec![self.state.task as f64]);
+        Ok(state)
+    }
+
+    fn import_state(&mut self, state: &PortableState) -> Result<()> {
+        let pair = |name: &str| -> Result<[f64; 2]> { Ok(state.expect(name, 2)?.try_into().expect("checked length")) };
+        let task = state.expect("task", 1)?[0] as u32;
+        ensure!(task == self.state.task, "a state of task {task} given to a world reset to task {}", self.state.task);
+        self.state = State { task, position: pair("position")?, goal: pair("goal")?, steps: state.expect("steps", 1)?[0] as u32 };
+        Ok(())
+    }
+
+    fn perturb(&mut self, perturbation: &Perturbation, seed: u64) -> Result<()> {
+        let mut rng = Rng::new(seed);
+        for p in &mut self.state.position {
+            *p += perturbation.qpos * rng.normal();
+        }
+        self.step_size *= rng.factor(perturbation.friction);
+        Ok(())
     }
 }
 
@@ -442,5 +474,84 @@ mod tests {
         assert!(err.contains("unknown field `step`"), "{err}");
         let err = parse_plugin_config::<Config>("hang_at_step = { task = \"pit\", at = 1 }").unwrap_err().to_string();
         assert!(err.contains("missing field `init_state`"), "{err}");
+    }
+
+    /// Heads straight for the goal: the fixture VLA of the verification tests.
+    struct Homing;
+
+    impl vlaps_plugin_api::Vla for Homing {
+        fn spec(&self) -> Result<vlaps_plugin_api::VlaSpec> {
+            Ok(vlaps_plugin_api::VlaSpec { chunk_len: 2, action_dim: 2, images: Vec::new(), deterministic: true })
+        }
+        fn predict(&mut self, observations: &[Observation], _: &str, _: u64) -> Result<Vec<f32>> {
+            Ok(observations
+                .iter()
+                .flat_map(|o| {
+                    let (p, g) = (o.vector("agent_pos").unwrap(), o.vector("goal_pos").unwrap());
+                    let d = [(g[0] - p[0]) / 0.03, (g[1] - p[1]) / 0.03];
+                    [d[0].clamp(-1.0, 1.0), d[1].clamp(-1.0, 1.0)].repeat(2)
+                })
+                .collect())
+        }
+    }
+
+    /// One decision on the corridor's initial state 0 under `verify`.
+    fn verified_search(verify: Option<vlaps_search::VerifySettings>) -> vlaps_search::Decision {
+        use vlaps_search::{search, ChunkLibrary, Normalization, Policy, SearchParts, SearchSettings, Worlds};
+        let mut w = world("tasks = [\"corridor\"]");
+        w.reset(0, 0).unwrap();
+        let root = w.save_state().unwrap();
+        let directions: Vec<f32> = [[1.0, 0.0], [1.0, 0.5], [1.0, -0.5], [0.5, 1.0], [0.5, -1.0], [-1.0, 0.0]].iter().flat_map(|d| d.repeat(2)).collect();
+        let shape = vlaps_plugin_api::ChunkShape { steps: 2, action_dim: 2 };
+        let library = ChunkLibrary::new(shape, directions, Normalization::Identity, "test".into()).unwrap();
+        let mut vla = Homing;
+        let mut copy = w.clone();
+        let mut worlds = Worlds::new(vec![&mut copy], Vec::new()).unwrap();
+        let mut policy = Policy::new(&mut vla, false).unwrap();
+        let settings = SearchSettings { iterations: 30, candidates: 3, max_depth: 10, max_rollout_steps: 60, chunk_steps: 2, verify, ..SearchSettings::default() };
+        let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &vlaps_search::testing::L2, selection: &vlaps_search::testing::Puct, library: &library };
+        search(parts, &settings, root, None, &mut Rng::new(5), None).unwrap()
+    }
+
+    fn verify(copies: u32, min_successes: u32, qpos: f64) -> Option<vlaps_search::VerifySettings> {
+        Some(vlaps_search::VerifySettings { copies, min_successes, perturbation: Perturbation { qpos, ..Perturbation::default() } })
+    }
+
+    #[test]
+    fn verify_accepts_a_plan_only_if_enough_perturbed_copies_succeed() {
+        let plain = verified_search(None);
+        assert!(plain.solved && plain.stats.plans_verified == 0);
+        // Unperturbed copies replay the plan exactly: the first plan found is accepted.
+        let exact = verified_search(verify(4, 4, 0.0));
+        assert_eq!((exact.solved, exact.stats.plans_verified, exact.stats.plans_refused), (true, 1, 0));
+        assert_eq!(exact.actions, plain.actions);
+        assert_eq!(exact.stats.verify_steps, 4 * (exact.actions.len() / 2) as u64, "each copy replays the whole plan");
+        // Jitter of 0.2 puts copies in the corridor's pits or off the goal: all four never hold...
+        let strict = verified_search(verify(4, 4, 0.2));
+        assert!(!strict.solved && strict.stats.plans_verified >= 1, "{:?}", strict.stats);
+        assert_eq!(strict.stats.plans_refused, strict.stats.plans_verified);
+        // ...while asking for none of them accepts the first plan again.
+        let lax = verified_search(verify(4, 0, 0.2));
+        assert_eq!((lax.solved, lax.stats.plans_refused), (true, 0));
+    }
+
+    #[test]
+    fn perturbations_move_the_point_and_scale_the_step_and_forks_are_unperturbed() {
+        let mut w = world("");
+        let before = w.state.position;
+        w.perturb(&Perturbation { qpos: 0.01, friction: 0.5, ..Perturbation::default() }, 3).unwrap();
+        assert_ne!(w.state.position, before);
+        assert!(w.step_size != w.config.step_size && (w.step_size / w.config.step_size - 1.0).abs() <= 0.5);
+        let mut again = world("");
+        again.perturb(&Perturbation { qpos: 0.01, friction: 0.5, ..Perturbation::default() }, 3).unwrap();
+        assert_eq!((again.state.position, again.step_size), (w.state.position, w.step_size), "seeded");
+        let mut fork = w.fork().unwrap();
+        fork.step(&[1.0, 0.0]).unwrap();
+        let moved = fork.export_state().unwrap().get("position").unwrap()[0] - w.state.position[0];
+        assert!((moved - w.config.step_size).abs() < 1e-12);
+        // The portable state carries an episode from one toy world to another.
+        let mut other = world("");
+        other.import_state(&w.export_state().unwrap()).unwrap();
+        assert_eq!(other.state, w.state);
     }
 }

@@ -1,8 +1,11 @@
 //! openpi's frames: msgpack maps with str keys, numpy arrays as maps with
 //! **bin** keys (`__ndarray__`, `data`, `dtype`, `shape`), as its
-//! `msgpack_numpy.py` packs them.
+//! `msgpack_numpy.py` packs them. Websocket messages carry one frame each; on
+//! a pipe, each frame is preceded by its length (`write_frame`, `read_frame`).
 
-use rmpv::Value;
+use std::io::{Read, Write};
+
+pub use rmpv::Value;
 
 /// The element types requests carry and responses may hold.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -83,25 +86,58 @@ pub enum Field {
     Text(String),
     Texts(Vec<String>),
     Int(i64),
+    Map(Vec<(String, Field)>),
+}
+
+impl Field {
+    fn to_value(&self) -> Value {
+        match self {
+            Field::Array(a) => a.to_value(),
+            Field::Text(t) => Value::String(t.as_str().into()),
+            Field::Texts(ts) => Value::Array(ts.iter().map(|t| Value::String(t.as_str().into())).collect()),
+            Field::Int(i) => Value::from(*i),
+            Field::Map(fields) => map_value(fields),
+        }
+    }
+}
+
+fn map_value(fields: &[(String, Field)]) -> Value {
+    Value::Map(fields.iter().map(|(key, field)| (Value::String(key.as_str().into()), field.to_value())).collect())
 }
 
 /// A request: str keys in the order given.
 pub fn encode_request(fields: &[(String, Field)]) -> Vec<u8> {
-    let map = fields
-        .iter()
-        .map(|(key, field)| {
-            let value = match field {
-                Field::Array(a) => a.to_value(),
-                Field::Text(t) => Value::String(t.as_str().into()),
-                Field::Texts(ts) => Value::Array(ts.iter().map(|t| Value::String(t.as_str().into())).collect()),
-                Field::Int(i) => Value::from(*i),
-            };
-            (Value::String(key.as_str().into()), value)
-        })
-        .collect();
     let mut bytes = Vec::new();
-    rmpv::encode::write_value(&mut bytes, &Value::Map(map)).expect("writing to a Vec cannot fail");
+    rmpv::encode::write_value(&mut bytes, &map_value(fields)).expect("writing to a Vec cannot fail");
     bytes
+}
+
+/// Frames above this size are refused, so a corrupt length cannot allocate without bound.
+pub const MAX_FRAME_BYTES: usize = 1 << 30;
+
+/// Writes one frame to a pipe: its length as a little-endian u32, then the bytes.
+pub fn write_frame(out: &mut impl Write, frame: &[u8]) -> std::io::Result<()> {
+    let len = u32::try_from(frame.len()).ok().filter(|&n| n as usize <= MAX_FRAME_BYTES);
+    let len = len.ok_or_else(|| std::io::Error::other(format!("a frame of {} bytes is too large", frame.len())))?;
+    out.write_all(&len.to_le_bytes())?;
+    out.write_all(frame)?;
+    out.flush()
+}
+
+/// Reads one frame written by `write_frame`; `None` at a clean end of the stream.
+pub fn read_frame(input: &mut impl Read) -> std::io::Result<Option<Vec<u8>>> {
+    let mut len = [0u8; 4];
+    match input.read_exact(&mut len) {
+        Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => return Ok(None),
+        other => other?,
+    }
+    let len = u32::from_le_bytes(len) as usize;
+    if len > MAX_FRAME_BYTES {
+        return Err(std::io::Error::other(format!("a frame announces {len} bytes, more than the {MAX_FRAME_BYTES} allowed")));
+    }
+    let mut frame = vec![0; len];
+    input.read_exact(&mut frame)?;
+    Ok(Some(frame))
 }
 
 /// One frame, decoded.
@@ -228,6 +264,22 @@ mod tests {
         }
         assert!(decode_array(&short).unwrap_err().contains("holds 8 bytes, expected 12"));
         assert!(decode_array(&Value::from(3)).unwrap_err().contains("expected a numpy array"));
+    }
+
+    #[test]
+    fn frames_round_trip_on_a_pipe_and_a_cut_one_is_an_error() {
+        let frame = encode_request(&[("state".into(), Field::Map(vec![("qpos".into(), Field::Array(Array::floats(Dtype::F64, vec![1], &[0.5])))]))]);
+        let mut pipe = Vec::new();
+        write_frame(&mut pipe, &frame).unwrap();
+        write_frame(&mut pipe, b"").unwrap();
+        let mut reader = pipe.as_slice();
+        assert_eq!(read_frame(&mut reader).unwrap(), Some(frame.clone()));
+        assert_eq!(read_frame(&mut reader).unwrap(), Some(Vec::new()));
+        assert_eq!(read_frame(&mut reader).unwrap(), None);
+        let state = entry(&decode(&frame).unwrap(), "state").cloned().unwrap();
+        assert_eq!(decode_array(entry(&state, "qpos").unwrap()).unwrap().values, vec![0.5]);
+        let cut = &pipe[..frame.len()];
+        assert!(read_frame(&mut &cut[..]).is_err());
     }
 
     #[test]

@@ -1,12 +1,15 @@
 //! A small seeded generator, so results depend on the master seed alone and
-//! not on a third-party crate's stream across versions.
+//! not on a third-party crate's stream across versions. The host's search
+//! draws from it, and so can plugins (a world's `perturb`).
 
 /// SplitMix64 (Steele, Lea, Flood 2014): fast, and good enough for sampling.
 #[derive(Debug, Clone)]
+#[allow(missing_docs)]
 pub struct Rng {
     state: u64,
 }
 
+#[allow(missing_docs)]
 impl Rng {
     pub fn new(seed: u64) -> Self {
         Rng { state: seed }
@@ -35,6 +38,18 @@ impl Rng {
     pub fn below(&mut self, n: usize) -> usize {
         (self.next_f64() * n as f64) as usize % n
     }
+
+    /// Standard normal (Box-Muller; one of the pair is dropped, which keeps
+    /// the stream a function of the number of draws alone).
+    pub fn normal(&mut self) -> f64 {
+        let (u, v) = (self.next_f64(), self.next_f64());
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    }
+
+    /// A scale factor uniform in `[1 - half_width, 1 + half_width]`.
+    pub fn factor(&mut self, half_width: f64) -> f64 {
+        1.0 + half_width * (2.0 * self.next_f64() - 1.0)
+    }
 }
 
 #[cfg(test)]
@@ -51,6 +66,12 @@ mod tests {
         for _ in 0..1000 {
             let x = r.next_f64();
             assert!(x > 0.0 && x < 1.0);
+            let f = r.factor(0.2);
+            assert!((0.8..=1.2).contains(&f));
         }
+        let normals: Vec<f64> = (0..20_000).map(|_| r.normal()).collect();
+        let mean = normals.iter().sum::<f64>() / normals.len() as f64;
+        let var = normals.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / normals.len() as f64;
+        assert!(mean.abs() < 0.03 && (var - 1.0).abs() < 0.05, "mean {mean}, variance {var}");
     }
 }
