@@ -2,10 +2,15 @@
 quickstart's policy and library on libero_object/0, initial states 0-19, under
 an iteration budget (no wall-clock limit), one run per setting.
 
-    python3 tools/libero/real_world_study.py run [NAME ...]   run (or resume) the runs, in order
-    python3 tools/libero/real_world_study.py table            the tables, from the runs' results
+    python3 tools/libero/real_world_study.py run [--allow-changed-plugins] [NAME ...]
+                                                   run (or resume) the runs, in order
+    python3 tools/libero/real_world_study.py table   the table, from the runs' results
 
-Runs go to target/real-world-study/NAME; vlaps-host resumes a run cut short.
+Runs go to results/real-world-study/NAME, which is committed: the study takes
+hours on a small machine, so a later checkout resumes it where it stopped
+(vlaps-host resumes a run cut short; a rebuilt plugin needs
+--allow-changed-plugins, recorded in each episode's fingerprint).
+$VLAPS_HOST names the vlaps-host to run (its plugins lie beside it).
 `model` is today's setup (search and execution in the exported MuJoCo scene);
 its executed actions are then replayed open loop in LIBERO's env
 (tools/libero/transfer.py) for the transfer rate. Every other run executes in
@@ -13,13 +18,16 @@ LIBERO's env through configs/libero-real.toml.
 """
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-HOST = ROOT / "target/release/vlaps-host"
-OUT = ROOT / "target/real-world-study"
+# $VLAPS_HOST: a copy of the host and its plugins elsewhere, so that rebuilding
+# target/release while the study runs does not change the plugins it resumes with.
+HOST = Path(os.environ.get("VLAPS_HOST", ROOT / "target/release/vlaps-host"))
+OUT = ROOT / "results/real-world-study"
 COMMON = ["experiment.init_states=\"0..20\"", "episode.time_limit_s=inf", "experiment.save_actions=true"]
 VLAPS = ["experiment.modes=[\"vlaps\"]"]
 
@@ -42,10 +50,10 @@ RUNS = {
 }
 
 
-def run(names):
+def run(names, host_flags):
     for name in names or RUNS:
         config, settings, _ = RUNS[name]
-        command = [str(HOST), "--config", str(ROOT / "configs" / config), "--out", str(OUT / name), "--quiet"]
+        command = [str(HOST), "--config", str(ROOT / "configs" / config), "--out", str(OUT / name), "--quiet", *host_flags]
         for setting in COMMON + settings:
             command += ["--set", setting]
         print("$", " ".join(command), flush=True)
@@ -104,11 +112,13 @@ def main():
         print(__doc__)
         return 2
     if sys.argv[1] == "run":
-        unknown = [n for n in sys.argv[2:] if n not in RUNS]
+        flags = [a for a in sys.argv[2:] if a.startswith("--")]
+        names = [a for a in sys.argv[2:] if not a.startswith("--")]
+        unknown = [n for n in names if n not in RUNS] + [f for f in flags if f != "--allow-changed-plugins"]
         if unknown:
-            print(f"unknown runs {unknown}; known: {', '.join(RUNS)}")
+            print(f"unknown runs or flags {unknown}; runs: {', '.join(RUNS)}; flag: --allow-changed-plugins")
             return 2
-        run(sys.argv[2:])
+        run(names, flags)
     else:
         table()
     return 0

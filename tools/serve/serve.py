@@ -95,7 +95,10 @@ class TorchScriptPolicy:
         prompts = obs.get(self.prompt_key, [""] * len(state))
         prompts = [prompts] * len(state) if isinstance(prompts, str) else list(prompts)
         with torch.no_grad():
-            out = self.module.forward(images, torch.from_numpy(np.ascontiguousarray(state)), prompts)
+            # A copy in torch's own (64-byte aligned) memory, as the torchscript plugin's
+            # inputs are: msgpack leaves arrays wherever the frame put them, and MKL's
+            # kernels may round differently for differently aligned inputs on some CPUs.
+            out = self.module.forward(images, torch.tensor(state), prompts)
         if isinstance(out, dict):
             out = out["actions"]
         actions = out.to(torch.float32).numpy()
