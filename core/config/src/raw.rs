@@ -77,6 +77,7 @@ pub struct RawSearch {
     pub prior_epsilon: Option<f64>,
     pub include_vla_chunk: Option<bool>,
     pub proposal: Option<String>,
+    pub proposal_sampling: Option<String>,
     pub prior: Option<String>,
     pub rollout: Option<String>,
     pub gamma: Option<f64>,

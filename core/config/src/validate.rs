@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use vlaps_plugin_api::Perturbation;
-use vlaps_search::{EpisodeSettings, Mode, Prior, Proposal, RolloutPolicy, SearchSettings, VerifySettings};
+use vlaps_search::{EpisodeSettings, Mode, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchSettings, VerifySettings};
 
 use crate::layers::{parent_dir, Layered};
 use crate::raw::{RawConfig, RawInitStates, RawPlugin};
@@ -196,6 +196,13 @@ fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> Searc
             raw.proposal,
             d.proposal,
             &[("softmax", Proposal::Softmax), ("uniform", Proposal::Uniform)],
+            problems,
+        ),
+        proposal_sampling: choice(
+            "search.proposal_sampling",
+            raw.proposal_sampling,
+            d.proposal_sampling,
+            &[("mixture", ProposalSampling::Mixture), ("reference", ProposalSampling::Reference)],
             problems,
         ),
         prior: choice("search.prior", raw.prior, d.prior, &[("softmax", Prior::Softmax), ("uniform", Prior::Uniform)], problems),

@@ -20,5 +20,5 @@ pub use episode::{
     DEFAULT_MAX_STEPS,
 };
 pub use library::{ChunkLibrary, Normalization};
-pub use search::{search, CarriedTree, Decision, Prior, Proposal, RolloutPolicy, SearchParts, SearchSettings, SearchStats, VerifySettings};
+pub use search::{search, CarriedTree, Decision, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchParts, SearchSettings, SearchStats, VerifySettings};
 pub use worlds::{WorldJob, WorldResult, Worlds};

@@ -71,6 +71,26 @@ pub fn sample_without_replacement(log_weights: &[f64], k: usize, rng: &mut Rng) 
     keyed.into_iter().map(|(_, i)| i).collect()
 }
 
+/// The reference implementation's draws of `k` distinct indices: each draw
+/// flips a coin that comes up heads with probability `epsilon`; heads draws
+/// uniformly among the indices not yet drawn, tails from `softmax(-alpha * d)`
+/// renormalized over them (a Gumbel argmax over their logits, so that weights
+/// far below the nearest chunk's never underflow to ties).
+pub fn sample_coin_then_softmax(distances: &[f64], alpha: f64, epsilon: f64, k: usize, rng: &mut Rng) -> Vec<usize> {
+    let mut left: Vec<usize> = (0..distances.len()).collect();
+    let mut drawn = Vec::with_capacity(k.min(left.len()));
+    while drawn.len() < k && !left.is_empty() {
+        let position = if rng.next_f64() < epsilon {
+            rng.below(left.len())
+        } else {
+            let logits: Vec<f64> = left.iter().map(|&i| -alpha * distances[i]).collect();
+            sample_without_replacement(&logits, 1, rng)[0]
+        };
+        drawn.push(left.remove(position));
+    }
+    drawn
+}
+
 /// Samples an index with probability proportional to `weights`.
 pub fn sample_index(weights: &[f64], rng: &mut Rng) -> usize {
     let total: f64 = weights.iter().sum();
@@ -144,6 +164,46 @@ mod tests {
         let share = first[0] as f64 / 20_000.0;
         assert!((share - 0.7).abs() < 0.02, "share of index 0 first: {share}");
         assert_eq!(sample_without_replacement(&weights, 10, &mut rng).len(), 5);
+    }
+
+    /// Frequencies of ordered pairs (first, second) over `n` draws of 2 of 3.
+    fn pair_frequencies(n: usize, mut draw: impl FnMut() -> Vec<usize>) -> [[f64; 3]; 3] {
+        let mut counts = [[0.0; 3]; 3];
+        for _ in 0..n {
+            let d = draw();
+            counts[d[0]][d[1]] += 1.0 / n as f64;
+        }
+        counts
+    }
+
+    #[test]
+    fn the_reference_sampler_follows_its_coin_then_softmax() {
+        // d = [0, 1, 2], alpha = 1, eps = 0.1, two draws. By hand:
+        // P(first = i) = eps/3 + (1 - eps) e^-d_i / Z (Z = 1 + e^-1 + e^-2), as beta;
+        // P(second = j | first = i) = eps/2 + (1 - eps) e^-d_j / (Z - e^-d_i).
+        let d = [0.0, 1.0, 2.0];
+        let (eps, z) = (0.1, 1.0 + (-1f64).exp() + (-2f64).exp());
+        let w = |i: usize| (-d[i] as f64).exp();
+        let mut rng = Rng::new(11);
+        let n = 200_000;
+        let reference = pair_frequencies(n, || sample_coin_then_softmax(&d, 1.0, eps, 2, &mut rng));
+        let mut rng = Rng::new(12);
+        let log_beta = log_epsilon_softmax(&d, 1.0, eps);
+        let mixture = pair_frequencies(n, || sample_without_replacement(&log_beta, 2, &mut rng));
+        let beta = epsilon_softmax(&d, 1.0, eps);
+        for i in 0..3 {
+            for j in (0..3).filter(|&j| j != i) {
+                let by_hand = (eps / 3.0 + (1.0 - eps) * w(i) / z) * (eps / 2.0 + (1.0 - eps) * w(j) / (z - w(i)));
+                assert!((reference[i][j] - by_hand).abs() < 0.004, "P({i}, {j}) = {} by sampling, {by_hand} by hand", reference[i][j]);
+                let successive = beta[i] * beta[j] / (1.0 - beta[i]);
+                assert!((mixture[i][j] - successive).abs() < 0.004, "mixture P({i}, {j}) = {}, {successive} by hand", mixture[i][j]);
+            }
+        }
+        // The two differ where it matters: the second draw after the nearest chunk
+        // lands on the farthest one 0.292 of the time (reference) against 0.311.
+        let far_second = |f: &[[f64; 3]; 3]| f[0][2] / (f[0][1] + f[0][2]);
+        assert!(far_second(&mixture) - far_second(&reference) > 0.01);
+        assert!(sample_coin_then_softmax(&d, 1.0, eps, 5, &mut rng).len() == 3);
     }
 
     #[test]

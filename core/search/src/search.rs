@@ -21,6 +21,26 @@ pub enum Proposal {
     Uniform,
 }
 
+/// How the k - 1 library candidates are drawn without replacement from beta.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ProposalSampling {
+    /// Successive sampling from beta itself (Gumbel-top-k): once its few heavy
+    /// chunks are drawn, the rest are nearly uniform over the library.
+    #[default]
+    Mixture,
+    /// The VLAPS reference implementation's: each draw flips an eps coin, then
+    /// draws uniformly (heads) or from the softmax (tails), both renormalized
+    /// over the chunks not yet drawn.
+    Reference,
+}
+
+impl ProposalSampling {
+    fn is_mixture(&self) -> bool {
+        *self == ProposalSampling::Mixture
+    }
+}
+
 /// The selection prior over a node's candidates (psi).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -60,6 +80,10 @@ pub struct SearchSettings {
     pub prior_epsilon: f64,
     pub include_vla_chunk: bool,
     pub proposal: Proposal,
+    /// Left out of the serialized settings at its default, so that
+    /// fingerprints of runs from before it existed still match.
+    #[serde(default, skip_serializing_if = "ProposalSampling::is_mixture")]
+    pub proposal_sampling: ProposalSampling,
     pub prior: Prior,
     pub rollout: RolloutPolicy,
     /// Discount per action step.
@@ -117,6 +141,7 @@ impl Default for SearchSettings {
             prior_epsilon: 0.1,
             include_vla_chunk: true,
             proposal: Proposal::Softmax,
+            proposal_sampling: ProposalSampling::Mixture,
             prior: Prior::Softmax,
             rollout: RolloutPolicy::Vla,
             gamma: 1.0,
@@ -391,12 +416,17 @@ impl Tree<'_, '_, '_> {
         if let Some(i) = distances.iter().position(|d| d.is_nan()) {
             return Err(SearchError::Distance(format!("returned NaN for library chunk {i}")));
         }
-        let log_beta = match s.proposal {
-            Proposal::Softmax => sampling::log_epsilon_softmax(&distances, s.alpha_beta, s.epsilon),
-            Proposal::Uniform => vec![0.0; library.len()],
-        };
         let from_library = s.candidates.saturating_sub(s.include_vla_chunk as usize);
-        let drawn = sampling::sample_without_replacement(&log_beta, from_library, self.rng);
+        let drawn = match (s.proposal, s.proposal_sampling) {
+            (Proposal::Softmax, ProposalSampling::Mixture) => {
+                let log_beta = sampling::log_epsilon_softmax(&distances, s.alpha_beta, s.epsilon);
+                sampling::sample_without_replacement(&log_beta, from_library, self.rng)
+            }
+            (Proposal::Softmax, ProposalSampling::Reference) => {
+                sampling::sample_coin_then_softmax(&distances, s.alpha_beta, s.epsilon, from_library, self.rng)
+            }
+            (Proposal::Uniform, _) => sampling::sample_without_replacement(&vec![0.0; library.len()], from_library, self.rng),
+        };
 
         let mut chunks: Vec<Vec<f32>> = Vec::with_capacity(drawn.len() + 1);
         let mut candidate_distances = Vec::with_capacity(drawn.len() + 1);
