@@ -18,6 +18,11 @@ USAGE:
     vlaps-library build SOURCES --chunk-len H --out LIB.npy [OPTIONS]
     vlaps-library inspect LIB.npy [SOURCES] [--png OUT.png]
     vlaps-library bench [--sizes 10000,100000] [--k 2000] [--chunk-len 4] [--dim 7] [--sample 8000]
+    vlaps-library proposals LIB.npy [--alpha 10] [--epsilon 0.1] [--draws 9] [--near 20] [--noise 0]
+                           [--trials 2000] [--seed 0]
+        how many of the k - 1 library draws land among the chunks nearest the
+        VLA's, for each search.proposal_sampling (the VLA chunk: a random library
+        chunk plus Gaussian noise of --noise, in the normalized space)
 
 SOURCES (repeatable):
     --episodes DIR         a vlaps-host output run with experiment.save_actions = true
@@ -46,6 +51,7 @@ fn main() -> ExitCode {
         Some("build") => build(&args[1..]),
         Some("inspect") => inspect(&args[1..]),
         Some("bench") => bench(&args[1..]),
+        Some("proposals") => proposals(&args[1..]),
         Some("-h" | "--help") | None => {
             println!("{USAGE}");
             Ok(())
@@ -186,6 +192,32 @@ fn build(args: &[String]) -> Result<()> {
         report.clustering.seconds,
         report.peak_memory_mib.unwrap_or(f64::NAN)
     );
+    Ok(())
+}
+
+fn proposals(args: &[String]) -> Result<()> {
+    use vlaps_search::rng::Rng;
+    use vlaps_search::sampling;
+    let flags = Flags::parse(args, &["--alpha", "--epsilon", "--draws", "--near", "--noise", "--trials", "--seed"])?;
+    let [path] = &flags.positional[..] else { bail!("proposals takes one library file\n\n{USAGE}") };
+    let library = ChunkLibrary::load(Path::new(path), None).map_err(anyhow::Error::msg)?;
+    let (alpha, epsilon, noise) = (flags.number("--alpha", 10.0)?, flags.number("--epsilon", 0.1)?, flags.number("--noise", 0.0)?);
+    let (draws, near, trials) = (flags.number("--draws", 9usize)?, flags.number("--near", 20usize)?, flags.number("--trials", 2000usize)?);
+    let mut rng = Rng::new(flags.number("--seed", 0u64)?);
+    let (mut mixture, mut reference) = (0usize, 0usize);
+    for _ in 0..trials {
+        let vla: Vec<f32> = library.normalized_chunk(rng.below(library.len())).iter().map(|&x| x + (noise * rng.normal()) as f32).collect();
+        let distances: Vec<f64> = (0..library.len()).map(|i| vlaps_distances::euclidean(&vla, library.normalized_chunk(i))).collect();
+        let mut order: Vec<usize> = (0..library.len()).collect();
+        order.sort_by(|&x, &y| distances[x].total_cmp(&distances[y]));
+        let mut nearest = vec![false; library.len()];
+        order.iter().take(near).for_each(|&i| nearest[i] = true);
+        let log_beta = sampling::log_epsilon_softmax(&distances, alpha, epsilon);
+        mixture += sampling::sample_without_replacement(&log_beta, draws, &mut rng).iter().filter(|&&i| nearest[i]).count();
+        reference += sampling::sample_coin_then_softmax(&distances, alpha, epsilon, draws, &mut rng).iter().filter(|&&i| nearest[i]).count();
+    }
+    println!("{path}: {} chunks; alpha {alpha}, epsilon {epsilon}, {draws} draws, VLA chunk = a library chunk + noise {noise}, {trials} trials", library.len());
+    println!("mean draws among the {near} nearest chunks: mixture {:.2}, reference {:.2}", mixture as f64 / trials as f64, reference as f64 / trials as f64);
     Ok(())
 }
 

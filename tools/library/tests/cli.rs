@@ -110,3 +110,20 @@ fn bad_input_is_a_clear_error() {
         assert!(stderr.contains(needle), "{args:?}: missing {needle:?} in {stderr}");
     }
 }
+
+#[test]
+fn the_reference_sampler_draws_more_near_the_vla_chunk_than_the_mixture() {
+    let library = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/libero/library.npy");
+    let (code, stdout, stderr) = run(&["proposals", library.to_str().unwrap(), "--trials", "300"]);
+    assert_eq!(code, 0, "{stderr}");
+    let line = stdout.lines().find(|l| l.starts_with("mean draws among the 20 nearest")).expect(&stdout);
+    let mean = |name: &str| -> f64 { line.split(&format!("{name} ")).nth(1).unwrap().split(',').next().unwrap().parse().unwrap() };
+    let (mixture, reference) = (mean("mixture"), mean("reference"));
+    // Of 9 draws, the reference lands ~0.9 x 9 near the VLA chunk (every tails
+    // draw, alpha 10 being sharp); successive sampling of the mixture far fewer.
+    assert!(reference > 6.5 && reference <= 9.0, "{line}");
+    assert!(mixture < reference - 2.0, "{line}");
+    let (code, _, stderr) = run(&["proposals", library.to_str().unwrap(), "--alpha", "ten"]);
+    assert_eq!(code, 2);
+    assert!(stderr.contains("--alpha"), "{stderr}");
+}
