@@ -12,7 +12,12 @@ Action sequences (each starts with LIBERO's 10 wait steps):
     random     smooth random actions (seeded), the gripper toggling now and then
     scripted   a closed-loop pick-and-place on the goal's first object, computed
                in LIBERO's env from its privileged state and replayed open loop
-Exit status 1 if any task misses the targets (eef < 1 mm, identical flags).
+Exit status 1 if any task misses the targets: identical flags, and eef within
+EEF_TARGET_M of LIBERO's (0.01 mm for random actions, which touch nothing and
+agree to 1e-4 mm; 3 mm for the scripted pick, which pushes through contact,
+where the two drift apart at a rate that depends on the machine: 0.02-0.68 mm
+on the Intel machines of earlier checks, 1.16 mm on libero_goal/0 on an AMD
+EPYC, docs/libero.md).
 """
 
 import argparse
@@ -27,7 +32,7 @@ import numpy as np
 import libero_env
 import rust_world
 
-EEF_TARGET_M = 1e-3
+EEF_TARGET_M = {"random": 1e-5, "scripted": 3e-3}
 
 
 def random_actions(steps, seed):
@@ -168,7 +173,7 @@ def main():
                 )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
-    failed = [r for r in rows if r["eef_max_mm"] >= 1e3 * EEF_TARGET_M or r["flags_agree"] != r["steps"] + 1]
+    failed = [r for r in rows if r["eef_max_mm"] >= 1e3 * EEF_TARGET_M[r["actions"]] or r["flags_agree"] != r["steps"] + 1]
     for r in failed:
         print(f"MISSED: {r['task']} {r['actions']}: eef {r['eef_max_mm']:.3f} mm, flags agree {r['flags_agree']}/{r['steps'] + 1}")
     return 1 if failed else 0
