@@ -7,6 +7,7 @@ mod record;
 mod records;
 mod replay;
 mod run;
+mod video;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -20,8 +21,9 @@ USAGE:
     vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet] [--allow-changed-plugins]
     vlaps-host check --config FILE [--set KEY=VALUE]...
     vlaps-host record --config FILE --out DEMOS.hdf5 [--cameras A,B] [--all] [--set KEY=VALUE]...
-    vlaps-host replay --config FILE --actions A.npy --out TRACE.jsonl [--task NAME] [--init-state N]
+    vlaps-host replay --config FILE --actions A.npy --out TRACE.jsonl [--task NAME] [--init-state N] [--video OUT.mp4]
                       [--cameras A,B] [--images DIR] [--set KEY=VALUE]...
+    vlaps-host report RUN_DIR... [--out DIR]
 
 COMMANDS:
     run      run every episode of the experiment (the default)
@@ -30,6 +32,9 @@ COMMANDS:
              episodes as robomimic-style HDF5 demonstrations
     replay   step the world model (no VLA needed) through the actions of a .npy file
              and write what it observes after each step, with timings, as JSON lines
+    report   one self-contained HTML page with figures (SVG beside it) from run
+             directories; several runs (checkpoints, say) side by side. --out
+             defaults to RUN_DIR/report for one run, else report/
 
 OPTIONS:
     --config FILE      the experiment (TOML)
@@ -43,6 +48,7 @@ OPTIONS:
     --task NAME        (replay) default: experiment.tasks' first, else the world's first
     --init-state N     (replay) default 0
     --images DIR       (replay) write every rendered image as DIR/<step>_<camera>.npy (H, W, 3)
+    --video OUT.mp4    (replay) film it (experiment.video_camera, else --cameras' first, else the world's first)
     --all              (record) keep failed episodes too
     --quiet            no progress output
     --allow-changed-plugins
@@ -70,6 +76,7 @@ enum Command {
     Check,
     Record,
     Replay,
+    Report,
 }
 
 #[derive(Debug, Default)]
@@ -79,6 +86,7 @@ struct Args {
     all: bool,
     actions: Option<PathBuf>,
     images: Option<PathBuf>,
+    video: Option<PathBuf>,
     task: Option<String>,
     init_state: u32,
     config: Option<PathBuf>,
@@ -86,6 +94,8 @@ struct Args {
     overrides: Vec<String>,
     quiet: bool,
     allow_changed_plugins: bool,
+    /// (report) the run directories.
+    runs: Vec<PathBuf>,
 }
 
 enum Parsed {
@@ -103,8 +113,10 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             "check" if first => args.command = Command::Check,
             "record" if first => args.command = Command::Record,
             "replay" if first => args.command = Command::Replay,
+            "report" if first => args.command = Command::Report,
             "--actions" => args.actions = Some(PathBuf::from(value("--actions")?)),
             "--images" => args.images = Some(PathBuf::from(value("--images")?)),
+            "--video" => args.video = Some(PathBuf::from(value("--video")?)),
             "--task" => args.task = Some(value("--task")?),
             "--init-state" => {
                 let text = value("--init-state")?;
@@ -122,11 +134,30 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             "-V" | "--version" => return Ok(Parsed::Exit(concat!(
                 "vlaps-host ", env!("CARGO_PKG_VERSION"), " (git ", env!("VLAPS_GIT_REVISION"), ")"
             ))),
+            run if args.command == Command::Report && !run.starts_with('-') => args.runs.push(PathBuf::from(run)),
             other => bail!("unexpected argument `{other}`\n\n{USAGE}"),
         }
         first = false;
     }
     Ok(Parsed::Run(args))
+}
+
+fn report(dirs: &[PathBuf], out: Option<PathBuf>) -> Result<(), Failure> {
+    if dirs.is_empty() {
+        return Err(bad_input(anyhow::anyhow!("report needs at least one run directory\n\n{USAGE}")));
+    }
+    let summarize = |episodes: &[serde_json::Value], swept: bool| -> Result<serde_json::Value> {
+        let records = episodes
+            .iter()
+            .map(|e| serde_json::from_value::<records::EpisodeRecord>(e.clone()).context("an episode record this host cannot read"))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(serde_json::to_value(records::summarize(&records, swept))?)
+    };
+    let runs = vlaps_report::Run::load_all(dirs, &summarize).map_err(bad_input)?;
+    let out = out.unwrap_or_else(|| if let [one] = dirs { one.join("report") } else { PathBuf::from("report") });
+    let written = vlaps_report::write(&runs, &out).map_err(|error| Failure { code: 1, error })?;
+    println!("{} ({} figures)", written.page.display(), written.figures.len());
+    Ok(())
 }
 
 /// Exit codes: see USAGE.
@@ -161,6 +192,9 @@ fn bad_input(error: impl Into<anyhow::Error>) -> Failure {
 }
 
 fn execute(args: Args) -> Result<(), Failure> {
+    if args.command == Command::Report {
+        return report(&args.runs, args.out);
+    }
     let config_path = args.config.ok_or_else(|| bad_input(anyhow::anyhow!("--config FILE is required\n\n{USAGE}")))?;
     let experiment = vlaps_config::load(&config_path, &args.overrides).map_err(bad_input)?;
     if args.command == Command::Replay {
@@ -172,6 +206,7 @@ fn execute(args: Args) -> Result<(), Failure> {
             out: args.out.ok_or_else(usage)?,
             cameras: args.cameras,
             images: args.images,
+            video: args.video,
         };
         let summary = replay::replay(&experiment.variants[0].config, &options).map_err(|e| match e {
             replay::ReplayError::Input(error) => bad_input(error),

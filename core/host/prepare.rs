@@ -4,12 +4,13 @@
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
-use vlaps_config::{ExperimentConfig, InitStates, Variant};
+use vlaps_config::{ExperimentConfig, InitStates, Variant, Videos};
 use vlaps_plugin_api::{ChunkDistance, ChunkShape, PluginKind, SelectionRule, TaskInfo, Vla, WorldInfo, WorldModel};
 use vlaps_search::{ChunkLibrary, Mode};
 
 use crate::boundary::CallWatch;
 use crate::plugins::{self, LoadedPlugin, PluginRecord};
+use crate::video;
 
 /// One variant, ready to run.
 pub struct Prepared {
@@ -132,6 +133,21 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
                 if offered.is_empty() { "no cameras".to_string() } else { offered.join(", ") }
             );
         }
+    }
+    if config.videos != Videos::None {
+        let camera = match &config.video_camera {
+            Some(name) if info.cameras.iter().any(|c| &c.name == name) => name.clone(),
+            Some(name) => bail!(
+                "experiment.video_camera = \"{name}\": the world episodes execute in ({}) renders no such camera (it offers: {})",
+                executing.record.name,
+                info.cameras.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", ")
+            ),
+            None => info.cameras.first().map(|c| c.name.clone()).with_context(|| {
+                format!("experiment.videos: the world episodes execute in ({}) renders no camera to film", executing.record.name)
+            })?,
+        };
+        video::check_encoder().context("experiment.videos")?;
+        prepared.config.episode.video_camera = Some(camera);
     }
     if config.search.chunk_steps > spec.chunk_len {
         bail!(

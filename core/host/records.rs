@@ -22,6 +22,12 @@ pub struct EpisodeRecord {
     /// The executed actions, `(steps, action_dim)` `.npy`, relative to the output directory.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub actions_file: Option<String>,
+    /// The decisions' trees (`search.dump_trees`), one JSON file each, relative to the output directory.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tree_files: Vec<String>,
+    /// The executed episode's video (`experiment.videos`), relative to the output directory.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub video_file: Option<String>,
     /// The plugin error that ended the episode (`experiment.on_episode_error =
     /// "continue"`); such an episode is no result: rates leave it out and a
     /// resumed run tries it again.
@@ -297,6 +303,8 @@ mod tests {
             seed: 0,
             reused: false,
             actions_file: None,
+            tree_files: Vec::new(),
+            video_file: None,
             error: None,
             outcome: EpisodeOutcome {
                 success,

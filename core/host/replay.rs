@@ -10,11 +10,12 @@ use std::time::Instant;
 
 use anyhow::{anyhow, bail, Context, Result};
 use vlaps_config::ExperimentConfig;
-use vlaps_plugin_api::{PluginKind, WorldModel};
+use vlaps_plugin_api::{Image, PluginKind, WorldModel};
 
 use crate::boundary::CallWatch;
 use crate::plugins;
 use crate::prepare::find_task;
+use crate::video;
 
 pub struct ReplayOptions {
     pub task: Option<String>,
@@ -24,6 +25,8 @@ pub struct ReplayOptions {
     pub cameras: Vec<String>,
     /// Where to write each rendered image as `<step>_<camera>.npy`, (H, W, 3).
     pub images: Option<PathBuf>,
+    /// Where to write the replay's video, one frame per step (`--video`).
+    pub video: Option<PathBuf>,
 }
 
 /// Why a replay stopped: bad input (nothing was stepped), or a failure while stepping.
@@ -49,14 +52,21 @@ fn line(step: usize, success: bool, observation: &vlaps_plugin_api::Observation,
 }
 
 pub fn replay(config: &ExperimentConfig, options: &ReplayOptions) -> Result<ReplaySummary, ReplayError> {
-    let (mut world, actions, dim) = prepare(config, options).map_err(ReplayError::Input)?;
-    run(&mut world, &actions, dim, options).map_err(ReplayError::Run)
+    let (mut world, actions, dim, filmed) = prepare(config, options).map_err(ReplayError::Input)?;
+    let mut frames = Vec::new();
+    let summary = run(&mut world, &actions, dim, options, filmed.as_deref().map(|camera| (camera, &mut frames))).map_err(ReplayError::Run)?;
+    if let Some(path) = &options.video {
+        video::write_mp4(path, &frames, config.video_fps).map_err(ReplayError::Run)?;
+    }
+    Ok(summary)
 }
 
 type World = Box<dyn WorldModel>;
 
-/// The world reset to the initial state, and the actions, checked before anything is stepped.
-fn prepare(config: &ExperimentConfig, options: &ReplayOptions) -> Result<(World, Vec<f32>, usize)> {
+/// The world reset to the initial state, the actions, and with `--video` the
+/// camera filmed (experiment.video_camera, else --cameras' first, else the
+/// world's first), checked before anything is stepped.
+fn prepare(config: &ExperimentConfig, options: &ReplayOptions) -> Result<(World, Vec<f32>, usize, Option<String>)> {
     let loaded = plugins::load("world", &config.world, PluginKind::WorldModel)?;
     let mut world = loaded.world(&std::sync::Arc::new(CallWatch::default()))?;
     let info = world.info()?;
@@ -74,19 +84,37 @@ fn prepare(config: &ExperimentConfig, options: &ReplayOptions) -> Result<(World,
     if let Some(dir) = &options.images {
         std::fs::create_dir_all(dir).with_context(|| format!("--images: creating {}", dir.display()))?;
     }
+    let filmed = match &options.video {
+        None => None,
+        Some(_) => {
+            video::check_encoder().context("--video")?;
+            let camera = config.video_camera.clone().or_else(|| options.cameras.first().cloned()).or_else(|| info.cameras.first().map(|c| c.name.clone()));
+            match camera {
+                Some(c) if info.cameras.iter().any(|w| w.name == c) => Some(c),
+                Some(c) => bail!("--video: the world renders no camera \"{c}\" (it offers: {})", info.cameras.iter().map(|w| w.name.as_str()).collect::<Vec<_>>().join(", ")),
+                None => bail!("--video: the world renders no camera"),
+            }
+        }
+    };
     world.reset(task as u32, options.init_state).map_err(|e| anyhow!("--init-state {}: {e:#}", options.init_state))?;
-    Ok((world, actions, dim))
+    Ok((world, actions, dim, filmed))
 }
 
-/// Steps the world, already reset to the initial state, through `actions`.
-fn run(world: &mut World, actions: &[f32], dim: usize, options: &ReplayOptions) -> Result<ReplaySummary> {
-
+/// Steps the world, already reset to the initial state, through `actions`;
+/// `filmed` keeps a camera's frame of every observation.
+fn run(world: &mut World, actions: &[f32], dim: usize, options: &ReplayOptions, mut filmed: Option<(&str, &mut Vec<Image>)>) -> Result<ReplaySummary> {
+    let mut cameras = options.cameras.clone();
+    if let Some((camera, _)) = &filmed {
+        if !cameras.iter().any(|c| c == camera) {
+            cameras.push(camera.to_string());
+        }
+    }
     let file = std::fs::File::create(&options.out).with_context(|| format!("creating {}", options.out.display()))?;
     let mut out = std::io::BufWriter::new(file);
     let mut summary = ReplaySummary::default();
-    let observe = |world: &mut World, step: usize| {
+    let mut observe = |world: &mut World, step: usize| {
         let start = Instant::now();
-        let observation = world.observe(&options.cameras).context("observe")?;
+        let mut observation = world.observe(&cameras).context("observe")?;
         let seconds = start.elapsed().as_secs_f64();
         if let Some(dir) = &options.images {
             for image in observation.images.iter() {
@@ -95,6 +123,10 @@ fn run(world: &mut World, actions: &[f32], dim: usize, options: &ReplayOptions) 
                 let shape = [image.height as usize, image.width as usize, 3];
                 vlaps_npy::write(&path, &shape, &pixels, vlaps_npy::Dtype::F32).map_err(|e| anyhow!("{}: {e}", path.display()))?;
             }
+        }
+        if let Some((camera, frames)) = filmed.as_mut() {
+            let at = observation.images.iter().position(|i| i.name == *camera).with_context(|| format!("observe returned no image of camera \"{camera}\""))?;
+            frames.push(if options.cameras.iter().any(|c| c == camera) { observation.images[at].clone() } else { observation.images.remove(at) });
         }
         Ok::<_, anyhow::Error>((observation, seconds))
     };

@@ -28,6 +28,7 @@ use crate::boundary::CallWatch;
 use crate::plugins::PluginRecord;
 use crate::prepare::{Instances, Prepared};
 use crate::records::{fingerprint, summarize, table, EpisodeRecord, Summary};
+use crate::video;
 
 /// Set by Ctrl-C or SIGTERM: no episode starts after it.
 pub static INTERRUPTED: AtomicBool = AtomicBool::new(false);
@@ -193,7 +194,9 @@ impl Shared {
             let mut record = to_record(&self.prepared, p, outcome.clone(), i > 0);
             record.error = error.clone();
             let action_dim = self.prepared[p.variant].chunk_shape.action_dim as usize;
-            let written = save_actions(&self.out_dir, &record, action_dim).and_then(|()| append(&mut sink.file, &record, &self.episodes_path));
+            let written = save_actions(&self.out_dir, &record, action_dim)
+                .and_then(|()| save_trees(&self.out_dir, &record))
+                .and_then(|()| append(&mut sink.file, &record, &self.episodes_path));
             if let Err(e) = written {
                 self.stop_at.fetch_min(job, Ordering::SeqCst);
                 sink.failures.entry(job).or_insert(e);
@@ -377,6 +380,7 @@ fn work(shared: &Shared, id: usize, watch: &Arc<CallWatch>) {
         // The plugins' own panics come back as errors; this catches one of the host's.
         let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_planned(&shared.prepared, p, &mut instances, watch)))
             .unwrap_or_else(|panic| Err(anyhow!("vlaps-host panicked: {}", vlaps_plugin_api::abi::panic_message(&*panic))))
+            .and_then(|outcome| film(shared, p, outcome))
             .map_err(|e| anyhow!("{}: {e:#}", describe(shared, job)));
         if result.is_err() {
             // The plugin objects may be in any state after an error or a panic.
@@ -467,6 +471,8 @@ fn run_planned(prepared: &[Prepared], p: &Planned, cache: &mut HashMap<usize, In
 fn to_record(prepared: &[Prepared], p: &Planned, outcome: EpisodeOutcome, reused: bool) -> EpisodeRecord {
     let variant = &prepared[p.variant];
     let actions_file = (variant.config.save_actions && !outcome.actions.is_empty()).then(|| format!("actions/{}.npy", p.fingerprint));
+    let video_file = video_file(variant, p, &outcome);
+    let tree_files = outcome.trees.iter().map(|t| format!("trees/{}/decision-{}.json", p.fingerprint, t.decision)).collect();
     EpisodeRecord {
         key: p.key.clone(),
         fingerprint: p.fingerprint.clone(),
@@ -477,6 +483,8 @@ fn to_record(prepared: &[Prepared], p: &Planned, outcome: EpisodeOutcome, reused
         seed: p.seed,
         reused,
         actions_file,
+        tree_files,
+        video_file,
         error: None,
         outcome,
     }
@@ -492,6 +500,37 @@ fn save_actions(out_dir: &Path, record: &EpisodeRecord, action_dim: usize) -> Re
     fs::create_dir_all(path.parent().expect("actions/ has a parent"))?;
     let values: Vec<f64> = record.outcome.actions.iter().map(|&x| x as f64).collect();
     vlaps_npy::write(&path, &[values.len() / action_dim, action_dim], &values, vlaps_npy::Dtype::F32)?;
+    Ok(())
+}
+
+/// Where an episode's video goes, if `experiment.videos` films it.
+fn video_file(variant: &Prepared, p: &Planned, outcome: &EpisodeOutcome) -> Option<String> {
+    let config = &variant.config;
+    (config.episode.video_camera.is_some() && config.videos.wants(outcome.success)).then(|| format!("videos/{}.mp4", p.fingerprint))
+}
+
+/// Encodes the episode's frames where `video_file` says (outside the sink's
+/// lock: encoding takes a while), and lets the frames go.
+fn film(shared: &Shared, p: &Planned, mut outcome: EpisodeOutcome) -> Result<EpisodeOutcome> {
+    let frames = std::mem::take(&mut outcome.frames);
+    let variant = &shared.prepared[p.variant];
+    if let Some(file) = video_file(variant, p, &outcome) {
+        video::write_mp4(&shared.out_dir.join(file), &frames, variant.config.video_fps)?;
+    }
+    Ok(outcome)
+}
+
+/// Writes an episode's dumped trees where its record says.
+fn save_trees(out_dir: &Path, record: &EpisodeRecord) -> Result<()> {
+    for (file, tree) in record.tree_files.iter().zip(&record.outcome.trees) {
+        let path = out_dir.join(file);
+        if path.exists() {
+            continue;
+        }
+        fs::create_dir_all(path.parent().expect("trees/ has a parent"))?;
+        let dump = json!({"episode": &record.key, "fingerprint": &record.fingerprint, "decision": tree.decision, "step": tree.step, "tree": &tree.tree});
+        fs::write(&path, serde_json::to_string(&dump)?).with_context(|| format!("{}: cannot write it", path.display()))?;
+    }
     Ok(())
 }
 

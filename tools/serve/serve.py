@@ -94,10 +94,11 @@ class TorchScriptPolicy:
             images.append(torch.from_numpy(np.ascontiguousarray(image)).permute(0, 3, 1, 2).contiguous())
         prompts = obs.get(self.prompt_key, [""] * len(state))
         prompts = [prompts] * len(state) if isinstance(prompts, str) else list(prompts)
-        with torch.no_grad():
-            # A copy in torch's own (64-byte aligned) memory, as the torchscript plugin's
-            # inputs are: msgpack leaves arrays wherever the frame put them, and MKL's
-            # kernels may round differently for differently aligned inputs on some CPUs.
+        # As the torchscript plugin calls it: the graph executor unoptimized (its
+        # optimizations depend on earlier calls' shapes and may round differently on some
+        # CPUs), the state in torch's own aligned memory (msgpack leaves arrays wherever
+        # the frame put them, and MKL's kernels may round differently for other alignments).
+        with torch.no_grad(), torch.jit.optimized_execution(False):
             out = self.module.forward(images, torch.tensor(state), prompts)
         if isinstance(out, dict):
             out = out["actions"]

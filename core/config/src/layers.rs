@@ -116,8 +116,10 @@ pub fn parse_override(assignment: &str) -> Result<(String, toml::Value), String>
         .split_once('=')
         .ok_or_else(|| format!("--set {assignment}: expected key=value, e.g. search.iterations=50"))?;
     let key = key.trim().to_string();
-    if key.is_empty() || key.split('.').any(str::is_empty) {
-        return Err(format!("--set {assignment}: `{key}` is not a dotted key like search.iterations"));
+    if key_parts(&key).is_none() {
+        return Err(format!(
+            "--set {assignment}: `{key}` is not a dotted key like search.iterations (quote a part with dots: sweep.\"search.iterations\")"
+        ));
     }
     let value = value.trim();
     let parsed = format!("v = {value}")
@@ -128,20 +130,45 @@ pub fn parse_override(assignment: &str) -> Result<(String, toml::Value), String>
     Ok((key, parsed))
 }
 
+/// The parts of a dotted key, TOML's way: `sweep."search.iterations"` is
+/// `sweep` and `search.iterations`. `None` for an empty part or an unclosed quote.
+fn key_parts(dotted: &str) -> Option<Vec<String>> {
+    let mut parts = Vec::new();
+    let mut rest = dotted;
+    loop {
+        let (part, after) = match rest.strip_prefix('"') {
+            Some(quoted) => {
+                let end = quoted.find('"')?;
+                (&quoted[..end], &quoted[end + 1..])
+            }
+            None => rest.split_at(rest.find('.').unwrap_or(rest.len())),
+        };
+        if part.is_empty() {
+            return None;
+        }
+        parts.push(part.to_string());
+        match after.strip_prefix('.') {
+            Some(next) => rest = next,
+            None if after.is_empty() => return Some(parts),
+            None => return None,
+        }
+    }
+}
+
 /// Sets `dotted` in `table`, creating tables on the way.
 fn set_dotted(table: &mut toml::Table, dotted: &str, value: toml::Value) -> Result<(), String> {
-    let mut parts: Vec<&str> = dotted.split('.').collect();
-    let last = parts.pop().expect("split yields at least one part");
+    let mut parts = key_parts(dotted).ok_or_else(|| format!("`{dotted}` is not a dotted key like search.iterations"))?;
+    let last = parts.pop().expect("a key has at least one part");
     let mut current = table;
     let mut walked = String::new();
     for part in parts {
-        walked = if walked.is_empty() { part.to_string() } else { format!("{walked}.{part}") };
+        walked = if walked.is_empty() { part.clone() } else { format!("{walked}.{part}") };
         current = match current.entry(part).or_insert_with(|| toml::Value::Table(toml::Table::new())) {
             toml::Value::Table(t) => t,
             _ => return Err(format!("cannot set `{dotted}`: `{walked}` is not a table")),
         };
     }
-    current.insert(last.to_string(), value);
+    current.insert(last, value);
     Ok(())
 }
 

@@ -72,6 +72,25 @@ pub enum OnEpisodeError {
     Continue,
 }
 
+/// Which executed episodes `experiment.videos` films.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Videos {
+    None,
+    Failures,
+    All,
+}
+
+impl Videos {
+    pub fn wants(self, success: bool) -> bool {
+        match self {
+            Videos::None => false,
+            Videos::Failures => !success,
+            Videos::All => true,
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct LibrarySpec {
     pub path: PathBuf,
@@ -99,6 +118,11 @@ pub struct ExperimentConfig {
     pub out: Option<PathBuf>,
     /// Write each episode's executed actions to `<out>/actions/` (for building libraries).
     pub save_actions: bool,
+    /// Film executed episodes to `<out>/videos/` (MP4, H.264, through ffmpeg).
+    pub videos: Videos,
+    /// The camera filmed; `None`: the real world's first camera.
+    pub video_camera: Option<String>,
+    pub video_fps: u32,
     #[serde(skip)]
     pub on_episode_error: OnEpisodeError,
     /// The search world; also the world episodes execute in unless `real_world` is given.

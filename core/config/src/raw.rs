@@ -33,6 +33,9 @@ pub struct RawExperiment {
     pub workers: Option<usize>,
     pub out: Option<String>,
     pub save_actions: Option<bool>,
+    pub videos: Option<String>,
+    pub video_camera: Option<String>,
+    pub video_fps: Option<u32>,
     pub on_episode_error: Option<String>,
 }
 
@@ -89,6 +92,7 @@ pub struct RawSearch {
     pub threads: Option<u32>,
     pub reuse_tree: Option<bool>,
     pub verify: Option<RawVerify>,
+    pub dump_trees: Option<String>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]

@@ -181,6 +181,15 @@ fn sweep_expands_a_grid_of_named_variants() {
     assert_eq!(last.search.candidates, 10);
     assert!(experiment.variants[3].resolved.get("sweep").is_none());
 
+    // The same sweep from the command line, its keys quoted as TOML quotes them.
+    let sets = ["sweep.\"distance.plugin\"=[\"euclidean\", \"dtw\"]".to_string(), "sweep.\"search.candidates\"=[5, 10]".into()];
+    let from_sets = load(&dir.file("plain.toml", MINIMAL), &sets).unwrap();
+    assert_eq!(from_sets.variants.iter().map(|v| v.name.as_str()).collect::<Vec<_>>(), names);
+    for bad in ["sweep.\"search.candidates=[5]", "sweep..x=[5]", "sweep.\"a\"b=[5]"] {
+        let err = load(&path, &[bad.to_string()]).unwrap_err();
+        assert!(err.message.contains("not a dotted key"), "{bad}: {err}");
+    }
+
     let path = dir.file("bad.toml", &format!("{MINIMAL}[sweep]\n\"search.candidates\" = [5, 0]\n"));
     let err = load(&path, &[]).unwrap_err();
     assert!(err.message.contains("sweep variant [search.candidates=0]"), "{err}");

@@ -5,11 +5,11 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use vlaps_plugin_api::Perturbation;
-use vlaps_search::{EpisodeSettings, Mode, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchSettings, VerifySettings};
+use vlaps_search::{EpisodeSettings, Mode, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchSettings, TreeDumps, VerifySettings};
 
 use crate::layers::{parent_dir, Layered};
 use crate::raw::{RawConfig, RawInitStates, RawPlugin};
-use crate::{ConfigError, ErrorKind, ExperimentConfig, InitStates, LibrarySpec, OnEpisodeError, PluginSpec, DEFAULT_PLUGIN_TIMEOUT};
+use crate::{ConfigError, ErrorKind, ExperimentConfig, InitStates, LibrarySpec, OnEpisodeError, PluginSpec, Videos, DEFAULT_PLUGIN_TIMEOUT};
 
 /// Collects every semantic problem, so one run of `check` reports them all.
 struct Problems(Vec<String>);
@@ -114,8 +114,16 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
         }
     };
 
-    let search = search_settings(raw.search.unwrap_or_default(), problems);
-    let episode = episode_settings(raw.episode.unwrap_or_default(), problems);
+    let mut raw_search = raw.search.unwrap_or_default();
+    let dump_trees = choice(
+        "search.dump_trees",
+        raw_search.dump_trees.take(),
+        TreeDumps::None,
+        &[("none", TreeDumps::None), ("first", TreeDumps::First), ("all", TreeDumps::All)],
+        problems,
+    );
+    let search = search_settings(raw_search, problems);
+    let episode = episode_settings(raw.episode.unwrap_or_default(), dump_trees, problems);
 
     Some(ExperimentConfig {
         name: experiment.name.unwrap_or(default_name),
@@ -126,6 +134,15 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
         workers,
         out: experiment.out.map(PathBuf::from),
         save_actions: experiment.save_actions.unwrap_or(false),
+        videos: choice(
+            "experiment.videos",
+            experiment.videos,
+            Videos::None,
+            &[("none", Videos::None), ("failures", Videos::Failures), ("all", Videos::All)],
+            problems,
+        ),
+        video_camera: experiment.video_camera,
+        video_fps: video_fps(experiment.video_fps, problems),
         on_episode_error: choice(
             "experiment.on_episode_error",
             experiment.on_episode_error,
@@ -264,7 +281,18 @@ fn verify_settings(raw: crate::raw::RawVerify, problems: &mut Problems) -> Verif
     VerifySettings { copies, min_successes, perturbation: p }
 }
 
-fn episode_settings(raw: crate::raw::RawEpisode, problems: &mut Problems) -> EpisodeSettings {
+/// LIBERO's control rate (20 Hz): one frame per executed action plays in real time.
+const DEFAULT_VIDEO_FPS: u32 = 20;
+
+fn video_fps(fps: Option<u32>, problems: &mut Problems) -> u32 {
+    let fps = fps.unwrap_or(DEFAULT_VIDEO_FPS);
+    problems.require((1..=240).contains(&fps), "experiment.video_fps", "a frame rate in 1..=240", fps);
+    fps
+}
+
+/// `dump_trees` is a search key kept with the episode's settings, as the
+/// episode loop decides which decisions dump their tree.
+fn episode_settings(raw: crate::raw::RawEpisode, dump_trees: TreeDumps, problems: &mut Problems) -> EpisodeSettings {
     let d = EpisodeSettings::default();
     let e = EpisodeSettings {
         max_steps: raw.max_steps.or(d.max_steps),
@@ -273,6 +301,9 @@ fn episode_settings(raw: crate::raw::RawEpisode, problems: &mut Problems) -> Epi
         replan_steps: raw.replan_steps.or(d.replan_steps),
         time_limit: seconds("episode.time_limit_s", raw.time_limit_s, d.time_limit, problems),
         vla_cache: raw.vla_cache.unwrap_or(d.vla_cache),
+        dump_trees,
+        // The host names the camera once it knows the world's (experiment.videos).
+        video_camera: None,
     };
     if let Some(m) = e.max_steps {
         problems.require(m >= 1, "episode.max_steps", "at least 1", m);

@@ -7,7 +7,7 @@ use vlaps_search::rng::Rng;
 
 /// Every section and its keys, plus misspellings that must be reported.
 const SECTIONS: &[(&str, &[&str])] = &[
-    ("experiment", &["name", "modes", "seeds", "tasks", "init_states", "workers", "out", "save_actions", "on_episode_error", "wokers"]),
+    ("experiment", &["name", "modes", "seeds", "tasks", "init_states", "workers", "out", "save_actions", "videos", "video_camera", "video_fps", "on_episode_error", "wokers"]),
     ("world", &["plugin", "config", "timeout_s", "plugn"]),
     ("real_world", &["plugin", "config", "timeout_s"]),
     ("vla", &["plugin", "config", "timeout_s"]),
@@ -19,7 +19,7 @@ const SECTIONS: &[(&str, &[&str])] = &[
         &[
             "iterations", "candidates", "max_depth", "max_rollout_steps", "chunk_steps", "expansions_per_iteration",
             "alpha_beta", "alpha_psi", "epsilon", "prior_epsilon", "include_vla_chunk", "proposal", "prior", "rollout",
-            "gamma", "stop_on_success", "temperature", "decision_time_s", "itrations", "verify",
+            "gamma", "stop_on_success", "temperature", "decision_time_s", "itrations", "verify", "dump_trees",
         ],
     ),
     ("episode", &["max_steps", "wait_steps", "wait_action", "replan_steps", "time_limit_s", "max_step"]),

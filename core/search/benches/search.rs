@@ -28,7 +28,7 @@ fn bench_search(c: &mut Criterion) {
                 let mut worlds = Worlds::new(vec![&mut world], Vec::new()).unwrap();
                 let mut policy = Policy::new(&mut vla, false).unwrap();
                 let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &distance, selection: &selection, library: &library };
-                search(parts, settings, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(1), None).unwrap()
+                search(parts, settings, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(1), None, false).unwrap()
             })
         });
     }

@@ -5,12 +5,12 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
-use vlaps_plugin_api::{ChunkDistance, EpisodeDefaults, SelectionRule, StepOutcome, Vla, WorldModel};
+use vlaps_plugin_api::{ChunkDistance, EpisodeDefaults, Image, SelectionRule, StepOutcome, Vla, WorldModel};
 
 use crate::components::{world_error, Policy, SearchError, Sim};
 use crate::library::ChunkLibrary;
 use crate::rng::Rng;
-use crate::search::{search, CarriedTree, SearchParts, SearchSettings};
+use crate::search::{search, CarriedTree, SearchParts, SearchSettings, TreeDump};
 use crate::worlds::Worlds;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -49,6 +49,45 @@ pub struct EpisodeSettings {
     /// no action, only the count of forward passes.
     #[serde(default = "yes", skip_serializing_if = "is_true")]
     pub vla_cache: bool,
+    /// Which decisions' trees the outcome keeps. It changes no result, so it is
+    /// not part of what is recorded (nor of the episodes' fingerprints).
+    #[serde(skip)]
+    pub dump_trees: TreeDumps,
+    /// The camera whose frames the outcome keeps, one after the settling and
+    /// one after every executed action (`experiment.videos`). The real world
+    /// then steps one action at a time, which changes no outcome.
+    #[serde(skip)]
+    pub video_camera: Option<String>,
+}
+
+/// `search.dump_trees`: which decisions of an episode keep their tree.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TreeDumps {
+    #[default]
+    None,
+    First,
+    All,
+}
+
+impl TreeDumps {
+    fn wants(self, decision: u32) -> bool {
+        match self {
+            TreeDumps::None => false,
+            TreeDumps::First => decision == 0,
+            TreeDumps::All => true,
+        }
+    }
+}
+
+/// One decision's tree, as `search.dump_trees` keeps it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DecisionTree {
+    /// The decision's index in the episode, from 0.
+    pub decision: u32,
+    /// Control steps executed before it.
+    pub step: u32,
+    pub tree: TreeDump,
 }
 
 fn yes() -> bool {
@@ -72,6 +111,8 @@ impl Default for EpisodeSettings {
             replan_steps: None,
             time_limit: Some(Duration::from_secs(600)),
             vla_cache: true,
+            dump_trees: TreeDumps::None,
+            video_camera: None,
         }
     }
 }
@@ -187,6 +228,12 @@ pub struct EpisodeOutcome {
     /// Every action executed on the real world after the wait steps, row-major.
     #[serde(skip)]
     pub actions: Vec<f32>,
+    /// The trees `search.dump_trees` asked for.
+    #[serde(skip)]
+    pub trees: Vec<DecisionTree>,
+    /// The real world's frames from `video_camera`.
+    #[serde(skip)]
+    pub frames: Vec<Image>,
 }
 
 /// An episode's wall time by where it was spent, in seconds.
@@ -276,7 +323,11 @@ pub fn run_episode(
 
     let limits = settings.limits(&real.task_defaults(task)?, a);
     result.limits = limits.clone();
-    if let Some(outcome) = settle(&mut real, &limits)? {
+    let settled = settle(&mut real, &limits)?;
+    if let Some(camera) = &settings.video_camera {
+        result.frames.push(frame(&mut real, camera)?);
+    }
+    if let Some(outcome) = settled {
         result.failure = outcome.failure;
         result.success = outcome.success;
         result.wall_time_s = start.elapsed().as_secs_f64();
@@ -313,8 +364,12 @@ pub fn run_episode(
                     None => real.save()?,
                 };
                 let parts = SearchParts { worlds, policy: &mut policy, distance, selection, library };
-                let decision = search(parts, search_settings, root, carried.take(), &mut rng, deadline)?;
+                let dump = settings.dump_trees.wants(result.decisions);
+                let decision = search(parts, search_settings, root, carried.take(), &mut rng, deadline, dump)?;
                 carried = decision.carry;
+                if let Some(tree) = decision.tree {
+                    result.trees.push(DecisionTree { decision: result.decisions, step: result.steps, tree });
+                }
                 result.search_time_s += decision.stats.elapsed_s;
                 result.reused_visits += decision.stats.reused_visits as u64;
                 result.reuse_rejected += decision.stats.reuse_rejected as u32;
@@ -343,7 +398,10 @@ pub fn run_episode(
             }
             None => None,
         };
-        let outcome = real.step(&plan)?;
+        let outcome = match &settings.video_camera {
+            Some(camera) => step_filmed(&mut real, &plan, camera, &mut result.frames)?,
+            None => real.step(&plan)?,
+        };
         if let Some(predicted) = predicted {
             if predicted.success {
                 result.model_success = Some(true);
@@ -466,6 +524,34 @@ fn sync(real: &mut Sim<'_>, model: &mut Sim<'_>) -> Result<Vec<u8>, SearchError>
 }
 
 /// The wait steps; the outcome if the episode ended during them.
+/// One frame of `camera` from the world's current state.
+fn frame(real: &mut Sim<'_>, camera: &str) -> Result<Image, SearchError> {
+    let observation = real.observe(&[camera.to_string()])?;
+    observation.images.into_iter().find(|i| i.name == camera).ok_or_else(|| {
+        SearchError::World(format!("asked to observe camera \"{camera}\" for the episode's video, it returned no such image"))
+    })
+}
+
+/// `plan` one action at a time, with a frame after each; the outcome is the
+/// one stepping the whole plan at once gives.
+fn step_filmed(real: &mut Sim<'_>, plan: &[f32], camera: &str, frames: &mut Vec<Image>) -> Result<StepOutcome, SearchError> {
+    let mut total = StepOutcome { reward: 0.0, success: false, terminal: false, steps_executed: 0, failure: None };
+    for action in plan.chunks(real.action_dim) {
+        let outcome = real.step(action)?;
+        total.reward += outcome.reward;
+        total.steps_executed += outcome.steps_executed;
+        (total.success, total.terminal, total.failure) = (outcome.success, outcome.terminal, outcome.failure);
+        if outcome.steps_executed == 0 {
+            break;
+        }
+        frames.push(frame(real, camera)?);
+        if total.terminal {
+            break;
+        }
+    }
+    Ok(total)
+}
+
 fn settle(real: &mut Sim<'_>, limits: &EpisodeLimits) -> Result<Option<StepOutcome>, SearchError> {
     if limits.wait_steps == 0 {
         return Ok(None);

@@ -16,9 +16,10 @@ mod worlds;
 
 pub use components::{Policy, SearchError, Sim};
 pub use episode::{
-    record_episode, run_episode, EpisodeLimits, EpisodeOutcome, EpisodeParts, EpisodeSettings, Mode, ModelWorld, Recording, TimeProfile,
+    record_episode, run_episode, DecisionTree, EpisodeLimits, EpisodeOutcome, EpisodeParts, EpisodeSettings, Mode, ModelWorld, Recording,
+    TimeProfile, TreeDumps,
     DEFAULT_MAX_STEPS,
 };
 pub use library::{ChunkLibrary, Normalization};
-pub use search::{search, CarriedTree, Decision, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchParts, SearchSettings, SearchStats, VerifySettings};
+pub use search::{search, CarriedTree, Decision, DumpedNode, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchParts, SearchSettings, SearchStats, TreeDump, VerifySettings};
 pub use worlds::{WorldJob, WorldResult, Worlds};

@@ -195,6 +195,49 @@ pub struct Decision {
     pub stats: SearchStats,
     /// With `reuse_tree`, the subtree below the executed chunk, for the next decision.
     pub carry: Option<CarriedTree>,
+    /// The tree as the search left it, when `search` was asked for it.
+    pub tree: Option<TreeDump>,
+}
+
+/// A decision's tree, for people to look at (`search.dump_trees`): every node
+/// made, numbered as the search made them, the root first.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TreeDump {
+    pub nodes: Vec<DumpedNode>,
+    /// Node ids from the root to the node whose edge or rollout reached the
+    /// executed simulated success; `None` when the search found none.
+    pub solution: Option<Vec<usize>>,
+    /// The root and the child whose chunk is executed without a solution.
+    pub executed: Option<Vec<usize>>,
+    /// The VLA's chunk at the root, row-major.
+    pub root_vla_chunk: Vec<f32>,
+    /// The columns of every row-major action list here.
+    pub action_dim: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DumpedNode {
+    pub id: usize,
+    pub parent: Option<usize>,
+    /// Its index among the parent's candidates.
+    pub candidate: Option<usize>,
+    pub depth: u32,
+    /// The edge's prior psi among the parent's candidates (1 for the root).
+    pub prior: f64,
+    /// The edge chunk's distance rho to the parent's VLA chunk (0 for the root
+    /// and for the VLA's own chunk).
+    pub distance: f64,
+    pub visits: u32,
+    pub value_sum: f64,
+    /// The return of the rollout from here (0 for terminal nodes).
+    pub rollout_value: f64,
+    pub terminal: bool,
+    /// Its edge or its rollout reached a simulated success (accepted or not by `search.verify`).
+    pub success: bool,
+    /// The actions executed on the edge into it, row-major.
+    pub edge_actions: Vec<f32>,
+    /// Its candidates that have no node yet.
+    pub unexpanded: usize,
 }
 
 /// The subtree under the executed root chunk. The next search starts from it
@@ -221,6 +264,8 @@ struct Candidate {
     /// In the world's action space.
     actions: Vec<f32>,
     prior: f64,
+    /// rho to the node's VLA chunk.
+    distance: f64,
     child: Option<usize>,
 }
 
@@ -234,6 +279,8 @@ struct Node {
     /// Actions executed on the edge into this node.
     edge_steps: u32,
     terminal: bool,
+    /// Its edge or its rollout reached a simulated success.
+    reached_success: bool,
     /// Return of the rollout from this node (0 for terminal nodes).
     leaf_value: f64,
     visits: u32,
@@ -260,6 +307,7 @@ impl Node {
             edge_reward: 0.0,
             edge_steps: 0,
             terminal: false,
+            reached_success: false,
             leaf_value: 0.0,
             visits: 0,
             virtual_visits: 0,
@@ -273,7 +321,7 @@ impl Node {
 }
 
 /// Runs one search from `root_state`, starting from `carried` if it is given
-/// and its root state is `root_state`.
+/// and its root state is `root_state`; with `dump_tree`, the decision holds the tree.
 pub fn search(
     parts: SearchParts<'_, '_>,
     settings: &SearchSettings,
@@ -281,6 +329,7 @@ pub fn search(
     carried: Option<CarriedTree>,
     rng: &mut Rng,
     deadline: Option<Instant>,
+    dump_tree: bool,
 ) -> Result<Decision, SearchError> {
     let start = Instant::now();
     let decision_deadline = match (settings.decision_time.map(|t| start + t), deadline) {
@@ -290,7 +339,7 @@ pub fn search(
     let (sim_steps_before, vla_calls_before) = (parts.worlds.steps(), parts.policy.calls);
     parts.worlds.forget();
     let instruction = parts.worlds.instruction()?;
-    let mut tree = Tree { parts, settings, rng, nodes: Vec::new(), solution: None, deadline: decision_deadline, verification: SearchStats::default() };
+    let mut tree = Tree::new(parts, settings, rng, decision_deadline);
     let mut stats = SearchStats::default();
     match carried {
         Some(carried) if carried.nodes[0].state == root_state => {
@@ -319,16 +368,17 @@ pub fn search(
     stats.plans_verified = tree.verification.plans_verified;
     stats.plans_refused = tree.verification.plans_refused;
     stats.verify_steps = tree.verification.verify_steps;
-    let (actions, solved, carry) = match tree.solution.take() {
-        Some(plan) => (plan, true, None),
+    let (actions, solved, carry, chosen) = match tree.solution.take() {
+        Some(plan) => (plan, true, None, None),
         None => {
             let chosen = tree.root_choice();
             let actions = tree.root_actions(chosen);
             let carry = chosen.filter(|_| settings.reuse_tree).and_then(|i| tree.subtree(i));
-            (actions, false, carry)
+            (actions, false, carry, chosen)
         }
     };
-    Ok(Decision { actions, solved, stats, carry })
+    let tree = dump_tree.then(|| tree.dump(chosen));
+    Ok(Decision { actions, solved, stats, carry, tree })
 }
 
 /// What one selection down the tree found.
@@ -371,12 +421,18 @@ struct Tree<'p, 'a, 'b> {
     nodes: Vec<Node>,
     /// The shortest simulated plan to success found so far.
     solution: Option<Vec<f32>>,
+    /// The node whose edge or rollout reached it.
+    solution_node: Option<usize>,
     deadline: Option<Instant>,
     /// `plans_verified`, `plans_refused` and `verify_steps` so far.
     verification: SearchStats,
 }
 
-impl Tree<'_, '_, '_> {
+impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
+    fn new(parts: SearchParts<'a, 'b>, settings: &'p SearchSettings, rng: &'p mut Rng, deadline: Option<Instant>) -> Self {
+        Tree { parts, settings, rng, nodes: Vec::new(), solution: None, solution_node: None, deadline, verification: SearchStats::default() }
+    }
+
     fn out_of_time(&self) -> bool {
         self.deadline.is_some_and(|d| Instant::now() >= d)
     }
@@ -450,7 +506,8 @@ impl Tree<'_, '_, '_> {
         node.candidates = chunks
             .into_iter()
             .zip(prior)
-            .map(|(actions, prior)| Candidate { actions, prior, child: None })
+            .zip(candidate_distances)
+            .map(|((actions, prior), distance)| Candidate { actions, prior, distance, child: None })
             .collect();
         node.expansion_order = order;
         node.expanded = 0;
@@ -567,7 +624,7 @@ impl Tree<'_, '_, '_> {
             self.nodes.push(node);
             self.nodes[parent].candidates[candidate].child = Some(id);
             if result.outcome.success {
-                self.offer_solution(self.plan_to(id))?;
+                self.offer_solution(id, self.plan_to(id))?;
             }
             observations.extend(result.observation.filter(|_| !self.nodes[id].terminal));
             children.push(NewChild { id, slot, rollout: None });
@@ -653,7 +710,7 @@ impl Tree<'_, '_, '_> {
                 if outcome.success {
                     let mut plan = self.plan_to(id);
                     plan.extend_from_slice(&rollout.executed);
-                    self.offer_solution(plan)?;
+                    self.offer_solution(id, plan)?;
                 }
                 if ended {
                     rollout.finished = true;
@@ -700,9 +757,11 @@ impl Tree<'_, '_, '_> {
         edges.into_iter().rev().flatten().copied().collect()
     }
 
-    /// Takes `plan` (from the root) as the solution if it is the shortest so
-    /// far and, with `search.verify`, holds on enough perturbed copies.
-    fn offer_solution(&mut self, plan: Vec<f32>) -> Result<(), SearchError> {
+    /// Takes `plan` (from the root, reaching success on `node`'s edge or in its
+    /// rollout) as the solution if it is the shortest so far and, with
+    /// `search.verify`, holds on enough perturbed copies.
+    fn offer_solution(&mut self, node: usize, plan: Vec<f32>) -> Result<(), SearchError> {
+        self.nodes[node].reached_success = true;
         if self.solution.as_ref().is_some_and(|best| plan.len() >= best.len()) {
             return Ok(());
         }
@@ -717,7 +776,54 @@ impl Tree<'_, '_, '_> {
             }
         }
         self.solution = Some(plan);
+        self.solution_node = Some(node);
         Ok(())
+    }
+
+    /// The root-to-`id` node ids.
+    fn path_to(&self, id: usize) -> Vec<usize> {
+        let mut path = vec![id];
+        while let Some((parent, _)) = self.nodes[path[path.len() - 1]].parent {
+            path.push(parent);
+        }
+        path.reverse();
+        path
+    }
+
+    /// The tree for `search.dump_trees`; `chosen` is the root candidate executed without a solution.
+    fn dump(&self, chosen: Option<usize>) -> TreeDump {
+        let a = self.action_dim();
+        let nodes = self
+            .nodes
+            .iter()
+            .enumerate()
+            .map(|(id, node)| {
+                let edge = node.parent.map(|(p, c)| &self.nodes[p].candidates[c]);
+                DumpedNode {
+                    id,
+                    parent: node.parent.map(|(p, _)| p),
+                    candidate: node.parent.map(|(_, c)| c),
+                    depth: node.depth,
+                    prior: edge.map_or(1.0, |e| e.prior),
+                    distance: edge.map_or(0.0, |e| e.distance),
+                    visits: node.visits,
+                    value_sum: node.value_sum,
+                    rollout_value: node.leaf_value,
+                    terminal: node.terminal,
+                    success: node.reached_success,
+                    edge_actions: edge.map_or(Vec::new(), |e| e.actions[..node.edge_steps as usize * a].to_vec()),
+                    unexpanded: node.candidates.iter().filter(|c| c.child.is_none()).count(),
+                }
+            })
+            .collect();
+        let executed = chosen.and_then(|c| self.nodes[0].candidates[c].child).map(|child| vec![0, child]);
+        TreeDump {
+            nodes,
+            solution: self.solution_node.map(|n| self.path_to(n)),
+            executed,
+            root_vla_chunk: self.nodes[0].vla_chunk.clone(),
+            action_dim: a,
+        }
     }
 
     /// The root candidate to execute without a solution, by visit counts with
@@ -849,7 +955,7 @@ mod tests {
         let mut policy = Policy::new(&mut f.vla, false).unwrap();
         let mut rng = Rng::new(9);
         let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
-        let mut tree = Tree { parts, settings, rng: &mut rng, nodes: Vec::new(), solution: None, deadline: None, verification: SearchStats::default() };
+        let mut tree = Tree::new(parts, settings, &mut rng, None);
         tree.nodes.push(Node::new(0.0f64.to_le_bytes().to_vec(), 0, None));
         tree.set_candidates(0, vec![0.3, 0.3]).unwrap();
         for _ in 0..iterations {
@@ -957,13 +1063,17 @@ mod tests {
         });
     }
 
-    #[test]
-    fn a_simulated_success_returns_the_whole_plan() {
-        let mut f = fixture(Some(1.5));
+    /// One whole search on `f` from position 0.
+    fn search_on(f: &mut Fixture, seed: u64, dump_tree: bool) -> Decision {
         let mut worlds = Worlds::new(vec![&mut f.world], Vec::new()).unwrap();
         let mut policy = Policy::new(&mut f.vla, false).unwrap();
         let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
-        let decision = search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(1), None).unwrap();
+        search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(seed), None, dump_tree).unwrap()
+    }
+
+    #[test]
+    fn a_simulated_success_returns_the_whole_plan() {
+        let decision = search_on(&mut fixture(Some(1.5)), 1, false);
         assert!(decision.solved);
         let reached: f32 = decision.actions.iter().sum();
         assert!(reached as f64 >= 1.5, "plan reaches {reached}");
@@ -976,13 +1086,7 @@ mod tests {
 
     #[test]
     fn without_success_the_most_visited_root_chunk_is_returned_and_runs_repeat() {
-        let run = |seed: u64| {
-            let mut f = fixture(None);
-            let mut worlds = Worlds::new(vec![&mut f.world], Vec::new()).unwrap();
-            let mut policy = Policy::new(&mut f.vla, false).unwrap();
-            let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
-            search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(seed), None).unwrap()
-        };
+        let run = |seed: u64| search_on(&mut fixture(None), seed, false);
         let a = run(3);
         assert!(!a.solved);
         assert_eq!(a.stats.iterations, 40);
@@ -990,6 +1094,53 @@ mod tests {
         assert_eq!(a.actions, vec![0.3, 0.3]);
         assert_eq!(a.actions, run(3).actions);
         assert_eq!(a.stats.nodes, run(3).stats.nodes);
+    }
+
+    /// The dump's paths, read edge by edge, are what the decision executes.
+    fn path_actions(tree: &TreeDump, path: &[usize]) -> Vec<f32> {
+        path[1..].iter().flat_map(|&id| tree.nodes[id].edge_actions.clone()).collect()
+    }
+
+    #[test]
+    fn a_dumped_tree_is_the_searched_one() {
+        for (goal, solved) in [(Some(1.5), true), (None, false)] {
+            let mut f = fixture(goal);
+            let decision = search_on(&mut f, 1, true);
+            assert_eq!(decision.solved, solved);
+            let tree = decision.tree.expect("asked for");
+            assert_eq!(tree.nodes.len(), decision.stats.nodes);
+            assert_eq!((tree.nodes[0].parent, tree.nodes[0].depth, tree.root_vla_chunk.clone()), (None, 0, vec![0.3, 0.3]));
+            for node in &tree.nodes[1..] {
+                let parent = &tree.nodes[node.parent.unwrap()];
+                assert_eq!(node.depth, parent.depth + 1);
+                assert!(node.id > parent.id, "parents are numbered first");
+                // The LineWorld moves by each action: the edge's actions are the candidate's chunk.
+                assert_eq!(node.edge_actions.len(), 2 * tree.action_dim);
+            }
+            for node in &tree.nodes {
+                let children: Vec<&DumpedNode> = tree.nodes.iter().filter(|c| c.parent == Some(node.id)).collect();
+                assert!(children.iter().map(|c| c.visits).sum::<u32>() <= node.visits);
+                assert!(children.iter().map(|c| c.prior).sum::<f64>() <= 1.0 + 1e-12);
+                // The VLA's own chunk (candidate 0) is at distance 0.
+                assert!(children.iter().all(|c| c.candidate != Some(0) || c.distance == 0.0));
+                assert!(children.iter().all(|c| c.distance >= 0.0 && c.prior > 0.0));
+            }
+            assert!(tree.nodes[0].visits <= decision.stats.iterations);
+            match (&tree.solution, &tree.executed) {
+                (Some(solution), None) => {
+                    let last = &tree.nodes[*solution.last().unwrap()];
+                    assert!(last.success);
+                    assert!(decision.actions.starts_with(&path_actions(&tree, solution)));
+                }
+                (None, Some(executed)) => {
+                    assert_eq!(executed.len(), 2);
+                    assert_eq!(path_actions(&tree, executed), decision.actions);
+                    assert!(tree.nodes.iter().all(|n| !n.success));
+                }
+                paths => panic!("a decision is solved or executes a root child: {paths:?}"),
+            }
+        }
+        assert!(search_on(&mut fixture(None), 1, false).tree.is_none());
     }
 
     #[test]
@@ -1043,7 +1194,7 @@ mod tests {
             let mut policy = Policy::new(&mut f.vla, false).unwrap();
             let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
             let s = SearchSettings { parallel_leaves: 3, max_rollout_steps: 6, max_depth: 8, ..settings() };
-            let d = search(parts, &s, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(5), None).unwrap();
+            let d = search(parts, &s, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(5), None, false).unwrap();
             (d.actions, d.solved, d.stats.nodes, d.stats.sim_steps, d.stats.vla_calls, d.stats.iterations)
         };
         let one = run(1);

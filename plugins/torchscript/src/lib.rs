@@ -141,6 +141,11 @@ impl TorchVla {
 
     fn forward(&mut self, images: Vec<Tensor>, state: Tensor, instructions: Vec<String>) -> Result<Tensor, String> {
         let inputs = [IValue::TensorList(images), IValue::Tensor(state), IValue::StringList(instructions)];
+        // The graph executor's optimizations depend on the shapes of earlier calls (the
+        // probe's batch of 2, the search's batches), and an optimized graph may round
+        // differently on some CPUs: off, a call's result depends on its inputs alone, as
+        // tools/serve computes it. The switch is per thread, so it is set on every call.
+        tch::jit::set_graph_executor_optimize(false);
         let output = tch::no_grad(|| self.module.forward_is(&inputs)).map_err(|e| first_line(&e.to_string()))?;
         match output {
             IValue::Tensor(t) => Ok(t),

@@ -510,7 +510,7 @@ mod tests {
         let mut policy = Policy::new(&mut vla, false).unwrap();
         let settings = SearchSettings { iterations: 30, candidates: 3, max_depth: 10, max_rollout_steps: 60, chunk_steps: 2, verify, ..SearchSettings::default() };
         let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &vlaps_search::testing::L2, selection: &vlaps_search::testing::Puct, library: &library };
-        search(parts, &settings, root, None, &mut Rng::new(5), None).unwrap()
+        search(parts, &settings, root, None, &mut Rng::new(5), None, false).unwrap()
     }
 
     fn verify(copies: u32, min_successes: u32, qpos: f64) -> Option<vlaps_search::VerifySettings> {

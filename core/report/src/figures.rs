@@ -1,0 +1,267 @@
+//! The report's figures, drawn with plotters as SVG text.
+
+use anyhow::{anyhow, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use crate::runs::Group;
+use crate::stats::{five_numbers, wilson};
+
+/// Where each group sits: its slot (a run, or a variant of a run) along the
+/// x axis and its mode within the slot.
+struct Layout {
+    slots: Vec<String>,
+    modes: Vec<String>,
+    /// Per group: (slot, mode) indices.
+    places: Vec<(usize, usize)>,
+}
+
+impl Layout {
+    fn of(groups: &[Group<'_>]) -> Layout {
+        let (mut slots, mut modes, mut places) = (Vec::<String>::new(), Vec::<String>::new(), Vec::new());
+        for g in groups {
+            let index = |names: &mut Vec<String>, name: String| names.iter().position(|n| *n == name).unwrap_or_else(|| {
+                names.push(name);
+                names.len() - 1
+            });
+            places.push((index(&mut slots, g.name()), index(&mut modes, g.mode.to_string())));
+        }
+        Layout { slots, modes, places }
+    }
+
+    const BAR: f64 = 0.8;
+
+    /// The centre of group `i`'s bar, and the bar's width.
+    fn x(&self, i: usize) -> (f64, f64) {
+        let (slot, mode) = self.places[i];
+        let width = Self::BAR / self.modes.len() as f64;
+        (slot as f64 - Self::BAR / 2.0 + width * (mode as f64 + 0.5), width)
+    }
+
+    fn slot_label(&self, x: f64) -> String {
+        let slot = x.round();
+        if (x - slot).abs() > 1e-6 || slot < 0.0 {
+            return String::new();
+        }
+        self.slots.get(slot as usize).cloned().unwrap_or_default()
+    }
+
+    fn x_range(&self) -> std::ops::Range<f64> {
+        -0.5..self.slots.len() as f64 - 0.5
+    }
+}
+
+/// A mode's colour: the baseline grey, VLAPS blue, anything else from a palette.
+fn colour(mode: &str, index: usize) -> RGBColor {
+    match mode {
+        "vla_only" => RGBColor(140, 140, 140),
+        "vlaps" => RGBColor(31, 119, 180),
+        _ => {
+            let (r, g, b) = Palette99::pick(index + 2).rgb();
+            RGBColor(r, g, b)
+        }
+    }
+}
+
+fn failed<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow!("drawing a figure: {e:?}")
+}
+
+const FONT: (&str, u32) = ("sans-serif", 14);
+
+/// Runs `draw` on a white `width` x `height` SVG and returns the SVG text.
+fn svg(width: u32, height: u32, draw: impl FnOnce(&DrawingArea<SVGBackend<'_>, Shift>) -> Result<()>) -> Result<String> {
+    let mut text = String::new();
+    {
+        let root = SVGBackend::with_string(&mut text, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(failed)?;
+        draw(&root)?;
+        root.present().map_err(failed)?;
+    }
+    Ok(text)
+}
+
+fn width_for(layout: &Layout) -> u32 {
+    (240 + 110 * layout.slots.len() as u32).clamp(480, 1400)
+}
+
+/// Success rate per group with its 95% Wilson interval.
+pub fn success_rates(groups: &[Group<'_>]) -> Result<String> {
+    let layout = Layout::of(groups);
+    svg(width_for(&layout), 360, |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption("Success rate (95% Wilson intervals)", FONT)
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(layout.x_range(), 0f64..1.0)
+            .map_err(failed)?;
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(layout.slots.len().max(2) * 2 + 1)
+            .x_label_formatter(&|x| layout.slot_label(*x))
+            .y_desc("success rate")
+            .label_style(FONT)
+            .draw()
+            .map_err(failed)?;
+        for (m, mode) in layout.modes.iter().enumerate() {
+            let members: Vec<usize> = (0..groups.len()).filter(|&i| layout.places[i].1 == m).collect();
+            let fill = colour(mode, m);
+            chart
+                .draw_series(members.iter().map(|&i| {
+                    let (x, w) = layout.x(i);
+                    let rate = groups[i].mean("success_rate").unwrap_or(0.0);
+                    Rectangle::new([(x - w / 2.0, 0.0), (x + w / 2.0, rate)], fill.filled())
+                }))
+                .map_err(failed)?
+                .label(format!("{mode}"))
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], fill.filled()));
+            chart
+                .draw_series(members.iter().filter_map(|&i| {
+                    let (x, _) = layout.x(i);
+                    let (low, high) = wilson(groups[i].count("successes"), groups[i].count("episodes"))?;
+                    Some(PathElement::new(vec![(x, low), (x, high)], BLACK.stroke_width(2)))
+                }))
+                .map_err(failed)?;
+        }
+        chart.configure_series_labels().border_style(BLACK).background_style(WHITE).label_font(FONT).draw().map_err(failed)?;
+        Ok(())
+    })
+}
+
+/// The wall time of every successful episode per group: a box from the
+/// quartiles, whiskers to the extremes, and each episode as a dot.
+pub fn runtimes(groups: &[Group<'_>]) -> Result<String> {
+    let layout = Layout::of(groups);
+    let runtimes: Vec<Vec<f64>> = groups.iter().map(Group::success_runtimes).collect();
+    let top = runtimes.iter().flatten().cloned().fold(0.0, f64::max).max(1e-3) * 1.08;
+    svg(width_for(&layout), 360, |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption("Runtime per success (s): each success, quartiles, extremes", FONT)
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(layout.x_range(), 0f64..top)
+            .map_err(failed)?;
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(layout.slots.len().max(2) * 2 + 1)
+            .x_label_formatter(&|x| layout.slot_label(*x))
+            .y_desc("wall time of a successful episode (s)")
+            .label_style(FONT)
+            .draw()
+            .map_err(failed)?;
+        for (i, values) in runtimes.iter().enumerate() {
+            let Some([low, q1, median, q3, high]) = five_numbers(values) else { continue };
+            let (x, w) = layout.x(i);
+            let line = colour(groups[i].mode, layout.places[i].1);
+            let half = w * 0.35;
+            chart.draw_series([Rectangle::new([(x - half, q1), (x + half, q3)], line.mix(0.25).filled())]).map_err(failed)?;
+            chart
+                .draw_series([
+                    PathElement::new(vec![(x - half, median), (x + half, median)], line.stroke_width(3)),
+                    PathElement::new(vec![(x, low), (x, q1)], line.stroke_width(1)),
+                    PathElement::new(vec![(x, q3), (x, high)], line.stroke_width(1)),
+                ])
+                .map_err(failed)?;
+            // Dots spread across the box in a fixed pattern, so that equal times stay apart.
+            chart
+                .draw_series(values.iter().enumerate().map(|(j, &t)| {
+                    let offset = ((j * 37 % 17) as f64 / 16.0 - 0.5) * half * 1.6;
+                    Circle::new((x + offset, t), 2, line.filled())
+                }))
+                .map_err(failed)?;
+        }
+        Ok(())
+    })
+}
+
+/// Work per episode: VLA chunks the VLA computed and simulated steps, means per group.
+pub fn work(groups: &[Group<'_>]) -> Result<String> {
+    let layout = Layout::of(groups);
+    let panels: [(&str, Vec<f64>); 2] = [
+        ("VLA chunks computed per episode", groups.iter().map(|g| g.mean("mean_vla_computed").unwrap_or(0.0)).collect()),
+        ("simulated steps per episode (search)", groups.iter().map(|g| g.episode_means("sim_steps").unwrap_or(0.0)).collect()),
+    ];
+    svg(width_for(&layout) * 2, 340, |root| {
+        for (area, (title, values)) in root.split_evenly((1, 2)).iter().zip(panels.iter()) {
+            let top = values.iter().cloned().fold(0.0, f64::max).max(1.0) * 1.1;
+            let mut chart = ChartBuilder::on(area)
+                .caption(*title, FONT)
+                .margin(12)
+                .x_label_area_size(40)
+                .y_label_area_size(70)
+                .build_cartesian_2d(layout.x_range(), 0f64..top)
+                .map_err(failed)?;
+            chart
+                .configure_mesh()
+                .disable_x_mesh()
+                .x_labels(layout.slots.len().max(2) * 2 + 1)
+                .x_label_formatter(&|x| layout.slot_label(*x))
+                .label_style(FONT)
+                .draw()
+                .map_err(failed)?;
+            chart
+                .draw_series(values.iter().enumerate().map(|(i, &v)| {
+                    let (x, w) = layout.x(i);
+                    Rectangle::new([(x - w / 2.0, 0.0), (x + w / 2.0, v)], colour(groups[i].mode, layout.places[i].1).filled())
+                }))
+                .map_err(failed)?;
+        }
+        Ok(())
+    })
+}
+
+/// With several runs or variants (a checkpoint sweep, say): success rate and
+/// median runtime per success against them, a line per mode, as the paper's
+/// figures draw checkpoints.
+pub fn sweep(groups: &[Group<'_>]) -> Result<Option<String>> {
+    let layout = Layout::of(groups);
+    if layout.slots.len() < 2 {
+        return Ok(None);
+    }
+    let medians: Vec<Option<f64>> = groups.iter().map(|g| five_numbers(&g.success_runtimes()).map(|f| f[2])).collect();
+    let top = medians.iter().flatten().cloned().fold(0.0, f64::max).max(1e-3) * 1.1;
+    let x_range = -0.25f64..(layout.slots.len() - 1) as f64 + 0.25;
+    let text = svg(width_for(&layout) * 2, 360, |root| {
+        let areas = root.split_evenly((1, 2));
+        let mut rates = ChartBuilder::on(&areas[0])
+            .caption("Success rate against run / variant (95% Wilson band)", FONT)
+            .margin(16)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(x_range.clone(), 0f64..1.0)
+            .map_err(failed)?;
+        rates.configure_mesh().x_labels(layout.slots.len()).x_label_formatter(&|x| layout.slot_label(*x)).label_style(FONT).draw().map_err(failed)?;
+        let mut times = ChartBuilder::on(&areas[1])
+            .caption("Median runtime per success (s)", FONT)
+            .margin(16)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(x_range.clone(), 0f64..top)
+            .map_err(failed)?;
+        times.configure_mesh().x_labels(layout.slots.len()).x_label_formatter(&|x| layout.slot_label(*x)).label_style(FONT).draw().map_err(failed)?;
+        for (m, mode) in layout.modes.iter().enumerate() {
+            let line = colour(mode, m);
+            let members: Vec<usize> = (0..groups.len()).filter(|&i| layout.places[i].1 == m).collect();
+            let at = |i: usize| layout.places[i].0 as f64;
+            let bands: Vec<(f64, (f64, f64))> =
+                members.iter().filter_map(|&i| Some((at(i), wilson(groups[i].count("successes"), groups[i].count("episodes"))?))).collect();
+            let band: Vec<(f64, f64)> = bands.iter().map(|(x, (l, _))| (*x, *l)).chain(bands.iter().rev().map(|(x, (_, h))| (*x, *h))).collect();
+            rates.draw_series([Polygon::new(band, line.mix(0.15).filled())]).map_err(failed)?;
+            rates
+                .draw_series(LineSeries::new(members.iter().map(|&i| (at(i), groups[i].mean("success_rate").unwrap_or(0.0))), line.stroke_width(2)))
+                .map_err(failed)?
+                .label(mode.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 14, y)], line.stroke_width(2)));
+            times
+                .draw_series(LineSeries::new(members.iter().filter_map(|&i| Some((at(i), medians[i]?))), line.stroke_width(2)))
+                .map_err(failed)?;
+        }
+        rates.configure_series_labels().border_style(BLACK).background_style(WHITE).label_font(FONT).draw().map_err(failed)?;
+        Ok(())
+    })?;
+    Ok(Some(text))
+}
