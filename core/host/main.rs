@@ -7,6 +7,8 @@ mod record;
 mod records;
 mod replay;
 mod run;
+mod shard;
+mod slurm;
 mod video;
 
 use std::path::PathBuf;
@@ -18,12 +20,15 @@ const USAGE: &str = "\
 vlaps-host: test-time search for VLA policies with a world model (VLAPS)
 
 USAGE:
-    vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet] [--allow-changed-plugins]
+    vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet] [--allow-changed-plugins] [--shard I/N]
     vlaps-host check --config FILE [--set KEY=VALUE]...
     vlaps-host record --config FILE --out DEMOS.hdf5 [--cameras A,B] [--all] [--set KEY=VALUE]...
     vlaps-host replay --config FILE --actions A.npy --out TRACE.jsonl [--task NAME] [--init-state N] [--video OUT.mp4]
                       [--cameras A,B] [--images DIR] [--set KEY=VALUE]...
     vlaps-host report RUN_DIR... [--out DIR]
+    vlaps-host merge OUT SHARD_DIR...
+    vlaps-host slurm --config FILE --shards N [--out DIR] [--partition P] [--time T] [--cpus C] [--mem M]
+                     [--set KEY=VALUE]... [--submit]
 
 COMMANDS:
     run      run every episode of the experiment (the default)
@@ -35,6 +40,12 @@ COMMANDS:
     report   one self-contained HTML page with figures (SVG beside it) from run
              directories; several runs (checkpoints, say) side by side. --out
              defaults to RUN_DIR/report for one run, else report/
+    merge    put the shards of one experiment (--shard) together in OUT as one
+             machine would have written the run; refuses shards of other
+             experiments and names missing or duplicated episodes
+    slurm    write an sbatch array script (one task per shard, each into
+             OUT/shard-I-of-N) and a merge job after it into OUT/slurm/, and print
+             the sbatch command; --submit runs it
 
 OPTIONS:
     --config FILE      the experiment (TOML)
@@ -53,6 +64,10 @@ OPTIONS:
     --quiet            no progress output
     --allow-changed-plugins
                        resume although a plugin library changed since the run started
+    --shard I/N        (run) only shard I (from 0) of N, into OUT/shard-I-of-N; default from
+                       SLURM_ARRAY_TASK_ID and SLURM_ARRAY_TASK_COUNT when set
+    --shards N         (slurm) array tasks; --partition, --time, --mem are passed to sbatch,
+                       --cpus (default experiment.workers) as --cpus-per-task
     --verbose          show abi_stable's full layout report for a mismatched plugin
     -h, --help         this text
     -V, --version      the version and interface version
@@ -77,6 +92,8 @@ enum Command {
     Record,
     Replay,
     Report,
+    Merge,
+    Slurm,
 }
 
 #[derive(Debug, Default)]
@@ -94,8 +111,15 @@ struct Args {
     overrides: Vec<String>,
     quiet: bool,
     allow_changed_plugins: bool,
-    /// (report) the run directories.
+    /// (report) the run directories; (merge) OUT, then the shards.
     runs: Vec<PathBuf>,
+    shard: Option<String>,
+    shards: Option<usize>,
+    partition: Option<String>,
+    time: Option<String>,
+    cpus: Option<usize>,
+    mem: Option<String>,
+    submit: bool,
 }
 
 enum Parsed {
@@ -114,6 +138,21 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             "record" if first => args.command = Command::Record,
             "replay" if first => args.command = Command::Replay,
             "report" if first => args.command = Command::Report,
+            "merge" if first => args.command = Command::Merge,
+            "slurm" if first => args.command = Command::Slurm,
+            "--shard" => args.shard = Some(value("--shard")?),
+            "--shards" => {
+                let text = value("--shards")?;
+                args.shards = Some(text.parse().with_context(|| format!("--shards: '{text}' is not a number"))?);
+            }
+            "--cpus" => {
+                let text = value("--cpus")?;
+                args.cpus = Some(text.parse().with_context(|| format!("--cpus: '{text}' is not a number"))?);
+            }
+            "--partition" => args.partition = Some(value("--partition")?),
+            "--time" => args.time = Some(value("--time")?),
+            "--mem" => args.mem = Some(value("--mem")?),
+            "--submit" => args.submit = true,
             "--actions" => args.actions = Some(PathBuf::from(value("--actions")?)),
             "--images" => args.images = Some(PathBuf::from(value("--images")?)),
             "--video" => args.video = Some(PathBuf::from(value("--video")?)),
@@ -134,7 +173,7 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             "-V" | "--version" => return Ok(Parsed::Exit(concat!(
                 "vlaps-host ", env!("CARGO_PKG_VERSION"), " (git ", env!("VLAPS_GIT_REVISION"), ")"
             ))),
-            run if args.command == Command::Report && !run.starts_with('-') => args.runs.push(PathBuf::from(run)),
+            run if matches!(args.command, Command::Report | Command::Merge) && !run.starts_with('-') => args.runs.push(PathBuf::from(run)),
             other => bail!("unexpected argument `{other}`\n\n{USAGE}"),
         }
         first = false;
@@ -191,9 +230,23 @@ fn bad_input(error: impl Into<anyhow::Error>) -> Failure {
     Failure { code: 2, error: error.into() }
 }
 
+fn merge(dirs: &[PathBuf]) -> Result<(), Failure> {
+    let [out, shards @ ..] = dirs else {
+        return Err(bad_input(anyhow::anyhow!("merge needs OUT and the shards' directories
+
+{USAGE}")));
+    };
+    let merged = shard::merge(out, shards).map_err(bad_input)?;
+    print!("{}", records::table(&merged.summary));
+    println!("merged {} episodes of {} shards: {}", merged.episodes, shards.len(), out.display());
+    Ok(())
+}
+
 fn execute(args: Args) -> Result<(), Failure> {
-    if args.command == Command::Report {
-        return report(&args.runs, args.out);
+    match args.command {
+        Command::Report => return report(&args.runs, args.out),
+        Command::Merge => return merge(&args.runs),
+        _ => {}
     }
     let config_path = args.config.ok_or_else(|| bad_input(anyhow::anyhow!("--config FILE is required\n\n{USAGE}")))?;
     let experiment = vlaps_config::load(&config_path, &args.overrides).map_err(bad_input)?;
@@ -258,11 +311,36 @@ fn execute(args: Args) -> Result<(), Failure> {
         .out
         .or_else(|| first.out.clone())
         .unwrap_or_else(|| PathBuf::from("runs").join(&first.name));
+    if args.command == Command::Slurm {
+        let shards = args.shards.ok_or_else(|| bad_input(anyhow::anyhow!("slurm needs --shards N
+
+{USAGE}")))?;
+        let options = slurm::SlurmOptions { shards, partition: args.partition, time: args.time, cpus: args.cpus, mem: args.mem, submit: args.submit };
+        let host = std::env::current_exe().map_err(|e| Failure { code: 1, error: e.into() })?;
+        let workers = prepared.iter().map(|p| p.config.workers).max().unwrap_or(1);
+        let scripts = slurm::write_scripts(&host, &config_path, &args.overrides, &out_dir, &first.name, workers, &options)
+            .map_err(|error| Failure { code: 1, error })?;
+        println!("{}
+{}", scripts.array.display(), scripts.merge.display());
+        if options.submit {
+            let (array, merge) = slurm::submit(&scripts).map_err(|error| Failure { code: 1, error })?;
+            println!("submitted: array job {array} ({planned} episodes in {shards} shards), merge job {merge} after it");
+        } else {
+            println!("submit with:\n{}", slurm::submit_command(&scripts));
+        }
+        return Ok(());
+    }
+    let shard = match &args.shard {
+        Some(text) => Some(shard::Shard::parse(text).map_err(bad_input)?),
+        None => shard::Shard::from_slurm(|name| std::env::var(name).ok()).map_err(bad_input)?,
+    };
+    let out_dir = shard.map_or(out_dir.clone(), |s| s.dir(&out_dir));
     let options = run::RunOptions {
         config_path: &config_path,
         out_dir: out_dir.clone(),
         quiet: args.quiet,
         allow_changed_plugins: args.allow_changed_plugins,
+        shard,
     };
     // A second Ctrl-C while the handler is set cannot be caught twice; the first stops the run.
     ctrlc::set_handler(|| run::INTERRUPTED.store(true, std::sync::atomic::Ordering::SeqCst))

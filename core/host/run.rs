@@ -28,6 +28,7 @@ use crate::boundary::CallWatch;
 use crate::plugins::PluginRecord;
 use crate::prepare::{Instances, Prepared};
 use crate::records::{fingerprint, summarize, table, EpisodeRecord, Summary};
+use crate::shard::{Shard, ShardInfo};
 use crate::video;
 
 /// Set by Ctrl-C or SIGTERM: no episode starts after it.
@@ -109,6 +110,9 @@ struct RunInfo<'a> {
     /// Hash of every planned episode's fingerprint; a resume must match it.
     experiment_fingerprint: String,
     variants: Vec<serde_json::Value>,
+    /// A shard's place in the experiment (`--shard`); `merge` reads it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    shard: Option<ShardInfo>,
 }
 
 pub struct RunOptions<'a> {
@@ -117,6 +121,8 @@ pub struct RunOptions<'a> {
     pub quiet: bool,
     /// Resume even though a plugin library's SHA-256 differs from the one recorded.
     pub allow_changed_plugins: bool,
+    /// Run only this shard's episodes (`out_dir` is then the shard's own).
+    pub shard: Option<Shard>,
 }
 
 /// Why a run ended early; each has its own exit code.
@@ -213,9 +219,18 @@ impl Shared {
 pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary, RunStop> {
     let failed = RunStop::Failed;
     let planned = plan(&prepared);
+    // Of the whole experiment, shard or not: merge checks that shards share it.
     let experiment_fingerprint = fingerprint(&planned.iter().map(|p| p.fingerprint.as_str()).collect::<Vec<_>>().join(","));
+    let (planned, shard) = match options.shard {
+        Some(shard) => {
+            let mine = shard.select(&planned);
+            let info = ShardInfo { shard, planned: mine.iter().map(|(at, p)| (*at, p.key.clone())).collect() };
+            (mine.into_iter().map(|(_, p)| p).collect(), Some(info))
+        }
+        None => (planned, None),
+    };
     fs::create_dir_all(&options.out_dir).with_context(|| format!("creating {}", options.out_dir.display())).map_err(failed)?;
-    write_run_info(&prepared, options, &experiment_fingerprint)?;
+    write_run_info(&prepared, options, &experiment_fingerprint, shard)?;
 
     let episodes_path = options.out_dir.join("episodes.jsonl");
     let mut records = read_finished(&episodes_path).map_err(failed)?;
@@ -544,7 +559,7 @@ fn append(file: &mut File, record: &EpisodeRecord, path: &Path) -> Result<()> {
 /// Finished episodes from an earlier, interrupted run, the last line of each
 /// key winning (a retried episode is appended again). A torn last line (the
 /// process died mid-write) is cut off so appending continues cleanly.
-fn read_finished(path: &Path) -> Result<Vec<EpisodeRecord>> {
+pub fn read_finished(path: &Path) -> Result<Vec<EpisodeRecord>> {
     let Ok(file) = File::open(path) else { return Ok(Vec::new()) };
     let mut records = Vec::new();
     let mut good_bytes = 0u64;
@@ -577,7 +592,7 @@ fn read_finished(path: &Path) -> Result<Vec<EpisodeRecord>> {
     Ok(records.into_iter().enumerate().filter(|(i, r)| last[&r.key] == *i).map(|(_, r)| r).collect())
 }
 
-fn write_run_info(prepared: &[Prepared], options: &RunOptions, experiment_fingerprint: &str) -> Result<(), RunStop> {
+fn write_run_info(prepared: &[Prepared], options: &RunOptions, experiment_fingerprint: &str, shard: Option<ShardInfo>) -> Result<(), RunStop> {
     let path = options.out_dir.join("run.json");
     if let Ok(text) = fs::read_to_string(&path) {
         let earlier: serde_json::Value = serde_json::from_str(&text)
@@ -624,6 +639,7 @@ fn write_run_info(prepared: &[Prepared], options: &RunOptions, experiment_finger
         started_unix_s: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()),
         experiment_fingerprint: experiment_fingerprint.to_string(),
         variants,
+        shard,
     };
     let text = serde_json::to_string_pretty(&info).map_err(|e| RunStop::Failed(e.into()))? + "\n";
     fs::write(&path, text).with_context(|| format!("writing {}", path.display())).map_err(RunStop::Failed)
