@@ -184,3 +184,33 @@ fn an_interrupted_run_exits_130_and_keeps_its_episodes() {
     assert!(stderr.contains("interrupted: 5 finished episodes are kept") && stderr.contains("the same command resumes the run"), "{stderr}");
     assert_eq!(kept(&out).0, BTreeSet::from([0, 1, 2, 3, 4]));
 }
+
+#[test]
+fn a_run_terminated_between_episodes_is_interrupted_not_finished() {
+    // As Slurm stops a task it requeues: SIGTERM while every call returns in
+    // time. The worker stops after its episode, maybe before the supervisor
+    // looks; either way the run is incomplete, so it must say so (exit 130)
+    // and write no summary.
+    let out = scratch("faults-terminate");
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_vlaps-host"))
+        .args(["--config", &toy_config(), "--out", out.to_str().unwrap(), "--quiet"])
+        .args(["--set", "experiment.workers=1", "--set", "experiment.modes=[\"vla_only\"]", "--set", "experiment.init_states=\"0..20\""])
+        .args(["--set", "vla.config.latency={ per_call_ms = 15.0 }"])
+        .current_dir(repo())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let episodes = out.join("episodes.jsonl");
+    let start = std::time::Instant::now();
+    while std::fs::read_to_string(&episodes).map_or(true, |t| t.lines().count() < 3) {
+        assert!(start.elapsed().as_secs() < 60, "three episodes did not finish within 60 s");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    assert!(std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
+    let output = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(130), "{stderr}");
+    assert!(!out.join("summary.json").exists(), "an interrupted run wrote a summary as if it were complete");
+    let (kept, _) = kept(&out);
+    assert!(kept.len() >= 3 && kept.len() < 40, "{kept:?}");
+}

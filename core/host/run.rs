@@ -351,7 +351,8 @@ fn supervise(shared: &Arc<Shared>, workers: usize) -> bool {
     loop {
         std::thread::sleep(WATCH_PERIOD);
         if shared.sink().workers.values().all(|w| matches!(w, Worker::Done | Worker::Abandoned)) {
-            return false;
+            // Workers that saw the interruption first stop too: the run is not complete.
+            return INTERRUPTED.load(Ordering::SeqCst);
         }
         if INTERRUPTED.load(Ordering::SeqCst) {
             let mut sink = shared.sink();
