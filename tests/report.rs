@@ -4,15 +4,12 @@
 mod common;
 use std::path::{Path, PathBuf};
 
-use common::{host, scratch, summary, toy_config};
+use common::{host, scratch, summary};
 
 fn toy_run(name: &str, sets: &[&str]) -> PathBuf {
     let out = scratch(name).join("run");
-    let mut args = vec!["--config".to_string(), toy_config(), "--out".into(), out.display().to_string(), "--quiet".into()];
-    for set in ["experiment.init_states=\"0..6\"", "search.iterations=20"].iter().chain(sets) {
-        args.extend(["--set".to_string(), set.to_string()]);
-    }
-    let output = host(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let sets: Vec<&str> = ["experiment.init_states=\"0..6\"", "search.iterations=20"].into_iter().chain(sets.iter().copied()).collect();
+    let output = common::toy_run(&out, &[], &sets);
     assert_eq!(output.code, 0, "{}", output.stderr);
     out
 }

@@ -9,22 +9,13 @@ use common::{host, records, repo, scratch, summary, toy_config};
 
 const SETS: [&str; 4] = ["experiment.init_states=\"0..5\"", "search.iterations=15", "experiment.save_actions=true", "search.dump_trees=\"first\""];
 
-fn run(out: &Path, extra: &[&str]) -> common::Output {
-    let mut args = vec!["--config".to_string(), toy_config(), "--out".into(), out.display().to_string(), "--quiet".into()];
-    for set in SETS.iter().chain(extra) {
-        args.extend(["--set".to_string(), set.to_string()]);
-    }
-    args.extend(extra.iter().filter(|a| a.starts_with("--")).map(|a| a.to_string()));
-    host(&args.iter().map(String::as_str).collect::<Vec<_>>())
+fn run(out: &Path) -> common::Output {
+    common::toy_run(out, &[], &SETS)
 }
 
 fn shard(out: &Path, i: usize, n: usize, sets: &[&str]) -> PathBuf {
-    let mut args = vec!["--config".to_string(), toy_config(), "--out".into(), out.display().to_string(), "--quiet".into()];
-    args.extend(["--shard".to_string(), format!("{i}/{n}")]);
-    for set in SETS.iter().chain(sets) {
-        args.extend(["--set".to_string(), set.to_string()]);
-    }
-    let output = host(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let sets: Vec<&str> = SETS.iter().chain(sets).copied().collect();
+    let output = common::toy_run(out, &["--shard", &format!("{i}/{n}")], &sets);
     assert_eq!(output.code, 0, "{}", output.stderr);
     out.join(format!("shard-{i}-of-{n}"))
 }
@@ -50,7 +41,7 @@ fn merge(args: &[&Path]) -> common::Output {
 fn three_shards_merged_are_the_run_done_whole() {
     let dir = scratch("shards-equal");
     let whole = dir.join("whole");
-    let output = run(&whole, &[]);
+    let output = run(&whole);
     assert_eq!(output.code, 0, "{}", output.stderr);
 
     let sharded = dir.join("sharded");
@@ -83,7 +74,7 @@ fn three_shards_merged_are_the_run_done_whole() {
         }
     }
     // A merged run is a run: the same command resumes it with nothing left to do.
-    let again = run(&merged, &[]);
+    let again = run(&merged);
     assert_eq!(again.code, 0, "{}", again.stderr);
     assert_eq!(records(&merged), records(&whole));
 }
@@ -108,7 +99,7 @@ fn merge_refuses_other_experiments_missing_shards_and_missing_episodes() {
     assert!(twice.stderr.contains("are both shard 1 of 3"), "{}", twice.stderr);
 
     let whole = dir.join("whole");
-    assert_eq!(run(&whole, &[]).code, 0);
+    assert_eq!(run(&whole).code, 0);
     let not_a_shard = merge(&[&dir.join("m4"), &whole]);
     assert_eq!(not_a_shard.code, 2);
     assert!(not_a_shard.stderr.contains("is a whole run, not a shard"), "{}", not_a_shard.stderr);

@@ -9,11 +9,9 @@ use common::{host, records, scratch, toy_config};
 
 fn toy_run(name: &str, sets: &[&str]) -> (common::Output, PathBuf) {
     let out = scratch(name).join("run");
-    let mut args = vec!["--config".to_string(), toy_config(), "--out".into(), out.display().to_string(), "--quiet".into()];
-    for set in ["experiment.init_states=\"0..4\"", "search.iterations=10", "experiment.save_actions=true"].iter().chain(sets) {
-        args.extend(["--set".to_string(), set.to_string()]);
-    }
-    (host(&args.iter().map(String::as_str).collect::<Vec<_>>()), out)
+    let defaults = ["experiment.init_states=\"0..4\"", "search.iterations=10", "experiment.save_actions=true"];
+    let sets: Vec<&str> = defaults.into_iter().chain(sets.iter().copied()).collect();
+    (common::toy_run(&out, &[], &sets), out)
 }
 
 /// (codec, width, height, frames) as ffprobe decodes them.

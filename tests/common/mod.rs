@@ -44,6 +44,16 @@ pub fn toy_config() -> String {
     repo().join("configs/toy.toml").display().to_string()
 }
 
+/// `vlaps-host --config configs/toy.toml --out OUT --quiet ARGS... --set SET...`.
+pub fn toy_run(out: &Path, args: &[&str], sets: &[&str]) -> Output {
+    let mut all = vec!["--config".to_string(), toy_config(), "--out".into(), out.display().to_string(), "--quiet".into()];
+    all.extend(args.iter().map(|a| a.to_string()));
+    for set in sets {
+        all.extend(["--set".to_string(), set.to_string()]);
+    }
+    host(&all.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
 /// Episode records without the wall-clock fields (times and the time profile), sorted by key.
 pub fn records(out: &Path) -> Vec<serde_json::Value> {
     let text = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
