@@ -88,6 +88,9 @@ fn runs_side_by_side_and_a_sweep_are_drawn_against_each_other() {
         }
     }
     assert!(out.join("sweep.svg").exists());
+    // In the sweep's order, not the names' (which would put 20 before 5).
+    let at = |name: &str| page.find(&format!("run / search.iterations={name}")).unwrap();
+    assert!(at("5") < at("20"));
 }
 
 #[test]

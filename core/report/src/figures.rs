@@ -19,12 +19,18 @@ struct Layout {
 impl Layout {
     fn of(groups: &[Group<'_>]) -> Layout {
         let (mut slots, mut modes, mut places) = (Vec::<String>::new(), Vec::<String>::new(), Vec::new());
+        // Within one run the variant alone tells the slots apart.
+        let one_run = groups.iter().all(|g| std::ptr::eq(g.run, groups[0].run));
         for g in groups {
+            let slot = match (one_run, g.variant) {
+                (true, Some(variant)) => variant.to_string(),
+                _ => g.name(),
+            };
             let index = |names: &mut Vec<String>, name: String| names.iter().position(|n| *n == name).unwrap_or_else(|| {
                 names.push(name);
                 names.len() - 1
             });
-            places.push((index(&mut slots, g.name()), index(&mut modes, g.mode.to_string())));
+            places.push((index(&mut slots, slot), index(&mut modes, g.mode.to_string())));
         }
         Layout { slots, modes, places }
     }
@@ -82,7 +88,9 @@ fn svg(width: u32, height: u32, draw: impl FnOnce(&DrawingArea<SVGBackend<'_>, S
 }
 
 fn width_for(layout: &Layout) -> u32 {
-    (240 + 110 * layout.slots.len() as u32).clamp(480, 1400)
+    // Room for each slot's label under it.
+    let longest = layout.slots.iter().map(|s| s.chars().count()).max().unwrap_or(0) as u32;
+    (240 + (110).max(7 * longest + 20) * layout.slots.len() as u32).clamp(480, 1400)
 }
 
 /// Success rate per group with its 95% Wilson interval.
@@ -225,8 +233,8 @@ pub fn sweep(groups: &[Group<'_>]) -> Result<Option<String>> {
     let medians: Vec<Option<f64>> = groups.iter().map(|g| five_numbers(&g.success_runtimes()).map(|f| f[2])).collect();
     let top = medians.iter().flatten().cloned().fold(0.0, f64::max).max(1e-3) * 1.1;
     let x_range = -0.25f64..(layout.slots.len() - 1) as f64 + 0.25;
-    let text = svg(width_for(&layout) * 2, 360, |root| {
-        let areas = root.split_evenly((1, 2));
+    let text = svg(width_for(&layout), 720, |root| {
+        let areas = root.split_evenly((2, 1));
         let mut rates = ChartBuilder::on(&areas[0])
             .caption("Success rate against run / variant (95% Wilson band)", FONT)
             .margin(16)

@@ -146,13 +146,15 @@ impl Run {
         Ok(trees)
     }
 
-    /// Its groups: per variant when the run swept, else per mode; VLA-only
+    /// Its groups: per variant when the run swept, in the sweep's order (a
+    /// checkpoint sweep stays in training order), else per mode; VLA-only
     /// first, as the paper lists the baseline first.
     pub fn groups(&self) -> Vec<Group<'_>> {
-        match self.summary["variants"].as_object() {
-            Some(variants) => variants.iter().flat_map(|(name, v)| self.of_modes(Some(name), &v["modes"])).collect(),
-            None => self.of_modes(None, &self.summary["modes"]),
-        }
+        let Some(variants) = self.summary["variants"].as_object() else { return self.of_modes(None, &self.summary["modes"]) };
+        let swept: Vec<&str> = self.info["variants"].as_array().into_iter().flatten().filter_map(|v| v["name"].as_str()).collect();
+        let mut names: Vec<&String> = variants.keys().collect();
+        names.sort_by_key(|n| swept.iter().position(|s| s == n).unwrap_or(usize::MAX));
+        names.into_iter().flat_map(|name| self.of_modes(Some(name), &variants[name]["modes"])).collect()
     }
 
     fn of_modes<'a>(&'a self, variant: Option<&'a str>, modes: &'a Value) -> Vec<Group<'a>> {
