@@ -123,7 +123,7 @@ pub fn success_rates(groups: &[Group<'_>]) -> Result<String> {
                     Rectangle::new([(x - w / 2.0, 0.0), (x + w / 2.0, rate)], fill.filled())
                 }))
                 .map_err(failed)?
-                .label(format!("{mode}"))
+                .label(mode.clone())
                 .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], fill.filled()));
             chart
                 .draw_series(members.iter().filter_map(|&i| {

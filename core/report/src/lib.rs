@@ -265,7 +265,7 @@ fn tree_viewer(trees: &[DumpedTree]) -> String {
 fn html(runs: &[Run], groups: &[Group<'_>], figures: &[(&str, &str, String)], videos: Option<&str>, trees: &[DumpedTree]) -> String {
     let mut page = format!("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>vlaps report</title>\n<style>{STYLE}</style>\n</head>\n<body>\n");
     let names: Vec<&str> = runs.iter().map(|r| r.label.as_str()).collect();
-    let _ = write!(page, "<h1>vlaps report: {}</h1>\n", escape(&names.join(", ")));
+    let _ = writeln!(page, "<h1>vlaps report: {}</h1>", escape(&names.join(", ")));
     page.push_str(
         "<p class=\"note\">N is the number of episodes with a result (tasks x initial states x seeds); rates and \
          means are the runs' summaries (summary.json); intervals are 95% Wilson score intervals.</p>\n<h2>Results</h2>\n",
