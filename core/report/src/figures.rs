@@ -1,6 +1,7 @@
 //! The report's figures, drawn with plotters as SVG text.
 
 use anyhow::{anyhow, Result};
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -87,6 +88,34 @@ fn svg(width: u32, height: u32, draw: impl FnOnce(&DrawingArea<SVGBackend<'_>, S
     Ok(text)
 }
 
+type Chart<'a, 'b> = ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// A chart with the layout's slots along x, each labelled under it, and `y` up.
+fn slot_chart<'a, 'b>(
+    area: &'a DrawingArea<SVGBackend<'b>, Shift>,
+    layout: &Layout,
+    caption: &str,
+    y_label_width: u32,
+    y: std::ops::Range<f64>,
+    y_desc: Option<&str>,
+) -> Result<Chart<'a, 'b>> {
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, FONT)
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(y_label_width)
+        .build_cartesian_2d(layout.x_range(), y)
+        .map_err(failed)?;
+    let label = |x: &f64| layout.slot_label(*x);
+    let mut mesh = chart.configure_mesh();
+    mesh.disable_x_mesh().x_labels(layout.slots.len().max(2) * 2 + 1).x_label_formatter(&label).label_style(FONT);
+    if let Some(desc) = y_desc {
+        mesh.y_desc(desc);
+    }
+    mesh.draw().map_err(failed)?;
+    Ok(chart)
+}
+
 fn width_for(layout: &Layout) -> u32 {
     // Room for each slot's label under it.
     let longest = layout.slots.iter().map(|s| s.chars().count()).max().unwrap_or(0) as u32;
@@ -97,22 +126,7 @@ fn width_for(layout: &Layout) -> u32 {
 pub fn success_rates(groups: &[Group<'_>]) -> Result<String> {
     let layout = Layout::of(groups);
     svg(width_for(&layout), 360, |root| {
-        let mut chart = ChartBuilder::on(root)
-            .caption("Success rate (95% Wilson intervals)", FONT)
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(50)
-            .build_cartesian_2d(layout.x_range(), 0f64..1.0)
-            .map_err(failed)?;
-        chart
-            .configure_mesh()
-            .disable_x_mesh()
-            .x_labels(layout.slots.len().max(2) * 2 + 1)
-            .x_label_formatter(&|x| layout.slot_label(*x))
-            .y_desc("success rate")
-            .label_style(FONT)
-            .draw()
-            .map_err(failed)?;
+        let mut chart = slot_chart(root, &layout, "Success rate (95% Wilson intervals)", 50, 0f64..1.0, Some("success rate"))?;
         for (m, mode) in layout.modes.iter().enumerate() {
             let members: Vec<usize> = (0..groups.len()).filter(|&i| layout.places[i].1 == m).collect();
             let fill = colour(mode, m);
@@ -145,22 +159,8 @@ pub fn runtimes(groups: &[Group<'_>]) -> Result<String> {
     let runtimes: Vec<Vec<f64>> = groups.iter().map(Group::success_runtimes).collect();
     let top = runtimes.iter().flatten().cloned().fold(0.0, f64::max).max(1e-3) * 1.08;
     svg(width_for(&layout), 360, |root| {
-        let mut chart = ChartBuilder::on(root)
-            .caption("Runtime per success (s): each success, quartiles, extremes", FONT)
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(60)
-            .build_cartesian_2d(layout.x_range(), 0f64..top)
-            .map_err(failed)?;
-        chart
-            .configure_mesh()
-            .disable_x_mesh()
-            .x_labels(layout.slots.len().max(2) * 2 + 1)
-            .x_label_formatter(&|x| layout.slot_label(*x))
-            .y_desc("wall time of a successful episode (s)")
-            .label_style(FONT)
-            .draw()
-            .map_err(failed)?;
+        let caption = "Runtime per success (s): each success, quartiles, extremes";
+        let mut chart = slot_chart(root, &layout, caption, 60, 0f64..top, Some("wall time of a successful episode (s)"))?;
         for (i, values) in runtimes.iter().enumerate() {
             let Some([low, q1, median, q3, high]) = five_numbers(values) else { continue };
             let (x, w) = layout.x(i);
@@ -196,22 +196,7 @@ pub fn work(groups: &[Group<'_>]) -> Result<String> {
     svg(width_for(&layout) * 2, 340, |root| {
         for (area, (title, values)) in root.split_evenly((1, 2)).iter().zip(panels.iter()) {
             let top = values.iter().cloned().fold(0.0, f64::max).max(1.0) * 1.1;
-            let mut chart = ChartBuilder::on(area)
-                .caption(*title, FONT)
-                .margin(12)
-                .x_label_area_size(40)
-                .y_label_area_size(70)
-                .build_cartesian_2d(layout.x_range(), 0f64..top)
-                .map_err(failed)?;
-            chart
-                .configure_mesh()
-                .disable_x_mesh()
-                .x_labels(layout.slots.len().max(2) * 2 + 1)
-                .x_label_formatter(&|x| layout.slot_label(*x))
-                .label_style(FONT)
-                .draw()
-                .map_err(failed)?;
-            chart
+            slot_chart(area, &layout, title, 70, 0f64..top, None)?
                 .draw_series(values.iter().enumerate().map(|(i, &v)| {
                     let (x, w) = layout.x(i);
                     Rectangle::new([(x - w / 2.0, 0.0), (x + w / 2.0, v)], colour(groups[i].mode, layout.places[i].1).filled())
