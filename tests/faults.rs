@@ -158,27 +158,32 @@ fn resuming_with_a_changed_plugin_library_is_refused() {
     assert_names(&allowed, &["warning: resuming with a changed plugin vlaps-plugin-toy-vla", "resuming: 6 of 6"]);
 }
 
+/// Runs the toy experiment with `sets`, sends `signal` once `episodes` have
+/// been written, and returns what the host did then.
+fn signalled_after(out: &Path, sets: &[&str], episodes: usize, signal: &str) -> std::process::Output {
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_vlaps-host"));
+    command.args(["--config", &toy_config(), "--out", out.to_str().unwrap(), "--quiet"]);
+    for set in sets {
+        command.args(["--set", set]);
+    }
+    let child = command.current_dir(repo()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+    let written = out.join("episodes.jsonl");
+    let start = std::time::Instant::now();
+    while std::fs::read_to_string(&written).map_or(true, |t| t.lines().count() < episodes) {
+        assert!(start.elapsed().as_secs() < 60, "{episodes} episodes did not finish within 60 s");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    assert!(std::process::Command::new("kill").args([signal, &child.id().to_string()]).status().unwrap().success());
+    child.wait_with_output().unwrap()
+}
+
 #[test]
 fn an_interrupted_run_exits_130_and_keeps_its_episodes() {
     let out = scratch("faults-interrupt");
     // The VLA hangs in the 6th episode, so the run is surely still going when interrupted.
-    let child = std::process::Command::new(env!("CARGO_BIN_EXE_vlaps-host"))
-        .args(["--config", &toy_config(), "--out", out.to_str().unwrap(), "--quiet"])
-        .args(["--set", "experiment.workers=1", "--set", "experiment.modes=[\"vla_only\"]", "--set", "experiment.tasks=[\"corridor\"]"])
-        .args(["--set", "vla.config.hang_at_call={ task = \"corridor\", init_state = 5, at = 0 }"])
-        .current_dir(repo())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let episodes = out.join("episodes.jsonl");
-    let start = std::time::Instant::now();
-    while std::fs::read_to_string(&episodes).map_or(true, |t| t.lines().count() < 5) {
-        assert!(start.elapsed().as_secs() < 60, "five episodes did not finish within 60 s");
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
-    let status = std::process::Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
-    assert!(status.success());
-    let output = child.wait_with_output().unwrap();
+    let sets = ["experiment.workers=1", "experiment.modes=[\"vla_only\"]", "experiment.tasks=[\"corridor\"]",
+        "vla.config.hang_at_call={ task = \"corridor\", init_state = 5, at = 0 }"];
+    let output = signalled_after(&out, &sets, 5, "-INT");
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert_eq!(output.status.code(), Some(130), "{stderr}");
     assert!(stderr.contains("interrupted: 5 finished episodes are kept") && stderr.contains("the same command resumes the run"), "{stderr}");
@@ -192,22 +197,9 @@ fn a_run_terminated_between_episodes_is_interrupted_not_finished() {
     // looks; either way the run is incomplete, so it must say so (exit 130)
     // and write no summary.
     let out = scratch("faults-terminate");
-    let child = std::process::Command::new(env!("CARGO_BIN_EXE_vlaps-host"))
-        .args(["--config", &toy_config(), "--out", out.to_str().unwrap(), "--quiet"])
-        .args(["--set", "experiment.workers=1", "--set", "experiment.modes=[\"vla_only\"]", "--set", "experiment.init_states=\"0..20\""])
-        .args(["--set", "vla.config.latency={ per_call_ms = 15.0 }"])
-        .current_dir(repo())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let episodes = out.join("episodes.jsonl");
-    let start = std::time::Instant::now();
-    while std::fs::read_to_string(&episodes).map_or(true, |t| t.lines().count() < 3) {
-        assert!(start.elapsed().as_secs() < 60, "three episodes did not finish within 60 s");
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    }
-    assert!(std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
-    let output = child.wait_with_output().unwrap();
+    let sets = ["experiment.workers=1", "experiment.modes=[\"vla_only\"]", "experiment.init_states=\"0..20\"",
+        "vla.config.latency={ per_call_ms = 15.0 }"];
+    let output = signalled_after(&out, &sets, 3, "-TERM");
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert_eq!(output.status.code(), Some(130), "{stderr}");
     assert!(!out.join("summary.json").exists(), "an interrupted run wrote a summary as if it were complete");
