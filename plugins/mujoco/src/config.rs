@@ -271,6 +271,11 @@ pub struct ObservationConfig {
     /// (privileged state, for scripted policies and analysis).
     #[serde(default)]
     pub objects: Vec<String>,
+    /// Observe the goal's object and target as `goal/object_pos`, `goal/object_quat`,
+    /// `goal/object_box`, `goal/target_pos`, ... (see placement.rs): the same
+    /// vectors for every pick-and-place task, for experts and multi-task policies.
+    #[serde(default)]
+    pub goal: bool,
     /// Also observe `qpos` and `qvel` (for replays and fidelity checks).
     #[serde(default)]
     pub joints: bool,

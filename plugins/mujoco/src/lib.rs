@@ -10,6 +10,7 @@ mod config;
 mod control;
 mod libero;
 mod linalg;
+mod placement;
 mod portable;
 mod predicates;
 mod render;
@@ -359,6 +360,9 @@ impl MujocoWorld {
         for (name, body) in &a.scene.objects {
             vectors.push(vector(&format!("object_pos/{name}"), a.data.xpos()[*body].to_vec()));
             vectors.push(vector(&format!("object_quat/{name}"), wxyz_to_xyzw(a.data.xquat()[*body]).to_vec()));
+        }
+        if let Some(placement) = &a.scene.placement {
+            vectors.extend(placement.vectors(&a.data).into_iter().map(|(name, values)| vector(name, values)));
         }
         let mut rendered = Vec::new();
         for name in images {

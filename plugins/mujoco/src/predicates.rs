@@ -66,6 +66,13 @@ struct Region {
     size: [f64; 3],
 }
 
+/// Where a goal puts its object: on a body, or in (or on) a region site.
+#[derive(Debug, Clone, Copy)]
+pub enum PlacementTarget {
+    Body(usize),
+    Region { site: usize, size: [f64; 3], inside: bool },
+}
+
 /// The goal of a task: all predicates hold.
 #[derive(Debug, Clone)]
 pub struct Goal(Vec<Predicate>);
@@ -135,6 +142,18 @@ impl Goal {
             return Err("a task's goal needs at least one predicate".into());
         }
         Ok(Goal(predicates))
+    }
+
+    /// The object the goal places and where: from its first `on` or `in` predicate.
+    pub fn placement(&self) -> Option<(usize, PlacementTarget)> {
+        self.0.iter().find_map(|p| match p {
+            Predicate::OnObject { object, target } => Some((object.body, PlacementTarget::Body(target.body))),
+            Predicate::OnRegion { object, site, .. } => {
+                Some((object.body, PlacementTarget::Region { site: site.site, size: site.size, inside: false }))
+            }
+            Predicate::In { object, site } => Some((object.body, PlacementTarget::Region { site: site.site, size: site.size, inside: true })),
+            _ => None,
+        })
     }
 
     /// Whether every predicate holds in `data` (positions and contacts as last computed).

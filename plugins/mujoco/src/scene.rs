@@ -8,6 +8,7 @@ use mujoco_rs::prelude::*;
 use crate::config::{Config, PhysicsScale, TaskConfig};
 use crate::portable::{scale_physics, Quantity};
 use crate::control::find;
+use crate::placement::Placement;
 use crate::predicates::Goal;
 
 #[derive(Debug, Clone)]
@@ -28,6 +29,8 @@ pub struct Scene {
     pub objects: Vec<(String, usize)>,
     /// What LIBERO's env observes under robosuite's names.
     pub libero: LiberoBodies,
+    /// With `observation.goal`.
+    pub placement: Option<Placement>,
     pub hidden_geom_groups: Vec<usize>,
     pub substeps: u32,
 }
@@ -136,7 +139,12 @@ impl Scene {
             return Err(format!("observation.hidden_geom_groups: {bad} is not a geom group (0..{})", mujoco_rs::mujoco_c::mjNGROUP));
         }
         let libero = LiberoBodies::find(&model);
-        Ok(Scene { model: Arc::new(model), init_states, goal, cameras, objects, libero, hidden_geom_groups, substeps })
+        let model = Arc::new(model);
+        let placement = match config.observation.goal {
+            true => Some(Placement::new(&model, &goal).map_err(|e| format!("task '{}': {e}", task.name))?),
+            false => None,
+        };
+        Ok(Scene { model, init_states, goal, cameras, objects, libero, placement, hidden_geom_groups, substeps })
     }
 }
 

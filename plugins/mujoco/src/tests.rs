@@ -546,3 +546,42 @@ fn physics_scale_makes_a_deliberately_wrong_model() {
     };
     assert!(error.contains("physics_scale: factors must be positive"), "{error}");
 }
+
+#[test]
+fn the_goal_observation_gives_the_placed_object_and_its_target_with_their_boxes() {
+    let mut world = panda("[observation]\ngoal = true\nobjects = [\"cube\", \"plate\"]");
+    world.reset(0, 0).unwrap();
+    let obs = world.observation(&[]).unwrap();
+    let get = |name: &str| obs.vector(name).unwrap_or_else(|| panic!("no {name}")).to_vec();
+    assert_eq!(get("goal/object_pos"), obs.vector("object_pos/cube").unwrap());
+    assert_eq!(get("goal/target_pos"), obs.vector("object_pos/plate").unwrap());
+    assert_eq!(get("goal/object_quat"), obs.vector("object_quat/cube").unwrap());
+    // The cube's box geom is 2 cm each way; the plate's collision cylinder is
+    // 7 cm by 5 mm (its rim is drawn, not collided with, so not counted).
+    let close = |a: &[f32], b: &[f64]| a.iter().zip(b).all(|(x, y)| (*x as f64 - y).abs() < 1e-6);
+    assert!(close(&get("goal/object_box"), &[0.0, 0.0, 0.0, 0.02, 0.02, 0.02]), "{:?}", get("goal/object_box"));
+    assert!(close(&get("goal/target_box"), &[0.0, 0.0, 0.0, 0.07, 0.07, 0.005]), "{:?}", get("goal/target_box"));
+    assert_eq!(get("goal/target_inside"), [0.0]);
+    // The boxes are the bodies' own: moving the cube moves its position only.
+    world.step(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]).unwrap();
+    let later = world.observation(&[]).unwrap();
+    assert_eq!(later.vector("goal/object_box").unwrap(), get("goal/object_box"));
+}
+
+#[test]
+fn a_goal_observation_needs_a_goal_that_places_something() {
+    let text = r#"
+[[tasks]]
+name = "lift"
+scene = "configs/panda/scene.xml"
+keyframe = "home"
+instruction = "lift the cube"
+goal = [{ predicate = "up", object = "cube", height = 1.0 }]
+[observation]
+goal = true
+"#;
+    let config: Config = parse_plugin_config(text).unwrap();
+    let Err(err) = MujocoWorld::new(config, repo()) else { panic!("a lift goal has nothing to observe as goal/*") };
+    let err = err.to_string();
+    assert!(err.contains("task 'lift'") && err.contains("observation.goal") && err.contains("`on` or `in`"), "{err}");
+}

@@ -1,13 +1,25 @@
 //! `scripted-pick-place`: a scripted expert for top-down pick and place with an
-//! OSC_POSE arm (7-D actions: delta position, delta rotation, gripper), reading
-//! privileged state: `eef_pos`, `gripper_qpos`, `object_pos/<object>` and
-//! `object_pos/<target>`.
+//! OSC_POSE arm (7-D actions: delta position, delta rotation, gripper). It reads
+//! the goal from the world's privileged observation (`observation.goal = true`
+//! in the mujoco world: `goal/object_*`, `goal/target_*`), so one expert serves
+//! every task that puts an object on or in something:
+//! - objects that fit the hand are taken across their narrowest side, bowls
+//!   by the rim (fingers straddling the wall);
+//! - the yaw avoids neighbours (LIBERO's `<object>_pos` keys) with the hand;
+//! - it carries above the target, steering by the held object, and lets go
+//!   just above the target's top (`on`) or the region's floor (`in`).
 //!
-//! It is stateless: the phase (approach, descend, grasp, lift, carry, place) is
-//! read from the observation, so it can be queried at any tree node. With
-//! `noise` and `drop_probability` it becomes an imperfect policy that fails
-//! alone, like a weak VLA; without them it is the demonstrator.
+//! It is stateless: the phase (approach, descend, grasp, carry, place) is read
+//! from the observation, so it can be queried at any tree node, and a failed
+//! grasp is retried. With `noise` and `drop_probability` it becomes an
+//! imperfect policy that fails alone, like a weak VLA; without them it is the
+//! demonstrator.
 
+mod geometry;
+
+use std::f64::consts::FRAC_PI_2;
+
+use geometry::{hand_frame, nearest_equivalent, plan_grasp, rotation_between, xy_distance, yaw_of, Hand, Solid, View};
 use serde::Deserialize;
 use vlaps_plugin_api::{anyhow, ensure, export_plugin, parse_plugin_config, Observation, PluginContext, Result, Vla, VlaSpec};
 use vlaps_search::rng::Rng;
@@ -15,11 +27,6 @@ use vlaps_search::rng::Rng;
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
-    /// Body to pick and body to place it on (observed as `object_pos/<name>`).
-    #[serde(default = "default_object")]
-    pub object: String,
-    #[serde(default = "default_target")]
-    pub target: String,
     #[serde(default = "default_chunk_len")]
     pub chunk_len: u32,
     /// Standard deviation of noise added to each position action.
@@ -32,63 +39,105 @@ pub struct Config {
     /// OSC's 5 cm per unit action, 6 closes about 70% of the error per 4-step chunk.
     #[serde(default = "default_gain")]
     pub gain: f64,
-    /// Height above the target (its body origin) at which the object is carried.
-    #[serde(default = "default_carry_height")]
-    pub carry_height: f64,
-    /// Object height above the target's origin at which it is released.
-    #[serde(default = "default_release_height")]
-    pub release_height: f64,
-    /// Finger opening (m) between which a closed hand counts as holding the object:
-    /// above the opening of an empty closed hand, below the object's width.
-    #[serde(default = "default_held_opening")]
-    pub held_opening: [f64; 2],
+    /// The same for rotation: action = rotation_gain * error (radians); OSC turns
+    /// 0.5 rad per unit action.
+    #[serde(default = "default_rotation_gain")]
+    pub rotation_gain: f64,
+    /// Travel altitude: the carried object's bottom (or the empty hand) this
+    /// high above the target's top and the object's.
+    #[serde(default = "default_carry_clearance")]
+    pub carry_clearance: f64,
+    /// Height of the object's bottom above the target's top (`on`) or the
+    /// region's floor (`in`) at which it is let go.
+    #[serde(default = "default_release_gap")]
+    pub release_gap: f64,
+    /// A closed hand holds the object when its opening is at most this much
+    /// above the planned grasp's width (and above `empty_opening`).
+    #[serde(default = "default_held_margin")]
+    pub held_margin: f64,
+    /// Opening of a hand closed on nothing.
+    #[serde(default = "default_empty_opening")]
+    pub empty_opening: f64,
     /// Finger opening above which the hand counts as open.
     #[serde(default = "default_open_opening")]
     pub open_opening: f64,
-    /// End-effector height above the object's origin at which it grasps.
-    #[serde(default)]
-    pub grasp_height: f64,
+    /// Widest object taken across; wider ones are taken by the rim.
+    #[serde(default = "default_max_width")]
+    pub max_width: f64,
+    /// Half the hand's length along its closing axis, and how close a
+    /// neighbour may come to it.
+    #[serde(default = "default_hand_half_length")]
+    pub hand_half_length: f64,
+    #[serde(default = "default_clearance")]
+    pub clearance: f64,
+    /// Rim grasps: fingers close this far below the rim top, centred this far
+    /// inside the outer radius, and end this far apart on the wall.
+    #[serde(default = "default_rim_depth")]
+    pub rim_depth: f64,
+    #[serde(default = "default_rim_inset")]
+    pub rim_inset: f64,
+    #[serde(default = "default_rim_width")]
+    pub rim_width: f64,
 }
 
-fn default_object() -> String {
-    "cube".into()
-}
-fn default_target() -> String {
-    "plate".into()
-}
 fn default_chunk_len() -> u32 {
     4
 }
 fn default_gain() -> f64 {
     6.0
 }
-fn default_carry_height() -> f64 {
-    0.12
+fn default_rotation_gain() -> f64 {
+    0.4
 }
-fn default_release_height() -> f64 {
-    0.045
+fn default_carry_clearance() -> f64 {
+    0.1
 }
-fn default_held_opening() -> [f64; 2] {
-    [0.01, 0.05]
+fn default_release_gap() -> f64 {
+    0.01
+}
+fn default_held_margin() -> f64 {
+    0.008
+}
+fn default_empty_opening() -> f64 {
+    0.001
 }
 fn default_open_opening() -> f64 {
     0.07
 }
+fn default_max_width() -> f64 {
+    0.07
+}
+fn default_hand_half_length() -> f64 {
+    0.104
+}
+fn default_clearance() -> f64 {
+    0.06
+}
+fn default_rim_depth() -> f64 {
+    0.017
+}
+fn default_rim_inset() -> f64 {
+    0.004
+}
+fn default_rim_width() -> f64 {
+    0.012
+}
 
 const ACTION_DIM: usize = 7;
+/// The hand's yaw at rest in LIBERO and the Panda scene: closing along world y.
+const REST_YAW: f64 = FRAC_PI_2;
 
 pub struct ScriptedPickPlace {
     config: Config,
-    object_key: String,
-    target_key: String,
+    hand: Hand,
 }
 
-/// What the expert reads from an observation.
-struct View {
-    eef: [f64; 3],
-    opening: f64,
-    object: [f64; 3],
-    target: [f64; 3],
+/// A step's command: where the grip site should go, how it should be turned,
+/// and the gripper (+1 close, -1 open).
+struct Command {
+    goal: [f64; 3],
+    rotation: [f64; 3],
+    grip: f64,
 }
 
 impl ScriptedPickPlace {
@@ -99,84 +148,107 @@ impl ScriptedPickPlace {
             "drop_probability must be in [0, 1], found {}",
             config.drop_probability
         );
-        Ok(ScriptedPickPlace {
-            object_key: format!("object_pos/{}", config.object),
-            target_key: format!("object_pos/{}", config.target),
-            config,
-        })
+        let hand = Hand {
+            max_width: config.max_width,
+            half_length: config.hand_half_length,
+            clearance: config.clearance,
+            rim_depth: config.rim_depth,
+            rim_inset: config.rim_inset,
+            rim_width: config.rim_width,
+        };
+        Ok(ScriptedPickPlace { config, hand })
     }
 
-    fn view(&self, observation: &Observation) -> Result<View, String> {
+    fn view(&self, observation: &Observation) -> Result<(View, bool), String> {
         let vector = |name: &str, len: usize| {
             observation.vector(name).filter(|v| v.len() == len).ok_or_else(|| {
-                format!("scripted-pick-place needs the {len}-D observation vector '{name}' (add the body to the world's observation.objects)")
+                format!("scripted-pick-place needs the {len}-D observation vector '{name}' (the mujoco world gives the goal's with observation.goal = true)")
             })
         };
         let point = |v: &[f32]| [v[0] as f64, v[1] as f64, v[2] as f64];
         let gripper = vector("gripper_qpos", 2)?;
-        Ok(View {
-            eef: point(vector("eef_pos", 3)?),
-            opening: (gripper[0] - gripper[1]) as f64,
-            object: point(vector(&self.object_key, 3)?),
-            target: point(vector(&self.target_key, 3)?),
-        })
+        let object = Solid::from_observation(vector("goal/object_pos", 3)?, vector("goal/object_quat", 4)?, vector("goal/object_box", 6)?);
+        let target = Solid::from_observation(vector("goal/target_pos", 3)?, vector("goal/target_quat", 4)?, vector("goal/target_box", 6)?);
+        let inside = vector("goal/target_inside", 1)?[0] > 0.5;
+        let eef_quat = vector("eef_quat", 4)?;
+        let eef_frame = geometry::quat_to_mat([eef_quat[3], eef_quat[0], eef_quat[1], eef_quat[2]].map(|x| x as f64));
+        let obstacles = observation
+            .vectors
+            .iter()
+            .filter(|v| v.name.ends_with("_pos") && !v.name.contains('/') && !v.name.starts_with("robot0_") && v.name != "eef_pos" && v.values.len() == 3)
+            .map(|v| point(&v.values))
+            .filter(|p| xy_distance(*p, object.pos) > 1e-4)
+            .collect();
+        let view = View { eef: point(vector("eef_pos", 3)?), eef_frame, opening: (gripper[0] - gripper[1]) as f64, object, target, obstacles };
+        Ok((view, inside))
     }
 
-    /// Where the end effector should go next and the gripper command (+1 close, -1 open).
-    fn decide(&self, v: &View) -> ([f64; 3], f64) {
-        let eef = v.eef;
+    fn decide(&self, v: &View, inside: bool) -> Command {
         let c = &self.config;
-        let xy = |a: [f64; 3], b: [f64; 3]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
-        let grasp_offset = [eef[0] - v.object[0], eef[1] - v.object[1], eef[2] - v.object[2]];
-        let [held_low, held_high] = c.held_opening;
-        let held = xy(eef, v.object) < 0.02
-            && (grasp_offset[2] - c.grasp_height).abs() < 0.025
-            && v.opening < held_high
-            && v.opening > held_low;
+        let eef = v.eef;
+        let current_yaw = yaw_of(&v.eef_frame);
+        let level = |yaw: f64| rotation_between(&v.eef_frame, &hand_frame(yaw));
+        let grasp = plan_grasp(v, &self.hand, REST_YAW);
+        let (bottom, top) = v.object.z_range();
+        let held = v.opening > c.empty_opening && v.opening < grasp.width + c.held_margin && v.object.distance(eef) < 0.02;
+        let (target_bottom, target_top) = v.target.z_range();
+        // Travel at one altitude above the object and the target, rising and
+        // descending vertically, so that the hand clears the fixtures between.
+        let altitude = top.max(target_top) + c.carry_clearance;
+        let travel = |to: [f64; 2], z: f64| if eef[2] < z - 0.03 { [eef[0], eef[1], z] } else { [to[0], to[1], z] };
         if held {
-            let carry_z = v.target[2] + c.carry_height + grasp_offset[2];
-            if xy(v.object, v.target) > 0.01 {
-                let goal = if eef[2] < carry_z - 0.03 {
-                    [eef[0], eef[1], carry_z]
-                } else {
-                    // Steer by the held object, not the hand.
-                    [v.target[0] + grasp_offset[0], v.target[1] + grasp_offset[1], carry_z]
-                };
-                return (goal, 1.0);
+            let floor = if inside { target_bottom } else { target_top };
+            let hold = eef[2] - bottom;
+            let object = v.object.world_center();
+            let aim = v.target.world_center();
+            // Steer by the held object, not the hand.
+            let over = [aim[0] + eef[0] - object[0], aim[1] + eef[1] - object[1]];
+            if xy_distance(object, aim) > 0.01 {
+                let carry_z = target_top.max(floor) + c.carry_clearance + hold;
+                return Command { goal: travel(over, carry_z), rotation: level(current_yaw), grip: 1.0 };
             }
-            let release = v.object[2] - v.target[2] < c.release_height;
-            let goal = [eef[0], eef[1], v.target[2] + c.release_height - 0.01 + grasp_offset[2]];
-            return (goal, if release { -1.0 } else { 1.0 });
+            let release = bottom - floor < c.release_gap + 0.005;
+            let goal = [over[0], over[1], floor + c.release_gap + hold - 0.005];
+            return Command { goal, rotation: level(current_yaw), grip: if release { -1.0 } else { 1.0 } };
         }
-        let grasp = [v.object[0], v.object[1], v.object[2] + c.grasp_height];
-        let above = [grasp[0], grasp[1], grasp[2] + 0.08];
-        if xy(eef, v.object) > 0.012 {
-            // Rise before travelling, so the fingers do not sweep the object.
-            let goal = if eef[2] < grasp[2] + 0.05 { [eef[0], eef[1], above[2]] } else { above };
-            return (goal, -1.0);
+        let yaw = nearest_equivalent(grasp.yaw, current_yaw);
+        let rotation = level(yaw);
+        let g = grasp.point;
+        let above_z = (g[2] + 0.08).max(top + 0.05);
+        let (off, high) = (xy_distance(eef, g), eef[2] - g[2]);
+        // Fingers already closing at the grasp: keep closing (the object may
+        // shift a little as they meet it).
+        if v.opening < c.open_opening - 0.005 && off < 0.03 && high.abs() < 0.02 {
+            return Command { goal: g, rotation, grip: 1.0 };
         }
-        if eef[2] - grasp[2] > 0.008 {
+        if off > 0.03 {
+            return Command { goal: travel([g[0], g[1]], altitude.max(above_z)), rotation, grip: -1.0 };
+        }
+        if off > 0.012 || (yaw - current_yaw).abs() > 0.1 {
+            return Command { goal: [g[0], g[1], above_z.max(eef[2].min(altitude))], rotation, grip: -1.0 };
+        }
+        if high > 0.008 {
             // Descend with the gripper open; wait above until it is.
-            let goal = if v.opening < c.open_opening && eef[2] - grasp[2] < 0.04 { eef } else { grasp };
-            return (goal, -1.0);
+            let goal = if v.opening < c.open_opening && high < 0.04 { eef } else { g };
+            return Command { goal, rotation, grip: -1.0 };
         }
-        (grasp, 1.0)
+        Command { goal: g, rotation, grip: 1.0 }
     }
 
     /// The phase, its goal and the action are read once from the observation and
     /// held for the chunk (plus noise per step).
     fn chunk(&self, observation: &Observation, rng: &mut Rng, out: &mut Vec<f32>) -> Result<(), String> {
         let c = &self.config;
-        let view = self.view(observation)?;
-        let (goal, grip) = self.decide(&view);
-        let drop = grip > 0.0 && c.drop_probability > 0.0 && rng.next_f64() < c.drop_probability;
+        let (view, inside) = self.view(observation)?;
+        let command = self.decide(&view, inside);
+        let drop = command.grip > 0.0 && c.drop_probability > 0.0 && rng.next_f64() < c.drop_probability;
         for _ in 0..c.chunk_len {
             for k in 0..3 {
                 let noise = if c.noise > 0.0 { gaussian(rng) * c.noise } else { 0.0 };
-                out.push((c.gain * (goal[k] - view.eef[k]) + noise).clamp(-1.0, 1.0) as f32);
+                out.push((c.gain * (command.goal[k] - view.eef[k]) + noise).clamp(-1.0, 1.0) as f32);
             }
-            out.extend_from_slice(&[0.0, 0.0, 0.0]);
-            out.push(if drop { -1.0 } else { grip as f32 });
+            out.extend(command.rotation.map(|r| (c.rotation_gain * r).clamp(-1.0, 1.0) as f32));
+            out.push(if drop { -1.0 } else { command.grip as f32 });
         }
         Ok(())
     }
@@ -218,61 +290,128 @@ mod tests {
     use super::*;
     use vlaps_plugin_api::NamedVector;
 
-    fn observation(eef: [f32; 3], opening: f32, object: [f32; 3], target: [f32; 3]) -> Observation {
-        let v = |name: &str, values: Vec<f32>| NamedVector { name: name.into(), values };
-        Observation {
-            images: Vec::new(),
-            vectors: vec![
-                v("eef_pos", eef.to_vec()),
-                v("gripper_qpos", vec![opening / 2.0, -opening / 2.0]),
-                v("object_pos/cube", object.to_vec()),
-                v("object_pos/plate", target.to_vec()),
-            ],
-        }
+    const UP: [f32; 4] = [0.0, 0.0, 0.0, 1.0];
+    /// The hand at rest: pointing down, closing along world y.
+    const HAND_AT_REST: [f32; 4] = [0.7071068, 0.7071068, 0.0, 0.0];
+
+    struct Scene {
+        eef: [f32; 3],
+        opening: f32,
+        object: [f32; 3],
+        /// Half-extents of the object's box (centred on its origin).
+        half: [f32; 3],
+        plate: [f32; 3],
+        neighbours: Vec<[f32; 3]>,
     }
 
-    fn first_action(obs: &Observation) -> Vec<f32> {
-        let mut expert = ScriptedPickPlace::new(parse_plugin_config("").unwrap()).unwrap();
-        let chunk = expert.predict(std::slice::from_ref(obs), "", 0).unwrap();
-        assert_eq!(chunk.len(), 4 * 7);
-        chunk[..7].to_vec()
+    impl Scene {
+        fn new(eef: [f32; 3], opening: f32, object: [f32; 3]) -> Scene {
+            Scene { eef, opening, object, half: [0.02, 0.03, 0.02], plate: [0.0, 0.2, 0.8], neighbours: Vec::new() }
+        }
+
+        fn observation(&self) -> Observation {
+            let v = |name: &str, values: &[f32]| NamedVector { name: name.into(), values: values.to_vec() };
+            let [hx, hy, hz] = self.half;
+            let mut vectors = vec![
+                v("eef_pos", &self.eef),
+                v("eef_quat", &HAND_AT_REST),
+                v("gripper_qpos", &[self.opening / 2.0, -self.opening / 2.0]),
+                v("goal/object_pos", &self.object),
+                v("goal/object_quat", &UP),
+                v("goal/object_box", &[0.0, 0.0, 0.0, hx, hy, hz]),
+                v("goal/target_pos", &self.plate),
+                v("goal/target_quat", &UP),
+                v("goal/target_box", &[0.0, 0.0, 0.0, 0.06, 0.06, 0.005]),
+                v("goal/target_inside", &[0.0]),
+            ];
+            for (i, n) in self.neighbours.iter().enumerate() {
+                vectors.push(v(&format!("thing_{i}_pos"), n));
+            }
+            Observation { images: Vec::new(), vectors }
+        }
+
+        fn first_action(&self) -> Vec<f32> {
+            let mut expert = ScriptedPickPlace::new(parse_plugin_config("").unwrap()).unwrap();
+            let chunk = expert.predict(&[self.observation()], "", 0).unwrap();
+            assert_eq!(chunk.len(), 4 * 7);
+            chunk[..7].to_vec()
+        }
+
+        fn grasp(&self) -> geometry::Grasp {
+            let expert = ScriptedPickPlace::new(parse_plugin_config("").unwrap()).unwrap();
+            let (view, _) = expert.view(&self.observation()).unwrap();
+            plan_grasp(&view, &expert.hand, REST_YAW)
+        }
     }
 
     #[test]
     fn phases_follow_from_the_observation() {
-        let (cube, plate) = ([0.0, 0.0, 0.82], [0.0, 0.2, 0.805]);
-        // Far above and beside the cube: move towards it with the gripper open.
-        let a = first_action(&observation([-0.1, 0.0, 1.0], 0.08, cube, plate));
+        let object = [0.0, 0.0, 0.82];
+        // Far above and beside the object: towards it, gripper open.
+        let a = Scene::new([-0.1, 0.0, 1.0], 0.08, object).first_action();
         assert!(a[0] > 0.0 && a[6] == -1.0, "{a:?}");
-        // At the cube with the gripper open: close.
-        let a = first_action(&observation([0.0, 0.0, 0.82], 0.08, cube, plate));
+        // At the grasp point (2 cm below the top, across its 4 cm side) with the gripper open: close.
+        let grasp = Scene::new([0.0, 0.0, 1.0], 0.08, object).grasp();
+        assert!((grasp.point[2] - 0.82).abs() < 1e-6 && grasp.width < 0.04 + 0.01, "{grasp:?}");
+        // (A square one, so that the hand at rest is already turned for it.)
+        let square = Scene { half: [0.02, 0.02, 0.02], ..Scene::new([0.0, 0.0, 0.82], 0.08, object) };
+        assert!((square.grasp().yaw - REST_YAW).abs() < 1e-9);
+        let a = square.first_action();
         assert_eq!(a[6], 1.0, "{a:?}");
-        // Holding it low: lift first.
-        let a = first_action(&observation([0.0, 0.0, 0.82], 0.04, cube, plate));
+        // Not yet turned for the oblong one: turn first, gripper open.
+        let a = Scene::new([0.0, 0.0, 0.82], 0.08, object).first_action();
+        assert!(a[5].abs() > 0.1 && a[6] == -1.0, "{a:?}");
+        // Closed on it, low: lift straight up, still closed.
+        let a = Scene::new([0.0, 0.0, 0.82], 0.04, object).first_action();
         assert!(a[2] > 0.0 && a[1].abs() < 1e-6 && a[6] == 1.0, "{a:?}");
-        // Holding it above the plate, low enough: release.
-        let a = first_action(&observation([0.0, 0.2, 0.84], 0.04, [0.0, 0.2, 0.84], plate));
+        // Closed on nothing: open again.
+        let a = Scene::new([0.0, 0.0, 0.9], 0.0, object).first_action();
         assert_eq!(a[6], -1.0, "{a:?}");
+        // Holding it over the plate, its bottom just above the plate's top: let go.
+        let a = Scene::new([0.0, 0.2, 0.83], 0.04, [0.0, 0.2, 0.83]).first_action();
+        assert_eq!(a[6], -1.0, "{a:?}");
+        // Holding it over the plate, higher: go down, still closed.
+        let a = Scene::new([0.0, 0.2, 0.9], 0.04, [0.0, 0.2, 0.9]).first_action();
+        assert!(a[2] < 0.0 && a[6] == 1.0, "{a:?}");
     }
 
     #[test]
-    fn a_wide_object_counts_as_held_within_held_opening() {
-        let (cube, plate) = ([0.0, 0.0, 0.82], [0.0, 0.2, 0.805]);
-        // Fingers closed on a 6.6 cm can: not "held" for the default (cube-sized) range...
-        let obs = observation([0.0, 0.0, 0.82], 0.066, cube, plate);
-        assert_eq!(first_action(&obs)[2], 0.0, "default: keeps closing at the object");
-        // ...but held, so lifted, with a range that includes the can's width.
-        let config = parse_plugin_config("held_opening = [0.01, 0.075]").unwrap();
-        let mut expert = ScriptedPickPlace::new(config).unwrap();
-        let chunk = expert.predict(std::slice::from_ref(&obs), "", 0).unwrap();
-        assert!(chunk[2] > 0.0 && chunk[6] == 1.0, "{:?}", &chunk[..7]);
+    fn the_grasp_closes_across_the_narrow_side_away_from_neighbours() {
+        // 4 cm along x, 6 cm along y: the fingers close along x, give or take
+        // the yaws within 1 cm of the narrowest width, of which the one that
+        // turns the wrist least from its rest (closing along y).
+        let scene = Scene::new([0.0, 0.0, 1.0], 0.08, [0.0, 0.0, 0.82]);
+        let grasp = scene.grasp();
+        assert!(grasp.yaw.cos().abs() > 0.95 && grasp.width < 0.05, "{grasp:?}");
+        assert!(grasp.yaw.cos().abs() < 1.0 - 1e-9, "the near-narrowest yaw nearest to rest, not the narrowest: {grasp:?}");
+        // A square one closes along y (the hand's rest yaw), unless a neighbour
+        // lies on that line.
+        let mut square = Scene { half: [0.02, 0.02, 0.02], ..scene };
+        assert!(square.grasp().yaw.cos().abs() < 1e-9, "{:?}", square.grasp());
+        square.neighbours.push([0.0, 0.09, 0.82]);
+        let yaw = square.grasp().yaw;
+        // The hand's line passes the neighbour farther than the 6 cm clearance.
+        assert!(0.09 * yaw.cos().abs() > 0.06, "{:?}", square.grasp());
     }
 
     #[test]
-    fn missing_object_vectors_are_named() {
-        let mut expert = ScriptedPickPlace::new(parse_plugin_config("object = \"bowl\"").unwrap()).unwrap();
-        let obs = observation([0.0; 3], 0.0, [0.0; 3], [0.0; 3]);
+    fn a_bowl_wider_than_the_hand_is_taken_by_its_rim() {
+        let bowl = Scene { half: [0.054, 0.054, 0.026], ..Scene::new([0.0, 0.0, 1.0], 0.08, [0.0, 0.0, 0.82]) };
+        let grasp = bowl.grasp();
+        let radius = (grasp.point[0].powi(2) + grasp.point[1].powi(2)).sqrt();
+        assert!((radius - 0.05).abs() < 1e-6, "on the wall, 4 mm inside the outer radius: {grasp:?}");
+        assert!((grasp.point[2] - (0.82 + 0.026 - 0.017)).abs() < 1e-6, "1.7 cm below the rim: {grasp:?}");
+        // Closing radially: the closing axis points at the centre.
+        let along = grasp.point[0] * grasp.yaw.cos() + grasp.point[1] * grasp.yaw.sin();
+        assert!((along.abs() - radius).abs() < 1e-6, "{grasp:?}");
+    }
+
+    #[test]
+    fn missing_goal_vectors_are_named() {
+        let mut expert = ScriptedPickPlace::new(parse_plugin_config("").unwrap()).unwrap();
+        let mut obs = Scene::new([0.0; 3], 0.0, [0.0; 3]).observation();
+        obs.vectors.retain(|v| v.name != "goal/object_box");
         let err = expert.predict(&[obs], "", 0).unwrap_err().to_string();
-        assert!(err.contains("object_pos/bowl"), "{err}");
+        assert!(err.contains("goal/object_box") && err.contains("observation.goal"), "{err}");
     }
 }
