@@ -8,8 +8,18 @@
 //! - `goal/target_pos`, `goal/target_quat`, `goal/target_box`: the same for the
 //!   target body, or the region site (its box: the predicate's half-extents);
 //! - `goal/target_inside`: 1 for `in` (the object goes inside the target's
-//!   box), 0 for `on` (on top of it).
+//!   box), 0 for `on` (on top of it);
+//! - `goal/object_clearance`: the room around the object, for 16 directions in
+//!   the table plane (angle 2 pi i / 16 from world x): how far from the
+//!   object's centre a ray first meets the bounding box of a collision geom
+//!   of anything but the robot and the object (fixtures included) that
+//!   crosses horizontal rays at five heights, from 5 mm above the object's
+//!   bottom to 10 cm above its top (exact ray tests on the geoms); at most
+//!   `CLEARANCE_CAP`;
+//! - `goal/object_support`: the height of what the object stands on (a ray
+//!   down from its bottom), what the hand must clear when carrying it away.
 
+use mujoco_rs::mujoco_c::{mj_rayMesh, mju_rayGeom};
 use mujoco_rs::prelude::*;
 
 use crate::predicates::{Goal, PlacementTarget};
@@ -24,7 +34,14 @@ pub struct Placement {
     target: Frame,
     target_box: [f64; 6],
     inside: bool,
+    /// Collision geoms that can be in the hand's way: not the robot's, not the object's.
+    surroundings: Vec<usize>,
 }
+
+pub const CLEARANCE_DIRECTIONS: usize = 16;
+pub const CLEARANCE_CAP: f64 = 0.3;
+/// How far below the object `goal/object_support` looks.
+const SUPPORT_DEPTH: f64 = 0.5;
 
 #[derive(Debug, Clone, Copy)]
 enum Frame {
@@ -46,7 +63,8 @@ impl Placement {
             PlacementTarget::Body(b) => (Frame::Body(b), body_box(model, &data, b)?, false),
             PlacementTarget::Region { site, size, inside } => (Frame::Site(site), [0.0, 0.0, 0.0, size[0], size[1], size[2]], inside),
         };
-        Ok(Placement { object, object_box, target, target_box, inside })
+        let surroundings = surroundings(model, object);
+        Ok(Placement { object, object_box, target, target_box, inside, surroundings })
     }
 
     pub fn vectors(&self, data: &Data) -> Vec<(&'static str, Vec<f64>)> {
@@ -54,7 +72,7 @@ impl Placement {
             Frame::Body(b) => (data.xpos()[b], xyzw(data.xquat()[b])),
             Frame::Site(s) => (data.site_xpos()[s], xyzw(mat_to_quat(&data.site_xmat()[s]))),
         };
-        vec![
+        [
             ("goal/object_pos", data.xpos()[self.object].to_vec()),
             ("goal/object_quat", xyzw(data.xquat()[self.object]).to_vec()),
             ("goal/object_box", self.object_box.to_vec()),
@@ -63,7 +81,118 @@ impl Placement {
             ("goal/target_box", self.target_box.to_vec()),
             ("goal/target_inside", vec![if self.inside { 1.0 } else { 0.0 }]),
         ]
+        .into_iter()
+        .chain({
+            let (clearance, support) = self.surroundings_seen(data);
+            [("goal/object_clearance", clearance), ("goal/object_support", vec![support])]
+        })
+        .collect()
     }
+
+    /// The room around the object (see the module's comment) and the height
+    /// of what it stands on.
+    fn surroundings_seen(&self, data: &Data) -> (Vec<f64>, f64) {
+        let (pos, frame) = (data.xpos()[self.object], data.xmat()[self.object]);
+        let (center, half) = world_box(pos, &frame, &self.object_box);
+        let (bottom, top) = (center[2] - half[2], center[2] + half[2]);
+        let clearance = (0..CLEARANCE_DIRECTIONS)
+            .map(|i| {
+                let angle = std::f64::consts::TAU * i as f64 / CLEARANCE_DIRECTIONS as f64;
+                let ray = [angle.cos(), angle.sin(), 0.0];
+                // Low, halfway and at the top of the object, then above it where the hand goes.
+                [bottom + 0.005, (bottom + top) / 2.0, top, top + 0.05, top + 0.10]
+                    .iter()
+                    .map(|&z| self.ray(data, [center[0], center[1], z], ray, CLEARANCE_CAP))
+                    .fold(CLEARANCE_CAP, f64::min)
+            })
+            .collect();
+        let start = bottom + 0.005;
+        let support = start - self.ray(data, [center[0], center[1], start], [0.0, 0.0, -1.0], SUPPORT_DEPTH);
+        (clearance, support)
+    }
+
+    /// Distance along the unit `ray` from `from` to the first surrounding geom, at most `cap`.
+    fn ray(&self, data: &Data, from: [f64; 3], ray: [f64; 3], cap: f64) -> f64 {
+        let model = data.model();
+        let mut nearest = cap;
+        for &g in &self.surroundings {
+            let (c, h) = world_box(data.geom_xpos()[g], &data.geom_xmat()[g], &model.geom_aabb()[g]);
+            if !ray_meets_box(from, ray, &c, &h, nearest) {
+                continue;
+            }
+            let mut normal = [0.0; 3];
+            let hit = match model.geom_type()[g] {
+                // SAFETY: the ids and arrays are the model's and data's own, of the sizes MuJoCo reads.
+                MjtGeomBase::mjGEOM_MESH => unsafe { mj_rayMesh(model.ffi(), data.ffi(), g as i32, &from, &ray, &mut normal) },
+                kind => unsafe {
+                    mju_rayGeom(&data.geom_xpos()[g], &data.geom_xmat()[g], &model.geom_size()[g], &from, &ray, kind as i32, &mut normal)
+                },
+            };
+            if hit >= 0.0 && hit < nearest {
+                nearest = hit;
+            }
+        }
+        nearest
+    }
+}
+
+/// The world-axis-aligned box around a box given in a frame (centre, half-extents).
+fn world_box(pos: [f64; 3], frame: &[f64; 9], local: &[f64; 6]) -> ([f64; 3], [f64; 3]) {
+    let center = [0, 1, 2].map(|i| pos[i] + (0..3).map(|j| frame[3 * i + j] * local[j]).sum::<f64>());
+    let half = [0, 1, 2].map(|i| (0..3).map(|j| frame[3 * i + j].abs() * local[3 + j]).sum::<f64>());
+    (center, half)
+}
+
+/// Whether a ray from `from` along `ray` meets the box (centre, half-extents)
+/// within `reach`: the slab test, to skip the exact test for most geoms.
+fn ray_meets_box(from: [f64; 3], ray: [f64; 3], center: &[f64; 3], half: &[f64; 3], reach: f64) -> bool {
+    let (mut near, mut far) = (0.0_f64, reach);
+    for k in 0..3 {
+        let (low, high) = (center[k] - half[k] - from[k], center[k] + half[k] - from[k]);
+        if ray[k].abs() < 1e-12 {
+            if low > 0.0 || high < 0.0 {
+                return false;
+            }
+            continue;
+        }
+        let (a, b) = (low / ray[k], high / ray[k]);
+        near = near.max(a.min(b));
+        far = far.min(a.max(b));
+    }
+    near <= far
+}
+
+/// Collision geoms outside the robot and the object: the robot is every tree
+/// (a child of the world body and what hangs below it) that an actuator drives.
+fn surroundings(model: &MjModel, object: usize) -> Vec<usize> {
+    let parents = model.body_parentid();
+    let root = |mut b: usize| {
+        while b != 0 && parents[b] != 0 {
+            b = parents[b] as usize;
+        }
+        b
+    };
+    let below = |mut b: usize, top: usize| loop {
+        if b == top {
+            return true;
+        }
+        if b == 0 {
+            return false;
+        }
+        b = parents[b] as usize;
+    };
+    let robot: Vec<usize> = (0..model.ffi().nu as usize)
+        .filter(|&a| matches!(model.actuator_trntype()[a], MjtTrn::mjTRN_JOINT | MjtTrn::mjTRN_JOINTINPARENT))
+        .map(|a| root(model.jnt_bodyid()[model.actuator_trnid()[a][0] as usize] as usize))
+        .collect();
+    (0..model.ffi().ngeom as usize)
+        .filter(|&g| {
+            let body = model.geom_bodyid()[g] as usize;
+            let collides = model.geom_contype()[g] != 0 || model.geom_conaffinity()[g] != 0;
+            let scenery = matches!(model.geom_type()[g], MjtGeomBase::mjGEOM_PLANE | MjtGeomBase::mjGEOM_HFIELD);
+            collides && !scenery && !robot.contains(&root(body)) && !below(body, object)
+        })
+        .collect()
 }
 
 /// The bounding box of the collision geoms of `body` and the bodies below it,

@@ -19,6 +19,20 @@ pub struct View {
     pub target: Solid,
     /// Positions of the other movable objects (LIBERO's `<object>_pos` keys).
     pub obstacles: Vec<Vec3>,
+    /// Free distance from the object's centre to anything else (fixtures
+    /// included), for equally spaced directions from world x.
+    pub clearance: Vec<f64>,
+    /// Height of what the object stands on.
+    pub support: f64,
+}
+
+impl View {
+    /// The clearance along the listed direction nearest `angle`.
+    pub fn clearance_towards(&self, angle: f64) -> f64 {
+        let n = self.clearance.len();
+        let i = (angle.rem_euclid(2.0 * PI) / (2.0 * PI) * n as f64).round() as usize % n;
+        self.clearance[i]
+    }
 }
 
 /// A body and the box around its collision geoms.
@@ -91,14 +105,17 @@ pub struct Hand {
     pub rim_inset: f64,
     /// Finger opening when closed on a bowl's wall.
     pub rim_width: f64,
+    /// Room needed beyond a bowl's rim for the outer finger and the hand.
+    pub rim_room: f64,
 }
 
 const YAW_STEP: f64 = PI / 24.0; // 7.5 degrees
 
 /// The grasp the expert plans on `view.object`: across its narrowest side
 /// when it fits the hand, else on its rim (bowls). Yaws whose hand would hit a
-/// neighbour are avoided; among the rest, the one nearest `reference_yaw`
-/// (the hand's yaw at rest), so that the wrist turns as little as possible.
+/// neighbour are avoided (and, on a rim, directions without room up to the
+/// fixtures); among the rest, the one nearest `reference_yaw` (the hand's yaw
+/// at rest), so that the wrist turns as little as possible.
 pub fn plan_grasp(view: &View, hand: &Hand, reference_yaw: f64) -> Grasp {
     let object = &view.object;
     let corners = object.corners();
@@ -145,11 +162,21 @@ pub fn plan_grasp(view: &View, hand: &Hand, reference_yaw: f64) -> Grasp {
             // The hand reaches out beyond the rim, not over the bowl.
             let reach = 0.5 * hand.half_length;
             let outside = [point[0] + reach * yaw.cos(), point[1] + reach * yaw.sin(), point[2]];
-            (hits(view, hand, outside, yaw, 0.5), turn(yaw), yaw, point)
+            // Short of room: the roomiest such direction is the least bad.
+            let room = view.clearance_towards(yaw) - object.half[0].max(object.half[1]);
+            let short = if room < hand.rim_room { -room } else { f64::NEG_INFINITY };
+            // The turn in 15-degree steps, then the side nearest the hand: a
+            // bowl is symmetric, and choosing by a jittering turn alone would
+            // flip sides as the hand comes down.
+            let turn_steps = (turn(yaw) / (2.0 * YAW_STEP)).round();
+            let blocked = hits(view, hand, outside, yaw, 0.5) + usize::from(room < hand.rim_room);
+            (blocked, short, turn_steps, xy_distance(view.eef, point), yaw, point)
         })
-        .min_by(|a, b| (a.0, a.1).partial_cmp(&(b.0, b.1)).expect("finite"))
+        .min_by(|a, b| (a.0, a.1, a.2, a.3).partial_cmp(&(b.0, b.1, b.2, b.3)).expect("finite"))
         .expect("48 angles");
-    Grasp { point: best.3, yaw: best.2, width: hand.rim_width }
+    // A tilted wall meets the level fingers at a slant: wider between them.
+    let tilt_cos = object.frame[2][2].abs().max(0.5);
+    Grasp { point: best.5, yaw: best.4, width: hand.rim_width / tilt_cos }
 }
 
 /// How many neighbours lie within the clearance of the hand's footprint: a

@@ -78,6 +78,10 @@ pub struct Config {
     pub rim_inset: f64,
     #[serde(default = "default_rim_width")]
     pub rim_width: f64,
+    /// Room a rim grasp needs beyond the rim, up to the nearest fixture or
+    /// object (`goal/object_clearance`), for the outer finger and the hand.
+    #[serde(default = "default_rim_room")]
+    pub rim_room: f64,
 }
 
 fn default_chunk_len() -> u32 {
@@ -122,6 +126,9 @@ fn default_rim_inset() -> f64 {
 fn default_rim_width() -> f64 {
     0.012
 }
+fn default_rim_room() -> f64 {
+    0.09
+}
 
 const ACTION_DIM: usize = 7;
 /// The hand's yaw at rest in LIBERO and the Panda scene: closing along world y.
@@ -155,6 +162,7 @@ impl ScriptedPickPlace {
             rim_depth: config.rim_depth,
             rim_inset: config.rim_inset,
             rim_width: config.rim_width,
+            rim_room: config.rim_room,
         };
         Ok(ScriptedPickPlace { config, hand })
     }
@@ -179,7 +187,15 @@ impl ScriptedPickPlace {
             .map(|v| point(&v.values))
             .filter(|p| xy_distance(*p, object.pos) > 1e-4)
             .collect();
-        let view = View { eef: point(vector("eef_pos", 3)?), eef_frame, opening: (gripper[0] - gripper[1]) as f64, object, target, obstacles };
+        let clearance = observation
+            .vector("goal/object_clearance")
+            .filter(|v| !v.is_empty())
+            .ok_or("scripted-pick-place needs the observation vector 'goal/object_clearance' (the mujoco world gives it with observation.goal = true)")?
+            .iter()
+            .map(|&x| x as f64)
+            .collect();
+        let support = vector("goal/object_support", 1)?[0] as f64;
+        let view = View { eef: point(vector("eef_pos", 3)?), eef_frame, opening: (gripper[0] - gripper[1]) as f64, object, target, obstacles, clearance, support };
         Ok((view, inside))
     }
 
@@ -203,12 +219,15 @@ impl ScriptedPickPlace {
             let aim = v.target.world_center();
             // Steer by the held object, not the hand.
             let over = [aim[0] + eef[0] - object[0], aim[1] + eef[1] - object[1]];
-            if xy_distance(object, aim) > 0.01 {
-                let carry_z = target_top.max(floor) + c.carry_clearance + hold;
+            if xy_distance(object, aim) > 0.015 {
+                // Above the target and above what the object is lifted from.
+                let carry_z = target_top.max(floor).max(v.support) + c.carry_clearance + hold;
                 return Command { goal: travel(over, carry_z), rotation: level(current_yaw), grip: 1.0 };
             }
             let release = bottom - floor < c.release_gap + 0.005;
-            let goal = [over[0], over[1], floor + c.release_gap + hold - 0.005];
+            // Aim 2 cm below the release height: a P-controlled arm with a load
+            // stops short of its goal.
+            let goal = [over[0], over[1], floor + c.release_gap + hold - 0.02];
             return Command { goal, rotation: level(current_yaw), grip: if release { -1.0 } else { 1.0 } };
         }
         let yaw = nearest_equivalent(grasp.yaw, current_yaw);
@@ -224,7 +243,10 @@ impl ScriptedPickPlace {
         if off > 0.03 {
             return Command { goal: travel([g[0], g[1]], altitude.max(above_z)), rotation, grip: -1.0 };
         }
-        if off > 0.012 || (yaw - current_yaw).abs() > 0.1 {
+        // Align above the grasp; once on the way down, a small offset is
+        // corrected while descending rather than by going back up.
+        let aligned = if eef[2] < above_z - 0.01 { off < 0.02 } else { off < 0.012 };
+        if !aligned || (yaw - current_yaw).abs() > 0.1 {
             return Command { goal: [g[0], g[1], above_z.max(eef[2].min(altitude))], rotation, grip: -1.0 };
         }
         if high > 0.008 {
@@ -302,11 +324,12 @@ mod tests {
         half: [f32; 3],
         plate: [f32; 3],
         neighbours: Vec<[f32; 3]>,
+        clearance: Vec<f32>,
     }
 
     impl Scene {
         fn new(eef: [f32; 3], opening: f32, object: [f32; 3]) -> Scene {
-            Scene { eef, opening, object, half: [0.02, 0.03, 0.02], plate: [0.0, 0.2, 0.8], neighbours: Vec::new() }
+            Scene { eef, opening, object, half: [0.02, 0.03, 0.02], plate: [0.0, 0.2, 0.8], neighbours: Vec::new(), clearance: vec![0.3; 16] }
         }
 
         fn observation(&self) -> Observation {
@@ -323,6 +346,8 @@ mod tests {
                 v("goal/target_quat", &UP),
                 v("goal/target_box", &[0.0, 0.0, 0.0, 0.06, 0.06, 0.005]),
                 v("goal/target_inside", &[0.0]),
+                v("goal/object_clearance", &self.clearance),
+                v("goal/object_support", &[self.object[2] - self.half[2]]),
             ];
             for (i, n) in self.neighbours.iter().enumerate() {
                 vectors.push(v(&format!("thing_{i}_pos"), n));
@@ -404,6 +429,13 @@ mod tests {
         // Closing radially: the closing axis points at the centre.
         let along = grasp.point[0] * grasp.yaw.cos() + grasp.point[1] * grasp.yaw.sin();
         assert!((along.abs() - radius).abs() < 1e-6, "{grasp:?}");
+        // A wall 8 cm from the centre all round but to the south-west: the hand goes there.
+        let mut walled = bowl;
+        walled.clearance = vec![0.08; 16];
+        walled.clearance[10] = 0.3;
+        let grasp = walled.grasp();
+        let direction = grasp.point[1].atan2(grasp.point[0]).rem_euclid(std::f64::consts::TAU);
+        assert!((direction - 10.0 * std::f64::consts::TAU / 16.0).abs() < 0.2, "{grasp:?} at {direction}");
     }
 
     #[test]
