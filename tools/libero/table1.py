@@ -1,0 +1,78 @@
+"""The paper's Table I from one or more runs of configs/table1-<suite>.toml:
+
+    python3 tools/libero/table1.py results/table1-object [results/table1-spatial ...]
+
+Per run (suite) and checkpoint: the policy alone against VLAPS, as success
+rate with N, the gain, and VLAPS's cost per success (wall time, and the
+machine-independent work: simulated steps and VLA chunks). Then the paper's
+three findings, each stated as held or not on these numbers. Read from
+episodes.jsonl, so a run still going shows its finished episodes."""
+
+import json
+import re
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+
+def step_of(variant):
+    found = re.search(r"step_(\d+)", variant)
+    return int(found.group(1)) if found else -1
+
+
+def rate(wins, n):
+    return f"{100 * wins / n:.0f}% ({wins}/{n})" if n else "-"
+
+
+def mean(values):
+    return sum(values) / len(values) if values else float("nan")
+
+
+def main(runs):
+    for run in runs:
+        episodes = [json.loads(line) for line in (Path(run) / "episodes.jsonl").read_text().splitlines()]
+        cells = defaultdict(list)
+        for e in episodes:
+            if e.get("error") is None:
+                cells[(e["variant"], e["mode"])].append(e)
+        variants = sorted({v for v, _ in cells}, key=step_of)
+        tasks = len({e["task"] for e in episodes})
+        print(f"### {run} ({tasks} tasks)\n")
+        print("| checkpoint | policy alone | VLAPS | gain (points) | VLAPS s per success | sim steps per VLAPS episode | VLA chunks per VLAPS episode |")
+        print("|---|---|---|---|---|---|---|")
+        rows = []
+        for v in variants:
+            alone, vlaps = cells.get((v, "vla_only"), []), cells.get((v, "vlaps"), [])
+            a, s = sum(e["success"] for e in alone), sum(e["success"] for e in vlaps)
+            ra = a / len(alone) if alone else None
+            rs = s / len(vlaps) if vlaps else None
+            gain = 100 * (rs - ra) if alone and vlaps else None
+            runtime = mean([e["wall_time_s"] for e in vlaps if e["success"]])
+            sim = mean([e["sim_steps"] for e in vlaps])
+            chunks = mean([e["vla_chunks"] for e in vlaps])
+            rows.append((v, ra, rs, gain, runtime, sim))
+            name = f"step {step_of(v)}" if step_of(v) >= 0 else (v or "-")
+            print(f"| {name} | {rate(a, len(alone))} | {rate(s, len(vlaps))} | {'-' if gain is None else f'{gain:+.0f}'} "
+                  f"| {runtime:.1f} | {sim:.0f} | {chunks:.0f} |")
+        done = [r for r in rows if r[3] is not None]
+        print()
+        if len(done) < 2:
+            print("Findings: fewer than two checkpoints with both modes so far.\n")
+            continue
+        improves = all(r[3] > 0 for r in done)
+        print(f"- Search improves every checkpoint: {'held' if improves else 'did not hold'} "
+              f"(gains {', '.join(f'{r[3]:+.0f}' for r in done)} points).")
+        by_strength = sorted(done, key=lambda r: r[1])
+        weakest_largest = by_strength[0][3] == max(r[3] for r in done)
+        print(f"- The gain is largest for the weakest policy: {'held' if weakest_largest else 'did not hold'} "
+              f"(weakest alone {100 * by_strength[0][1]:.0f}%: {by_strength[0][3]:+.0f}; largest gain {max(r[3] for r in done):+.0f}).")
+        falls = by_strength[-1][5] < by_strength[0][5]
+        print(f"- Search work falls as the policy improves: {'held' if falls else 'did not hold'} "
+              f"(simulated steps per VLAPS episode {by_strength[0][5]:.0f} for the weakest, {by_strength[-1][5]:.0f} for the strongest; "
+              f"wall time per success {by_strength[0][4]:.1f} s and {by_strength[-1][4]:.1f} s).\n")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 2:
+        sys.exit(__doc__)
+    main(sys.argv[1:])
