@@ -585,3 +585,22 @@ goal = true
     let err = err.to_string();
     assert!(err.contains("task 'lift'") && err.contains("observation.goal") && err.contains("`on` or `in`"), "{err}");
 }
+
+#[test]
+fn the_goal_observation_measures_the_room_around_the_object_and_what_it_stands_on() {
+    let mut world = panda("[observation]\ngoal = true");
+    world.reset(0, 0).unwrap();
+    let obs = world.observation(&[]).unwrap();
+    let clearance = obs.vector("goal/object_clearance").unwrap();
+    let support = obs.vector("goal/object_support").unwrap()[0] as f64;
+    assert_eq!(clearance.len(), placement::CLEARANCE_DIRECTIONS);
+    let cube = obs.vector("goal/object_pos").unwrap();
+    let plate = obs.vector("goal/target_pos").unwrap();
+    // Towards the plate (+y, direction 4 of 16): the ray meets its 7 cm cylinder.
+    let expected = (plate[1] - cube[1]) as f64 - 0.07;
+    assert!((clearance[4] as f64 - expected).abs() < 2e-3, "{} against {expected}", clearance[4]);
+    // Away from it (-y) nothing but the robot, which does not count, within the cap.
+    assert!((clearance[12] as f64 - placement::CLEARANCE_CAP).abs() < 1e-6, "{clearance:?}");
+    // The cube stands on the table: its top is the support, 2 cm below the cube's centre.
+    assert!((support - (cube[2] as f64 - 0.02)).abs() < 2e-3, "support {support}, cube at {}", cube[2]);
+}
