@@ -446,6 +446,9 @@ fn drop_after(sink: &mut Sink, stop_at: usize, path: &Path) -> Result<()> {
 
 fn run_planned(prepared: &[Prepared], p: &Planned, cache: &mut HashMap<usize, Instances>, watch: &Arc<CallWatch>) -> Result<EpisodeOutcome> {
     let variant = &prepared[p.variant];
+    // Episodes come in variant order, and a variant's plugins can hold a lot
+    // (a world with ten LIBERO scenes: 3.5 GB): keep one variant's at a time.
+    cache.retain(|v, _| *v == p.variant);
     let instances = match cache.entry(p.variant) {
         std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
         std::collections::hash_map::Entry::Vacant(e) => e.insert(variant.instances(watch)?),
