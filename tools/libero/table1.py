@@ -52,8 +52,9 @@ def main(runs):
             chunks = mean([e["vla_chunks"] for e in vlaps])
             rows.append((v, ra, rs, gain, runtime, sim))
             name = f"step {step_of(v)}" if step_of(v) >= 0 else (v or "-")
+            number = lambda x, digits: "-" if x != x else f"{x:.{digits}f}"  # NaN: no episodes yet
             print(f"| {name} | {rate(a, len(alone))} | {rate(s, len(vlaps))} | {'-' if gain is None else f'{gain:+.0f}'} "
-                  f"| {runtime:.1f} | {sim:.0f} | {chunks:.0f} |")
+                  f"| {number(runtime, 1)} | {number(sim, 0)} | {number(chunks, 0)} |")
         done = [r for r in rows if r[3] is not None]
         print()
         if len(done) < 2:
