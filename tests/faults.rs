@@ -160,9 +160,9 @@ fn resuming_with_a_changed_plugin_library_is_refused() {
 
 /// Runs the toy experiment with `sets`, sends `signal` once `episodes` have
 /// been written, and returns what the host did then.
-fn signalled_after(out: &Path, sets: &[&str], episodes: usize, signal: &str) -> std::process::Output {
+fn signalled_after(config: &str, out: &Path, sets: &[&str], episodes: usize, signal: &str) -> std::process::Output {
     let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_vlaps-host"));
-    command.args(["--config", &toy_config(), "--out", out.to_str().unwrap(), "--quiet"]);
+    command.args(["--config", config, "--out", out.to_str().unwrap(), "--quiet"]);
     for set in sets {
         command.args(["--set", set]);
     }
@@ -178,12 +178,25 @@ fn signalled_after(out: &Path, sets: &[&str], episodes: usize, signal: &str) -> 
 }
 
 #[test]
+fn an_interrupted_run_of_native_plugins_exits_130_while_a_worker_is_inside_them() {
+    // libtorch and MuJoCo: a normal exit would run their C++ static
+    // destructors while the other worker is still stepping or predicting.
+    let out = scratch("faults-interrupt-native");
+    let config = repo().join("configs/panda.toml").display().to_string();
+    let sets = ["experiment.modes=[\"vla_only\"]", "experiment.init_states=\"0..50\""];
+    let output = signalled_after(&config, &out, &sets, 2, "-TERM");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(130), "{stderr}");
+    assert!(stderr.contains("finished episodes are kept"), "{stderr}");
+}
+
+#[test]
 fn an_interrupted_run_exits_130_and_keeps_its_episodes() {
     let out = scratch("faults-interrupt");
     // The VLA hangs in the 6th episode, so the run is surely still going when interrupted.
     let sets = ["experiment.workers=1", "experiment.modes=[\"vla_only\"]", "experiment.tasks=[\"corridor\"]",
         "vla.config.hang_at_call={ task = \"corridor\", init_state = 5, at = 0 }"];
-    let output = signalled_after(&out, &sets, 5, "-INT");
+    let output = signalled_after(&toy_config(), &out, &sets, 5, "-INT");
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert_eq!(output.status.code(), Some(130), "{stderr}");
     assert!(stderr.contains("interrupted: 5 finished episodes are kept") && stderr.contains("the same command resumes the run"), "{stderr}");
@@ -199,7 +212,7 @@ fn a_run_terminated_between_episodes_is_interrupted_not_finished() {
     let out = scratch("faults-terminate");
     let sets = ["experiment.workers=1", "experiment.modes=[\"vla_only\"]", "experiment.init_states=\"0..20\"",
         "vla.config.latency={ per_call_ms = 15.0 }"];
-    let output = signalled_after(&out, &sets, 3, "-TERM");
+    let output = signalled_after(&toy_config(), &out, &sets, 3, "-TERM");
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert_eq!(output.status.code(), Some(130), "{stderr}");
     assert!(!out.join("summary.json").exists(), "an interrupted run wrote a summary as if it were complete");

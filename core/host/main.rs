@@ -216,6 +216,16 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(failure) => {
             eprintln!("error: {:#}", failure.error);
+            if failure.code == 130 {
+                // Workers may still be inside a plugin's call (an interrupted run
+                // does not wait for episodes in progress). Exiting normally runs
+                // the C++ static destructors of libtorch and MuJoCo under their
+                // feet, a segfault; everything finished is already on disk.
+                use std::io::Write;
+                let _ = (std::io::stdout().flush(), std::io::stderr().flush());
+                // SAFETY: _exit ends the process at once; nothing after it runs.
+                unsafe { libc::_exit(130) }
+            }
             ExitCode::from(failure.code)
         }
     }
