@@ -22,7 +22,7 @@
 use mujoco_rs::mujoco_c::{mj_rayMesh, mju_rayGeom};
 use mujoco_rs::prelude::*;
 
-use crate::predicates::{Goal, PlacementTarget};
+use crate::predicates::{is_below, Goal, PlacementTarget};
 use crate::{mat_to_quat, wxyz_to_xyzw as xyzw};
 
 type Data = mujoco_rs::prelude::MjData<std::sync::Arc<MjModel>>;
@@ -172,15 +172,6 @@ fn surroundings(model: &MjModel, object: usize) -> Vec<usize> {
         }
         b
     };
-    let below = |mut b: usize, top: usize| loop {
-        if b == top {
-            return true;
-        }
-        if b == 0 {
-            return false;
-        }
-        b = parents[b] as usize;
-    };
     let robot: Vec<usize> = (0..model.ffi().nu as usize)
         .filter(|&a| matches!(model.actuator_trntype()[a], MjtTrn::mjTRN_JOINT | MjtTrn::mjTRN_JOINTINPARENT))
         .map(|a| root(model.jnt_bodyid()[model.actuator_trnid()[a][0] as usize] as usize))
@@ -190,7 +181,7 @@ fn surroundings(model: &MjModel, object: usize) -> Vec<usize> {
             let body = model.geom_bodyid()[g] as usize;
             let collides = model.geom_contype()[g] != 0 || model.geom_conaffinity()[g] != 0;
             let scenery = matches!(model.geom_type()[g], MjtGeomBase::mjGEOM_PLANE | MjtGeomBase::mjGEOM_HFIELD);
-            collides && !scenery && !robot.contains(&root(body)) && !below(body, object)
+            collides && !scenery && !robot.contains(&root(body)) && !is_below(model, body, object)
         })
         .collect()
 }
@@ -199,16 +190,6 @@ fn surroundings(model: &MjModel, object: usize) -> Vec<usize> {
 /// in `body`'s frame: box corners, sphere/capsule/cylinder/ellipsoid bounding
 /// boxes, mesh vertices.
 fn body_box(model: &MjModel, data: &Data, body: usize) -> Result<[f64; 6], String> {
-    let parents = model.body_parentid();
-    let below = |mut b: usize| loop {
-        if b == body {
-            return true;
-        }
-        if b == 0 {
-            return false;
-        }
-        b = parents[b] as usize;
-    };
     let (origin, frame) = (data.xpos()[body], data.xmat()[body]);
     let mut low = [f64::INFINITY; 3];
     let mut high = [f64::NEG_INFINITY; 3];
@@ -223,7 +204,7 @@ fn body_box(model: &MjModel, data: &Data, body: usize) -> Result<[f64; 6], Strin
     };
     for g in 0..model.ffi().ngeom as usize {
         let collides = model.geom_contype()[g] != 0 || model.geom_conaffinity()[g] != 0;
-        if !collides || !below(model.geom_bodyid()[g] as usize) {
+        if !collides || !is_below(model, model.geom_bodyid()[g] as usize, body) {
             continue;
         }
         let (pos, mat) = (data.geom_xpos()[g], data.geom_xmat()[g]);

@@ -15,19 +15,23 @@ struct Subtree {
     geoms: Vec<bool>,
 }
 
+/// Whether `body` is `top` or hangs below it.
+pub fn is_below(model: &MjModel, mut body: usize, top: usize) -> bool {
+    let parents = model.body_parentid();
+    loop {
+        if body == top {
+            return true;
+        }
+        if body == 0 {
+            return false;
+        }
+        body = parents[body] as usize;
+    }
+}
+
 impl Subtree {
     fn new(model: &MjModel, body: usize) -> Self {
-        let parents = model.body_parentid();
-        let in_subtree = |mut b: usize| loop {
-            if b == body {
-                return true;
-            }
-            if b == 0 {
-                return false;
-            }
-            b = parents[b] as usize;
-        };
-        let geoms = model.geom_bodyid().iter().map(|&b| in_subtree(b as usize)).collect();
+        let geoms = model.geom_bodyid().iter().map(|&b| is_below(model, b as usize, body)).collect();
         Subtree { body, geoms }
     }
 }
