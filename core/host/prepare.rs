@@ -73,7 +73,7 @@ pub struct Instances {
 pub fn prepare(variant: &Variant) -> Result<Prepared> {
     let config = &variant.config;
     let in_variant = |e: anyhow::Error| {
-        if variant.name.is_empty() { e } else { e.context(format!("in sweep variant [{}]", variant.name)) }
+        if variant.name.is_empty() { e } else { e.context(format!("in variant [{}]", variant.name)) }
     };
     prepare_inner(variant, config).map_err(in_variant)
 }

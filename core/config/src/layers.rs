@@ -1,4 +1,4 @@
-//! Reading config files, `extends` chains, overrides and the sweep grid, all on
+//! Reading config files, `extends` chains, overrides, ablations and the sweep grid, all on
 //! TOML tables. Each file is also checked against the raw schema on its own, so
 //! its errors carry its name and line.
 
@@ -210,6 +210,31 @@ pub fn sweep_grid(table: &mut toml::Table) -> Result<Vec<Vec<(String, toml::Valu
             .collect();
     }
     Ok(grid)
+}
+
+/// Removes `[ablations]` and returns the base config (no assignments) followed
+/// by each named ablation's dotted assignments, in the order given. No `[ablations]`
+/// gives `None`, so that variants keep their sweep names alone.
+pub fn ablation_list(table: &mut toml::Table) -> Result<Option<Vec<(String, Vec<(String, toml::Value)>)>>, String> {
+    let Some(toml::Value::Table(ablations)) = table.remove("ablations") else {
+        return Ok(None);
+    };
+    let mut list = vec![("base".to_string(), Vec::new())];
+    for (name, changes) in ablations {
+        let toml::Value::Table(changes) = changes else {
+            return Err(format!(
+                "ablations.{name} must be a table of dotted keys, like {{ \"search.candidates\" = 5 }}, found {changes}"
+            ));
+        };
+        if name == "base" || changes.is_empty() {
+            return Err(format!("ablations.{name}: the base config runs as `base`; name each ablation by what it changes"));
+        }
+        if let Some(key) = changes.keys().find(|k| *k == "extends" || k.starts_with("sweep") || k.starts_with("ablations")) {
+            return Err(format!("ablations.{name}: `{key}` cannot be changed by an ablation"));
+        }
+        list.push((name, changes.into_iter().collect()));
+    }
+    Ok(Some(list))
 }
 
 /// How each swept value appears in variant names: strings without quotes, and a

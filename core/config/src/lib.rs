@@ -205,25 +205,33 @@ pub fn load(path: &Path, overrides: &[String]) -> Result<Experiment, ConfigError
         layers::assign(&mut layered, &key, value, &cwd)
             .map_err(|message| ConfigError { path: path.to_path_buf(), kind: ErrorKind::Invalid, message })?;
     }
-    let grid = layers::sweep_grid(&mut layered.table)
-        .map_err(|message| ConfigError { path: path.to_path_buf(), kind: ErrorKind::Invalid, message })?;
+    let invalid = |message| ConfigError { path: path.to_path_buf(), kind: ErrorKind::Invalid, message };
+    let ablations = layers::ablation_list(&mut layered.table).map_err(invalid)?;
+    let grid = layers::sweep_grid(&mut layered.table).map_err(invalid)?;
+    if let Some((name, key)) = ablations.iter().flatten().find_map(|(name, changes)| {
+        changes.iter().find(|(k, _)| grid[0].iter().any(|(swept, _, _)| swept == k)).map(|(k, _)| (name, k))
+    }) {
+        return Err(invalid(format!("ablations.{name} sets `{key}`, which [sweep] also sets: keep each key in one of them")));
+    }
     let top_dir = layers::parent_dir(path);
-    let mut variants = Vec::with_capacity(grid.len());
-    for assignments in grid {
+    let ablation_names = ablations.is_some();
+    let ablations = ablations.unwrap_or_else(|| vec![(String::new(), Vec::new())]);
+    let mut variants = Vec::with_capacity(ablations.len() * grid.len());
+    for ((ablation, changes), assignments) in ablations.iter().flat_map(|a| grid.iter().map(move |g| (a, g))) {
         let mut variant = layered.clone();
-        let mut names = Vec::new();
-        for (key, value, shown) in &assignments {
+        let mut names = if ablation_names { vec![format!("ablation={ablation}")] } else { Vec::new() };
+        for (key, value) in changes {
+            layers::assign(&mut variant, key, value.clone(), &top_dir)
+                .map_err(|message| invalid(format!("ablations.{ablation}: {message}")))?;
+        }
+        for (key, value, shown) in assignments {
             names.push(format!("{key}={shown}"));
-            layers::assign(&mut variant, key, value.clone(), &top_dir).map_err(|message| ConfigError {
-                path: path.to_path_buf(),
-                kind: ErrorKind::Invalid,
-                message: format!("sweep: {message}"),
-            })?;
+            layers::assign(&mut variant, key, value.clone(), &top_dir).map_err(|message| invalid(format!("sweep: {message}")))?;
         }
         let name = names.join(", ");
         let mut config = validate::validate(&variant, path).map_err(|mut e| {
             if !name.is_empty() {
-                e.message = format!("in sweep variant [{name}]: {}", e.message);
+                e.message = format!("in variant [{name}]: {}", e.message);
             }
             e
         })?;

@@ -20,6 +20,8 @@ pub struct RawConfig {
     pub episode: Option<RawEpisode>,
     /// Dotted key -> list of values; the grid of their combinations is run.
     pub sweep: Option<toml::Table>,
+    /// Name -> dotted key -> value: one-at-a-time changes, each run beside the base.
+    pub ablations: Option<toml::Table>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]

@@ -192,9 +192,64 @@ fn sweep_expands_a_grid_of_named_variants() {
 
     let path = dir.file("bad.toml", &format!("{MINIMAL}[sweep]\n\"search.candidates\" = [5, 0]\n"));
     let err = load(&path, &[]).unwrap_err();
-    assert!(err.message.contains("sweep variant [search.candidates=0]"), "{err}");
+    assert!(err.message.contains("in variant [search.candidates=0]"), "{err}");
     let path = dir.file("empty.toml", &format!("{MINIMAL}[sweep]\n\"search.candidates\" = []\n"));
     assert!(load(&path, &[]).unwrap_err().message.contains("non-empty list"));
+}
+
+#[test]
+fn ablations_run_the_base_and_each_change_beside_it_times_the_sweep() {
+    let dir = Dir::new("ablations");
+    let path = dir.file(
+        "exp.toml",
+        &format!(
+            "{MINIMAL}[ablations]\nk5 = {{ \"search.candidates\" = 5 }}\n\
+             dtw = {{ \"distance.plugin\" = \"dtw\", \"search.alpha_beta\" = 5.0 }}\n\
+             [sweep]\n\"search.iterations\" = [10, 20]\n"
+        ),
+    );
+    let experiment = load(&path, &[]).unwrap();
+    let names: Vec<&str> = experiment.variants.iter().map(|v| v.name.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "ablation=base, search.iterations=10",
+            "ablation=base, search.iterations=20",
+            "ablation=k5, search.iterations=10",
+            "ablation=k5, search.iterations=20",
+            "ablation=dtw, search.iterations=10",
+            "ablation=dtw, search.iterations=20",
+        ]
+    );
+    let base = &experiment.variants[0].config;
+    let k5 = &experiment.variants[2].config;
+    let dtw = &experiment.variants[5].config;
+    // Each ablation changes its own keys and nothing else.
+    assert_eq!(dtw.distance.as_ref().unwrap().plugin, "dtw");
+    assert_eq!((dtw.search.alpha_beta, dtw.search.candidates, dtw.search.iterations), (5.0, base.search.candidates, 20));
+    assert_eq!((k5.search.candidates, k5.search.alpha_beta), (5, base.search.alpha_beta));
+    assert_eq!(k5.distance, base.distance);
+    assert!(experiment.variants[4].resolved.get("ablations").is_none());
+
+    // From the command line too; a mistyped key inside an ablation names it.
+    let plain = dir.file("plain.toml", MINIMAL);
+    let one = load(&plain, &["ablations.k5={ \"search.candidates\" = 5 }".into()]).unwrap();
+    assert_eq!(one.variants.iter().map(|v| v.name.as_str()).collect::<Vec<_>>(), ["ablation=base", "ablation=k5"]);
+    let err = load(&plain, &["ablations.k0={ \"search.candidates\" = 0 }".into()]).unwrap_err();
+    assert!(err.message.contains("in variant [ablation=k0]"), "{err}");
+    let err = load(&plain, &["ablations.typo={ \"search.candidatez\" = 5 }".into()]).unwrap_err();
+    assert!(err.message.contains("candidatez"), "{err}");
+    for (bad, expected) in [
+        ("ablations.k5=5", "must be a table of dotted keys"),
+        ("ablations.base={ \"search.candidates\" = 5 }", "runs as `base`"),
+        ("ablations.empty={}", "runs as `base`"),
+        ("ablations.s={ \"sweep.x\" = [1] }", "cannot be changed by an ablation"),
+    ] {
+        let err = load(&plain, &[bad.to_string()]).unwrap_err();
+        assert!(err.message.contains(expected), "{bad}: {err}");
+    }
+    let err = load(&path, &["ablations.more={ \"search.iterations\" = 5 }".into()]).unwrap_err();
+    assert!(err.message.contains("which [sweep] also sets"), "{err}");
 }
 
 #[test]
