@@ -5,7 +5,9 @@
 Per run (suite) and checkpoint: the policy alone against VLAPS, as success
 rate with N, the gain, and VLAPS's cost per success (wall time, and the
 machine-independent work: simulated steps and VLA chunks). Then the paper's
-three findings, each stated as held or not on these numbers. Read from
+three findings, each stated as held or not on these numbers. A run of
+configs/table1-object-ablations.toml (variants named `ablation=...`) gives the
+ablation table instead: VLAPS per ablation against the base config. Read from
 episodes.jsonl, so a run still going shows its finished episodes."""
 
 import json
@@ -28,6 +30,29 @@ def mean(values):
     return sum(values) / len(values) if values else float("nan")
 
 
+def number(x, digits):
+    return "-" if x != x else f"{x:.{digits}f}"  # NaN: no episodes yet
+
+
+def ablation_table(run, cells):
+    """One row per ablation, in the config's order (run.json), against `base`."""
+    order = [v["name"] for v in json.loads((Path(run) / "run.json").read_text())["variants"]]
+    ablation = lambda variant: variant.split(",")[0].removeprefix("ablation=")
+    base = cells.get((order[0], "vlaps"), [])
+    base_rate = sum(e["success"] for e in base) / len(base) if base else None
+    print(f"### {run} (ablations)\n")
+    print("| ablation | VLAPS | against base (points) | s per success | sim steps per episode | VLA chunks per episode |")
+    print("|---|---|---|---|---|---|")
+    for variant in order:
+        vlaps = cells.get((variant, "vlaps"), [])
+        wins = sum(e["success"] for e in vlaps)
+        against = "-" if not vlaps or base_rate is None or variant == order[0] else f"{100 * (wins / len(vlaps) - base_rate):+.0f}"
+        print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {against} "
+              f"| {number(mean([e['wall_time_s'] for e in vlaps if e['success']]), 1)} "
+              f"| {number(mean([e['sim_steps'] for e in vlaps]), 0)} | {number(mean([e['vla_chunks'] for e in vlaps]), 0)} |")
+    print()
+
+
 def main(runs):
     for run in runs:
         episodes = [json.loads(line) for line in (Path(run) / "episodes.jsonl").read_text().splitlines()]
@@ -35,6 +60,9 @@ def main(runs):
         for e in episodes:
             if e.get("error") is None:
                 cells[(e["variant"], e["mode"])].append(e)
+        if any(variant.startswith("ablation=") for variant, _ in cells):
+            ablation_table(run, cells)
+            continue
         variants = sorted({v for v, _ in cells}, key=step_of)
         tasks = len({e["task"] for e in episodes})
         print(f"### {run} ({tasks} tasks)\n")
@@ -52,7 +80,6 @@ def main(runs):
             chunks = mean([e["vla_chunks"] for e in vlaps])
             rows.append((v, ra, rs, gain, runtime, sim))
             name = f"step {step_of(v)}" if step_of(v) >= 0 else (v or "-")
-            number = lambda x, digits: "-" if x != x else f"{x:.{digits}f}"  # NaN: no episodes yet
             print(f"| {name} | {rate(a, len(alone))} | {rate(s, len(vlaps))} | {'-' if gain is None else f'{gain:+.0f}'} "
                   f"| {number(runtime, 1)} | {number(sim, 0)} | {number(chunks, 0)} |")
         done = [r for r in rows if r[3] is not None]
