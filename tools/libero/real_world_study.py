@@ -38,6 +38,8 @@ RUNS = {
     "replan-20": ("libero-real.toml", VLAPS + ["episode.replan_steps=20"], "replan every 20 steps"),
     "verify-k4": ("libero-real.toml", VLAPS + ["search.verify={ copies = 4, qpos = 1e-4, qvel = 1e-3 }"],
                   "verify: 4 of 4 copies, qpos 1e-4, qvel 1e-3"),
+    "verify-k2": ("libero-real.toml", VLAPS + ["search.verify={ copies = 2, qpos = 1e-4, qvel = 1e-3 }"],
+                  "verify: 2 of 2 copies, qpos 1e-4, qvel 1e-3"),
     "replan-8": ("libero-real.toml", VLAPS + ["episode.replan_steps=8"], "replan every 8 steps"),
     "replan-50": ("libero-real.toml", VLAPS + ["episode.replan_steps=50"], "replan every 50 steps"),
     "mismatch-10": ("libero-real.toml", VLAPS + ["world.config.physics_scale={ friction = 1.1, mass = 1.1 }"],
