@@ -195,17 +195,16 @@ pub struct Experiment {
 }
 
 /// Loads `path` with its `extends` chain, applies `overrides` (`key=value`,
-/// TOML values; bare words are strings), expands `[sweep]` and validates each variant.
+/// TOML values; bare words are strings), expands `[ablations]` and `[sweep]` and
+/// validates each variant.
 pub fn load(path: &Path, overrides: &[String]) -> Result<Experiment, ConfigError> {
+    let invalid = |message| ConfigError { path: path.to_path_buf(), kind: ErrorKind::Invalid, message };
     let mut layered = layers::load_layers(path)?;
     let cwd = std::env::current_dir().unwrap_or_else(|_| PathBuf::from("."));
     for assignment in overrides {
-        let (key, value) = layers::parse_override(assignment)
-            .map_err(|message| ConfigError { path: path.to_path_buf(), kind: ErrorKind::Invalid, message })?;
-        layers::assign(&mut layered, &key, value, &cwd)
-            .map_err(|message| ConfigError { path: path.to_path_buf(), kind: ErrorKind::Invalid, message })?;
+        let (key, value) = layers::parse_override(assignment).map_err(invalid)?;
+        layers::assign(&mut layered, &key, value, &cwd).map_err(invalid)?;
     }
-    let invalid = |message| ConfigError { path: path.to_path_buf(), kind: ErrorKind::Invalid, message };
     let ablations = layers::ablation_list(&mut layered.table).map_err(invalid)?;
     let grid = layers::sweep_grid(&mut layered.table).map_err(invalid)?;
     if let Some((name, key)) = ablations.iter().flatten().find_map(|(name, changes)| {
