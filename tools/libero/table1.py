@@ -34,9 +34,25 @@ def number(x, digits):
     return "-" if x != x else f"{x:.{digits}f}"  # NaN: no episodes yet
 
 
+def vlaps_cost(vlaps):
+    """Mean wall time per success, simulated steps and VLA chunks per episode."""
+    return (mean([e["wall_time_s"] for e in vlaps if e["success"]]),
+            mean([e["sim_steps"] for e in vlaps]), mean([e["vla_chunks"] for e in vlaps]))
+
+
+def cost_cells(cost):
+    runtime, sim, chunks = cost
+    return f"| {number(runtime, 1)} | {number(sim, 0)} | {number(chunks, 0)} |"
+
+
+def variant_order(run):
+    """The variants in the config's order, as run.json records them."""
+    return [v["name"] for v in json.loads((Path(run) / "run.json").read_text())["variants"]]
+
+
 def ablation_table(run, cells):
-    """One row per ablation, in the config's order (run.json), against `base`."""
-    order = [v["name"] for v in json.loads((Path(run) / "run.json").read_text())["variants"]]
+    """One row per ablation, in the config's order, against `base`."""
+    order = variant_order(run)
     ablation = lambda variant: variant.split(",")[0].removeprefix("ablation=")
     base = cells.get((order[0], "vlaps"), [])
     base_rate = sum(e["success"] for e in base) / len(base) if base else None
@@ -47,9 +63,7 @@ def ablation_table(run, cells):
         vlaps = cells.get((variant, "vlaps"), [])
         wins = sum(e["success"] for e in vlaps)
         against = "-" if not vlaps or base_rate is None or variant == order[0] else f"{100 * (wins / len(vlaps) - base_rate):+.0f}"
-        print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {against} "
-              f"| {number(mean([e['wall_time_s'] for e in vlaps if e['success']]), 1)} "
-              f"| {number(mean([e['sim_steps'] for e in vlaps]), 0)} | {number(mean([e['vla_chunks'] for e in vlaps]), 0)} |")
+        print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {against} {cost_cells(vlaps_cost(vlaps))}")
     print()
 
 
@@ -63,7 +77,9 @@ def main(runs):
         if any(variant.startswith("ablation=") for variant, _ in cells):
             ablation_table(run, cells)
             continue
-        variants = sorted({v for v, _ in cells}, key=step_of)
+        # Checkpoints in training order; other variants in the config's.
+        seen = {v for v, _ in cells}
+        variants = sorted((v for v in variant_order(run) if v in seen), key=step_of)
         tasks = len({e["task"] for e in episodes})
         print(f"### {run} ({tasks} tasks)\n")
         print("| checkpoint | policy alone | VLAPS | gain (points) | VLAPS s per success | sim steps per VLAPS episode | VLA chunks per VLAPS episode |")
@@ -75,13 +91,11 @@ def main(runs):
             ra = a / len(alone) if alone else None
             rs = s / len(vlaps) if vlaps else None
             gain = 100 * (rs - ra) if alone and vlaps else None
-            runtime = mean([e["wall_time_s"] for e in vlaps if e["success"]])
-            sim = mean([e["sim_steps"] for e in vlaps])
-            chunks = mean([e["vla_chunks"] for e in vlaps])
-            rows.append((v, ra, rs, gain, runtime, sim))
+            cost = vlaps_cost(vlaps)
+            rows.append((v, ra, rs, gain, *cost[:2]))
             name = f"step {step_of(v)}" if step_of(v) >= 0 else (v or "-")
             print(f"| {name} | {rate(a, len(alone))} | {rate(s, len(vlaps))} | {'-' if gain is None else f'{gain:+.0f}'} "
-                  f"| {number(runtime, 1)} | {number(sim, 0)} | {number(chunks, 0)} |")
+                  f"{cost_cells(cost)}")
         done = [r for r in rows if r[3] is not None]
         print()
         if len(done) < 2:
