@@ -213,11 +213,12 @@ pub fn sweep_grid(table: &mut toml::Table) -> Result<Vec<Vec<(String, toml::Valu
 }
 
 /// Removes `[ablations]` and returns the base config (no assignments) followed
-/// by each named ablation's dotted assignments, in the order given. No `[ablations]`
-/// gives `None`, so that variants keep their sweep names alone.
-pub fn ablation_list(table: &mut toml::Table) -> Result<Option<Vec<(String, Vec<(String, toml::Value)>)>>, String> {
+/// by each named ablation's dotted assignments, in the order given. No
+/// `[ablations]` gives the base alone, unnamed, so that variants keep their
+/// sweep names alone.
+pub fn ablation_list(table: &mut toml::Table) -> Result<Vec<(String, Vec<(String, toml::Value)>)>, String> {
     let Some(toml::Value::Table(ablations)) = table.remove("ablations") else {
-        return Ok(None);
+        return Ok(vec![(String::new(), Vec::new())]);
     };
     let mut list = vec![("base".to_string(), Vec::new())];
     for (name, changes) in ablations {
@@ -226,7 +227,7 @@ pub fn ablation_list(table: &mut toml::Table) -> Result<Option<Vec<(String, Vec<
                 "ablations.{name} must be a table of dotted keys, like {{ \"search.candidates\" = 5 }}, found {changes}"
             ));
         };
-        if name == "base" || changes.is_empty() {
+        if name.is_empty() || name == "base" || changes.is_empty() {
             return Err(format!("ablations.{name}: the base config runs as `base`; name each ablation by what it changes"));
         }
         if let Some(key) = changes.keys().find(|k| *k == "extends" || k.starts_with("sweep") || k.starts_with("ablations")) {
@@ -234,7 +235,7 @@ pub fn ablation_list(table: &mut toml::Table) -> Result<Option<Vec<(String, Vec<
         }
         list.push((name, changes.into_iter().collect()));
     }
-    Ok(Some(list))
+    Ok(list)
 }
 
 /// How each swept value appears in variant names: strings without quotes, and a

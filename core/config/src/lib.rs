@@ -207,18 +207,16 @@ pub fn load(path: &Path, overrides: &[String]) -> Result<Experiment, ConfigError
     }
     let ablations = layers::ablation_list(&mut layered.table).map_err(invalid)?;
     let grid = layers::sweep_grid(&mut layered.table).map_err(invalid)?;
-    if let Some((name, key)) = ablations.iter().flatten().find_map(|(name, changes)| {
+    if let Some((name, key)) = ablations.iter().find_map(|(name, changes)| {
         changes.iter().find(|(k, _)| grid[0].iter().any(|(swept, _, _)| swept == k)).map(|(k, _)| (name, k))
     }) {
         return Err(invalid(format!("ablations.{name} sets `{key}`, which [sweep] also sets: keep each key in one of them")));
     }
     let top_dir = layers::parent_dir(path);
-    let ablation_names = ablations.is_some();
-    let ablations = ablations.unwrap_or_else(|| vec![(String::new(), Vec::new())]);
     let mut variants = Vec::with_capacity(ablations.len() * grid.len());
     for ((ablation, changes), assignments) in ablations.iter().flat_map(|a| grid.iter().map(move |g| (a, g))) {
         let mut variant = layered.clone();
-        let mut names = if ablation_names { vec![format!("ablation={ablation}")] } else { Vec::new() };
+        let mut names: Vec<String> = (!ablation.is_empty()).then(|| format!("ablation={ablation}")).into_iter().collect();
         for (key, value) in changes {
             layers::assign(&mut variant, key, value.clone(), &top_dir)
                 .map_err(|message| invalid(format!("ablations.{ablation}: {message}")))?;
