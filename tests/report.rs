@@ -141,5 +141,9 @@ fn dumped_trees_are_what_the_run_executed_and_the_page_embeds_them() {
         .map(|s| serde_json::from_str(s.split("</script>").next().unwrap()).unwrap())
         .collect();
     assert_eq!(embedded.len(), dumped.min(12));
-    assert!(embedded.iter().all(|d| records.iter().any(|r| r["key"] == d["episode"])));
+    // Failed episodes first, each part in episode order, whichever worker finished first.
+    let mut expected: Vec<&serde_json::Value> = records.iter().collect();
+    expected.sort_by_key(|r| (r["success"] == true, r["task"].to_string(), r["init_state"].as_u64()));
+    let expected: Vec<&serde_json::Value> = expected.iter().take(12).map(|r| &r["key"]).collect();
+    assert_eq!(embedded.iter().map(|d| &d["episode"]).collect::<Vec<_>>(), expected);
 }

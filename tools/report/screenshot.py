@@ -9,7 +9,7 @@ OUT_DIR/trees-open.png (the tree viewer before and after the clicks), and
 prints what the clicks changed. Chromium comes from Debian (`tools/setup
 report`); the clicks are real mouse events at the buttons' positions, so the
 page's own handlers open the nodes. Exits 1 if the page has no tree viewer
-or a click changes nothing.
+or a click does not change the page as it should.
 """
 import argparse
 import base64
@@ -115,7 +115,11 @@ class DevTools:
 
 
 OPEN = "document.querySelectorAll(\"#tree-view li[data-open='1']\").length"
-SHOWN = "document.querySelectorAll('#tree-view li').length"
+# Rows a reader sees: those not inside a closed node's (hidden) list.
+SHOWN = "Array.from(document.querySelectorAll('#tree-view li')).filter((li) => !li.closest('ul[hidden]')).length"
+# Nodes with children that a click on + would open.
+CLOSED_WITH_CHILDREN = "#tree-view li:not([data-open='1']) > .tree-node > .tree-toggle:not([disabled])"
+CLOSED_COUNT = f"Array.from(document.querySelectorAll({json.dumps(CLOSED_WITH_CHILDREN)})).filter((b) => !b.closest('ul[hidden]')).length"
 
 
 def main():
@@ -149,22 +153,29 @@ def main():
         })()""")
         before = (chrome.evaluate(OPEN), chrome.evaluate(SHOWN))
         chrome.screenshot(args.out / "trees-closed.png", "#tree-viewer")
-        # The first closed node that has children, then one level more everywhere.
-        clicked = chrome.click("#tree-view li:not([data-open='1']) > .tree-node > .tree-toggle:not([disabled])")
+        # The first closed node that has children; in a tree whose paths already
+        # show every node, the first open one's -, so the click closes it.
+        opening = chrome.evaluate(CLOSED_COUNT) > 0
+        toggle = CLOSED_WITH_CHILDREN if opening else "#tree-view li[data-open='1']:not([data-node='0']) > .tree-node > .tree-toggle"
+        clicked = chrome.click(toggle)
         after_node = (chrome.evaluate(OPEN), chrome.evaluate(SHOWN))
+        can_open_more = chrome.evaluate(CLOSED_COUNT) > 0
         chrome.click("#tree-expand")
         after_level = (chrome.evaluate(OPEN), chrome.evaluate(SHOWN))
         chrome.click("#tree-view > ul > li > .tree-node > .tree-label")
         details = chrome.evaluate("document.getElementById('tree-details').textContent.split('\\n')[0]")
         chrome.screenshot(args.out / "trees-open.png", "#tree-viewer")
-        print(f"tree viewer: {trees} trees, showing the largest: {chosen}; a closed node clicked: {clicked}")
+        action = "a closed node's + clicked" if opening else "every node shown at load; an open node's - clicked"
+        print(f"tree viewer: {trees} trees, showing the largest: {chosen}; {action}: {clicked}")
         print(f"open nodes / nodes shown: {before[0]} / {before[1]} at load, "
-              f"{after_node[0]} / {after_node[1]} after clicking a closed node's +, "
+              f"{after_node[0]} / {after_node[1]} after the click, "
               f"{after_level[0]} / {after_level[1]} after 'open one level more'")
         print(f"root's details: {details}")
         print(f"-> {args.out / 'trees-closed.png'}, {args.out / 'trees-open.png'}")
-        if not clicked or after_node[1] <= before[1] or after_level[1] <= after_node[1] or not details.startswith("node #0"):
-            sys.exit("a click changed nothing on the page")
+        toggled = after_node[1] > before[1] if opening else after_node[1] < before[1]
+        expanded = after_level[1] > after_node[1] if can_open_more else after_level[1] == after_node[1]
+        if not clicked or not toggled or not expanded or not details.startswith("node #0"):
+            sys.exit("a click did not change the page as it should")
     finally:
         chrome.close()
 

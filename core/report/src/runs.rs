@@ -137,8 +137,11 @@ impl Run {
 
     /// The trees its episodes dumped, in episode order.
     pub fn trees(&self) -> Result<Vec<DumpedTree>> {
+        // In episode order, not completion order, so the same run gives the same page.
+        let mut episodes: Vec<&Value> = self.episodes.iter().collect();
+        episodes.sort_by_key(|e| (e["variant"].to_string(), e["mode"].to_string(), e["task"].to_string(), e["init_state"].as_u64()));
         let mut trees = Vec::new();
-        for episode in &self.episodes {
+        for episode in episodes {
             for file in episode["tree_files"].as_array().into_iter().flatten().filter_map(Value::as_str) {
                 trees.push(DumpedTree { dump: read_json(&self.dir.join(file))?, episode_success: episode["success"] == true });
             }
