@@ -191,3 +191,28 @@ fn libero_and_the_exported_scene_agree_after_a_sync_either_way() {
     assert!(largest_difference(&a, &b, "qpos") < 1e-6, "qpos differs by {}", largest_difference(&a, &b, "qpos"));
     assert!(largest_difference(&a, &b, "observation/robot0_eef_pos") < 1e-6);
 }
+
+#[test]
+#[ignore = "needs LIBERO and its export: tools/libero/setup libero_object/0 libero_spatial/0"]
+fn libero_observes_the_goal_poses_as_the_exported_scene_does() {
+    // A region inside a basket (Object) and a plate's body (Spatial).
+    for (task, inside) in [("libero_object/0", 1.0), ("libero_spatial/0", 0.0)] {
+        let mut libero = Loaded::new("libero_env", &format!("libero = \"{task}\"\ngoal = true"));
+        let mut model = Loaded::new("mujoco", &format!("libero = \"{task}\"\n[observation]\ngoal = true"));
+        libero.reset(0, 2);
+        model.reset(0, 2);
+        libero.step(&random_actions(4, 30));
+        model.import(&libero.export());
+        // Both worlds' bodies are where the last substep began (an import
+        // recomputes them), so they are compared a few steps after the sync.
+        let actions = random_actions(5, 10);
+        assert_eq!(libero.step(&actions), model.step(&actions));
+        let (seen, modelled) = (libero.observe(), model.observe());
+        for name in ["goal/object_pos", "goal/object_quat", "goal/target_pos", "goal/target_quat", "goal/target_inside"] {
+            let (a, b) = (seen.vector(name).unwrap_or_else(|| panic!("{task}: no {name}")), modelled.vector(name).unwrap());
+            let gap = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            assert!(gap <= 1e-6, "{task} {name}: {a:?} vs {b:?}");
+        }
+        assert_eq!(seen.vector("goal/target_inside").unwrap(), [inside]);
+    }
+}

@@ -136,6 +136,11 @@ def threshold(test, what):
 
 def goal_spec(env):
     """LIBERO's BDDL goal as the world model's predicates."""
+    return [predicate_spec(env, predicate.lower(), args) for predicate, *args in env.env.parsed_problem["goal_state"]]
+
+
+def predicate_spec(env, predicate, args):
+    """One BDDL goal predicate (lower case) as the world model's."""
     inner = env.env
     model = inner.sim.model
     states = inner.object_states_dict
@@ -160,39 +165,34 @@ def goal_spec(env):
         side, value = threshold(getattr(owner, method), f"{method} of {name}")
         return list(joints), side, value
 
-    spec = []
-    for predicate, *args in inner.parsed_problem["goal_state"]:
-        predicate = predicate.lower()
-        if predicate == "on":
-            a, b = args
-            if type(states[b]).__name__ == "ObjectState":
-                spec.append({"predicate": "on", "object": body(a), "target": body(b)})
-            else:
-                region = inner.object_sites_dict[b]
-                entry = {"predicate": "on", "object": body(a), "target": site(b), "size": [float(x) for x in region.size]}
-                if inner.get_object(states[b].parent_name) is not None:
-                    entry["support"] = body(states[b].parent_name)
-                spec.append(entry)
-        elif predicate == "in":
-            a, b = args
-            if type(states[b]).__name__ != "SiteObjectState":
-                raise SystemExit(f"In({a}, {b}): only regions are supported as containers")
-            region = inner.object_sites_dict[b]
-            spec.append({"predicate": "in", "object": body(a), "region": site(b), "size": [float(x) for x in region.size]})
-        elif predicate in ("open", "close"):
-            joints, side, value = joint_test(args[0], "is_open" if predicate == "open" else "is_close")
-            spec.append({"predicate": predicate, "joints": joints, side: value})
-        elif predicate in ("turnon", "turnoff"):
-            joints, side, value = joint_test(args[0], "turn_on" if predicate == "turnon" else "turn_off")
-            expected = "above" if predicate == "turnon" else "below"
-            if side != expected:
-                raise SystemExit(f"{predicate}({args[0]}): LIBERO's test is '{side}', the world model's is '{expected}'")
-            spec.append({"predicate": "turn_on" if predicate == "turnon" else "turn_off", "joints": joints, "threshold": value})
-        elif predicate == "up":
-            spec.append({"predicate": "up", "object": body(args[0]), "height": 1.0})
-        else:
-            raise SystemExit(f"predicate '{predicate}' has no translation")
-    return spec
+    if predicate == "on":
+        a, b = args
+        if type(states[b]).__name__ == "ObjectState":
+            return {"predicate": "on", "object": body(a), "target": body(b)}
+        region = inner.object_sites_dict[b]
+        entry = {"predicate": "on", "object": body(a), "target": site(b), "size": [float(x) for x in region.size]}
+        if inner.get_object(states[b].parent_name) is not None:
+            entry["support"] = body(states[b].parent_name)
+        return entry
+    elif predicate == "in":
+        a, b = args
+        if type(states[b]).__name__ != "SiteObjectState":
+            raise SystemExit(f"In({a}, {b}): only regions are supported as containers")
+        region = inner.object_sites_dict[b]
+        return {"predicate": "in", "object": body(a), "region": site(b), "size": [float(x) for x in region.size]}
+    elif predicate in ("open", "close"):
+        joints, side, value = joint_test(args[0], "is_open" if predicate == "open" else "is_close")
+        return {"predicate": predicate, "joints": joints, side: value}
+    elif predicate in ("turnon", "turnoff"):
+        joints, side, value = joint_test(args[0], "turn_on" if predicate == "turnon" else "turn_off")
+        expected = "above" if predicate == "turnon" else "below"
+        if side != expected:
+            raise SystemExit(f"{predicate}({args[0]}): LIBERO's test is '{side}', the world model's is '{expected}'")
+        return {"predicate": "turn_on" if predicate == "turnon" else "turn_off", "joints": joints, "threshold": value}
+    elif predicate == "up":
+        return {"predicate": "up", "object": body(args[0]), "height": 1.0}
+    else:
+        raise SystemExit(f"predicate '{predicate}' has no translation")
 
 
 def toml_value(value):

@@ -26,6 +26,7 @@ PROTOCOL_OUT = os.fdopen(os.dup(1), "wb")
 os.dup2(2, 1)
 
 import libero_env  # noqa: E402
+from export import predicate_spec  # noqa: E402
 from openpi_client import msgpack_numpy  # noqa: E402
 
 SAMPLED_OBSERVABLE = "robot0_joint_pos"
@@ -45,6 +46,10 @@ def write_frame(stream, payload):
     stream.flush()
 
 
+def xyzw(wxyz):
+    return np.array([wxyz[1], wxyz[2], wxyz[3], wxyz[0]])
+
+
 def axis_angle(wxyz):
     """The world model's `eef_axis_angle` (plugins/mujoco, fn axis_angle)."""
     w = min(max(wxyz[0], -1.0), 1.0)
@@ -58,6 +63,9 @@ class World:
     def __init__(self, config):
         self.patterns = config["libero"] if isinstance(config["libero"], list) else [config["libero"]]
         self.objects = list(config.get("objects", []))
+        self.goal = bool(config.get("goal", False))
+        # The task's placement as the exported bundle's goal names it (see `goal`).
+        self.placement = None
         self.image_size = int(config.get("image_size", 0))
         self.seed = int(config.get("seed", 0))
         self.tasks = libero_env.select(self.patterns)
@@ -101,7 +109,21 @@ class World:
             self.env, _, self.init_states = libero_env.make(suite_name, index, cameras=bool(self.image_size),
                                                             size=self.image_size or 128, seed=self.seed)
             self.env_task = task
+            self.placement = self._placement() if self.goal else None
         self._hook()
+
+    def _placement(self):
+        """The first `on` or `in` of the goal, as the mujoco world's `observation.goal` takes it."""
+        for predicate, *args in self._inner.parsed_problem["goal_state"]:
+            if predicate.lower() in ("on", "in"):
+                try:
+                    spec = predicate_spec(self.env, predicate.lower(), args)
+                except SystemExit as error:
+                    raise ValueError(f"goal: {error}") from None
+                target = spec.get("region", spec.get("target"))
+                # A target with a size is a region (a site); without, an object's body.
+                return spec["object"], target, "size" in spec, spec["predicate"] == "in"
+        raise ValueError("goal = true needs a goal that puts an object on or in something (an `on` or `in` predicate)")
 
     def _hook(self):
         """Reinstalled after every reset, which builds a new sim and new observables."""
@@ -172,7 +194,7 @@ class World:
         quat = np.zeros(4)
         mujoco.mju_mat2Quat(quat, data.site_xmat[site])
         vectors["eef_pos"] = data.site_xpos[site].copy()
-        vectors["eef_quat"] = np.array([quat[1], quat[2], quat[3], quat[0]])
+        vectors["eef_quat"] = xyzw(quat)
         vectors["eef_axis_angle"] = axis_angle(quat)
         vectors["gripper_qpos"] = data.qpos[self._inner.robots[0]._ref_gripper_joint_pos_indexes].copy()
         for name in self.objects:
@@ -180,8 +202,9 @@ class World:
             if body < 0:
                 raise ValueError(f"objects: no body '{name}' in this task")
             vectors[f"object_pos/{name}"] = data.xpos[body].copy()
-            q = data.xquat[body]
-            vectors[f"object_quat/{name}"] = np.array([q[1], q[2], q[3], q[0]])
+            vectors[f"object_quat/{name}"] = xyzw(data.xquat[body])
+        if self.placement:
+            vectors.update(self._goal_vectors(model, data))
         vectors.update(self._sampled_vectors())
         rendered = {}
         for name in images:
@@ -192,6 +215,25 @@ class World:
                 raise ValueError("images after import_state or restore_state come with the next step")
             rendered[name] = np.ascontiguousarray(self.obs[name], np.uint8)
         return {"vectors": vectors, "images": rendered}
+
+    def _goal_vectors(self, model, data):
+        """The mujoco world's goal/* poses (xyzw) and goal/target_inside; the
+        boxes, clearance and support are that world's only."""
+        import mujoco
+
+        obj, target, is_site, inside = self.placement
+        body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, obj)
+        vectors = {"goal/object_pos": data.xpos[body].copy(), "goal/object_quat": xyzw(data.xquat[body])}
+        if is_site:
+            site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, target)
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, data.site_xmat[site])
+            vectors["goal/target_pos"], vectors["goal/target_quat"] = data.site_xpos[site].copy(), xyzw(quat)
+        else:
+            body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, target)
+            vectors["goal/target_pos"], vectors["goal/target_quat"] = data.xpos[body].copy(), xyzw(data.xquat[body])
+        vectors["goal/target_inside"] = np.array([1.0 if inside else 0.0])
+        return vectors
 
     def _sampled_vectors(self):
         """The float vectors of the observation robosuite's clock last took."""

@@ -86,6 +86,7 @@ pub enum Field {
     Text(String),
     Texts(Vec<String>),
     Int(i64),
+    Bool(bool),
     Map(Vec<(String, Field)>),
 }
 
@@ -96,6 +97,7 @@ impl Field {
             Field::Text(t) => Value::String(t.as_str().into()),
             Field::Texts(ts) => Value::Array(ts.iter().map(|t| Value::String(t.as_str().into())).collect()),
             Field::Int(i) => Value::from(*i),
+            Field::Bool(b) => Value::Boolean(*b),
             Field::Map(fields) => map_value(fields),
         }
     }

@@ -32,6 +32,12 @@ pub struct Config {
     /// mujoco world's `observation.objects`.
     #[serde(default)]
     pub objects: Vec<String>,
+    /// The goal's poses as the mujoco world's `observation.goal` observes
+    /// them: `goal/object_pos`, `goal/object_quat`, `goal/target_pos`,
+    /// `goal/target_quat` and `goal/target_inside` (not its boxes, clearance
+    /// or support), so that a policy trained on them runs here too.
+    #[serde(default)]
+    pub goal: bool,
     /// Render `agentview_image` and `robot0_eye_in_hand_image` at this size
     /// (every step then renders, as LIBERO's evaluation does); 0: no cameras.
     #[serde(default)]
@@ -178,6 +184,7 @@ impl LiberoEnv {
         let settings = vec![
             ("libero".to_string(), Field::Texts(patterns)),
             ("objects".to_string(), Field::Texts(config.objects.clone())),
+            ("goal".to_string(), Field::Bool(config.goal)),
             ("image_size".to_string(), Field::Int(config.image_size as i64)),
             ("seed".to_string(), Field::Int(config.seed as i64)),
         ];

@@ -11,6 +11,7 @@ fn fixture_config(mode: &str, timeout_s: f64) -> Config {
     Config {
         libero: Selection::One(mode.into()),
         objects: Vec::new(),
+        goal: false,
         image_size: 0,
         seed: 0,
         python: Some(repo().join(".deps/torch-venv/bin/python")),

@@ -228,6 +228,7 @@ fn describe(fields: &[(String, Field)], observations: usize, batched: bool) -> S
             Field::Text(t) => format!("{key} \"{t}\""),
             Field::Texts(ts) => format!("{key} [{} str]", ts.len()),
             Field::Int(i) => format!("{key} {i}"),
+            Field::Bool(b) => format!("{key} {b}"),
             Field::Map(entries) => format!("{key} {{{} entries}}", entries.len()),
         })
         .collect();
