@@ -7,7 +7,10 @@ rate with N, the gain, and VLAPS's cost per success (wall time, and the
 machine-independent work: simulated steps and VLA chunks). Then the paper's
 three findings, each stated as held or not on these numbers. A run of
 configs/table1-object-ablations.toml (variants named `ablation=...`) gives the
-ablation table instead: VLAPS per ablation against the base config. Read from
+ablation table instead: VLAPS per ablation against the base config. A run
+with a [real_world] (configs/table1-object-libero.toml) adds the transfer: of
+the VLAPS episodes the search world judged successful, how many were in the
+real world. Read from
 episodes.jsonl, so a run still going shows its finished episodes."""
 
 import json
@@ -81,9 +84,12 @@ def main(runs):
         seen = {v for v, _ in cells}
         variants = sorted((v for v in variant_order(run) if v in seen), key=step_of)
         tasks = len({e["task"] for e in episodes})
-        print(f"### {run} ({tasks} tasks)\n")
-        print("| checkpoint | policy alone | VLAPS | gain (points) | VLAPS s per success | sim steps per VLAPS episode | VLA chunks per VLAPS episode |")
-        print("|---|---|---|---|---|---|---|")
+        # A run with a [real_world]: success is that world's, the model's verdict is beside it.
+        real = any("model_success" in e for e in episodes)
+        print(f"### {run} ({tasks} tasks{', executed in the real world' if real else ''})\n")
+        print("| checkpoint | policy alone | VLAPS | gain (points) | VLAPS s per success | sim steps per VLAPS episode | VLA chunks per VLAPS episode |"
+              + (" VLAPS transfer (model successes that held) |" if real else ""))
+        print("|---|---|---|---|---|---|---|" + ("---|" if real else ""))
         rows = []
         for v in variants:
             alone, vlaps = cells.get((v, "vla_only"), []), cells.get((v, "vlaps"), [])
@@ -94,8 +100,10 @@ def main(runs):
             cost = vlaps_cost(vlaps)
             rows.append((v, ra, rs, gain, *cost[:2]))
             name = f"step {step_of(v)}" if step_of(v) >= 0 else (v or "-")
+            believed = [e for e in vlaps if e.get("model_success")]
+            transfer = f" {rate(sum(e['success'] for e in believed), len(believed))} |" if real else ""
             print(f"| {name} | {rate(a, len(alone))} | {rate(s, len(vlaps))} | {'-' if gain is None else f'{gain:+.0f}'} "
-                  f"{cost_cells(cost)}")
+                  f"{cost_cells(cost)}{transfer}")
         done = [r for r in rows if r[3] is not None]
         print()
         if len(done) < 2:
