@@ -22,7 +22,8 @@ vlaps-host: test-time search for VLA policies with a world model (VLAPS)
 USAGE:
     vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet] [--allow-changed-plugins] [--shard I/N]
     vlaps-host check --config FILE [--set KEY=VALUE]...
-    vlaps-host record --config FILE --out DEMOS.hdf5 [--cameras A,B] [--all] [--set KEY=VALUE]...
+    vlaps-host record --config FILE --out DEMOS.hdf5 [--cameras A,B] [--all] [--execution-noise SIGMA [--noise-dims A..B]]
+                      [--set KEY=VALUE]...
     vlaps-host replay --config FILE --actions A.npy --out TRACE.jsonl [--task NAME] [--init-state N] [--video OUT.mp4]
                       [--cameras A,B] [--images DIR] [--set KEY=VALUE]...
     vlaps-host report RUN_DIR... [--out DIR]
@@ -61,6 +62,10 @@ OPTIONS:
     --images DIR       (replay) write every rendered image as DIR/<step>_<camera>.npy (H, W, 3)
     --video OUT.mp4    (replay) film it (experiment.video_camera, else --cameras' first, else the world's first)
     --all              (record) keep failed episodes too
+    --execution-noise SIGMA
+                       (record) DART: execute each action plus Gaussian noise of this standard
+                       deviation, record the VLA's own action
+    --noise-dims A..B  (record) the action dimensions the noise goes on (default: all)
     --quiet            no progress output
     --allow-changed-plugins
                        resume although a plugin library changed since the run started
@@ -101,6 +106,8 @@ struct Args {
     command: Command,
     cameras: Vec<String>,
     all: bool,
+    execution_noise: Option<f32>,
+    noise_dims: Option<std::ops::Range<usize>>,
     actions: Option<PathBuf>,
     images: Option<PathBuf>,
     video: Option<PathBuf>,
@@ -163,6 +170,21 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             }
             "--cameras" => args.cameras = value("--cameras")?.split(',').map(|c| c.trim().to_string()).filter(|c| !c.is_empty()).collect(),
             "--all" => args.all = true,
+            "--execution-noise" => {
+                let text = value("--execution-noise")?;
+                match text.parse::<f32>() {
+                    Ok(sigma) if sigma.is_finite() && sigma >= 0.0 => args.execution_noise = Some(sigma),
+                    _ => bail!("--execution-noise: '{text}' is not a standard deviation (a number >= 0)"),
+                }
+            }
+            "--noise-dims" => {
+                let text = value("--noise-dims")?;
+                let range = text.split_once("..").and_then(|(a, b)| Some(a.trim().parse().ok()?..b.trim().parse().ok()?));
+                match range {
+                    Some(range) if range.start < range.end => args.noise_dims = Some(range),
+                    _ => bail!("--noise-dims: '{text}' is not a range of action dimensions like 0..3"),
+                }
+            }
             "--config" | "-c" => args.config = Some(PathBuf::from(value("--config")?)),
             "--out" | "-o" => args.out = Some(PathBuf::from(value("--out")?)),
             "--set" => args.overrides.push(value("--set")?),
@@ -295,7 +317,17 @@ fn execute(args: Args) -> Result<(), Failure> {
     let planned = run::plan(&prepared).len();
     if args.command == Command::Record {
         let out = args.out.ok_or_else(|| bad_input(anyhow::anyhow!("record needs --out DEMOS.hdf5")))?;
-        let options = record::RecordOptions { out: &out, cameras: args.cameras, all: args.all, quiet: args.quiet };
+        let action_dim = prepared[0].chunk_shape.action_dim as usize;
+        let execution_noise = match (args.execution_noise, args.noise_dims) {
+            (None, Some(_)) => return Err(bad_input(anyhow::anyhow!("--noise-dims needs --execution-noise"))),
+            (None, None) => None,
+            (Some(_), Some(dims)) if dims.end > action_dim => {
+                return Err(bad_input(anyhow::anyhow!("--noise-dims {}..{}: the VLA's actions have {action_dim} dimensions", dims.start, dims.end)))
+            }
+            (Some(sigma), dims) => Some(vlaps_search::ExecutionNoise { sigma, dims: dims.unwrap_or(0..action_dim) }),
+        };
+        let settings = vlaps_search::RecordSettings { cameras: args.cameras, execution_noise };
+        let options = record::RecordOptions { out: &out, settings, all: args.all, quiet: args.quiet };
         let (kept, tried) = record::record(&prepared[0], &options).map_err(|error| Failure { code: 1, error })?;
         println!("{}: {kept} demonstrations of {tried} episodes", out.display());
         return Ok(());

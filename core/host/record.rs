@@ -2,7 +2,8 @@
 //! written as robomimic-style HDF5, which h5py, robomimic and LIBERO's loaders read:
 //!
 //! ```text
-//! data                       attrs: total (samples), env_args (JSON: the resolved config)
+//! data                       attrs: total (samples), env_args (JSON: the resolved config),
+//!                            execution_noise (with --execution-noise: "sigma S on action dimensions A..B")
 //! data/demo_<i>              attrs: num_samples, instruction, task, init_state, seed
 //! data/demo_<i>/actions      float32 (T, A)
 //! data/demo_<i>/rewards      float32 (T,)
@@ -16,13 +17,13 @@ use std::path::Path;
 use anyhow::{anyhow, bail, Context, Result};
 use hdf5::types::VarLenUnicode;
 use vlaps_search::rng::Rng;
-use vlaps_search::{record_episode, Recording};
+use vlaps_search::{record_episode, RecordSettings, Recording};
 
 use crate::prepare::Prepared;
 
 pub struct RecordOptions<'a> {
     pub out: &'a Path,
-    pub cameras: Vec<String>,
+    pub settings: RecordSettings,
     /// Keep failed episodes too.
     pub all: bool,
     pub quiet: bool,
@@ -38,6 +39,10 @@ pub fn record(prepared: &Prepared, options: &RecordOptions) -> Result<(usize, us
     data.new_attr::<VarLenUnicode>()
         .create("env_args")?
         .write_scalar(&text(&serde_json::to_string(&prepared.resolved)?)?)?;
+    if let Some(noise) = &options.settings.execution_noise {
+        let described = format!("sigma {} on action dimensions {}..{}", noise.sigma, noise.dims.start, noise.dims.end);
+        data.new_attr::<VarLenUnicode>().create("execution_noise")?.write_scalar(&text(&described)?)?;
+    }
     let mut instances = prepared.instances(&std::sync::Arc::new(crate::boundary::CallWatch::default()))?;
     let (mut kept, mut tried, mut samples) = (0usize, 0usize, 0usize);
     for (task_index, task) in &prepared.tasks {
@@ -50,10 +55,10 @@ pub fn record(prepared: &Prepared, options: &RecordOptions) -> Result<(usize, us
                     instances.vla.as_mut(),
                     &prepared.config.search,
                     &prepared.config.episode,
+                    &options.settings,
                     *task_index,
                     init_state,
                     Rng::derive(seed, stream).next_u64(),
-                    &options.cameras,
                 )
                 .map_err(|e| anyhow!("recording task \"{}\" init state {init_state} seed {seed}: {e}", task.name))?;
                 if !options.quiet {

@@ -464,29 +464,52 @@ pub struct Recording {
     pub success: bool,
 }
 
+/// DART's noise (Laskey et al., 2017): each executed action is the policy's
+/// plus Gaussian noise on `dims`, while the recording keeps the policy's action,
+/// so that the demonstrations show how the expert recovers from the states a
+/// learner's errors lead to.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExecutionNoise {
+    pub sigma: f32,
+    pub dims: std::ops::Range<usize>,
+}
+
+/// What a recording stores and does beyond a `vla_only` episode.
+#[derive(Debug, Clone, Default)]
+pub struct RecordSettings {
+    /// Cameras rendered with every observation, beside the VLA's own.
+    pub cameras: Vec<String>,
+    pub execution_noise: Option<ExecutionNoise>,
+}
+
 /// Runs the VLA alone as `run_episode` does in mode `vla_only`, but one action at
-/// a time, recording the observation (with `cameras` rendered) before each.
+/// a time, recording the observation (with the cameras rendered) before each.
 pub fn record_episode(
     real: &mut dyn WorldModel,
     vla: &mut dyn Vla,
     search_settings: &SearchSettings,
     settings: &EpisodeSettings,
+    record: &RecordSettings,
     task: u32,
     init_state: u32,
     seed: u64,
-    cameras: &[String],
 ) -> Result<Recording, SearchError> {
     real.reset(task, init_state).map_err(world_error)?;
     let mut rng = Rng::new(seed);
+    // Its own stream, so that the policy's seeds are those of a run without noise.
+    let mut noise_rng = Rng::derive(seed, 1);
     let mut real = Sim::new(real)?;
     let mut policy = Policy::new(vla, settings.vla_cache)?;
     let a = real.action_dim;
     let instruction = real.instruction()?;
     let mut images = policy.images.clone();
-    for camera in cameras {
+    for camera in &record.cameras {
         if !images.contains(camera) {
             images.push(camera.clone());
         }
+    }
+    if let Some(noise) = record.execution_noise.as_ref().filter(|n| n.dims.end > a) {
+        return Err(SearchError::Setup(format!("execution noise on dimensions {}..{}: the actions have {a}", noise.dims.start, noise.dims.end)));
     }
     let limits = settings.limits(&real.task_defaults(task)?, a);
     if settle(&mut real, &limits)?.is_some() {
@@ -501,7 +524,13 @@ pub fn record_episode(
             plan = chunk[..(search_settings.chunk_steps as usize * a).min(chunk.len())].to_vec();
         }
         let action: Vec<f32> = plan.drain(..a).collect();
-        let outcome = real.step(&action)?;
+        let mut executed = action.clone();
+        if let Some(noise) = &record.execution_noise {
+            for x in &mut executed[noise.dims.clone()] {
+                *x += noise.sigma * noise_rng.normal() as f32;
+            }
+        }
+        let outcome = real.step(&executed)?;
         recording.observations.push(observation);
         recording.actions.extend_from_slice(&action);
         recording.rewards.push(outcome.reward);

@@ -16,7 +16,7 @@ mod worlds;
 
 pub use components::{Policy, SearchError, Sim};
 pub use episode::{
-    record_episode, run_episode, DecisionTree, EpisodeLimits, EpisodeOutcome, EpisodeParts, EpisodeSettings, Mode, ModelWorld, Recording,
+    record_episode, run_episode, DecisionTree, EpisodeLimits, ExecutionNoise, EpisodeOutcome, EpisodeParts, EpisodeSettings, Mode, ModelWorld, RecordSettings, Recording,
     TimeProfile, TreeDumps,
     DEFAULT_MAX_STEPS,
 };

@@ -266,7 +266,7 @@ impl ScriptedPickPlace {
         let drop = command.grip > 0.0 && c.drop_probability > 0.0 && rng.next_f64() < c.drop_probability;
         for _ in 0..c.chunk_len {
             for k in 0..3 {
-                let noise = if c.noise > 0.0 { gaussian(rng) * c.noise } else { 0.0 };
+                let noise = if c.noise > 0.0 { rng.normal() * c.noise } else { 0.0 };
                 out.push((c.gain * (command.goal[k] - view.eef[k]) + noise).clamp(-1.0, 1.0) as f32);
             }
             out.extend(command.rotation.map(|r| (c.rotation_gain * r).clamp(-1.0, 1.0) as f32));
@@ -274,11 +274,6 @@ impl ScriptedPickPlace {
         }
         Ok(())
     }
-}
-
-/// A standard normal sample (Box-Muller).
-fn gaussian(rng: &mut Rng) -> f64 {
-    (-2.0 * rng.next_f64().ln()).sqrt() * (std::f64::consts::TAU * rng.next_f64()).cos()
 }
 
 impl Vla for ScriptedPickPlace {

@@ -77,7 +77,7 @@ impl ToyVla {
         let norm = (to_goal[0].powi(2) + to_goal[1].powi(2)).sqrt().max(1e-6);
         for _ in 0..self.config.chunk_len {
             for axis in 0..2 {
-                let noise = gaussian(rng) * self.config.noise;
+                let noise = rng.normal() * self.config.noise;
                 let action = (to_goal[axis] / norm) as f64 + noise;
                 out.push(if self.config.emit_nan { f32::NAN } else { action.clamp(-1.0, 1.0) as f32 });
             }
@@ -109,11 +109,6 @@ impl ToyVla {
             }
         }
     }
-}
-
-/// A standard normal sample (Box-Muller).
-fn gaussian(rng: &mut Rng) -> f64 {
-    (-2.0 * rng.next_f64().ln()).sqrt() * (std::f64::consts::TAU * rng.next_f64()).cos()
 }
 
 impl Vla for ToyVla {

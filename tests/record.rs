@@ -1,0 +1,77 @@
+//! `vlaps-host record`: demonstrations as robomimic-style HDF5, with DART's
+//! execution noise (the executed action is perturbed, the recorded one is not).
+
+mod common;
+
+use std::path::Path;
+
+use common::{host, scratch, toy_config};
+
+/// Records the toy VLA without its own noise on corridor #0 and #1, with `extra` flags.
+fn record(out: &Path, extra: &[&str]) -> common::Output {
+    let (config, out) = (toy_config(), out.display().to_string());
+    let mut args = vec!["record", "--config", &config, "--out", &out, "--all", "--quiet"];
+    args.extend_from_slice(extra);
+    args.extend(["--set", "vla.config.noise=0.0", "--set", "experiment.tasks=[\"corridor\"]", "--set", "experiment.init_states=[0, 1]"]);
+    host(&args)
+}
+
+/// (actions, agent_pos) of every demonstration, flattened.
+fn demos(path: &Path) -> Vec<(Vec<f32>, Vec<f32>)> {
+    let file = hdf5::File::open(path).unwrap();
+    let data = file.group("data").unwrap();
+    let mut names = data.member_names().unwrap();
+    names.sort();
+    names
+        .iter()
+        .map(|name| {
+            let demo = data.group(name).unwrap();
+            let actions = demo.dataset("actions").unwrap().read_raw::<f32>().unwrap();
+            let positions = demo.dataset("obs/agent_pos").unwrap().read_raw::<f32>().unwrap();
+            (actions, positions)
+        })
+        .collect()
+}
+
+#[test]
+fn execution_noise_perturbs_the_trajectory_but_not_the_recorded_actions() {
+    let dir = scratch("record-dart");
+    let (clean, noisy) = (dir.join("clean.hdf5"), dir.join("noisy.hdf5"));
+    let output = record(&clean, &[]);
+    assert_eq!(output.code, 0, "{}", output.stderr);
+    let output = record(&noisy, &["--execution-noise", "0.5"]);
+    assert_eq!(output.code, 0, "{}", output.stderr);
+
+    let (clean, noisy_demos) = (demos(&clean), demos(&noisy));
+    assert_eq!(clean.len(), 2);
+    assert_eq!(noisy_demos.len(), 2);
+    for ((clean_actions, clean_path), (noisy_actions, noisy_path)) in clean.iter().zip(&noisy_demos) {
+        // Same start, then the noise moves the agent elsewhere.
+        assert_eq!(clean_path[..2], noisy_path[..2]);
+        let n = clean_path.len().min(noisy_path.len());
+        assert_ne!(clean_path[..n], noisy_path[..n], "the noise did not change the trajectory");
+        // The toy VLA without its own noise heads for the goal at unit speed:
+        // every recorded action is a unit vector, noisy execution or not.
+        for actions in [clean_actions, noisy_actions] {
+            for action in actions.chunks(2) {
+                let norm = (action[0].powi(2) + action[1].powi(2)).sqrt();
+                assert!((norm - 1.0).abs() < 1e-4, "a recorded action is not the VLA's own: {action:?}");
+            }
+        }
+    }
+    let file = hdf5::File::open(&noisy).unwrap();
+    let attr: hdf5::types::VarLenUnicode = file.group("data").unwrap().attr("execution_noise").unwrap().read_scalar().unwrap();
+    assert_eq!(attr.as_str(), "sigma 0.5 on action dimensions 0..2");
+}
+
+#[test]
+fn noise_on_dimensions_the_actions_lack_is_refused() {
+    let dir = scratch("record-dart-dims");
+    let output = record(&dir.join("demos.hdf5"), &["--execution-noise", "0.1", "--noise-dims", "0..3"]);
+    assert_eq!(output.code, 2, "{}", output.stderr);
+    assert!(output.stderr.contains("--noise-dims 0..3") && output.stderr.contains("2 dimensions"), "{}", output.stderr);
+    let output = record(&dir.join("demos.hdf5"), &["--noise-dims", "0..1"]);
+    assert_eq!(output.code, 2, "{}", output.stderr);
+    assert!(output.stderr.contains("--noise-dims needs --execution-noise"), "{}", output.stderr);
+    assert!(!Path::new(&dir.join("demos.hdf5")).exists(), "a refused recording wrote a file");
+}
