@@ -50,6 +50,16 @@ def xyzw(wxyz):
     return np.array([wxyz[1], wxyz[2], wxyz[3], wxyz[0]])
 
 
+def site_pose(model, data, name):
+    """A site's world position and orientation (wxyz)."""
+    import mujoco
+
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name)
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, data.site_xmat[site])
+    return data.site_xpos[site].copy(), quat
+
+
 def axis_angle(wxyz):
     """The world model's `eef_axis_angle` (plugins/mujoco, fn axis_angle)."""
     w = min(max(wxyz[0], -1.0), 1.0)
@@ -190,10 +200,7 @@ class World:
 
         model, data = self._model_data()
         vectors = {}
-        site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, GRIP_SITE)
-        quat = np.zeros(4)
-        mujoco.mju_mat2Quat(quat, data.site_xmat[site])
-        vectors["eef_pos"] = data.site_xpos[site].copy()
+        vectors["eef_pos"], quat = site_pose(model, data, GRIP_SITE)
         vectors["eef_quat"] = xyzw(quat)
         vectors["eef_axis_angle"] = axis_angle(quat)
         vectors["gripper_qpos"] = data.qpos[self._inner.robots[0]._ref_gripper_joint_pos_indexes].copy()
@@ -225,10 +232,8 @@ class World:
         body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, obj)
         vectors = {"goal/object_pos": data.xpos[body].copy(), "goal/object_quat": xyzw(data.xquat[body])}
         if is_site:
-            site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, target)
-            quat = np.zeros(4)
-            mujoco.mju_mat2Quat(quat, data.site_xmat[site])
-            vectors["goal/target_pos"], vectors["goal/target_quat"] = data.site_xpos[site].copy(), xyzw(quat)
+            position, quat = site_pose(model, data, target)
+            vectors["goal/target_pos"], vectors["goal/target_quat"] = position, xyzw(quat)
         else:
             body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, target)
             vectors["goal/target_pos"], vectors["goal/target_quat"] = data.xpos[body].copy(), xyzw(data.xquat[body])
