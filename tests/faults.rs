@@ -7,7 +7,7 @@ mod common;
 use std::collections::BTreeSet;
 use std::path::Path;
 
-use common::{host, repo, scratch, toy_config, Output};
+use common::{host, repo, scratch, toy_config, toy_run, Output};
 
 /// The toy experiment cut to six VLA-only episodes of one task.
 fn run(out: &Path, extra: &[&str]) -> Output {
@@ -156,6 +156,63 @@ fn resuming_with_a_changed_plugin_library_is_refused() {
     ]);
     assert_eq!(allowed.code, 0, "{}", allowed.stderr);
     assert_names(&allowed, &["warning: resuming with a changed plugin vlaps-plugin-toy-vla", "resuming: 6 of 6"]);
+}
+
+#[test]
+fn resuming_with_a_changed_chunk_library_is_refused() {
+    let out = scratch("faults-changed-library");
+    let library = out.join("library.npy");
+    std::fs::copy(repo().join("configs/toy/library.npy"), &library).unwrap();
+    let sets = [
+        "experiment.modes=[\"vlaps\"]".to_string(),
+        "experiment.tasks=[\"corridor\"]".into(),
+        "experiment.init_states=[0]".into(),
+        format!("library.path=\"{}\"", library.display()),
+    ];
+    let sets: Vec<&str> = sets.iter().map(String::as_str).collect();
+    let first = toy_run(&out.join("run"), &[], &sets);
+    assert_eq!(first.code, 0, "{}", first.stderr);
+    let run_json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run/run.json")).unwrap()).unwrap();
+    let sha = run_json["variants"][0]["library"]["sha256"].as_str().unwrap().to_string();
+    assert_eq!(sha.len(), 64);
+
+    // One prototype moved by a low mantissa bit: still a valid library.
+    let mut bytes = std::fs::read(&library).unwrap();
+    let at = bytes.len() - 4;
+    bytes[at] ^= 1;
+    std::fs::write(&library, bytes).unwrap();
+    let refused = toy_run(&out.join("run"), &["--allow-changed-plugins"], &sets);
+    assert_eq!(refused.code, 2, "{}", refused.stderr);
+    assert_names(&refused, &["the chunk library", "library.npy", "changed since this run started", &sha[..12], "another --out"]);
+}
+
+#[test]
+fn resuming_with_a_changed_vla_model_is_refused() {
+    let out = scratch("faults-changed-model");
+    let trained = repo().join("configs/panda/policy/step_500");
+    for file in ["policy.pt", "policy.json"] {
+        std::fs::copy(trained.join(file), out.join(file)).unwrap();
+    }
+    let config = repo().join("configs/panda.toml").display().to_string();
+    let model = format!("vla.config.model=\"{}\"", out.join("policy.pt").display());
+    let run_dir = out.join("run").display().to_string();
+    let args = [
+        "--config", &config, "--out", &run_dir, "--quiet", "--set", "experiment.modes=[\"vla_only\"]",
+        "--set", "experiment.init_states=[0]", "--set", "episode.max_steps=8", "--set", &model,
+    ];
+    let first = host(&args);
+    assert_eq!(first.code, 0, "{}", first.stderr);
+    let run_json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run/run.json")).unwrap()).unwrap();
+    let digest = run_json["variants"][0]["vla_digest"].as_str().unwrap().to_string();
+    assert_eq!(digest.len(), 64);
+
+    // The same weights under another contract (here only its formatting).
+    let contract = out.join("policy.json");
+    let text = std::fs::read_to_string(&contract).unwrap();
+    std::fs::write(&contract, text + "\n").unwrap();
+    let refused = host(&args);
+    assert_eq!(refused.code, 2, "{}", refused.stderr);
+    assert_names(&refused, &["the model of [vla] (vlaps-plugin-torchscript)", "changed since this run started", &digest[..12]]);
 }
 
 /// Runs the toy experiment with `sets`, sends `signal` once `episodes` have

@@ -24,6 +24,10 @@ pub struct Prepared {
     pub distance: Option<LoadedPlugin>,
     pub selection: Option<LoadedPlugin>,
     pub library: Option<ChunkLibrary>,
+    /// SHA-256 of the library's file, with `library`: recorded, and compared on resume.
+    pub library_sha256: Option<String>,
+    /// What the VLA says its weights are (`VlaSpec::digest`, may be empty): the same.
+    pub vla_digest: String,
     /// Selected tasks with their index in the task list of the world episodes
     /// execute in (`real_world`, else `world`).
     pub tasks: Vec<(u32, TaskInfo)>,
@@ -99,6 +103,8 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         distance,
         selection,
         library: None,
+        library_sha256: None,
+        vla_digest: String::new(),
         tasks: Vec::new(),
         search_tasks: Vec::new(),
         chunk_shape: ChunkShape { steps: 0, action_dim: 0 },
@@ -113,6 +119,7 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
     };
     let spec = instances.vla.spec()?;
     prepared.chunk_shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
+    prepared.vla_digest = spec.digest.clone();
     let worlds = [(&info, executing)].into_iter().chain(prepared.real_world.is_some().then_some((&search_info, &prepared.world)));
     for (world_info, world) in worlds {
         if spec.action_dim != world_info.action_dim {
@@ -163,6 +170,7 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
             .with_context(|| format!("[library]{}{}", config.origin("library.path"), config.origin("library.stats")))?;
         library.check_matches(prepared.chunk_shape).map_err(anyhow::Error::msg).context("[library]")?;
         prepared.library = Some(library);
+        prepared.library_sha256 = Some(plugins::sha256_of(&spec.path).context("[library]")?);
     }
 
     prepared.tasks = match &config.tasks {

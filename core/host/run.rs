@@ -609,7 +609,9 @@ fn write_run_info(prepared: &[Prepared], options: &RunOptions, experiment_finger
                 options.out_dir.display()
             )));
         }
-        return check_plugins_unchanged(prepared, &earlier, options).map_err(RunStop::Refused);
+        return check_plugins_unchanged(prepared, &earlier, options)
+            .and_then(|()| check_inputs_unchanged(prepared, &earlier, options))
+            .map_err(RunStop::Refused);
     }
     let variants = prepared
         .iter()
@@ -618,8 +620,9 @@ fn write_run_info(prepared: &[Prepared], options: &RunOptions, experiment_finger
                 "name": p.name,
                 "config": p.resolved,
                 "plugins": p.plugin_records(),
+                "vla_digest": p.vla_digest,
                 "library": p.library.as_ref().map(|l| json!({
-                    "path": l.source, "chunks": l.len(), "steps": l.shape.steps, "action_dim": l.shape.action_dim,
+                    "path": l.source, "sha256": p.library_sha256, "chunks": l.len(), "steps": l.shape.steps, "action_dim": l.shape.action_dim,
                     "normalization": l.normalization,
                 })),
                 "seeds": p.config.seeds,
@@ -674,6 +677,35 @@ fn check_plugins_unchanged(prepared: &[Prepared], earlier: &serde_json::Value, o
             short(&now.sha256),
             short(&before.sha256)
         );
+    }
+    Ok(())
+}
+
+/// Refuses to resume with another VLA model or chunk library under the same
+/// names: unlike a rebuilt plugin, changed weights or prototypes change results,
+/// so no flag overrides it. A run.json that predates these records has nothing
+/// to compare.
+fn check_inputs_unchanged(prepared: &[Prepared], earlier: &serde_json::Value, options: &RunOptions) -> Result<()> {
+    let earlier_variants = earlier["variants"].as_array().map_or(&[][..], Vec::as_slice);
+    for p in prepared {
+        let Some(before) = earlier_variants.iter().find(|v| v["name"].as_str() == Some(p.name.as_str())) else { continue };
+        let library = p.library.as_ref().map(|l| format!("the chunk library {}", l.source.display()));
+        let inputs = [
+            (format!("the model of [vla] ({})", p.vla.record.name), Some(p.vla_digest.as_str()), &before["vla_digest"]),
+            (library.unwrap_or_default(), p.library_sha256.as_deref(), &before["library"]["sha256"]),
+        ];
+        for (what, now, recorded) in inputs {
+            let (Some(now), Some(recorded)) = (now, recorded.as_str()) else { continue };
+            if !recorded.is_empty() && now != recorded {
+                bail!(
+                    "{}: {what} changed since this run started (digest {} now, {} in run.json), so old and new results \
+                     would be mixed; use another --out directory",
+                    options.out_dir.display(),
+                    short(now),
+                    short(recorded)
+                );
+            }
+        }
     }
     Ok(())
 }

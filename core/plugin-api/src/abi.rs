@@ -103,6 +103,7 @@ pub struct AbiVlaSpec {
     pub action_dim: u32,
     pub images: RVec<RString>,
     pub deterministic: bool,
+    pub digest: RString,
 }
 
 #[repr(C)]
@@ -285,13 +286,25 @@ impl From<&AbiObservation> for Observation {
 
 impl From<VlaSpec> for AbiVlaSpec {
     fn from(s: VlaSpec) -> Self {
-        AbiVlaSpec { chunk_len: s.chunk_len, action_dim: s.action_dim, images: strings(&s.images), deterministic: s.deterministic }
+        AbiVlaSpec {
+            chunk_len: s.chunk_len,
+            action_dim: s.action_dim,
+            images: strings(&s.images),
+            deterministic: s.deterministic,
+            digest: s.digest.into(),
+        }
     }
 }
 
 impl From<AbiVlaSpec> for VlaSpec {
     fn from(s: AbiVlaSpec) -> Self {
-        VlaSpec { chunk_len: s.chunk_len, action_dim: s.action_dim, images: plain_strings(&s.images), deterministic: s.deterministic }
+        VlaSpec {
+            chunk_len: s.chunk_len,
+            action_dim: s.action_dim,
+            images: plain_strings(&s.images),
+            deterministic: s.deterministic,
+            digest: s.digest.into(),
+        }
     }
 }
 

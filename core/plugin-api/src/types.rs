@@ -179,6 +179,10 @@ pub struct VlaSpec {
     /// on the seed or on earlier calls: the host may then answer a repeated
     /// observation from its cache (`episode.vla_cache`). Leave it false if unsure.
     pub deterministic: bool,
+    /// A digest of what the policy computes with (its weights, its
+    /// normalization), recorded with results so that a retrained model is not
+    /// mistaken for the old one; may be empty.
+    pub digest: String,
 }
 
 /// The shape of one action chunk: `steps` actions of `action_dim` floats.

@@ -258,7 +258,7 @@ mod tests {
 
     impl Vla for Echo {
         fn spec(&self) -> Result<VlaSpec> {
-            Ok(VlaSpec { chunk_len: 2, action_dim: 1, images: Vec::new(), deterministic: self.deterministic })
+            Ok(VlaSpec { chunk_len: 2, action_dim: 1, images: Vec::new(), deterministic: self.deterministic, digest: String::new() })
         }
         fn predict(&mut self, observations: &[Observation], _: &str, _: u64) -> Result<Vec<f32>> {
             self.computed.push(observations.len());

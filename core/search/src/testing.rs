@@ -69,7 +69,7 @@ pub struct ConstantVla {
 
 impl Vla for ConstantVla {
     fn spec(&self) -> Result<VlaSpec> {
-        Ok(VlaSpec { chunk_len: self.shape.steps, action_dim: self.shape.action_dim, images: Vec::new(), deterministic: true })
+        Ok(VlaSpec { chunk_len: self.shape.steps, action_dim: self.shape.action_dim, images: Vec::new(), deterministic: true, digest: String::new() })
     }
     fn predict(&mut self, observations: &[Observation], _: &str, _: u64) -> Result<Vec<f32>> {
         Ok(self.chunk.iter().copied().cycle().take(self.chunk.len() * observations.len()).collect())

@@ -246,6 +246,8 @@ impl Vla for RemoteVla {
             action_dim: self.config.action_dim,
             images: self.layout.cameras(),
             deterministic: !self.config.stochastic,
+            // The served weights are not visible through the protocol.
+            digest: String::new(),
         })
     }
 

@@ -283,6 +283,8 @@ impl Vla for ScriptedPickPlace {
             action_dim: ACTION_DIM as u32,
             images: Vec::new(),
             deterministic: self.config.noise == 0.0 && self.config.drop_probability == 0.0,
+            // The expert is its code and config, which the host records.
+            digest: String::new(),
         })
     }
 

@@ -23,6 +23,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use serde::Deserialize;
+use sha2::{Digest, Sha256};
 use tch::{CModule, IValue, Kind, Tensor};
 use vlaps_plugin_api::{anyhow, export_plugin, parse_plugin_config, Observation, PluginContext, Vla, VlaSpec};
 use vlaps_search::Normalization;
@@ -81,6 +82,8 @@ pub struct TorchVla {
     module: CModule,
     contract: Contract,
     model_path: PathBuf,
+    /// SHA-256 of the model file and its contract, as hex.
+    digest: String,
 }
 
 impl TorchVla {
@@ -104,7 +107,8 @@ impl TorchVla {
         tch::set_num_threads(config.threads.max(1));
         let module = CModule::load(&model_path)
             .map_err(|e| format!("{}: not a loadable TorchScript model: {}", model_path.display(), first_line(&e.to_string())))?;
-        let mut vla = TorchVla { module, contract, model_path };
+        let digest = digest_of(&[&std::fs::read(&model_path).map_err(|e| format!("{}: {e}", model_path.display()))?, text.as_bytes()]);
+        let mut vla = TorchVla { module, contract, model_path, digest };
         vla.probe()?;
         Ok(vla)
     }
@@ -218,6 +222,16 @@ impl TorchVla {
     }
 }
 
+/// SHA-256 over `parts`, each preceded by its length so that no two splits collide.
+fn digest_of(parts: &[&[u8]]) -> String {
+    let mut hasher = Sha256::new();
+    for part in parts {
+        hasher.update((part.len() as u64).to_le_bytes());
+        hasher.update(part);
+    }
+    hasher.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
 fn first_line(text: &str) -> String {
     text.lines().find(|l| !l.trim().is_empty()).unwrap_or(text).trim().to_string()
 }
@@ -229,6 +243,7 @@ impl Vla for TorchVla {
             action_dim: self.contract.action_dim,
             images: self.contract.cameras.iter().map(|c| c.name.clone()).collect(),
             deterministic: !self.contract.stochastic,
+            digest: self.digest.clone(),
         })
     }
 

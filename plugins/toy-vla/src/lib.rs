@@ -119,6 +119,7 @@ impl Vla for ToyVla {
             images: self.config.images.clone(),
             // Injected faults count calls, which a cache would change.
             deterministic: self.config.noise == 0.0 && self.config.panic_at_call.is_none() && self.config.hang_at_call.is_none(),
+            digest: String::new(),
         })
     }
 

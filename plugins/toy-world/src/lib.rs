@@ -481,7 +481,7 @@ mod tests {
 
     impl vlaps_plugin_api::Vla for Homing {
         fn spec(&self) -> Result<vlaps_plugin_api::VlaSpec> {
-            Ok(vlaps_plugin_api::VlaSpec { chunk_len: 2, action_dim: 2, images: Vec::new(), deterministic: true })
+            Ok(vlaps_plugin_api::VlaSpec { chunk_len: 2, action_dim: 2, images: Vec::new(), deterministic: true, digest: String::new() })
         }
         fn predict(&mut self, observations: &[Observation], _: &str, _: u64) -> Result<Vec<f32>> {
             Ok(observations
