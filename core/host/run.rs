@@ -662,7 +662,12 @@ fn check_plugins_unchanged(prepared: &[Prepared], earlier: &serde_json::Value, o
         .flat_map(|v| v["plugins"].as_array().cloned().unwrap_or_default())
         .filter_map(|p| serde_json::from_value(p).ok())
         .collect();
+    // Variants usually share their plugins: each library is checked and warned about once.
+    let mut checked = HashSet::new();
     for now in prepared.iter().flat_map(Prepared::plugin_records) {
+        if !checked.insert((now.section.clone(), now.path.clone())) {
+            continue;
+        }
         let before = recorded.iter().find(|r| r.section == now.section && r.name == now.name);
         let Some(before) = before.filter(|r| r.sha256 != now.sha256) else { continue };
         if options.allow_changed_plugins {
