@@ -8,7 +8,9 @@ fn git(args: &[&str]) -> Option<String> {
 
 fn main() {
     let revision = git(&["rev-parse", "HEAD"]).unwrap_or_else(|| "unknown".into());
-    let dirty = git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+    // A run writes its results/ while the host may be rebuilt; they do not change the build.
+    let dirty = git(&["status", "--porcelain", "--untracked-files=no", "--", ":(top)", ":(top,exclude)results"])
+        .is_some_and(|s| !s.is_empty());
     println!("cargo:rustc-env=VLAPS_GIT_REVISION={revision}{}", if dirty { "-dirty" } else { "" });
     if let Some(dir) = git(&["rev-parse", "--git-dir"]) {
         println!("cargo:rerun-if-changed={dir}/HEAD");

@@ -7,7 +7,9 @@ rate with N, the gain, and VLAPS's cost per success (wall time, and the
 machine-independent work: simulated steps and VLA chunks). Then the paper's
 three findings, each stated as held or not on these numbers. A run of
 configs/table1-object-ablations.toml (variants named `ablation=...`) gives the
-ablation table instead: VLAPS per ablation against the base config. A run
+ablation table instead: VLAPS per ablation against the base config, with
+the episodes each ablation solved that base did not and the reverse (every
+variant runs the same episodes). A run
 with a [real_world] (configs/table1-object-libero.toml) adds the transfer: of
 the VLAPS episodes the search world judged successful, how many were in the
 real world. Read from
@@ -53,20 +55,30 @@ def variant_order(run):
     return [v["name"] for v in json.loads((Path(run) / "run.json").read_text())["variants"]]
 
 
+def episode_id(episode):
+    return episode["task"], episode["init_state"], episode["seed"]
+
+
 def ablation_table(run, cells):
     """One row per ablation, in the config's order, against `base`."""
     order = variant_order(run)
     ablation = lambda variant: variant.split(",")[0].removeprefix("ablation=")
     base = cells.get((order[0], "vlaps"), [])
     base_rate = sum(e["success"] for e in base) / len(base) if base else None
+    # Every variant runs the same episodes, so each one pairs with base's.
+    base_success = {episode_id(e): e["success"] for e in base}
     print(f"### {run} (ablations)\n")
-    print("| ablation | VLAPS | against base (points) | s per success | sim steps per episode | VLA chunks per episode |")
-    print("|---|---|---|---|---|---|")
+    print("| ablation | VLAPS | against base (points) | episodes gained / lost against base "
+          "| s per success | sim steps per episode | VLA chunks per episode |")
+    print("|---|---|---|---|---|---|---|")
     for variant in order:
         vlaps = cells.get((variant, "vlaps"), [])
         wins = sum(e["success"] for e in vlaps)
         against = "-" if not vlaps or base_rate is None or variant == order[0] else f"{100 * (wins / len(vlaps) - base_rate):+.0f}"
-        print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {against} {cost_cells(vlaps_cost(vlaps))}")
+        paired = [(e["success"], base_success[episode_id(e)]) for e in vlaps if episode_id(e) in base_success]
+        gained, lost = sum(v and not b for v, b in paired), sum(b and not v for v, b in paired)
+        changes = "-" if variant == order[0] or not paired else f"{gained} / {lost} of {len(paired)}"
+        print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {against} | {changes} {cost_cells(vlaps_cost(vlaps))}")
     print()
 
 

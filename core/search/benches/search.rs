@@ -7,7 +7,7 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Through
 use vlaps_plugin_api::ChunkShape;
 use vlaps_search::rng::Rng;
 use vlaps_search::testing::{ConstantVla, LineWorld, Puct, L2};
-use vlaps_search::{search, ChunkLibrary, Normalization, Policy, RolloutPolicy, SearchParts, SearchSettings, Worlds};
+use vlaps_search::{search, ChunkLibrary, DecisionBudget, Normalization, Policy, RolloutPolicy, SearchParts, SearchSettings, Worlds};
 
 fn bench_search(c: &mut Criterion) {
     // The paper's sizes: |Phi| = 2000 chunks of H = 4 steps of 7-D actions, k = 10.
@@ -28,7 +28,7 @@ fn bench_search(c: &mut Criterion) {
                 let mut worlds = Worlds::new(vec![&mut world], Vec::new()).unwrap();
                 let mut policy = Policy::new(&mut vla, false).unwrap();
                 let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &distance, selection: &selection, library: &library };
-                search(parts, settings, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(1), None, false).unwrap()
+                search(parts, settings, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(1), DecisionBudget::default(), false).unwrap()
             })
         });
     }

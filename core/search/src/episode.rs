@@ -10,7 +10,7 @@ use vlaps_plugin_api::{ChunkDistance, EpisodeDefaults, Image, SelectionRule, Ste
 use crate::components::{world_error, Policy, SearchError, Sim};
 use crate::library::ChunkLibrary;
 use crate::rng::Rng;
-use crate::search::{search, CarriedTree, SearchParts, SearchSettings, TreeDump};
+use crate::search::{search, CarriedTree, DecisionBudget, SearchParts, SearchSettings, TreeDump};
 use crate::worlds::Worlds;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -365,7 +365,8 @@ pub fn run_episode(
                 };
                 let parts = SearchParts { worlds, policy: &mut policy, distance, selection, library };
                 let dump = settings.dump_trees.wants(result.decisions);
-                let decision = search(parts, search_settings, root, carried.take(), &mut rng, deadline, dump)?;
+                let budget = DecisionBudget { deadline, steps_left: Some(limits.max_steps - result.steps) };
+                let decision = search(parts, search_settings, root, carried.take(), &mut rng, budget, dump)?;
                 carried = decision.carry;
                 if let Some(tree) = decision.tree {
                     result.trees.push(DecisionTree { decision: result.decisions, step: result.steps, tree });

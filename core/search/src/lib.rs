@@ -21,5 +21,5 @@ pub use episode::{
     DEFAULT_MAX_STEPS,
 };
 pub use library::{ChunkLibrary, Normalization};
-pub use search::{search, CarriedTree, Decision, DumpedNode, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchParts, SearchSettings, SearchStats, TreeDump, VerifySettings};
+pub use search::{search, CarriedTree, Decision, DecisionBudget, DumpedNode, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchParts, SearchSettings, SearchStats, TreeDump, VerifySettings};
 pub use worlds::{WorldJob, WorldResult, Worlds};

@@ -320,6 +320,16 @@ impl Node {
     }
 }
 
+/// What the episode leaves one decision.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct DecisionBudget {
+    /// The episode's wall-clock deadline.
+    pub deadline: Option<Instant>,
+    /// The steps the episode may still execute: a simulated success further
+    /// away is not one, since the step limit would cut its plan short.
+    pub steps_left: Option<u32>,
+}
+
 /// Runs one search from `root_state`, starting from `carried` if it is given
 /// and its root state is `root_state`; with `dump_tree`, the decision holds the tree.
 pub fn search(
@@ -328,18 +338,18 @@ pub fn search(
     root_state: Vec<u8>,
     carried: Option<CarriedTree>,
     rng: &mut Rng,
-    deadline: Option<Instant>,
+    budget: DecisionBudget,
     dump_tree: bool,
 ) -> Result<Decision, SearchError> {
     let start = Instant::now();
-    let decision_deadline = match (settings.decision_time.map(|t| start + t), deadline) {
+    let decision_deadline = match (settings.decision_time.map(|t| start + t), budget.deadline) {
         (Some(a), Some(b)) => Some(a.min(b)),
         (a, b) => a.or(b),
     };
     let (sim_steps_before, vla_calls_before) = (parts.worlds.steps(), parts.policy.calls);
     parts.worlds.forget();
     let instruction = parts.worlds.instruction()?;
-    let mut tree = Tree::new(parts, settings, rng, decision_deadline);
+    let mut tree = Tree::new(parts, settings, rng, decision_deadline, budget.steps_left);
     let mut stats = SearchStats::default();
     match carried {
         Some(carried) if carried.nodes[0].state == root_state => {
@@ -424,13 +434,15 @@ struct Tree<'p, 'a, 'b> {
     /// The node whose edge or rollout reached it.
     solution_node: Option<usize>,
     deadline: Option<Instant>,
+    steps_left: Option<u32>,
     /// `plans_verified`, `plans_refused` and `verify_steps` so far.
     verification: SearchStats,
 }
 
 impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
-    fn new(parts: SearchParts<'a, 'b>, settings: &'p SearchSettings, rng: &'p mut Rng, deadline: Option<Instant>) -> Self {
-        Tree { parts, settings, rng, nodes: Vec::new(), solution: None, solution_node: None, deadline, verification: SearchStats::default() }
+    fn new(parts: SearchParts<'a, 'b>, settings: &'p SearchSettings, rng: &'p mut Rng, deadline: Option<Instant>, steps_left: Option<u32>) -> Self {
+        let verification = SearchStats::default();
+        Tree { parts, settings, rng, nodes: Vec::new(), solution: None, solution_node: None, deadline, steps_left, verification }
     }
 
     fn out_of_time(&self) -> bool {
@@ -758,11 +770,15 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
     }
 
     /// Takes `plan` (from the root, reaching success on `node`'s edge or in its
-    /// rollout) as the solution if it is the shortest so far and, with
-    /// `search.verify`, holds on enough perturbed copies.
+    /// rollout) as the solution if it is the shortest so far, fits in the
+    /// steps the episode has left and, with `search.verify`, holds on enough
+    /// perturbed copies.
     fn offer_solution(&mut self, node: usize, plan: Vec<f32>) -> Result<(), SearchError> {
         self.nodes[node].reached_success = true;
         if self.solution.as_ref().is_some_and(|best| plan.len() >= best.len()) {
+            return Ok(());
+        }
+        if self.steps_left.is_some_and(|left| plan.len() > left as usize * self.action_dim()) {
             return Ok(());
         }
         if let Some(verify) = self.settings.verify {
@@ -955,7 +971,7 @@ mod tests {
         let mut policy = Policy::new(&mut f.vla, false).unwrap();
         let mut rng = Rng::new(9);
         let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
-        let mut tree = Tree::new(parts, settings, &mut rng, None);
+        let mut tree = Tree::new(parts, settings, &mut rng, None, None);
         tree.nodes.push(Node::new(0.0f64.to_le_bytes().to_vec(), 0, None));
         tree.set_candidates(0, vec![0.3, 0.3]).unwrap();
         for _ in 0..iterations {
@@ -1065,10 +1081,14 @@ mod tests {
 
     /// One whole search on `f` from position 0.
     fn search_on(f: &mut Fixture, seed: u64, dump_tree: bool) -> Decision {
+        search_within(f, seed, dump_tree, DecisionBudget::default())
+    }
+
+    fn search_within(f: &mut Fixture, seed: u64, dump_tree: bool, budget: DecisionBudget) -> Decision {
         let mut worlds = Worlds::new(vec![&mut f.world], Vec::new()).unwrap();
         let mut policy = Policy::new(&mut f.vla, false).unwrap();
         let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
-        search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(seed), None, dump_tree).unwrap()
+        search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(seed), budget, dump_tree).unwrap()
     }
 
     #[test]
@@ -1082,6 +1102,22 @@ mod tests {
         let outcome = world.step(&decision.actions).unwrap();
         assert!(outcome.success);
         assert_eq!(outcome.steps_executed as usize, decision.actions.len());
+    }
+
+    #[test]
+    fn a_success_beyond_the_steps_left_is_not_taken() {
+        let unlimited = search_on(&mut fixture(Some(1.5)), 1, false);
+        assert!(unlimited.solved);
+        let shortest = unlimited.actions.len() as u32;
+        assert!(shortest > 1);
+        // The same search, one step short of that plan: whatever it returns fits.
+        let budget = |left| DecisionBudget { steps_left: Some(left), ..DecisionBudget::default() };
+        let short = search_within(&mut fixture(Some(1.5)), 1, false, budget(shortest - 1));
+        assert!(!short.solved || short.actions.len() as u32 <= shortest - 1, "a plan of {} steps", short.actions.len());
+        // No chunk moves 1.5 in one step: nothing is solved and the budget is spent.
+        let one = search_within(&mut fixture(Some(1.5)), 1, false, budget(1));
+        assert!(!one.solved);
+        assert_eq!(one.stats.iterations, settings().iterations);
     }
 
     #[test]
@@ -1194,7 +1230,7 @@ mod tests {
             let mut policy = Policy::new(&mut f.vla, false).unwrap();
             let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
             let s = SearchSettings { parallel_leaves: 3, max_rollout_steps: 6, max_depth: 8, ..settings() };
-            let d = search(parts, &s, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(5), None, false).unwrap();
+            let d = search(parts, &s, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(5), DecisionBudget::default(), false).unwrap();
             (d.actions, d.solved, d.stats.nodes, d.stats.sim_steps, d.stats.vla_calls, d.stats.iterations)
         };
         let one = run(1);

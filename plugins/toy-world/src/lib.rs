@@ -497,7 +497,7 @@ mod tests {
 
     /// One decision on the corridor's initial state 0 under `verify`.
     fn verified_search(verify: Option<vlaps_search::VerifySettings>) -> vlaps_search::Decision {
-        use vlaps_search::{search, ChunkLibrary, Normalization, Policy, SearchParts, SearchSettings, Worlds};
+        use vlaps_search::{search, ChunkLibrary, DecisionBudget, Normalization, Policy, SearchParts, SearchSettings, Worlds};
         let mut w = world("tasks = [\"corridor\"]");
         w.reset(0, 0).unwrap();
         let root = w.save_state().unwrap();
@@ -510,7 +510,7 @@ mod tests {
         let mut policy = Policy::new(&mut vla, false).unwrap();
         let settings = SearchSettings { iterations: 30, candidates: 3, max_depth: 10, max_rollout_steps: 60, chunk_steps: 2, verify, ..SearchSettings::default() };
         let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &vlaps_search::testing::L2, selection: &vlaps_search::testing::Puct, library: &library };
-        search(parts, &settings, root, None, &mut Rng::new(5), None, false).unwrap()
+        search(parts, &settings, root, None, &mut Rng::new(5), DecisionBudget::default(), false).unwrap()
     }
 
     fn verify(copies: u32, min_successes: u32, qpos: f64) -> Option<vlaps_search::VerifySettings> {
