@@ -18,8 +18,8 @@ use std::process::Command;
 use std::time::Instant;
 
 use abi_stable::std_types::{RSlice, RStr};
-use vlaps_plugin_api::abi::{AbiContext, AbiObservation, AbiVlaBox, PluginInstance, VlapsPluginRef};
 use policy_server::{python, Server};
+use vlaps_plugin_api::abi::{AbiContext, AbiObservation, AbiVlaBox, PluginInstance, VlapsPluginRef};
 use vlaps_plugin_api::{Image, NamedVector, Observation};
 
 fn repo() -> PathBuf {
@@ -29,7 +29,8 @@ fn repo() -> PathBuf {
 /// A built-in VLA plugin's library beside the host binary, created with `config_toml`.
 fn load_vla(plugin: &str, config_toml: &str) -> AbiVlaBox {
     let library = Path::new(env!("CARGO_BIN_EXE_vlaps-host")).with_file_name(format!("libvlaps_plugin_{plugin}.so"));
-    let header = abi_stable::library::lib_header_from_path(&library).unwrap_or_else(|e| panic!("{}: {e}", library.display()));
+    let header =
+        abi_stable::library::lib_header_from_path(&library).unwrap_or_else(|e| panic!("{}: {e}", library.display()));
     let module = header.init_root_module::<VlapsPluginRef>().unwrap();
     let context = AbiContext { config_toml: config_toml.into(), base_dir: "/".into() };
     match module.create()(&context).into_result() {
@@ -49,21 +50,49 @@ struct Model {
 
 impl Model {
     fn load(name: &'static str, path: PathBuf) -> Model {
-        let contract: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path.with_extension("json")).unwrap()).unwrap();
-        let names = |key: &str| contract[key].as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap().to_string()).collect::<Vec<_>>();
+        let contract: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(path.with_extension("json")).unwrap()).unwrap();
+        let names = |key: &str| {
+            contract[key]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|c| c["name"].as_str().unwrap().to_string())
+                .collect::<Vec<_>>()
+        };
         let dims = contract["state"].as_array().unwrap().iter().map(|s| s["dim"].as_u64().unwrap() as usize);
-        Model { name, cameras: names("cameras"), vectors: names("state").into_iter().zip(dims).collect(), chunk_len: contract["chunk_len"].as_u64().unwrap() as u32, path }
+        Model {
+            name,
+            cameras: names("cameras"),
+            vectors: names("state").into_iter().zip(dims).collect(),
+            chunk_len: contract["chunk_len"].as_u64().unwrap() as u32,
+            path,
+        }
     }
 
     fn observation(&self, i: usize) -> Observation {
         Observation {
-            images: self.cameras.iter().map(|c| Image { name: c.clone(), height: 224, width: 224, pixels: (0..224 * 224 * 3).map(|p| ((p * 31 + i * 7) % 256) as u8).collect() }).collect(),
-            vectors: self.vectors.iter().map(|(n, d)| NamedVector { name: n.clone(), values: (0..*d).map(|k| 0.01 * (i + k) as f32).collect() }).collect(),
+            images: self
+                .cameras
+                .iter()
+                .map(|c| Image {
+                    name: c.clone(),
+                    height: 224,
+                    width: 224,
+                    pixels: (0..224 * 224 * 3).map(|p| ((p * 31 + i * 7) % 256) as u8).collect(),
+                })
+                .collect(),
+            vectors: self
+                .vectors
+                .iter()
+                .map(|(n, d)| NamedVector { name: n.clone(), values: (0..*d).map(|k| 0.01 * (i + k) as f32).collect() })
+                .collect(),
         }
     }
 
     fn remote_config(&self, url: &str, connections: usize, batch: bool) -> String {
-        let images: Vec<String> = self.cameras.iter().map(|c| format!("{{ key = \"observation/images/{c}\", camera = \"{c}\" }}")).collect();
+        let images: Vec<String> =
+            self.cameras.iter().map(|c| format!("{{ key = \"observation/images/{c}\", camera = \"{c}\" }}")).collect();
         let vectors: Vec<String> = self.vectors.iter().map(|(n, _)| format!("\"{n}\"")).collect();
         format!(
             "url = \"{url}\"\nconnections = {connections}\nbatch = {batch}\nchunk_len = {}\naction_dim = 7\n\
@@ -111,12 +140,18 @@ fn main() {
         Model::load("state only (14 floats)", repo().join("configs/libero/policy/step_1200/policy.pt")),
         Model::load("two 224x224 images + 8 floats", exported.join("policy.pt")),
     ];
-    println!("{:<32} {:>5}  {:>11}  {:>14}  {:>14}  {:>14}  {:>10}", "observation", "batch", "in process", "remote batched", "remote 1 conn", "remote 4 conn", "overhead");
+    println!(
+        "{:<32} {:>5}  {:>11}  {:>14}  {:>14}  {:>14}  {:>10}",
+        "observation", "batch", "in process", "remote batched", "remote 1 conn", "remote 4 conn", "overhead"
+    );
     for model in &models {
         let model_path = model.path.display().to_string();
-        let server = Server::start("tools/serve/serve.py", &["--torchscript", &model_path, "--batch-max", "32"], &scratch);
+        let server =
+            Server::start("tools/serve/serve.py", &["--torchscript", &model_path, "--batch-max", "32"], &scratch);
         let mut local = load_vla("torchscript", &format!("model = \"{}\"", model.path.display()));
-        let remote = |connections: usize, batch: bool| load_vla("remote", &model.remote_config(&server.url(), connections, batch));
+        let remote = |connections: usize, batch: bool| {
+            load_vla("remote", &model.remote_config(&server.url(), connections, batch))
+        };
         let (mut batched, mut single, mut pooled) = (remote(1, true), remote(1, false), remote(4, false));
         for batch in [1usize, 8, 32] {
             let observations: Vec<Observation> = (0..batch).map(|i| model.observation(i)).collect();

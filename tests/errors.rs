@@ -38,13 +38,18 @@ fn config_errors_name_the_file_line_and_key() {
     expect_error(&["--config", "no/such/file.toml"], 2, &["no/such/file.toml", "cannot read config"]);
     expect_error(&["--config", &toy_config(), "--set", "search.alpha=1"], 2, &["unknown field `alpha`"]);
     expect_error(&["--bogus"], 2, &["unexpected argument `--bogus`"]);
-    let world_only = write(&dir, "world-only.toml", "[experiment]\nmodes = [\"vla_only\"]\n[world]\nplugin = \"toy-world\"\n");
+    let world_only =
+        write(&dir, "world-only.toml", "[experiment]\nmodes = [\"vla_only\"]\n[world]\nplugin = \"toy-world\"\n");
     expect_error(&["--config", &world_only], 2, &["world-only.toml", "[vla] needs `plugin", "only `replay`"]);
     // A plugin's own table is checked by the plugin, and the host names the section.
     expect_error(
         &["--config", &toy_config(), "--set", "world.config.speed=2"],
         2,
-        &["[world]", "unknown field `speed`", "world.config.speed given with --set; relative paths in [world.config] are relative to"],
+        &[
+            "[world]",
+            "unknown field `speed`",
+            "world.config.speed given with --set; relative paths in [world.config] are relative to",
+        ],
     );
 }
 
@@ -55,7 +60,13 @@ fn plugin_errors_name_the_file_and_what_was_expected() {
     expect_error(
         &["--config", &config, "--set", "distance.plugin=manhattan"],
         2,
-        &["[distance] unknown plugin \"manhattan\"", "libvlaps_plugin_manhattan.so", "built-in plugins found:", "dtw", "euclidean"],
+        &[
+            "[distance] unknown plugin \"manhattan\"",
+            "libvlaps_plugin_manhattan.so",
+            "built-in plugins found:",
+            "dtw",
+            "euclidean",
+        ],
     );
     expect_error(
         &["--config", &config, "--set", "world.plugin=./nowhere/libworld.so"],
@@ -63,13 +74,21 @@ fn plugin_errors_name_the_file_and_what_was_expected() {
         &["[world] plugin library not found", "nowhere/libworld.so"],
     );
     let junk = write(&dir, "libjunk.so", "not a shared library\n");
-    expect_error(&["--config", &config, "--set", &format!("vla.plugin={junk}")], 2, &["cannot load plugin library", "libjunk.so"]);
+    expect_error(
+        &["--config", &config, "--set", &format!("vla.plugin={junk}")],
+        2,
+        &["cannot load plugin library", "libjunk.so"],
+    );
     // A real shared library that is not a vlaps plugin.
     let libm = ["/lib/x86_64-linux-gnu/libm.so.6", "/usr/lib/x86_64-linux-gnu/libm.so.6", "/lib64/libm.so.6"]
         .into_iter()
         .find(|p| Path::new(p).exists())
         .expect("libm is installed");
-    expect_error(&["--config", &config, "--set", &format!("vla.plugin={libm}")], 2, &["is not a vlaps plugin", "libm.so.6"]);
+    expect_error(
+        &["--config", &config, "--set", &format!("vla.plugin={libm}")],
+        2,
+        &["is not a vlaps plugin", "libm.so.6"],
+    );
     expect_error(
         &["--config", &config, "--set", "world.plugin=puct-prior"],
         2,
@@ -84,7 +103,11 @@ fn run_time_errors_stop_the_run_and_keep_finished_episodes() {
     expect_error(
         &["--config", &config, "--out", out.to_str().unwrap(), "--set", "vla.config.emit_nan=true"],
         1,
-        &["VLA: returned a non-finite action (NaN) in chunk 0, step 0, dimension 0", "vlaps-plugin-toy-vla", "the same command resumes it"],
+        &[
+            "VLA: returned a non-finite action (NaN) in chunk 0, step 0, dimension 0",
+            "vlaps-plugin-toy-vla",
+            "the same command resumes it",
+        ],
     );
     assert!(out.join("episodes.jsonl").exists());
 }
@@ -109,7 +132,11 @@ fn library_errors_name_the_file_and_the_shapes() {
     expect_error(
         &["--config", &config, "--set", "library.path=missing.npy"],
         2,
-        &["missing.npy", "cannot read", "library.path was given with --set: a relative path there is relative to the current directory"],
+        &[
+            "missing.npy",
+            "cannot read",
+            "library.path was given with --set: a relative path there is relative to the current directory",
+        ],
     );
     expect_error(
         &["--config", &config, "--set", "search.chunk_steps=5"],
@@ -118,7 +145,11 @@ fn library_errors_name_the_file_and_the_shapes() {
     );
     let dir = scratch("errors-library");
     let not_npy = write(&dir, "lib.npy", "hello");
-    expect_error(&["--config", &config, "--set", &format!("library.path={not_npy}")], 2, &["lib.npy", "not a .npy file"]);
+    expect_error(
+        &["--config", &config, "--set", &format!("library.path={not_npy}")],
+        2,
+        &["lib.npy", "not a .npy file"],
+    );
 }
 
 /// Builds the example plugin, as a third party would have copied it, against a
@@ -180,19 +211,38 @@ fn plugins_built_against_another_interface_are_refused_in_a_few_lines() {
     let api = vlaps_plugin_api::API_VERSION;
     let unchanged = |_: &str, text: String| text;
     let older = plugin_built_against("older", "0.0.9", unchanged);
-    expect_short_refusal(&older, &["libolder_plugin.so", &format!("vlaps-plugin-api 0.0.9, this host has {api}"), "an older interface", "rebuild the plugin"]);
+    expect_short_refusal(
+        &older,
+        &[
+            "libolder_plugin.so",
+            &format!("vlaps-plugin-api 0.0.9, this host has {api}"),
+            "an older interface",
+            "rebuild the plugin",
+        ],
+    );
     let newer = plugin_built_against("newer", "0.9.0", unchanged);
-    expect_short_refusal(&newer, &["libnewer_plugin.so", &format!("vlaps-plugin-api 0.9.0, this host has {api}"), "a newer interface", "update vlaps-host"]);
+    expect_short_refusal(
+        &newer,
+        &[
+            "libnewer_plugin.so",
+            &format!("vlaps-plugin-api 0.9.0, this host has {api}"),
+            "a newer interface",
+            "update vlaps-host",
+        ],
+    );
     // The same version number with a changed type: abi_stable's layout check catches it.
     let edited = plugin_built_against("edited", api, |file, text| {
         if file == "abi.rs" {
-            text.replacen("pub struct AbiContext {\n", "pub struct AbiContext {\n    pub extra: u64,\n", 1)
-                .replace("AbiContext { config_toml: c.config_toml.as_str().into()", "AbiContext { extra: 0, config_toml: c.config_toml.as_str().into()")
+            text.replacen("pub struct AbiContext {\n", "pub struct AbiContext {\n    pub extra: u64,\n", 1).replace(
+                "AbiContext { config_toml: c.config_toml.as_str().into()",
+                "AbiContext { extra: 0, config_toml: c.config_toml.as_str().into()",
+            )
         } else {
             text
         }
     });
     expect_short_refusal(&edited, &["libedited_plugin.so", "interface types differ", "--verbose"]);
-    let verbose = host(&["--verbose", "--config", &toy_config(), "--set", &format!("distance.plugin={}", edited.display())]);
+    let verbose =
+        host(&["--verbose", "--config", &toy_config(), "--set", &format!("distance.plugin={}", edited.display())]);
     assert!(verbose.stderr.lines().count() > 10, "--verbose shows the layout report:\n{}", verbose.stderr);
 }

@@ -37,7 +37,8 @@ fn kept(out: &Path) -> (BTreeSet<u64>, BTreeSet<u64>) {
     let text = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap_or_default();
     let records: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     let all = records.iter().map(|r| r["init_state"].as_u64().unwrap()).collect();
-    let errored = records.iter().filter(|r| r["error"].is_string()).map(|r| r["init_state"].as_u64().unwrap()).collect();
+    let errored =
+        records.iter().filter(|r| r["error"].is_string()).map(|r| r["init_state"].as_u64().unwrap()).collect();
     (all, errored)
 }
 
@@ -59,7 +60,13 @@ fn a_panic_in_a_world_stops_the_run_the_same_way_every_time() {
         assert_eq!(result.code, 1, "{}", result.stderr);
         assert_names(
             &result,
-            &[EPISODE, "plugin vlaps-plugin-toy-world", "method `step`", "panicked: injected panic at step 2", "the same command resumes it"],
+            &[
+                EPISODE,
+                "plugin vlaps-plugin-toy-world",
+                "method `step`",
+                "panicked: injected panic at step 2",
+                "the same command resumes it",
+            ],
         );
         assert!(!out.join("summary.json").exists(), "a stopped run writes no summary");
         kept_sets.push(kept(&out).0);
@@ -81,7 +88,11 @@ fn a_panic_in_a_vla_is_recorded_and_the_run_goes_on_with_continue() {
     assert_names(&result, &["1 episodes ended with a plugin error"]);
     assert_eq!(kept(&out), (BTreeSet::from([0, 1, 2, 3, 4, 5]), BTreeSet::from([3])));
     let records = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
-    let failed: serde_json::Value = records.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()).find(|r| r["error"].is_string()).unwrap();
+    let failed: serde_json::Value = records
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .find(|r| r["error"].is_string())
+        .unwrap();
     let error = failed["error"].as_str().unwrap();
     for needle in [EPISODE, "plugin vlaps-plugin-toy-vla", "method `predict`", "panicked: injected panic at call 1"] {
         assert!(error.contains(needle), "missing {needle:?} in {error}");
@@ -108,18 +119,29 @@ fn a_plugin_that_aborts_the_process_loses_no_finished_episode() {
 #[test]
 fn a_hung_plugin_is_abandoned_after_its_timeout() {
     let out = scratch("faults-hang-world");
-    let result = run(&out, &["experiment.workers=2", "world.timeout_s=1", &format!("world.config.hang_at_step={TARGET}")]);
+    let result =
+        run(&out, &["experiment.workers=2", "world.timeout_s=1", &format!("world.config.hang_at_step={TARGET}")]);
     assert_eq!(result.code, 1, "{}", result.stderr);
-    assert_names(&result, &[EPISODE, "plugin vlaps-plugin-toy-world", "method `step`", "no answer within 1 s ([world] timeout_s)"]);
+    assert_names(
+        &result,
+        &[EPISODE, "plugin vlaps-plugin-toy-world", "method `step`", "no answer within 1 s ([world] timeout_s)"],
+    );
     assert_eq!(kept(&out).0, BTreeSet::from([0, 1, 2]));
 
     // With continue, the hung episode is recorded and a new worker takes its place.
     let out = scratch("faults-hang-vla");
-    let hang = ["experiment.workers=1", "experiment.on_episode_error=\"continue\"", "vla.timeout_s=1", "vla.config.hang_at_call={ task = \"corridor\", init_state = 3, at = 0 }"];
+    let hang = [
+        "experiment.workers=1",
+        "experiment.on_episode_error=\"continue\"",
+        "vla.timeout_s=1",
+        "vla.config.hang_at_call={ task = \"corridor\", init_state = 3, at = 0 }",
+    ];
     let result = run(&out, &hang);
     assert_eq!(result.code, 1, "{}", result.stderr);
     assert_eq!(kept(&out), (BTreeSet::from([0, 1, 2, 3, 4, 5]), BTreeSet::from([3])));
-    assert!(std::fs::read_to_string(out.join("episodes.jsonl")).unwrap().contains("method `predict`: no answer within 1 s"));
+    assert!(std::fs::read_to_string(out.join("episodes.jsonl"))
+        .unwrap()
+        .contains("method `predict`: no answer within 1 s"));
 }
 
 #[test]
@@ -138,7 +160,8 @@ fn resuming_with_a_changed_plugin_library_is_refused() {
     let plugin = format!("vla.plugin={}", library.display());
     let first = run(&out.join("run"), &[&plugin]);
     assert_eq!(first.code, 0, "{}", first.stderr);
-    let run_json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run/run.json")).unwrap()).unwrap();
+    let run_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run/run.json")).unwrap()).unwrap();
     let sha = run_json["variants"][0]["plugins"][1]["sha256"].as_str().unwrap().to_string();
     assert_eq!(sha.len(), 64);
 
@@ -148,11 +171,24 @@ fn resuming_with_a_changed_plugin_library_is_refused() {
     std::fs::write(&library, bytes).unwrap();
     let refused = run(&out.join("run"), &[&plugin]);
     assert_eq!(refused.code, 2, "{}", refused.stderr);
-    assert_names(&refused, &["plugin vlaps-plugin-toy-vla", "changed since this run started", &sha[..12], "--allow-changed-plugins"]);
+    assert_names(
+        &refused,
+        &["plugin vlaps-plugin-toy-vla", "changed since this run started", &sha[..12], "--allow-changed-plugins"],
+    );
     let allowed = host(&[
-        "--config", &toy_config(), "--out", out.join("run").to_str().unwrap(), "--allow-changed-plugins",
-        "--set", "experiment.modes=[\"vla_only\"]", "--set", "experiment.tasks=[\"corridor\"]",
-        "--set", "experiment.init_states=\"0..6\"", "--set", &plugin,
+        "--config",
+        &toy_config(),
+        "--out",
+        out.join("run").to_str().unwrap(),
+        "--allow-changed-plugins",
+        "--set",
+        "experiment.modes=[\"vla_only\"]",
+        "--set",
+        "experiment.tasks=[\"corridor\"]",
+        "--set",
+        "experiment.init_states=\"0..6\"",
+        "--set",
+        &plugin,
     ]);
     assert_eq!(allowed.code, 0, "{}", allowed.stderr);
     assert_names(&allowed, &["warning: resuming with a changed plugin vlaps-plugin-toy-vla", "resuming: 6 of 6"]);
@@ -172,7 +208,8 @@ fn resuming_with_a_changed_chunk_library_is_refused() {
     let sets: Vec<&str> = sets.iter().map(String::as_str).collect();
     let first = toy_run(&out.join("run"), &[], &sets);
     assert_eq!(first.code, 0, "{}", first.stderr);
-    let run_json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run/run.json")).unwrap()).unwrap();
+    let run_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run/run.json")).unwrap()).unwrap();
     let sha = run_json["variants"][0]["library"]["sha256"].as_str().unwrap().to_string();
     assert_eq!(sha.len(), 64);
 
@@ -183,7 +220,10 @@ fn resuming_with_a_changed_chunk_library_is_refused() {
     std::fs::write(&library, bytes).unwrap();
     let refused = toy_run(&out.join("run"), &["--allow-changed-plugins"], &sets);
     assert_eq!(refused.code, 2, "{}", refused.stderr);
-    assert_names(&refused, &["the chunk library", "library.npy", "changed since this run started", &sha[..12], "another --out"]);
+    assert_names(
+        &refused,
+        &["the chunk library", "library.npy", "changed since this run started", &sha[..12], "another --out"],
+    );
 }
 
 #[test]
@@ -197,12 +237,24 @@ fn resuming_with_a_changed_vla_model_is_refused() {
     let model = format!("vla.config.model=\"{}\"", out.join("policy.pt").display());
     let run_dir = out.join("run").display().to_string();
     let args = [
-        "--config", &config, "--out", &run_dir, "--quiet", "--set", "experiment.modes=[\"vla_only\"]",
-        "--set", "experiment.init_states=[0]", "--set", "episode.max_steps=8", "--set", &model,
+        "--config",
+        &config,
+        "--out",
+        &run_dir,
+        "--quiet",
+        "--set",
+        "experiment.modes=[\"vla_only\"]",
+        "--set",
+        "experiment.init_states=[0]",
+        "--set",
+        "episode.max_steps=8",
+        "--set",
+        &model,
     ];
     let first = host(&args);
     assert_eq!(first.code, 0, "{}", first.stderr);
-    let run_json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run/run.json")).unwrap()).unwrap();
+    let run_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run/run.json")).unwrap()).unwrap();
     let digest = run_json["variants"][0]["vla_digest"].as_str().unwrap().to_string();
     assert_eq!(digest.len(), 64);
 
@@ -212,7 +264,10 @@ fn resuming_with_a_changed_vla_model_is_refused() {
     std::fs::write(&contract, text + "\n").unwrap();
     let refused = host(&args);
     assert_eq!(refused.code, 2, "{}", refused.stderr);
-    assert_names(&refused, &["the model of [vla] (vlaps-plugin-torchscript)", "changed since this run started", &digest[..12]]);
+    assert_names(
+        &refused,
+        &["the model of [vla] (vlaps-plugin-torchscript)", "changed since this run started", &digest[..12]],
+    );
 }
 
 /// Runs the toy experiment with `sets`, sends `signal` once `episodes` have
@@ -251,12 +306,20 @@ fn an_interrupted_run_of_native_plugins_exits_130_while_a_worker_is_inside_them(
 fn an_interrupted_run_exits_130_and_keeps_its_episodes() {
     let out = scratch("faults-interrupt");
     // The VLA hangs in the 6th episode, so the run is surely still going when interrupted.
-    let sets = ["experiment.workers=1", "experiment.modes=[\"vla_only\"]", "experiment.tasks=[\"corridor\"]",
-        "vla.config.hang_at_call={ task = \"corridor\", init_state = 5, at = 0 }"];
+    let sets = [
+        "experiment.workers=1",
+        "experiment.modes=[\"vla_only\"]",
+        "experiment.tasks=[\"corridor\"]",
+        "vla.config.hang_at_call={ task = \"corridor\", init_state = 5, at = 0 }",
+    ];
     let output = signalled_after(&toy_config(), &out, &sets, 5, "-INT");
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert_eq!(output.status.code(), Some(130), "{stderr}");
-    assert!(stderr.contains("interrupted: 5 finished episodes are kept") && stderr.contains("the same command resumes the run"), "{stderr}");
+    assert!(
+        stderr.contains("interrupted: 5 finished episodes are kept")
+            && stderr.contains("the same command resumes the run"),
+        "{stderr}"
+    );
     assert_eq!(kept(&out).0, BTreeSet::from([0, 1, 2, 3, 4]));
 }
 
@@ -267,8 +330,12 @@ fn a_run_terminated_between_episodes_is_interrupted_not_finished() {
     // looks; either way the run is incomplete, so it must say so (exit 130)
     // and write no summary.
     let out = scratch("faults-terminate");
-    let sets = ["experiment.workers=1", "experiment.modes=[\"vla_only\"]", "experiment.init_states=\"0..20\"",
-        "vla.config.latency={ per_call_ms = 15.0 }"];
+    let sets = [
+        "experiment.workers=1",
+        "experiment.modes=[\"vla_only\"]",
+        "experiment.init_states=\"0..20\"",
+        "vla.config.latency={ per_call_ms = 15.0 }",
+    ];
     let output = signalled_after(&toy_config(), &out, &sets, 3, "-TERM");
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert_eq!(output.status.code(), Some(130), "{stderr}");

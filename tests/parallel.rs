@@ -52,8 +52,13 @@ fn assert_same_as_before(now: Vec<serde_json::Value>, golden: &str) {
     assert_eq!(now.len(), golden.len());
     for (now, before) in now.iter().zip(&golden) {
         let before = before.as_object().unwrap();
-        let now: serde_json::Map<_, _> =
-            now.as_object().unwrap().iter().filter(|(k, _)| before.contains_key(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
+        let now: serde_json::Map<_, _> = now
+            .as_object()
+            .unwrap()
+            .iter()
+            .filter(|(k, _)| before.contains_key(*k))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
         assert_eq!(&now, before);
     }
 }
@@ -61,7 +66,10 @@ fn assert_same_as_before(now: Vec<serde_json::Value>, golden: &str) {
 #[test]
 fn one_leaf_per_batch_reproduces_the_sequential_search() {
     // Written with `vlaps-host --config configs/toy.toml`.
-    assert_same_as_before(run("sequential-b1", &toy_config(), &["search.parallel_leaves=1", "search.reuse_tree=false"]), "toy-sequential.jsonl");
+    assert_same_as_before(
+        run("sequential-b1", &toy_config(), &["search.parallel_leaves=1", "search.reuse_tree=false"]),
+        "toy-sequential.jsonl",
+    );
 }
 
 /// Needs the exported LIBERO task (`tools/libero/setup libero_object/0`); CI
@@ -71,7 +79,14 @@ fn one_leaf_per_batch_reproduces_the_sequential_search() {
 fn one_leaf_per_batch_reproduces_the_sequential_search_on_the_quickstart() {
     // Written with the sets below (two initial states, 20 iterations, VLAPS only).
     let config = repo().join("configs/quickstart.toml").display().to_string();
-    let sets = ["experiment.init_states=[0, 2]", "search.iterations=20", "experiment.modes=[\"vlaps\"]", "episode.time_limit_s=inf", "search.parallel_leaves=1", "search.reuse_tree=false"];
+    let sets = [
+        "experiment.init_states=[0, 2]",
+        "search.iterations=20",
+        "experiment.modes=[\"vlaps\"]",
+        "episode.time_limit_s=inf",
+        "search.parallel_leaves=1",
+        "search.reuse_tree=false",
+    ];
     assert_same_as_before(run("sequential-quickstart", &config, &sets), "quickstart-sequential.jsonl");
 }
 
@@ -86,7 +101,13 @@ fn the_thread_count_changes_nothing_but_the_time() {
 
     // Real physics: world copies on two threads, rollouts moving between copies.
     let panda = repo().join("configs/panda-scripted.toml").display().to_string();
-    let sets = ["experiment.init_states=[0]", "experiment.modes=[\"vlaps\"]", "search.iterations=12", "episode.max_steps=24", "search.parallel_leaves=3"];
+    let sets = [
+        "experiment.init_states=[0]",
+        "experiment.modes=[\"vlaps\"]",
+        "search.iterations=12",
+        "episode.max_steps=24",
+        "search.parallel_leaves=3",
+    ];
     let one = run("threads-mujoco-1", &panda, &[&sets[..], &["search.threads=1"]].concat());
     let two = run("threads-mujoco-2", &panda, &[&sets[..], &["search.threads=2"]].concat());
     assert!(one[0]["sim_steps"].as_u64().unwrap() > 100, "{}", one[0]);
@@ -97,7 +118,17 @@ fn the_thread_count_changes_nothing_but_the_time() {
 fn a_batch_of_leaves_reaches_the_vla_as_one_query() {
     let out = scratch("batch-sizes");
     let config = toy_config();
-    let args = ["--config", &config, "--out", out.to_str().unwrap(), "--quiet", "--set", "search.parallel_leaves=4", "--set", "experiment.modes=[\"vlaps\"]"];
+    let args = [
+        "--config",
+        &config,
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+        "--set",
+        "search.parallel_leaves=4",
+        "--set",
+        "experiment.modes=[\"vlaps\"]",
+    ];
     assert_eq!(host(&args).code, 0);
     let text = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
     let mut sizes = std::collections::BTreeMap::new();
@@ -114,17 +145,22 @@ fn a_batch_of_leaves_reaches_the_vla_as_one_query() {
 #[test]
 fn a_reused_tree_carries_its_visits_and_a_mismatched_one_is_rebuilt() {
     let toy = toy_config();
-    let off = run("reuse-off", &toy, &["search.reuse_tree=false", "experiment.modes=[\"vlaps\"]", "search.iterations=5"]);
+    let off =
+        run("reuse-off", &toy, &["search.reuse_tree=false", "experiment.modes=[\"vlaps\"]", "search.iterations=5"]);
     assert!(off.iter().all(|r| r.get("reused_visits").is_none() && r.get("reuse_rejected").is_none()));
     // Few iterations, so that some decisions find no solution and execute a root chunk.
-    let reused = run("reuse-on", &toy, &[ "experiment.modes=[\"vlaps\"]", "search.iterations=5"]);
+    let reused = run("reuse-on", &toy, &["experiment.modes=[\"vlaps\"]", "search.iterations=5"]);
     let carried: u64 = reused.iter().map(|r| r["reused_visits"].as_u64().unwrap_or(0)).sum();
     assert!(carried > 0, "no visits carried over");
-    assert!(reused.iter().all(|r| r.get("reuse_rejected").is_none()), "the toy world is deterministic: every carried root matches");
+    assert!(
+        reused.iter().all(|r| r.get("reuse_rejected").is_none()),
+        "the toy world is deterministic: every carried root matches"
+    );
 
     // Executing one action of each two-action chunk leaves the real world
     // short of the carried root's state, so every carried tree is rebuilt.
-    let short = run("reuse-short", &toy, &[ "experiment.modes=[\"vlaps\"]", "search.iterations=5", "episode.replan_steps=1"]);
+    let short =
+        run("reuse-short", &toy, &["experiment.modes=[\"vlaps\"]", "search.iterations=5", "episode.replan_steps=1"]);
     let rejected: u64 = short.iter().map(|r| r["reuse_rejected"].as_u64().unwrap_or(0)).sum();
     assert!(rejected > 0);
     assert!(short.iter().all(|r| r.get("reused_visits").is_none()));

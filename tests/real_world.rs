@@ -44,7 +44,10 @@ fn a_real_world_decides_success_and_the_models_verdicts_are_recorded_beside() {
     }
     // A real world whose steps are 30% longer than the model's: the model's
     // verdicts on what was executed now differ from what happened.
-    let (wrong, out) = toy_run("real-world-wrong", &["real_world.plugin=\"toy-world\"".into(), "real_world.config.step_size=0.039".into()]);
+    let (wrong, out) = toy_run(
+        "real-world-wrong",
+        &["real_world.plugin=\"toy-world\"".into(), "real_world.config.step_size=0.039".into()],
+    );
     assert_eq!(wrong.code, 0, "{}", wrong.stderr);
     let rows = records(&out);
     let disagreements: u64 = rows.iter().map(|r| r["model_disagreements"].as_u64().unwrap_or(0)).sum();
@@ -52,7 +55,9 @@ fn a_real_world_decides_success_and_the_models_verdicts_are_recorded_beside() {
     let vlaps = &summary(&out)["modes"]["vlaps"];
     let model = &vlaps["model"];
     let (held, claimed) = (model["transferred"].as_u64().unwrap(), model["successes"].as_u64().unwrap());
-    let real: u64 = rows.iter().filter(|r| r["mode"] == "vlaps" && r["success"] == true && r["model_success"] == true).count() as u64;
+    let real: u64 =
+        rows.iter().filter(|r| r["mode"] == "vlaps" && r["success"] == true && r["model_success"] == true).count()
+            as u64;
     assert_eq!(held, real);
     assert!(claimed >= held);
     let table = std::fs::read_to_string(out.join("table.txt")).unwrap();
@@ -61,7 +66,8 @@ fn a_real_world_decides_success_and_the_models_verdicts_are_recorded_beside() {
 
 #[test]
 fn a_real_world_must_have_the_tasks_and_cameras_the_run_needs() {
-    let (run, _) = toy_run("real-world-tasks", &["real_world.plugin=\"toy-world\"".into(), "world.config.tasks=[\"pit\"]".into()]);
+    let (run, _) =
+        toy_run("real-world-tasks", &["real_world.plugin=\"toy-world\"".into(), "world.config.tasks=[\"pit\"]".into()]);
     assert_eq!(run.code, 2, "{}", run.stderr);
     assert!(run.stderr.contains("the search world [world] must have every task it runs"), "{}", run.stderr);
     assert!(run.stderr.contains("the world has no task \"corridor\""), "{}", run.stderr);
@@ -85,11 +91,13 @@ fn a_dying_libero_child_loses_its_episode_only() {
     );
     assert_eq!(run.code, 1, "{}", run.stderr);
     let rows = records(&out);
-    let errored: Vec<u64> = rows.iter().filter(|r| r["error"].is_string()).map(|r| r["init_state"].as_u64().unwrap()).collect();
+    let errored: Vec<u64> =
+        rows.iter().filter(|r| r["error"].is_string()).map(|r| r["init_state"].as_u64().unwrap()).collect();
     assert_eq!(errored, vec![1], "{rows:?}");
     let error = rows.iter().find(|r| r["error"].is_string()).unwrap()["error"].as_str().unwrap().to_string();
     assert!(error.contains("exit status: 3") && error.contains("dying on purpose"), "{error}");
-    let finished: Vec<u64> = rows.iter().filter(|r| r["error"].is_null()).map(|r| r["init_state"].as_u64().unwrap()).collect();
+    let finished: Vec<u64> =
+        rows.iter().filter(|r| r["error"].is_null()).map(|r| r["init_state"].as_u64().unwrap()).collect();
     assert_eq!(finished.len(), 3, "the other episodes finish, on a new child: {rows:?}");
 }
 
@@ -127,10 +135,15 @@ struct Loaded(vlaps_plugin_api::abi::AbiWorldModelBox);
 impl Loaded {
     fn new(plugin: &str, config_toml: &str) -> Loaded {
         use vlaps_plugin_api::abi::{AbiContext, PluginInstance, VlapsPluginRef};
-        let library = std::path::Path::new(env!("CARGO_BIN_EXE_vlaps-host")).with_file_name(format!("libvlaps_plugin_{plugin}.so"));
-        let header = abi_stable::library::lib_header_from_path(&library).unwrap_or_else(|e| panic!("{}: {e}", library.display()));
+        let library = std::path::Path::new(env!("CARGO_BIN_EXE_vlaps-host"))
+            .with_file_name(format!("libvlaps_plugin_{plugin}.so"));
+        let header = abi_stable::library::lib_header_from_path(&library)
+            .unwrap_or_else(|e| panic!("{}: {e}", library.display()));
         let module = header.init_root_module::<VlapsPluginRef>().unwrap();
-        let context = AbiContext { config_toml: config_toml.into(), base_dir: repo().join("configs").display().to_string().into() };
+        let context = AbiContext {
+            config_toml: config_toml.into(),
+            base_dir: repo().join("configs").display().to_string().into(),
+        };
         match module.create()(&context).into_result() {
             Ok(PluginInstance::WorldModel(world)) => Loaded(world),
             Ok(_) => panic!("{plugin} is not a world-model plugin"),
@@ -159,7 +172,8 @@ impl Loaded {
 fn libero_and_the_exported_scene_agree_after_a_sync_either_way() {
     let objects = ["alphabet_soup_1_main", "basket_1_main"];
     let mut libero = Loaded::new("libero_env", &format!("libero = \"libero_object/0\"\nobjects = {objects:?}"));
-    let mut model = Loaded::new("mujoco", &format!("libero = \"libero_object/0\"\n[observation]\nobjects = {objects:?}"));
+    let mut model =
+        Loaded::new("mujoco", &format!("libero = \"libero_object/0\"\n[observation]\nobjects = {objects:?}"));
     libero.reset(0, 1);
     model.reset(0, 1);
     let waits: Vec<f32> = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0].repeat(10);
@@ -170,7 +184,14 @@ fn libero_and_the_exported_scene_agree_after_a_sync_either_way() {
     // an import, as after any restore: see docs/libero.md)...
     model.import(&libero.export());
     let (seen, modelled) = (libero.observe(), model.observe());
-    for name in ["robot0_eef_pos", "robot0_eef_quat", "robot0_joint_pos", "robot0_gripper_qpos", "alphabet_soup_1_pos", "basket_1_quat"] {
+    for name in [
+        "robot0_eef_pos",
+        "robot0_eef_quat",
+        "robot0_joint_pos",
+        "robot0_gripper_qpos",
+        "alphabet_soup_1_pos",
+        "basket_1_quat",
+    ] {
         let (a, b) = (seen.vector(name).unwrap(), modelled.vector(name).unwrap());
         let gap = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
         assert!(gap <= 1e-6, "{name}: {a:?} vs {b:?}");
@@ -208,8 +229,10 @@ fn libero_observes_the_goal_poses_as_the_exported_scene_does() {
         let actions = random_actions(5, 10);
         assert_eq!(libero.step(&actions), model.step(&actions));
         let (seen, modelled) = (libero.observe(), model.observe());
-        for name in ["goal/object_pos", "goal/object_quat", "goal/target_pos", "goal/target_quat", "goal/target_inside"] {
-            let (a, b) = (seen.vector(name).unwrap_or_else(|| panic!("{task}: no {name}")), modelled.vector(name).unwrap());
+        for name in ["goal/object_pos", "goal/object_quat", "goal/target_pos", "goal/target_quat", "goal/target_inside"]
+        {
+            let (a, b) =
+                (seen.vector(name).unwrap_or_else(|| panic!("{task}: no {name}")), modelled.vector(name).unwrap());
             let gap = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
             assert!(gap <= 1e-6, "{task} {name}: {a:?} vs {b:?}");
         }

@@ -12,7 +12,14 @@ fn record(out: &Path, extra: &[&str]) -> common::Output {
     let (config, out) = (toy_config(), out.display().to_string());
     let mut args = vec!["record", "--config", &config, "--out", &out, "--all", "--quiet"];
     args.extend_from_slice(extra);
-    args.extend(["--set", "vla.config.noise=0.0", "--set", "experiment.tasks=[\"corridor\"]", "--set", "experiment.init_states=[0, 1]"]);
+    args.extend([
+        "--set",
+        "vla.config.noise=0.0",
+        "--set",
+        "experiment.tasks=[\"corridor\"]",
+        "--set",
+        "experiment.init_states=[0, 1]",
+    ]);
     host(&args)
 }
 
@@ -60,7 +67,8 @@ fn execution_noise_perturbs_the_trajectory_but_not_the_recorded_actions() {
         }
     }
     let file = hdf5::File::open(&noisy).unwrap();
-    let attr: hdf5::types::VarLenUnicode = file.group("data").unwrap().attr("execution_noise").unwrap().read_scalar().unwrap();
+    let attr: hdf5::types::VarLenUnicode =
+        file.group("data").unwrap().attr("execution_noise").unwrap().read_scalar().unwrap();
     assert_eq!(attr.as_str(), "sigma 0.5 on action dimensions 0..2");
 }
 

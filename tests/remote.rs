@@ -14,7 +14,8 @@ use policy_server::{python, Server};
 
 fn run(name: &str, config: &str, sets: &[String]) -> (common::Output, PathBuf) {
     let out = scratch(name);
-    let mut args = vec!["--config".to_string(), config.to_string(), "--out".into(), out.display().to_string(), "--quiet".into()];
+    let mut args =
+        vec!["--config".to_string(), config.to_string(), "--out".into(), out.display().to_string(), "--quiet".into()];
     for set in sets {
         args.extend(["--set".to_string(), set.clone()]);
     }
@@ -39,7 +40,12 @@ fn comparable(out: &Path) -> Vec<serde_json::Value> {
 fn actions(out: &Path) -> Vec<(String, Vec<u8>)> {
     records(out)
         .iter()
-        .map(|r| (r["key"].as_str().unwrap().to_string(), std::fs::read(out.join(r["actions_file"].as_str().unwrap())).unwrap()))
+        .map(|r| {
+            (
+                r["key"].as_str().unwrap().to_string(),
+                std::fs::read(out.join(r["actions_file"].as_str().unwrap())).unwrap(),
+            )
+        })
         .collect()
 }
 
@@ -51,7 +57,8 @@ fn assert_same_episodes(name: &str, config: &str, sets: &[&str], remote_sets: &[
     assert_eq!(local.code, 0, "{}", local.stderr);
     let (remote, remote_out) = run(&format!("{name}-remote"), config, &[&sets[..], remote_sets].concat());
     assert_eq!(remote.code, 0, "{}", remote.stderr);
-    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(remote_out.join("run.json")).unwrap()).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(remote_out.join("run.json")).unwrap()).unwrap();
     assert_eq!(info["variants"][0]["plugins"][1]["name"], "vlaps-plugin-remote");
     assert_eq!(comparable(&local_out), comparable(&remote_out));
     assert_eq!(actions(&local_out), actions(&remote_out));
@@ -74,8 +81,15 @@ fn remote_table(url: &str, vectors: &[&str]) -> Vec<String> {
 fn a_torchscript_policy_served_by_tools_serve_gives_the_same_episodes_as_in_process() {
     // The Panda experiment's policy reads two cameras and five state vectors.
     let dir = scratch("serve-panda");
-    let server = Server::start("tools/serve/serve.py", &["--torchscript", "configs/panda/policy/step_500/policy.pt", "--batch-max", "8"], &dir);
-    let mut table = remote_table(&server.url(), &["eef_pos", "eef_axis_angle", "gripper_qpos", "object_pos/cube", "object_pos/plate"]);
+    let server = Server::start(
+        "tools/serve/serve.py",
+        &["--torchscript", "configs/panda/policy/step_500/policy.pt", "--batch-max", "8"],
+        &dir,
+    );
+    let mut table = remote_table(
+        &server.url(),
+        &["eef_pos", "eef_axis_angle", "gripper_qpos", "object_pos/cube", "object_pos/plate"],
+    );
     table[1] = table[1].replace(
         "state = [",
         "images = [{ key = \"observation/images/agentview\", camera = \"agentview\" }, \
@@ -83,7 +97,13 @@ fn a_torchscript_policy_served_by_tools_serve_gives_the_same_episodes_as_in_proc
     );
     let config = repo().join("configs/panda.toml").display().to_string();
     // Four leaves per batch: the batch extension carries batches of several observations.
-    let sets = ["experiment.init_states=[0, 1]", "search.iterations=6", "episode.max_steps=24", "search.parallel_leaves=4", "episode.time_limit_s=inf"];
+    let sets = [
+        "experiment.init_states=[0, 1]",
+        "search.iterations=6",
+        "episode.max_steps=24",
+        "search.parallel_leaves=4",
+        "episode.time_limit_s=inf",
+    ];
     assert_same_episodes("serve-panda", &config, &sets, &table);
 }
 
@@ -93,17 +113,39 @@ fn a_torchscript_policy_served_by_tools_serve_gives_the_same_episodes_as_in_proc
 #[ignore]
 fn the_quickstart_through_remote_gives_the_same_episodes_as_in_process() {
     let dir = scratch("serve-quickstart");
-    let server = Server::start("tools/serve/serve.py", &["--torchscript", "configs/libero/policy/step_1200/policy.pt", "--batch-max", "64"], &dir);
+    let server = Server::start(
+        "tools/serve/serve.py",
+        &["--torchscript", "configs/libero/policy/step_1200/policy.pt", "--batch-max", "64"],
+        &dir,
+    );
     let quickstart = repo().join("configs/quickstart.toml").display().to_string();
     let sets = ["experiment.init_states=[0, 2]", "search.iterations=10", "episode.time_limit_s=inf"];
     // configs/quickstart-remote.toml is the quickstart with this plugin table.
     let remote = repo().join("configs/quickstart-remote.toml").display().to_string();
-    let (shipped, shipped_out) = run("serve-quickstart-shipped", &remote, &[sets.iter().map(|s| s.to_string()).collect::<Vec<_>>(), vec![format!("vla.config.url=\"{}\"", server.url()), "experiment.save_actions=true".into()]].concat());
+    let (shipped, shipped_out) = run(
+        "serve-quickstart-shipped",
+        &remote,
+        &[
+            sets.iter().map(|s| s.to_string()).collect::<Vec<_>>(),
+            vec![format!("vla.config.url=\"{}\"", server.url()), "experiment.save_actions=true".into()],
+        ]
+        .concat(),
+    );
     assert_eq!(shipped.code, 0, "{}", shipped.stderr);
-    let (local, local_out) = run("serve-quickstart-local", &quickstart, &[sets.iter().map(|s| s.to_string()).collect::<Vec<_>>(), vec!["experiment.save_actions=true".into()]].concat());
+    let (local, local_out) = run(
+        "serve-quickstart-local",
+        &quickstart,
+        &[sets.iter().map(|s| s.to_string()).collect::<Vec<_>>(), vec!["experiment.save_actions=true".into()]].concat(),
+    );
     assert_eq!(local.code, 0, "{}", local.stderr);
     let strip = |out: &Path| -> Vec<serde_json::Value> {
-        comparable(out).into_iter().map(|mut r| { r.as_object_mut().unwrap().remove("variant"); r }).collect()
+        comparable(out)
+            .into_iter()
+            .map(|mut r| {
+                r.as_object_mut().unwrap().remove("variant");
+                r
+            })
+            .collect()
     };
     assert_eq!(strip(&local_out), strip(&shipped_out));
     assert_eq!(actions(&local_out), actions(&shipped_out));
@@ -123,22 +165,33 @@ fn the_remote_plugin_talks_to_a_minimal_openpi_server() {
             server.url()
         ),
     ];
-    let sets = ["vla.config.noise=0.0", "experiment.init_states=\"0..3\"", "search.iterations=20", "experiment.workers=1"];
+    let sets =
+        ["vla.config.noise=0.0", "experiment.init_states=\"0..3\"", "search.iterations=20", "experiment.workers=1"];
     assert_same_episodes("openpi-minimal", &toy_config(), &sets, &table);
 }
 
 #[test]
 fn openpis_own_client_talks_to_tools_serve() {
     let dir = scratch("openpi-client");
-    let torchscript = Server::start("tools/serve/serve.py", &["--torchscript", "configs/panda/policy/step_500/policy.pt", "--batch-max", "4"], &dir);
-    let python_model = Server::start("tools/serve/serve.py", &["--policy", "tools/serve/examples/openpi_libero.py:make"], &dir);
+    let torchscript = Server::start(
+        "tools/serve/serve.py",
+        &["--torchscript", "configs/panda/policy/step_500/policy.pt", "--batch-max", "4"],
+        &dir,
+    );
+    let python_model =
+        Server::start("tools/serve/serve.py", &["--policy", "tools/serve/examples/openpi_libero.py:make"], &dir);
     let output = Command::new(python())
         .arg(repo().join("tests/servers/check_openpi_client.py"))
         .args([torchscript.port.to_string(), python_model.port.to_string()])
         .arg(repo().join("configs/panda/policy/step_500/policy.pt"))
         .output()
         .unwrap();
-    assert!(output.status.success(), "{}\n{}", String::from_utf8_lossy(&output.stdout), String::from_utf8_lossy(&output.stderr));
+    assert!(
+        output.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
 }
 
 #[test]
@@ -146,7 +199,8 @@ fn images_are_preprocessed_byte_for_byte_as_openpis_image_tools_do() {
     use vlaps_plugin_remote::image::Rgb;
     let dir = scratch("image-tools");
     // Shrinking (LIBERO's 256 to 224), padding a wide and a tall image, enlarging.
-    let cases = [(256, 256, 224, 224), (480, 640, 224, 224), (300, 120, 224, 224), (64, 48, 224, 224), (37, 100, 50, 80)];
+    let cases =
+        [(256, 256, 224, 224), (480, 640, 224, 224), (300, 120, 224, 224), (64, 48, 224, 224), (37, 100, 50, 80)];
     let mut state = 12345u64;
     let mut lines = Vec::new();
     let mut expected = Vec::new();
@@ -181,7 +235,8 @@ fn images_are_preprocessed_byte_for_byte_as_openpis_image_tools_do() {
 /// misbehaving after `after` requests, and checks the run's end.
 fn misbehaving(mode: &str, after: u32, extra: &str, needles: &[&str]) {
     let dir = scratch(&format!("misbehaving-{mode}"));
-    let server = Server::start("tests/servers/openpi_minimal.py", &["--mode", mode, "--after", &after.to_string()], &dir);
+    let server =
+        Server::start("tests/servers/openpi_minimal.py", &["--mode", mode, "--after", &after.to_string()], &dir);
     let table = vec![
         "vla.plugin=\"remote\"".to_string(),
         format!(
@@ -190,14 +245,31 @@ fn misbehaving(mode: &str, after: u32, extra: &str, needles: &[&str]) {
             server.url()
         ),
     ];
-    let sets = [&["experiment.modes=[\"vla_only\"]".to_string(), "experiment.init_states=\"0..10\"".into(), "experiment.workers=1".into()][..], &table].concat();
+    let sets = [
+        &[
+            "experiment.modes=[\"vla_only\"]".to_string(),
+            "experiment.init_states=\"0..10\"".into(),
+            "experiment.workers=1".into(),
+        ][..],
+        &table,
+    ]
+    .concat();
     let (output, out) = run(&format!("misbehaving-{mode}-run"), &toy_config(), &sets);
     assert_ne!(output.code, 0, "{mode}: the run must fail:\n{}", output.stderr);
-    for needle in [&[server.url().as_str(), "sent a request of 1 observation (agent_pos float32 [2], goal_pos float32 [2])"][..], needles].concat() {
+    for needle in [
+        &[server.url().as_str(), "sent a request of 1 observation (agent_pos float32 [2], goal_pos float32 [2])"][..],
+        needles,
+    ]
+    .concat()
+    {
         assert!(output.stderr.contains(needle), "{mode}: no '{needle}' in:\n{}", output.stderr);
     }
     let kept = records(&out);
-    assert!(!kept.is_empty() && kept.len() < 20, "{mode}: the episodes finished before the failure are kept: {}", kept.len());
+    assert!(
+        !kept.is_empty() && kept.len() < 20,
+        "{mode}: the episodes finished before the failure are kept: {}",
+        kept.len()
+    );
 }
 
 #[test]

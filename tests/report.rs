@@ -8,7 +8,8 @@ use common::{host, scratch, summary};
 
 fn toy_run(name: &str, sets: &[&str]) -> PathBuf {
     let out = scratch(name).join("run");
-    let sets: Vec<&str> = ["experiment.init_states=\"0..6\"", "search.iterations=20"].into_iter().chain(sets.iter().copied()).collect();
+    let sets: Vec<&str> =
+        ["experiment.init_states=\"0..6\"", "search.iterations=20"].into_iter().chain(sets.iter().copied()).collect();
     let output = common::toy_run(&out, &[], &sets);
     assert_eq!(output.code, 0, "{}", output.stderr);
     out
@@ -29,7 +30,11 @@ fn expected_cells(mode: &serde_json::Value) -> Vec<String> {
     vec![
         format!("<td>{n}</td>"),
         format!("{:.1}% ({successes}/{n})", 100.0 * mode["success_rate"].as_f64().unwrap()),
-        format!("{:.1} ({:.1})", mode["mean_vla_chunks"].as_f64().unwrap(), mode["mean_vla_computed"].as_f64().unwrap()),
+        format!(
+            "{:.1} ({:.1})",
+            mode["mean_vla_chunks"].as_f64().unwrap(),
+            mode["mean_vla_computed"].as_f64().unwrap()
+        ),
     ]
 }
 
@@ -56,7 +61,8 @@ fn a_report_of_one_run_shows_its_summary_and_figures() {
         assert!(!page.contains(remote), "the page refers to `{remote}`");
     }
     // Provenance: the git revision and every plugin's version.
-    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
     assert!(page.contains(info["git_revision"].as_str().unwrap()));
     assert!(page.contains("vlaps-plugin-toy-world"));
     // Per task: the toy experiment's two tasks.
@@ -106,21 +112,29 @@ fn a_directory_that_is_no_run_is_a_clear_error() {
 
 #[test]
 fn dumped_trees_are_what_the_run_executed_and_the_page_embeds_them() {
-    let run = toy_run("report-trees", &["search.dump_trees=\"first\"", "experiment.save_actions=true", "experiment.modes=[\"vlaps\"]"]);
+    let run = toy_run(
+        "report-trees",
+        &["search.dump_trees=\"first\"", "experiment.save_actions=true", "experiment.modes=[\"vlaps\"]"],
+    );
     let records = common::records(&run);
     let mut dumped = 0;
     for record in &records {
         let files = record["tree_files"].as_array().expect("every VLAPS episode dumps its first decision");
         assert_eq!(files.len(), 1);
-        let dump: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join(files[0].as_str().unwrap())).unwrap()).unwrap();
-        assert_eq!((&dump["episode"], dump["decision"].as_u64(), dump["step"].as_u64()), (&record["key"], Some(0), Some(0)));
+        let dump: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join(files[0].as_str().unwrap())).unwrap()).unwrap();
+        assert_eq!(
+            (&dump["episode"], dump["decision"].as_u64(), dump["step"].as_u64()),
+            (&record["key"], Some(0), Some(0))
+        );
         // The tree as the search core defines it, and no larger than the episode's trees.
         let tree: vlaps_search::TreeDump = serde_json::from_value(dump["tree"].clone()).unwrap();
         assert!(tree.nodes.len() as u64 <= record["nodes"].as_u64().unwrap());
         // The first decision's executed path (the solution, or the chosen root
         // chunk) is how the episode's saved actions begin.
         let path = tree.solution.as_ref().or(tree.executed.as_ref()).expect("a decision executes something");
-        let planned: Vec<f64> = path[1..].iter().flat_map(|&id| tree.nodes[id].edge_actions.iter().map(|&x| x as f64)).collect();
+        let planned: Vec<f64> =
+            path[1..].iter().flat_map(|&id| tree.nodes[id].edge_actions.iter().map(|&x| x as f64)).collect();
         let executed = vlaps_npy::read(&run.join(record["actions_file"].as_str().unwrap())).unwrap().data;
         let n = planned.len().min(executed.len());
         assert!(n > 0);

@@ -18,19 +18,26 @@ fn toy_experiment_vlaps_beats_vla_only_by_30_points() {
     assert!(gain >= 0.30, "VLAPS gains only {:.0} points:\n{}", gain * 100.0, result.stdout);
     // The table is printed, and run.json records what the results depend on.
     assert!(result.stdout.contains("vla_only") && result.stdout.contains("vlaps"), "{}", result.stdout);
-    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
     assert!(info["git_revision"].as_str().unwrap().len() >= 7);
     let plugins = info["variants"][0]["plugins"].as_array().unwrap();
     let names: Vec<&str> = plugins.iter().map(|p| p["name"].as_str().unwrap()).collect();
-    assert_eq!(names, ["vlaps-plugin-toy-world", "vlaps-plugin-toy-vla", "vlaps-plugin-euclidean", "vlaps-plugin-puct-prior"]);
+    assert_eq!(
+        names,
+        ["vlaps-plugin-toy-world", "vlaps-plugin-toy-vla", "vlaps-plugin-euclidean", "vlaps-plugin-puct-prior"]
+    );
     assert!(plugins.iter().all(|p| p["version"] == "0.1.0"));
     assert_eq!(info["variants"][0]["seeds"], serde_json::json!([0]));
     assert_eq!(info["variants"][0]["config"]["search"]["iterations"], 100);
-    let tasks: Vec<&str> = info["variants"][0]["tasks"].as_array().unwrap().iter().map(|t| t["name"].as_str().unwrap()).collect();
+    let tasks: Vec<&str> =
+        info["variants"][0]["tasks"].as_array().unwrap().iter().map(|t| t["name"].as_str().unwrap()).collect();
     assert_eq!(tasks, ["corridor", "pit"], "run.json lists the tasks with their digests and defaults");
     // Each record carries the per-episode measurements.
     let first = &records(&out)[0];
-    for key in ["mode", "task", "init_state", "seed", "success", "steps", "vla_calls", "sim_steps", "nodes", "max_depth"] {
+    for key in
+        ["mode", "task", "init_state", "seed", "success", "steps", "vla_calls", "sim_steps", "nodes", "max_depth"]
+    {
         assert!(first.get(key).is_some(), "record lacks {key}: {first}");
     }
     // The limits it ran under: the config's max_steps; the toy tasks have no wait steps.
@@ -111,10 +118,9 @@ fn a_sweep_runs_every_variant_and_tabulates_them() {
     let summary = summary(&out.join("run"));
     let variants = summary["variants"].as_object().unwrap();
     assert_eq!(variants.len(), 4);
-    for name in [
-        "distance.plugin=euclidean, selection.plugin=puct-prior",
-        "distance.plugin=dtw, selection.plugin=puct-value",
-    ] {
+    for name in
+        ["distance.plugin=euclidean, selection.plugin=puct-prior", "distance.plugin=dtw, selection.plugin=puct-value"]
+    {
         assert_eq!(variants[name]["modes"]["vlaps"]["episodes"], 8, "{name}");
         assert_eq!(variants[name]["modes"]["vla_only"]["episodes"], 8, "{name}");
         assert!(result.stdout.contains(name), "{}", result.stdout);
@@ -130,8 +136,14 @@ fn a_sweep_runs_every_variant_and_tabulates_them() {
 fn an_unstable_simulation_fails_the_episode_and_the_run_goes_on() {
     let out = scratch("unstable");
     let result = host(&[
-        "--config", &toy_config(), "--out", out.to_str().unwrap(),
-        "--set", "experiment.init_states=[0, 1]", "--set", "world.config.unstable_at_step=6",
+        "--config",
+        &toy_config(),
+        "--out",
+        out.to_str().unwrap(),
+        "--set",
+        "experiment.init_states=[0, 1]",
+        "--set",
+        "world.config.unstable_at_step=6",
     ]);
     assert_eq!(result.code, 0, "{}", result.stderr);
     let records = records(&out);
@@ -154,12 +166,22 @@ fn check_validates_without_running() {
 fn the_example_plugin_loads_as_a_third_party_distance() {
     let out = scratch("example-plugin");
     let result = host(&[
-        "--config", &toy_config(), "--out", out.to_str().unwrap(),
-        "--set", "distance.plugin=example-manhattan", "--set", "distance.config.weights=[1.0, 2.0]",
-        "--set", "experiment.init_states=[0, 1]", "--set", "experiment.modes=[\"vlaps\"]",
+        "--config",
+        &toy_config(),
+        "--out",
+        out.to_str().unwrap(),
+        "--set",
+        "distance.plugin=example-manhattan",
+        "--set",
+        "distance.config.weights=[1.0, 2.0]",
+        "--set",
+        "experiment.init_states=[0, 1]",
+        "--set",
+        "experiment.modes=[\"vlaps\"]",
     ]);
     assert_eq!(result.code, 0, "{}", result.stderr);
-    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
     assert_eq!(info["variants"][0]["plugins"][2]["name"], "vlaps-plugin-example-manhattan");
     assert_eq!(summary(&out)["modes"]["vlaps"]["episodes"], 4);
 }
@@ -169,8 +191,16 @@ fn the_mujoco_world_and_scripted_policy_run_as_loaded_plugins() {
     let out = scratch("mujoco-scripted");
     let config = repo().join("configs/panda-scripted.toml").display().to_string();
     let result = host(&[
-        "--config", &config, "--out", out.to_str().unwrap(),
-        "--set", "experiment.init_states=[0, 1]", "--set", "search.iterations=5", "--set", "episode.max_steps=40",
+        "--config",
+        &config,
+        "--out",
+        out.to_str().unwrap(),
+        "--set",
+        "experiment.init_states=[0, 1]",
+        "--set",
+        "search.iterations=5",
+        "--set",
+        "episode.max_steps=40",
     ]);
     assert_eq!(result.code, 0, "{}", result.stderr);
     let records = records(&out);
@@ -178,7 +208,8 @@ fn the_mujoco_world_and_scripted_policy_run_as_loaded_plugins() {
     assert!(records.iter().all(|r| r["steps"].as_u64().unwrap() > 0));
     let vlaps = records.iter().find(|r| r["mode"] == "vlaps").unwrap();
     assert!(vlaps["sim_steps"].as_u64().unwrap() > 40, "{vlaps}");
-    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
     assert_eq!(info["variants"][0]["plugins"][0]["name"], "vlaps-plugin-mujoco");
 }
 
@@ -190,9 +221,18 @@ fn a_library_built_from_recorded_successes_drives_vlaps() {
     let dir = scratch("library-from-runs");
     let record = dir.join("record");
     let result = host(&[
-        "--config", &toy_config(), "--out", record.to_str().unwrap(),
-        "--set", "experiment.modes=[\"vla_only\"]", "--set", "experiment.save_actions=true",
-        "--set", "vla.config.noise=0.3", "--set", "experiment.init_states=\"0..10\"",
+        "--config",
+        &toy_config(),
+        "--out",
+        record.to_str().unwrap(),
+        "--set",
+        "experiment.modes=[\"vla_only\"]",
+        "--set",
+        "experiment.save_actions=true",
+        "--set",
+        "vla.config.noise=0.3",
+        "--set",
+        "experiment.init_states=\"0..10\"",
     ]);
     assert_eq!(result.code, 0, "{}", result.stderr);
     let recorded = records(&record);
@@ -207,7 +247,15 @@ fn a_library_built_from_recorded_successes_drives_vlaps() {
         stride: 1,
         synthetic_dim: 2,
         scheme: Scheme::Percentile,
-        settings: Settings { k: 24, metric: Metric::Euclidean, method: Method::FasterPam, sample: 8000, repeats: 1, max_iter: 100, seed: 0 },
+        settings: Settings {
+            k: 24,
+            metric: Metric::Euclidean,
+            method: Method::FasterPam,
+            sample: 8000,
+            repeats: 1,
+            max_iter: 100,
+            seed: 0,
+        },
         out: library.clone(),
     })
     .unwrap();
@@ -215,16 +263,24 @@ fn a_library_built_from_recorded_successes_drives_vlaps() {
 
     let out = dir.join("vlaps");
     let result = host(&[
-        "--config", &toy_config(), "--out", out.to_str().unwrap(),
-        "--set", &format!("library.path={}", library.display()), "--set", "experiment.init_states=\"10..16\"",
+        "--config",
+        &toy_config(),
+        "--out",
+        out.to_str().unwrap(),
+        "--set",
+        &format!("library.path={}", library.display()),
+        "--set",
+        "experiment.init_states=\"10..16\"",
     ]);
     assert_eq!(result.code, 0, "{}", result.stderr);
-    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
     assert_eq!(info["variants"][0]["library"]["chunks"], 24);
     assert_eq!(info["variants"][0]["library"]["normalization"]["scheme"], "bounds");
     let summary = summary(&out);
     assert!(
-        summary["modes"]["vlaps"]["success_rate"].as_f64().unwrap() > summary["modes"]["vla_only"]["success_rate"].as_f64().unwrap(),
+        summary["modes"]["vlaps"]["success_rate"].as_f64().unwrap()
+            > summary["modes"]["vla_only"]["success_rate"].as_f64().unwrap(),
         "{summary}"
     );
 }
@@ -234,11 +290,20 @@ fn the_panda_experiment_runs_the_trained_torchscript_policy() {
     let out = scratch("panda-torchscript");
     let config = repo().join("configs/panda.toml").display().to_string();
     let result = host(&[
-        "--config", &config, "--out", out.to_str().unwrap(),
-        "--set", "experiment.init_states=[0]", "--set", "search.iterations=4", "--set", "episode.max_steps=24",
+        "--config",
+        &config,
+        "--out",
+        out.to_str().unwrap(),
+        "--set",
+        "experiment.init_states=[0]",
+        "--set",
+        "search.iterations=4",
+        "--set",
+        "episode.max_steps=24",
     ]);
     assert_eq!(result.code, 0, "{}", result.stderr);
-    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
     assert_eq!(info["variants"][0]["plugins"][1]["name"], "vlaps-plugin-torchscript");
     let summary = summary(&out);
     // The host's cache answers the observations the search sees again (the root's,
@@ -248,7 +313,11 @@ fn the_panda_experiment_runs_the_trained_torchscript_policy() {
     assert!(computed > 0.0 && computed < asked, "{summary}");
     // What it computed is what reached it, in batches (one episode: means are totals).
     let batches = vlaps["mean_profile"]["vla_batch_sizes"].as_array().unwrap();
-    assert_eq!(computed, batches.iter().map(|b| b[0].as_u64().unwrap() * b[1].as_u64().unwrap()).sum::<u64>() as f64, "{summary}");
+    assert_eq!(
+        computed,
+        batches.iter().map(|b| b[0].as_u64().unwrap() * b[1].as_u64().unwrap()).sum::<u64>() as f64,
+        "{summary}"
+    );
 }
 
 #[test]
@@ -261,10 +330,15 @@ fn replay_steps_the_world_alone_and_reports_every_step() {
     let trace = |name: &str| {
         let out = dir.join(name);
         let args = ["replay", "--config", &toy_config(), "--task", "corridor", "--init-state", "3"];
-        let result = host(&[&args[..], &["--actions", actions.to_str().unwrap(), "--out", out.to_str().unwrap()]].concat());
+        let result =
+            host(&[&args[..], &["--actions", actions.to_str().unwrap(), "--out", out.to_str().unwrap()]].concat());
         assert_eq!(result.code, 0, "{}", result.stderr);
         assert!(result.stdout.contains(&format!("{rows} steps")), "{}", result.stdout);
-        std::fs::read_to_string(out).unwrap().lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()).collect::<Vec<_>>()
+        std::fs::read_to_string(out)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .collect::<Vec<_>>()
     };
     let lines = trace("a.jsonl");
     assert_eq!(lines.len(), rows + 1, "the reset state, then one line per action");
@@ -280,16 +354,44 @@ fn replay_steps_the_world_alone_and_reports_every_step() {
     let wrong = dir.join("wrong.npy");
     vlaps_npy::write(&wrong, &[2, 3], &[0.0; 6], vlaps_npy::Dtype::F32).unwrap();
     let out = dir.join("c.jsonl");
-    let result = host(&["replay", "--config", &toy_config(), "--actions", wrong.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let result = host(&[
+        "replay",
+        "--config",
+        &toy_config(),
+        "--actions",
+        wrong.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(result.code, 2, "bad input");
     assert!(result.stderr.contains("wrong.npy") && result.stderr.contains("shape (T, 2)"), "{}", result.stderr);
-    let result = host(&["replay", "--config", &toy_config(), "--actions", actions.to_str().unwrap(), "--out", out.to_str().unwrap(), "--init-state", "999"]);
+    let result = host(&[
+        "replay",
+        "--config",
+        &toy_config(),
+        "--actions",
+        actions.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--init-state",
+        "999",
+    ]);
     assert_eq!(result.code, 2, "{}", result.stderr);
     assert!(result.stderr.contains("--init-state 999"), "{}", result.stderr);
 
     // Rendered images are written per step when asked for.
     let images = dir.join("images");
-    let args = ["replay", "--config", &toy_config(), "--task", "corridor", "--cameras", "top", "--images", images.to_str().unwrap()];
+    let args = [
+        "replay",
+        "--config",
+        &toy_config(),
+        "--task",
+        "corridor",
+        "--cameras",
+        "top",
+        "--images",
+        images.to_str().unwrap(),
+    ];
     let result = host(&[&args[..], &["--actions", actions.to_str().unwrap(), "--out", out.to_str().unwrap()]].concat());
     assert_eq!(result.code, 0, "{}", result.stderr);
     let first = vlaps_npy::read(&images.join("0_top.npy")).unwrap();

@@ -7,7 +7,12 @@ use std::process::Command;
 
 use common::{host, records, repo, scratch, summary, toy_config};
 
-const SETS: [&str; 4] = ["experiment.init_states=\"0..5\"", "search.iterations=15", "experiment.save_actions=true", "search.dump_trees=\"first\""];
+const SETS: [&str; 4] = [
+    "experiment.init_states=\"0..5\"",
+    "search.iterations=15",
+    "experiment.save_actions=true",
+    "search.dump_trees=\"first\"",
+];
 
 fn run(out: &Path) -> common::Output {
     common::toy_run(out, &[], &SETS)
@@ -59,17 +64,26 @@ fn three_shards_merged_are_the_run_done_whole() {
     assert_eq!(untimed(summary(&merged)), untimed(summary(&whole)));
     // The same table, timing columns aside: the same rows with the same success column.
     let rows = |d: &Path| -> Vec<String> {
-        std::fs::read_to_string(d.join("table.txt")).unwrap().lines().take(4).map(|l| l.split("  ").filter(|c| !c.is_empty()).take(4).collect::<Vec<_>>().join("|")).collect()
+        std::fs::read_to_string(d.join("table.txt"))
+            .unwrap()
+            .lines()
+            .take(4)
+            .map(|l| l.split("  ").filter(|c| !c.is_empty()).take(4).collect::<Vec<_>>().join("|"))
+            .collect()
     };
     assert_eq!(rows(&merged), rows(&whole));
-    let info = |d: &Path| -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(d.join("run.json")).unwrap()).unwrap() };
+    let info = |d: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(d.join("run.json")).unwrap()).unwrap()
+    };
     for key in ["experiment_fingerprint", "variants", "git_revision", "plugin_api_version"] {
         assert_eq!(info(&merged)[key], info(&whole)[key], "{key}");
     }
     assert!(info(&merged).get("shard").is_none());
     // Every episode's files, byte for byte.
     for r in records(&whole) {
-        for file in r["tree_files"].as_array().into_iter().flatten().chain([&r["actions_file"]]).filter_map(|f| f.as_str()) {
+        for file in
+            r["tree_files"].as_array().into_iter().flatten().chain([&r["actions_file"]]).filter_map(|f| f.as_str())
+        {
             assert_eq!(std::fs::read(merged.join(file)).unwrap(), std::fs::read(whole.join(file)).unwrap(), "{file}");
         }
     }
@@ -88,7 +102,11 @@ fn merge_refuses_other_experiments_missing_shards_and_missing_episodes() {
 
     let mixed = merge(&[&dir.join("m1"), &shards[0], &shards[1], &other]);
     assert_eq!(mixed.code, 2);
-    assert!(mixed.stderr.contains("different experiments") && mixed.stderr.contains(other.to_str().unwrap()), "{}", mixed.stderr);
+    assert!(
+        mixed.stderr.contains("different experiments") && mixed.stderr.contains(other.to_str().unwrap()),
+        "{}",
+        mixed.stderr
+    );
 
     let short = merge(&[&dir.join("m2"), &shards[0], &shards[2]]);
     assert_eq!(short.code, 2);
@@ -112,7 +130,11 @@ fn merge_refuses_other_experiments_missing_shards_and_missing_episodes() {
     let lost_key = serde_json::from_str::<serde_json::Value>(lost).unwrap()["key"].as_str().unwrap().to_string();
     let incomplete = merge(&[&dir.join("m5"), &shards[0], &shards[1], &shards[2]]);
     assert_eq!(incomplete.code, 2);
-    assert!(incomplete.stderr.contains("1 planned episodes have no result yet") && incomplete.stderr.contains(&lost_key), "{}", incomplete.stderr);
+    assert!(
+        incomplete.stderr.contains("1 planned episodes have no result yet") && incomplete.stderr.contains(&lost_key),
+        "{}",
+        incomplete.stderr
+    );
     // Rerunning the shard resumes it: it runs the lost episode alone, and the merge goes through.
     shard(&out, 1, 3, &[]);
     let complete = merge(&[&dir.join("m6"), &shards[0], &shards[1], &shards[2]]);
@@ -127,8 +149,14 @@ fn a_slurm_array_task_runs_its_shard() {
     for set in SETS {
         command.args(["--set", set]);
     }
-    let output = command.env("SLURM_ARRAY_TASK_ID", "1").env("SLURM_ARRAY_TASK_COUNT", "4").current_dir(repo()).output().unwrap();
+    let output = command
+        .env("SLURM_ARRAY_TASK_ID", "1")
+        .env("SLURM_ARRAY_TASK_COUNT", "4")
+        .current_dir(repo())
+        .output()
+        .unwrap();
     assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
-    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("shard-1-of-4/run.json")).unwrap()).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("shard-1-of-4/run.json")).unwrap()).unwrap();
     assert_eq!((info["shard"]["index"].as_u64(), info["shard"]["count"].as_u64()), (Some(1), Some(4)));
 }

@@ -17,7 +17,17 @@ fn toy_run(name: &str, sets: &[&str]) -> (common::Output, PathBuf) {
 /// (codec, width, height, frames) as ffprobe decodes them.
 fn probe(video: &Path) -> (String, u64, u64, u64) {
     let output = Command::new("ffprobe")
-        .args(["-v", "error", "-count_frames", "-select_streams", "v:0", "-show_entries", "stream=codec_name,width,height,nb_read_frames", "-of", "json"])
+        .args([
+            "-v",
+            "error",
+            "-count_frames",
+            "-select_streams",
+            "v:0",
+            "-show_entries",
+            "stream=codec_name,width,height,nb_read_frames",
+            "-of",
+            "json",
+        ])
         .arg(video)
         .output()
         .expect("ffprobe (tools/setup report)");
@@ -25,7 +35,12 @@ fn probe(video: &Path) -> (String, u64, u64, u64) {
     let json: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     let s = &json["streams"][0];
     let number = |v: &serde_json::Value| v.as_u64().or_else(|| v.as_str().and_then(|t| t.parse().ok())).unwrap();
-    (s["codec_name"].as_str().unwrap().to_string(), number(&s["width"]), number(&s["height"]), number(&s["nb_read_frames"]))
+    (
+        s["codec_name"].as_str().unwrap().to_string(),
+        number(&s["width"]),
+        number(&s["height"]),
+        number(&s["nb_read_frames"]),
+    )
 }
 
 fn without(mut records: Vec<serde_json::Value>, key: &str) -> Vec<serde_json::Value> {
@@ -49,7 +64,10 @@ fn every_filmed_episode_is_a_decodable_video_of_its_steps_and_filming_changes_no
         assert_eq!(probe(&out.join(file)), ("h264".to_string(), 32, 32, steps + 1), "{}", record["key"]);
     }
     assert_eq!(without(episodes, "video_file"), records(&plain_out), "filming changed an outcome");
-    assert_eq!(std::fs::read_dir(plain_out.join("actions")).unwrap().count(), std::fs::read_dir(out.join("actions")).unwrap().count());
+    assert_eq!(
+        std::fs::read_dir(plain_out.join("actions")).unwrap().count(),
+        std::fs::read_dir(out.join("actions")).unwrap().count()
+    );
 
     // The report embeds them.
     let report = out.parent().unwrap().join("report");
@@ -82,16 +100,35 @@ fn a_replay_films_one_frame_per_step_and_bad_cameras_are_named() {
     let config = toy_config();
     let task = record["task"].as_str().unwrap();
     let trace = out.join("trace.jsonl");
-    let args = ["replay", "--config", &config, "--actions", actions.to_str().unwrap(), "--out", trace.to_str().unwrap(), "--task", task];
+    let args = [
+        "replay",
+        "--config",
+        &config,
+        "--actions",
+        actions.to_str().unwrap(),
+        "--out",
+        trace.to_str().unwrap(),
+        "--task",
+        task,
+    ];
     let replay = host(&[&args[..], &["--video", video.to_str().unwrap()]].concat());
     assert_eq!(replay.code, 0, "{}", replay.stderr);
     let steps = vlaps_npy::read(&actions).unwrap().shape[0] as u64;
     assert_eq!(probe(&video).3, steps + 1);
 
-    let bad = host(&[&args[..], &["--video", video.to_str().unwrap(), "--set", "experiment.video_camera=\"side\""]].concat());
+    let bad =
+        host(&[&args[..], &["--video", video.to_str().unwrap(), "--set", "experiment.video_camera=\"side\""]].concat());
     assert_eq!(bad.code, 2);
-    assert!(bad.stderr.contains("--video") && bad.stderr.contains("\"side\"") && bad.stderr.contains("top"), "{}", bad.stderr);
+    assert!(
+        bad.stderr.contains("--video") && bad.stderr.contains("\"side\"") && bad.stderr.contains("top"),
+        "{}",
+        bad.stderr
+    );
     let (bad_run, _) = toy_run("videos-bad-camera", &["experiment.videos=\"all\"", "experiment.video_camera=\"side\""]);
     assert_eq!(bad_run.code, 2);
-    assert!(bad_run.stderr.contains("experiment.video_camera = \"side\"") && bad_run.stderr.contains("top"), "{}", bad_run.stderr);
+    assert!(
+        bad_run.stderr.contains("experiment.video_camera = \"side\"") && bad_run.stderr.contains("top"),
+        "{}",
+        bad_run.stderr
+    );
 }

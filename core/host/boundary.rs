@@ -10,12 +10,12 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Result};
 use vlaps_plugin_api::abi::abi_stable::std_types::{RResult, RSlice, RStr, RString, RVec};
 use vlaps_plugin_api::abi::{
-    plain_counters, AbiChunkDistanceBox, AbiObservation, AbiPortableState, AbiSelectionRuleBox, AbiVlaBox, AbiWorldModelBox,
+    plain_counters, AbiChunkDistanceBox, AbiObservation, AbiPortableState, AbiSelectionRuleBox, AbiVlaBox,
+    AbiWorldModelBox,
 };
 use vlaps_plugin_api::{
-    ChildStats, ChunkDistance, ChunkShape, Counter, Observation, Perturbation, PortableState, SelectionRule, StepOutcome, Vla,
-    VlaSpec, WorldInfo,
-    WorldModel,
+    ChildStats, ChunkDistance, ChunkShape, Counter, Observation, Perturbation, PortableState, SelectionRule,
+    StepOutcome, Vla, VlaSpec, WorldInfo, WorldModel,
 };
 
 use crate::plugins::PluginRecord;
@@ -74,7 +74,12 @@ pub struct Boundary {
 impl Boundary {
     fn call<T>(&self, method: &'static str, f: impl FnOnce() -> RResult<T, RString>) -> Result<T> {
         if let Some(timeout) = self.timeout {
-            self.watch.set(Some(OpenCall { plugin: self.plugin.clone(), method, deadline: Instant::now() + timeout, timeout }));
+            self.watch.set(Some(OpenCall {
+                plugin: self.plugin.clone(),
+                method,
+                deadline: Instant::now() + timeout,
+                timeout,
+            }));
         }
         let result = f();
         if self.timeout.is_some() {
@@ -175,6 +180,8 @@ pub struct HostSelection {
 
 impl SelectionRule for HostSelection {
     fn select(&self, children: &[ChildStats], parent_visits: u32) -> Result<usize> {
-        self.boundary.call("select", || self.inner.select(RSlice::from_slice(children), parent_visits)).map(|i| i as usize)
+        self.boundary
+            .call("select", || self.inner.select(RSlice::from_slice(children), parent_visits))
+            .map(|i| i as usize)
     }
 }

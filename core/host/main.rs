@@ -166,9 +166,13 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             "--task" => args.task = Some(value("--task")?),
             "--init-state" => {
                 let text = value("--init-state")?;
-                args.init_state = text.parse().with_context(|| format!("--init-state: '{text}' is not a state index"))?;
+                args.init_state =
+                    text.parse().with_context(|| format!("--init-state: '{text}' is not a state index"))?;
             }
-            "--cameras" => args.cameras = value("--cameras")?.split(',').map(|c| c.trim().to_string()).filter(|c| !c.is_empty()).collect(),
+            "--cameras" => {
+                args.cameras =
+                    value("--cameras")?.split(',').map(|c| c.trim().to_string()).filter(|c| !c.is_empty()).collect()
+            }
             "--all" => args.all = true,
             "--execution-noise" => {
                 let text = value("--execution-noise")?;
@@ -179,7 +183,8 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             }
             "--noise-dims" => {
                 let text = value("--noise-dims")?;
-                let range = text.split_once("..").and_then(|(a, b)| Some(a.trim().parse().ok()?..b.trim().parse().ok()?));
+                let range =
+                    text.split_once("..").and_then(|(a, b)| Some(a.trim().parse().ok()?..b.trim().parse().ok()?));
                 match range {
                     Some(range) if range.start < range.end => args.noise_dims = Some(range),
                     _ => bail!("--noise-dims: '{text}' is not a range of action dimensions like 0..3"),
@@ -192,10 +197,18 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             "--allow-changed-plugins" => args.allow_changed_plugins = true,
             "--verbose" | "-v" => plugins::VERBOSE.store(true, std::sync::atomic::Ordering::Relaxed),
             "-h" | "--help" => return Ok(Parsed::Exit(USAGE)),
-            "-V" | "--version" => return Ok(Parsed::Exit(concat!(
-                "vlaps-host ", env!("CARGO_PKG_VERSION"), " (git ", env!("VLAPS_GIT_REVISION"), ")"
-            ))),
-            run if matches!(args.command, Command::Report | Command::Merge) && !run.starts_with('-') => args.runs.push(PathBuf::from(run)),
+            "-V" | "--version" => {
+                return Ok(Parsed::Exit(concat!(
+                    "vlaps-host ",
+                    env!("CARGO_PKG_VERSION"),
+                    " (git ",
+                    env!("VLAPS_GIT_REVISION"),
+                    ")"
+                )))
+            }
+            run if matches!(args.command, Command::Report | Command::Merge) && !run.starts_with('-') => {
+                args.runs.push(PathBuf::from(run))
+            }
             other => bail!("unexpected argument `{other}`\n\n{USAGE}"),
         }
         first = false;
@@ -210,7 +223,10 @@ fn report(dirs: &[PathBuf], out: Option<PathBuf>) -> Result<(), Failure> {
     let summarize = |episodes: &[serde_json::Value], swept: bool| -> Result<serde_json::Value> {
         let records = episodes
             .iter()
-            .map(|e| serde_json::from_value::<records::EpisodeRecord>(e.clone()).context("an episode record this host cannot read"))
+            .map(|e| {
+                serde_json::from_value::<records::EpisodeRecord>(e.clone())
+                    .context("an episode record this host cannot read")
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(serde_json::to_value(records::summarize(&records, swept))?)
     };
@@ -264,9 +280,11 @@ fn bad_input(error: impl Into<anyhow::Error>) -> Failure {
 
 fn merge(dirs: &[PathBuf]) -> Result<(), Failure> {
     let [out, shards @ ..] = dirs else {
-        return Err(bad_input(anyhow::anyhow!("merge needs OUT and the shards' directories
+        return Err(bad_input(anyhow::anyhow!(
+            "merge needs OUT and the shards' directories
 
-{USAGE}")));
+{USAGE}"
+        )));
     };
     let merged = shard::merge(out, shards).map_err(bad_input)?;
     print!("{}", records::table(&merged.summary));
@@ -322,7 +340,11 @@ fn execute(args: Args) -> Result<(), Failure> {
             (None, Some(_)) => return Err(bad_input(anyhow::anyhow!("--noise-dims needs --execution-noise"))),
             (None, None) => None,
             (Some(_), Some(dims)) if dims.end > action_dim => {
-                return Err(bad_input(anyhow::anyhow!("--noise-dims {}..{}: the VLA's actions have {action_dim} dimensions", dims.start, dims.end)))
+                return Err(bad_input(anyhow::anyhow!(
+                    "--noise-dims {}..{}: the VLA's actions have {action_dim} dimensions",
+                    dims.start,
+                    dims.end
+                )))
             }
             (Some(sigma), dims) => Some(vlaps_search::ExecutionNoise { sigma, dims: dims.unwrap_or(0..action_dim) }),
         };
@@ -349,24 +371,39 @@ fn execute(args: Args) -> Result<(), Failure> {
         return Ok(());
     }
     let first = &prepared[0].config;
-    let out_dir = args
-        .out
-        .or_else(|| first.out.clone())
-        .unwrap_or_else(|| PathBuf::from("runs").join(&first.name));
+    let out_dir = args.out.or_else(|| first.out.clone()).unwrap_or_else(|| PathBuf::from("runs").join(&first.name));
     if args.command == Command::Slurm {
-        let shards = args.shards.ok_or_else(|| bad_input(anyhow::anyhow!("slurm needs --shards N
+        let shards = args.shards.ok_or_else(|| {
+            bad_input(anyhow::anyhow!(
+                "slurm needs --shards N
 
-{USAGE}")))?;
-        let options = slurm::SlurmOptions { shards, partition: args.partition, time: args.time, cpus: args.cpus, mem: args.mem, submit: args.submit };
+{USAGE}"
+            ))
+        })?;
+        let options = slurm::SlurmOptions {
+            shards,
+            partition: args.partition,
+            time: args.time,
+            cpus: args.cpus,
+            mem: args.mem,
+            submit: args.submit,
+        };
         let host = std::env::current_exe().map_err(|e| Failure { code: 1, error: e.into() })?;
         let workers = prepared.iter().map(|p| p.config.workers).max().unwrap_or(1);
-        let scripts = slurm::write_scripts(&host, &config_path, &args.overrides, &out_dir, &first.name, workers, &options)
-            .map_err(|error| Failure { code: 1, error })?;
-        println!("{}
-{}", scripts.array.display(), scripts.merge.display());
+        let scripts =
+            slurm::write_scripts(&host, &config_path, &args.overrides, &out_dir, &first.name, workers, &options)
+                .map_err(|error| Failure { code: 1, error })?;
+        println!(
+            "{}
+{}",
+            scripts.array.display(),
+            scripts.merge.display()
+        );
         if options.submit {
             let (array, merge) = slurm::submit(&scripts).map_err(|error| Failure { code: 1, error })?;
-            println!("submitted: array job {array} ({planned} episodes in {shards} shards), merge job {merge} after it");
+            println!(
+                "submitted: array job {array} ({planned} episodes in {shards} shards), merge job {merge} after it"
+            );
         } else {
             println!("submit with:\n{}", slurm::submit_command(&scripts));
         }

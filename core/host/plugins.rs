@@ -83,9 +83,9 @@ impl LoadedPlugin {
 
     /// A fresh instance; each worker thread makes its own.
     fn instantiate(&self) -> Result<PluginInstance> {
-        let instance = (self.module.create())(&self.context)
-            .into_result()
-            .map_err(|e| anyhow!("[{}] plugin {} ({}): {e}", self.record.section, self.record.name, self.record.path.display()))?;
+        let instance = (self.module.create())(&self.context).into_result().map_err(|e| {
+            anyhow!("[{}] plugin {} ({}): {e}", self.record.section, self.record.name, self.record.path.display())
+        })?;
         let expected = self.module.kind();
         if instance.kind() != expected {
             bail!(
@@ -103,9 +103,8 @@ impl LoadedPlugin {
 /// Where built-in plugins are looked for: `$VLAPS_PLUGIN_DIR` (colon-separated),
 /// then the host's own directory and its `deps/` (where `cargo test` leaves them).
 pub fn search_dirs() -> Vec<PathBuf> {
-    let mut dirs: Vec<PathBuf> = std::env::var_os("VLAPS_PLUGIN_DIR")
-        .map(|v| std::env::split_paths(&v).collect())
-        .unwrap_or_default();
+    let mut dirs: Vec<PathBuf> =
+        std::env::var_os("VLAPS_PLUGIN_DIR").map(|v| std::env::split_paths(&v).collect()).unwrap_or_default();
     if let Some(exe_dir) = std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf)) {
         dirs.push(exe_dir.join("deps"));
         dirs.push(exe_dir);
@@ -193,7 +192,8 @@ pub fn load_module(path: &Path) -> Result<VlapsPluginRef> {
 fn check_interface_version(path: &Path, theirs: abi_stable::sabi_types::VersionStrings) -> Result<()> {
     let ours = VersionNumber::new(<VlapsPluginRef as abi_stable::library::RootModule>::VERSION_STRINGS)
         .expect("the interface crate's own version parses");
-    let theirs = VersionNumber::new(theirs).map_err(|e| anyhow!("{}: unreadable interface version: {e}", path.display()))?;
+    let theirs =
+        VersionNumber::new(theirs).map_err(|e| anyhow!("{}: unreadable interface version: {e}", path.display()))?;
     let compatible = theirs.major == ours.major && (ours.major != 0 || theirs.minor == ours.minor);
     if compatible {
         return Ok(());

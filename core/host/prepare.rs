@@ -77,18 +77,26 @@ pub struct Instances {
 pub fn prepare(variant: &Variant) -> Result<Prepared> {
     let config = &variant.config;
     let in_variant = |e: anyhow::Error| {
-        if variant.name.is_empty() { e } else { e.context(format!("in variant [{}]", variant.name)) }
+        if variant.name.is_empty() {
+            e
+        } else {
+            e.context(format!("in variant [{}]", variant.name))
+        }
     };
     prepare_inner(variant, config).map_err(in_variant)
 }
 
 fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepared> {
     let load = |section: &str, spec: &vlaps_config::PluginSpec, kind| {
-        plugins::load(section, spec, kind).map_err(|e| anyhow::anyhow!("{e:#}{}", config.origin(&format!("{section}.plugin"))))
+        plugins::load(section, spec, kind)
+            .map_err(|e| anyhow::anyhow!("{e:#}{}", config.origin(&format!("{section}.plugin"))))
     };
     let world = load("world", &config.world, PluginKind::WorldModel)?;
     let real_world = config.real_world.as_ref().map(|s| load("real_world", s, PluginKind::WorldModel)).transpose()?;
-    let vla_spec = config.vla.as_ref().context("[vla] needs `plugin = \"<built-in name or path>\"` (only `replay` runs without a VLA)")?;
+    let vla_spec = config
+        .vla
+        .as_ref()
+        .context("[vla] needs `plugin = \"<built-in name or path>\"` (only `replay` runs without a VLA)")?;
     let vla = load("vla", vla_spec, PluginKind::Vla)?;
     let distance = config.distance.as_ref().map(|s| load("distance", s, PluginKind::Distance)).transpose()?;
     let selection = config.selection.as_ref().map(|s| load("selection", s, PluginKind::Selection)).transpose()?;
@@ -120,7 +128,9 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
     let spec = instances.vla.spec()?;
     prepared.chunk_shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
     prepared.vla_digest = spec.digest.clone();
-    let worlds = [(&info, executing)].into_iter().chain(prepared.real_world.is_some().then_some((&search_info, &prepared.world)));
+    let worlds = [(&info, executing)]
+        .into_iter()
+        .chain(prepared.real_world.is_some().then_some((&search_info, &prepared.world)));
     for (world_info, world) in worlds {
         if spec.action_dim != world_info.action_dim {
             bail!(
@@ -208,7 +218,11 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
     for (_, task) in &prepared.tasks {
         let limits = config.episode.limits(&task.defaults, info.action_dim as usize);
         if limits.wait_action.len() != info.action_dim as usize {
-            let whose = if config.episode.wait_action.is_some() { "episode.wait_action".to_string() } else { format!("task \"{}\"'s wait action", task.name) };
+            let whose = if config.episode.wait_action.is_some() {
+                "episode.wait_action".to_string()
+            } else {
+                format!("task \"{}\"'s wait action", task.name)
+            };
             bail!("{whose} has {} values but actions have {}", limits.wait_action.len(), info.action_dim);
         }
         if limits.max_steps == 0 {
@@ -228,7 +242,12 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
 /// A plugin's refusal of its table, with a note on the keys of that table given with `--set`.
 fn with_table_origin(config: &ExperimentConfig, error: anyhow::Error) -> anyhow::Error {
     let text = format!("{error:#}");
-    let sections = [Some(("world", &config.world)), config.vla.as_ref().map(|v| ("vla", v)), config.distance.as_ref().map(|d| ("distance", d)), config.selection.as_ref().map(|s| ("selection", s))];
+    let sections = [
+        Some(("world", &config.world)),
+        config.vla.as_ref().map(|v| ("vla", v)),
+        config.distance.as_ref().map(|d| ("distance", d)),
+        config.selection.as_ref().map(|s| ("selection", s)),
+    ];
     let notes: String = sections
         .into_iter()
         .flatten()

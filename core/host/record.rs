@@ -77,7 +77,9 @@ pub fn record(prepared: &Prepared, options: &RecordOptions) -> Result<(usize, us
                 for (name, value) in [("instruction", task.instruction.as_str()), ("task", task.name.as_str())] {
                     demo.new_attr::<VarLenUnicode>().create(name)?.write_scalar(&text(value)?)?;
                 }
-                for (name, value) in [("num_samples", recording.rewards.len() as u64), ("init_state", init_state as u64), ("seed", seed)] {
+                for (name, value) in
+                    [("num_samples", recording.rewards.len() as u64), ("init_state", init_state as u64), ("seed", seed)]
+                {
                     demo.new_attr::<u64>().create(name)?.write_scalar(&value)?;
                 }
                 demo.new_attr::<u8>().create("success")?.write_scalar(&(recording.success as u8))?;
@@ -105,9 +107,14 @@ fn write_demo(demo: &hdf5::Group, recording: &Recording, action_dim: usize) -> R
         let mut pixels = Vec::with_capacity(steps * h * w * 3);
         for o in &recording.observations {
             let frame = o.image(&image.name).filter(|f| f.pixels.len() == h * w * 3);
-            pixels.extend_from_slice(&frame.with_context(|| format!("camera '{}' missing or resized mid-episode", image.name))?.pixels);
+            pixels.extend_from_slice(
+                &frame.with_context(|| format!("camera '{}' missing or resized mid-episode", image.name))?.pixels,
+            );
         }
-        obs.new_dataset::<u8>().shape((steps, h, w, 3)).create(format!("{}_image", image.name).as_str())?.write_raw(&pixels)?;
+        obs.new_dataset::<u8>()
+            .shape((steps, h, w, 3))
+            .create(format!("{}_image", image.name).as_str())?
+            .write_raw(&pixels)?;
     }
     for vector in first.vectors.iter() {
         let d = vector.values.len();
@@ -118,7 +125,10 @@ fn write_demo(demo: &hdf5::Group, recording: &Recording, action_dim: usize) -> R
                 _ => bail!("observation vector '{}' missing or resized mid-episode", vector.name),
             }
         }
-        obs.new_dataset::<f32>().shape((steps, d)).create(vector.name.replace('/', "__").as_str())?.write_raw(&values)?;
+        obs.new_dataset::<f32>()
+            .shape((steps, d))
+            .create(vector.name.replace('/', "__").as_str())?
+            .write_raw(&values)?;
     }
     Ok(())
 }

@@ -103,7 +103,11 @@ fn summarize_mode<'a>(records: impl Iterator<Item = &'a EpisodeRecord>) -> ModeS
     let n = records.len();
     let successes: Vec<&&EpisodeRecord> = records.iter().filter(|r| r.outcome.success).collect();
     let mean = |f: &dyn Fn(&EpisodeRecord) -> f64| {
-        if n == 0 { 0.0 } else { records.iter().map(|r| f(r)).sum::<f64>() / n as f64 }
+        if n == 0 {
+            0.0
+        } else {
+            records.iter().map(|r| f(r)).sum::<f64>() / n as f64
+        }
     };
     ModeSummary {
         episodes: n,
@@ -146,7 +150,8 @@ fn summarize_mode<'a>(records: impl Iterator<Item = &'a EpisodeRecord>) -> ModeS
 }
 
 fn summarize_model(records: &[&EpisodeRecord]) -> Option<ModelSummary> {
-    let verdicts: Vec<(bool, bool)> = records.iter().filter_map(|r| r.outcome.model_success.map(|m| (m, r.outcome.success))).collect();
+    let verdicts: Vec<(bool, bool)> =
+        records.iter().filter_map(|r| r.outcome.model_success.map(|m| (m, r.outcome.success))).collect();
     if verdicts.is_empty() {
         return None;
     }
@@ -192,7 +197,15 @@ pub fn summarize(records: &[EpisodeRecord], swept: bool) -> Summary {
 pub fn table(summary: &Summary) -> String {
     let blocks = blocks_of(summary);
     let header = |cells: &[&str]| cells.iter().map(|c| c.to_string()).collect::<Vec<_>>();
-    let mut results = vec![header(&["variant", "mode", "episodes", "success", "runtime (s, successes)", "VLA chunks (computed)", "VLA batch"])];
+    let mut results = vec![header(&[
+        "variant",
+        "mode",
+        "episodes",
+        "success",
+        "runtime (s, successes)",
+        "VLA chunks (computed)",
+        "VLA batch",
+    ])];
     let mut times = vec![header(&["variant", "mode", "wall", "world", "(step", "observe)", "VLA", "VLA wait", "core"])];
     for (variant, modes) in &blocks {
         // VLA-only first, as the paper lists the baseline before VLAPS.
@@ -211,11 +224,24 @@ pub fn table(summary: &Summary) -> String {
             ]);
             let wall = p.world_s + p.vla_s + p.search_core_s;
             let cells = [wall, p.world_s, p.world_step_s, p.observe_s, p.vla_s, p.vla_wait_s, p.search_core_s];
-            times.push([variant.to_string(), mode.clone()].into_iter().chain(cells.iter().map(|t| seconds(*t))).collect());
+            times.push(
+                [variant.to_string(), mode.clone()].into_iter().chain(cells.iter().map(|t| seconds(*t))).collect(),
+            );
         }
     }
-    let mut text = format!("{}\nTime per episode (means; step and observe are thread time over all world copies):\n{}", render(&results), render(&times));
-    let mut models = vec![header(&["variant", "mode", "real world", "search world", "transfer (model successes that held)", "disagreements"])];
+    let mut text = format!(
+        "{}\nTime per episode (means; step and observe are thread time over all world copies):\n{}",
+        render(&results),
+        render(&times)
+    );
+    let mut models = vec![header(&[
+        "variant",
+        "mode",
+        "real world",
+        "search world",
+        "transfer (model successes that held)",
+        "disagreements",
+    ])];
     for (variant, modes) in &blocks {
         for (mode, s) in modes.iter() {
             if let Some(m) = &s.model {
@@ -224,14 +250,18 @@ pub fn table(summary: &Summary) -> String {
                     mode.clone(),
                     format!("{:.1}% ({}/{})", 100.0 * s.success_rate, s.successes, s.episodes),
                     format!("{:.1}% ({}/{})", 100.0 * m.success_rate, m.successes, s.episodes),
-                    m.transfer_rate.map_or("-".into(), |t| format!("{:.1}% ({}/{})", 100.0 * t, m.transferred, m.successes)),
+                    m.transfer_rate
+                        .map_or("-".into(), |t| format!("{:.1}% ({}/{})", 100.0 * t, m.transferred, m.successes)),
                     m.disagreements.to_string(),
                 ]);
             }
         }
     }
     if models.len() > 1 {
-        text.push_str(&format!("\nThe real world against the search world's verdicts on the same executed actions:\n{}", render(&models)));
+        text.push_str(&format!(
+            "\nThe real world against the search world's verdicts on the same executed actions:\n{}",
+            render(&models)
+        ));
     }
     text
 }
@@ -263,7 +293,8 @@ fn mean_batch(sizes: &[(usize, u64)]) -> Option<f64> {
 
 /// Left-aligned columns under a dashed rule.
 fn render(rows: &[Vec<String>]) -> String {
-    let widths: Vec<usize> = (0..rows[0].len()).map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0)).collect();
+    let widths: Vec<usize> =
+        (0..rows[0].len()).map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0)).collect();
     let mut out = String::new();
     for (i, row) in rows.iter().enumerate() {
         let cells: Vec<String> = row.iter().zip(&widths).map(|(cell, w)| format!("{cell:<w$}")).collect();
@@ -310,7 +341,15 @@ mod tests {
                 success,
                 wall_time_s: wall,
                 vla_calls: 4,
-                profile: TimeProfile { world_s: wall / 2.0, world_step_s: wall / 2.0, observe_s: 0.0, vla_s: wall / 4.0, search_core_s: wall / 4.0, vla_batch_sizes: vec![(1, 3), (4, 1)], ..Default::default() },
+                profile: TimeProfile {
+                    world_s: wall / 2.0,
+                    world_step_s: wall / 2.0,
+                    observe_s: 0.0,
+                    vla_s: wall / 4.0,
+                    search_core_s: wall / 4.0,
+                    vla_batch_sizes: vec![(1, 3), (4, 1)],
+                    ..Default::default()
+                },
                 ..Default::default()
             },
         }
@@ -318,7 +357,12 @@ mod tests {
 
     #[test]
     fn success_rate_and_runtime_over_successes_only() {
-        let records = [record("", "vlaps", true, 2.0), record("", "vlaps", true, 4.0), record("", "vlaps", false, 100.0), record("", "vla_only", false, 1.0)];
+        let records = [
+            record("", "vlaps", true, 2.0),
+            record("", "vlaps", true, 4.0),
+            record("", "vlaps", false, 100.0),
+            record("", "vla_only", false, 1.0),
+        ];
         let summary = summarize(&records, false);
         let vlaps = &summary.modes["vlaps"];
         assert_eq!((vlaps.episodes, vlaps.successes), (3, 2));
@@ -332,7 +376,11 @@ mod tests {
         // 12 calls of 21 items in all; a mean episode of (2 + 4 + 100) / 3 s, half of it in the world.
         assert!(text.lines().any(|l| l.starts_with("-        vlaps") && l.ends_with("1.8")), "{text}");
         let times = text.lines().find(|l| l.starts_with("-") && l.contains("35.33")).expect("a time row for vlaps");
-        assert_eq!(times.split_whitespace().collect::<Vec<_>>()[2..8], ["35.33", "s", "17.67", "s", "17.67", "s"], "{text}");
+        assert_eq!(
+            times.split_whitespace().collect::<Vec<_>>()[2..8],
+            ["35.33", "s", "17.67", "s", "17.67", "s"],
+            "{text}"
+        );
         assert_eq!(vlaps.mean_profile.vla_batch_sizes, vec![(1, 9), (4, 3)]);
         assert!((vlaps.mean_profile.world_step_s - (1.0 + 2.0 + 50.0) / 3.0).abs() < 1e-12);
     }

@@ -45,7 +45,13 @@ pub struct ReplaySummary {
 
 /// A step's line: the observation's vectors, the success flag, and how long
 /// the control step and the observation (with rendering) took.
-fn line(step: usize, success: bool, observation: &vlaps_plugin_api::Observation, step_s: f64, observe_s: f64) -> serde_json::Value {
+fn line(
+    step: usize,
+    success: bool,
+    observation: &vlaps_plugin_api::Observation,
+    step_s: f64,
+    observe_s: f64,
+) -> serde_json::Value {
     let vectors: serde_json::Map<String, serde_json::Value> =
         observation.vectors.iter().map(|v| (v.name.to_string(), serde_json::json!(v.values.as_slice()))).collect();
     serde_json::json!({ "step": step, "success": success, "step_s": step_s, "observe_s": observe_s, "vectors": vectors })
@@ -54,7 +60,8 @@ fn line(step: usize, success: bool, observation: &vlaps_plugin_api::Observation,
 pub fn replay(config: &ExperimentConfig, options: &ReplayOptions) -> Result<ReplaySummary, ReplayError> {
     let (mut world, actions, dim, filmed) = prepare(config, options).map_err(ReplayError::Input)?;
     let mut frames = Vec::new();
-    let summary = run(&mut world, &actions, dim, options, filmed.as_deref().map(|camera| (camera, &mut frames))).map_err(ReplayError::Run)?;
+    let summary = run(&mut world, &actions, dim, options, filmed.as_deref().map(|camera| (camera, &mut frames)))
+        .map_err(ReplayError::Run)?;
     if let Some(path) = &options.video {
         video::write_mp4(path, &frames, config.video_fps).map_err(ReplayError::Run)?;
     }
@@ -88,10 +95,17 @@ fn prepare(config: &ExperimentConfig, options: &ReplayOptions) -> Result<(World,
         None => None,
         Some(_) => {
             video::check_encoder().context("--video")?;
-            let camera = config.video_camera.clone().or_else(|| options.cameras.first().cloned()).or_else(|| info.cameras.first().map(|c| c.name.clone()));
+            let camera = config
+                .video_camera
+                .clone()
+                .or_else(|| options.cameras.first().cloned())
+                .or_else(|| info.cameras.first().map(|c| c.name.clone()));
             match camera {
                 Some(c) if info.cameras.iter().any(|w| w.name == c) => Some(c),
-                Some(c) => bail!("--video: the world renders no camera \"{c}\" (it offers: {})", info.cameras.iter().map(|w| w.name.as_str()).collect::<Vec<_>>().join(", ")),
+                Some(c) => bail!(
+                    "--video: the world renders no camera \"{c}\" (it offers: {})",
+                    info.cameras.iter().map(|w| w.name.as_str()).collect::<Vec<_>>().join(", ")
+                ),
                 None => bail!("--video: the world renders no camera"),
             }
         }
@@ -102,7 +116,13 @@ fn prepare(config: &ExperimentConfig, options: &ReplayOptions) -> Result<(World,
 
 /// Steps the world, already reset to the initial state, through `actions`;
 /// `filmed` keeps a camera's frame of every observation.
-fn run(world: &mut World, actions: &[f32], dim: usize, options: &ReplayOptions, mut filmed: Option<(&str, &mut Vec<Image>)>) -> Result<ReplaySummary> {
+fn run(
+    world: &mut World,
+    actions: &[f32],
+    dim: usize,
+    options: &ReplayOptions,
+    mut filmed: Option<(&str, &mut Vec<Image>)>,
+) -> Result<ReplaySummary> {
     let mut cameras = options.cameras.clone();
     if let Some((camera, _)) = &filmed {
         if !cameras.iter().any(|c| c == camera) {
@@ -121,12 +141,21 @@ fn run(world: &mut World, actions: &[f32], dim: usize, options: &ReplayOptions, 
                 let path = dir.join(format!("{step}_{}.npy", image.name));
                 let pixels: Vec<f64> = image.pixels.iter().map(|&p| p as f64).collect();
                 let shape = [image.height as usize, image.width as usize, 3];
-                vlaps_npy::write(&path, &shape, &pixels, vlaps_npy::Dtype::F32).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+                vlaps_npy::write(&path, &shape, &pixels, vlaps_npy::Dtype::F32)
+                    .map_err(|e| anyhow!("{}: {e}", path.display()))?;
             }
         }
         if let Some((camera, frames)) = filmed.as_mut() {
-            let at = observation.images.iter().position(|i| i.name == *camera).with_context(|| format!("observe returned no image of camera \"{camera}\""))?;
-            frames.push(if options.cameras.iter().any(|c| c == camera) { observation.images[at].clone() } else { observation.images.remove(at) });
+            let at = observation
+                .images
+                .iter()
+                .position(|i| i.name == *camera)
+                .with_context(|| format!("observe returned no image of camera \"{camera}\""))?;
+            frames.push(if options.cameras.iter().any(|c| c == camera) {
+                observation.images[at].clone()
+            } else {
+                observation.images.remove(at)
+            });
         }
         Ok::<_, anyhow::Error>((observation, seconds))
     };

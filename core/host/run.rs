@@ -188,7 +188,9 @@ impl Shared {
         }
         let (outcome, error) = match result {
             Ok(outcome) => (outcome, None),
-            Err(e) if self.on_error(job) == OnEpisodeError::Continue => (EpisodeOutcome::default(), Some(format!("{e:#}"))),
+            Err(e) if self.on_error(job) == OnEpisodeError::Continue => {
+                (EpisodeOutcome::default(), Some(format!("{e:#}")))
+            }
             Err(e) => {
                 self.stop_at.fetch_min(job, Ordering::SeqCst);
                 sink.failures.entry(job).or_insert(e);
@@ -220,7 +222,8 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
     let failed = RunStop::Failed;
     let planned = plan(&prepared);
     // Of the whole experiment, shard or not: merge checks that shards share it.
-    let experiment_fingerprint = fingerprint(&planned.iter().map(|p| p.fingerprint.as_str()).collect::<Vec<_>>().join(","));
+    let experiment_fingerprint =
+        fingerprint(&planned.iter().map(|p| p.fingerprint.as_str()).collect::<Vec<_>>().join(","));
     let (planned, shard) = match options.shard {
         Some(shard) => {
             let mine = shard.select(&planned);
@@ -229,7 +232,9 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
         }
         None => (planned, None),
     };
-    fs::create_dir_all(&options.out_dir).with_context(|| format!("creating {}", options.out_dir.display())).map_err(failed)?;
+    fs::create_dir_all(&options.out_dir)
+        .with_context(|| format!("creating {}", options.out_dir.display()))
+        .map_err(failed)?;
     write_run_info(&prepared, options, &experiment_fingerprint, shard)?;
 
     let episodes_path = options.out_dir.join("episodes.jsonl");
@@ -258,7 +263,12 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
         .map_err(failed)?;
     let mut progress = Progress::new(planned.len(), records.len(), options.quiet);
     if !records.is_empty() {
-        progress.note(&format!("resuming: {} of {} episodes already in {}", records.len(), planned.len(), episodes_path.display()));
+        progress.note(&format!(
+            "resuming: {} of {} episodes already in {}",
+            records.len(),
+            planned.len(),
+            episodes_path.display()
+        ));
     }
 
     // Groups whose outcome is already known from a finished identical episode.
@@ -300,7 +310,8 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
 
     let mut sink = shared.sink();
     sink.progress.done();
-    let kept = |sink: &Sink| format!("{} finished episodes are kept in {}", sink.records.len(), episodes_path.display());
+    let kept =
+        |sink: &Sink| format!("{} finished episodes are kept in {}", sink.records.len(), episodes_path.display());
     if interrupted {
         return Err(RunStop::Interrupted(anyhow!("interrupted: {}; the same command resumes the run", kept(&sink))));
     }
@@ -327,7 +338,9 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
     let summary_path = options.out_dir.join("summary.json");
     let written = serde_json::to_string_pretty(&summary)
         .map_err(anyhow::Error::from)
-        .and_then(|text| fs::write(&summary_path, text + "\n").with_context(|| format!("writing {}", summary_path.display())))
+        .and_then(|text| {
+            fs::write(&summary_path, text + "\n").with_context(|| format!("writing {}", summary_path.display()))
+        })
         .and_then(|()| fs::write(options.out_dir.join("table.txt"), table(&summary)).context("writing table.txt"));
     written.map_err(failed)?;
     Ok(summary)
@@ -394,10 +407,12 @@ fn work(shared: &Shared, id: usize, watch: &Arc<CallWatch>) {
         }
         let p = &shared.jobs[job][0];
         // The plugins' own panics come back as errors; this catches one of the host's.
-        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_planned(&shared.prepared, p, &mut instances, watch)))
-            .unwrap_or_else(|panic| Err(anyhow!("vlaps-host panicked: {}", vlaps_plugin_api::abi::panic_message(&*panic))))
-            .and_then(|outcome| film(shared, p, outcome))
-            .map_err(|e| anyhow!("{}: {e:#}", describe(shared, job)));
+        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            run_planned(&shared.prepared, p, &mut instances, watch)
+        }))
+        .unwrap_or_else(|panic| Err(anyhow!("vlaps-host panicked: {}", vlaps_plugin_api::abi::panic_message(&*panic))))
+        .and_then(|outcome| film(shared, p, outcome))
+        .map_err(|e| anyhow!("{}: {e:#}", describe(shared, job)));
         if result.is_err() {
             // The plugin objects may be in any state after an error or a panic.
             instances.remove(&p.variant);
@@ -426,25 +441,34 @@ fn describe(shared: &Shared, job: usize) -> String {
 /// After a stop at `stop_at`, removes the episodes of later jobs that finished
 /// first, so that what a stopped run keeps does not depend on timing.
 fn drop_after(sink: &mut Sink, stop_at: usize, path: &Path) -> Result<()> {
-    let late: HashSet<String> = sink.written.iter().filter(|(job, _)| *job > stop_at).flat_map(|(_, keys)| keys.clone()).collect();
+    let late: HashSet<String> =
+        sink.written.iter().filter(|(job, _)| *job > stop_at).flat_map(|(_, keys)| keys.clone()).collect();
     if late.is_empty() {
         return Ok(());
     }
     let mut text = String::new();
     for line in fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?.lines() {
-        let keep = serde_json::from_str::<EpisodeRecord>(line).map_or(true, |r| !late.contains(&r.key) || r.error.is_some());
+        let keep =
+            serde_json::from_str::<EpisodeRecord>(line).map_or(true, |r| !late.contains(&r.key) || r.error.is_some());
         if keep {
             text.push_str(line);
             text.push('\n');
         }
     }
     let partial = path.with_extension("jsonl.partial");
-    fs::write(&partial, text).and_then(|()| fs::rename(&partial, path)).with_context(|| format!("rewriting {}", path.display()))?;
+    fs::write(&partial, text)
+        .and_then(|()| fs::rename(&partial, path))
+        .with_context(|| format!("rewriting {}", path.display()))?;
     sink.records.retain(|r| !late.contains(&r.key));
     Ok(())
 }
 
-fn run_planned(prepared: &[Prepared], p: &Planned, cache: &mut HashMap<usize, Instances>, watch: &Arc<CallWatch>) -> Result<EpisodeOutcome> {
+fn run_planned(
+    prepared: &[Prepared],
+    p: &Planned,
+    cache: &mut HashMap<usize, Instances>,
+    watch: &Arc<CallWatch>,
+) -> Result<EpisodeOutcome> {
     let variant = &prepared[p.variant];
     // Episodes come in variant order, and a variant's plugins can hold a lot
     // (a world with ten LIBERO scenes: 3.5 GB): keep one variant's at a time.
@@ -459,7 +483,8 @@ fn run_planned(prepared: &[Prepared], p: &Planned, cache: &mut HashMap<usize, In
     };
     let (real, model) = match instances.real_world.as_mut() {
         Some(real) => {
-            let position = variant.tasks.iter().position(|(i, _)| *i == p.task_index).expect("planned tasks are selected tasks");
+            let position =
+                variant.tasks.iter().position(|(i, _)| *i == p.task_index).expect("planned tasks are selected tasks");
             (real.as_mut(), Some(ModelWorld { world: instances.world.as_mut(), task: variant.search_tasks[position] }))
         }
         None => (instances.world.as_mut(), None),
@@ -469,29 +494,34 @@ fn run_planned(prepared: &[Prepared], p: &Planned, cache: &mut HashMap<usize, In
     // both modes face the same episodes.
     let stream = (p.task_index as u64) << 32 | p.init_state as u64;
     let seed = Rng::derive(p.seed, stream).next_u64();
-    run_episode(p.mode, parts, &variant.config.search, &variant.config.episode, p.task_index, p.init_state, seed).map_err(|e| {
-        // Errors from a plugin call name the plugin already; the search core's own
-        // checks of what a plugin returned (NaN actions, shapes) name it here.
-        let plugin = match &e {
-            SearchError::World(_) => Some(&variant.world.record),
-            SearchError::Vla(_) => Some(&variant.vla.record),
-            SearchError::Distance(_) => variant.distance.as_ref().map(|d| &d.record),
-            SearchError::Selection(_) => variant.selection.as_ref().map(|s| &s.record),
-            SearchError::Setup(_) => None,
-        };
-        let message = e.to_string();
-        match plugin {
-            Some(record) if !message.contains(&record.path.display().to_string()) => anyhow!("{message} ({})", record.describe()),
-            _ => anyhow!(message),
-        }
-    })
+    run_episode(p.mode, parts, &variant.config.search, &variant.config.episode, p.task_index, p.init_state, seed)
+        .map_err(|e| {
+            // Errors from a plugin call name the plugin already; the search core's own
+            // checks of what a plugin returned (NaN actions, shapes) name it here.
+            let plugin = match &e {
+                SearchError::World(_) => Some(&variant.world.record),
+                SearchError::Vla(_) => Some(&variant.vla.record),
+                SearchError::Distance(_) => variant.distance.as_ref().map(|d| &d.record),
+                SearchError::Selection(_) => variant.selection.as_ref().map(|s| &s.record),
+                SearchError::Setup(_) => None,
+            };
+            let message = e.to_string();
+            match plugin {
+                Some(record) if !message.contains(&record.path.display().to_string()) => {
+                    anyhow!("{message} ({})", record.describe())
+                }
+                _ => anyhow!(message),
+            }
+        })
 }
 
 fn to_record(prepared: &[Prepared], p: &Planned, outcome: EpisodeOutcome, reused: bool) -> EpisodeRecord {
     let variant = &prepared[p.variant];
-    let actions_file = (variant.config.save_actions && !outcome.actions.is_empty()).then(|| format!("actions/{}.npy", p.fingerprint));
+    let actions_file =
+        (variant.config.save_actions && !outcome.actions.is_empty()).then(|| format!("actions/{}.npy", p.fingerprint));
     let video_file = video_file(variant, p, &outcome);
-    let tree_files = outcome.trees.iter().map(|t| format!("trees/{}/decision-{}.json", p.fingerprint, t.decision)).collect();
+    let tree_files =
+        outcome.trees.iter().map(|t| format!("trees/{}/decision-{}.json", p.fingerprint, t.decision)).collect();
     EpisodeRecord {
         key: p.key.clone(),
         fingerprint: p.fingerprint.clone(),
@@ -525,7 +555,8 @@ fn save_actions(out_dir: &Path, record: &EpisodeRecord, action_dim: usize) -> Re
 /// Where an episode's video goes, if `experiment.videos` films it.
 fn video_file(variant: &Prepared, p: &Planned, outcome: &EpisodeOutcome) -> Option<String> {
     let config = &variant.config;
-    (config.episode.video_camera.is_some() && config.videos.wants(outcome.success)).then(|| format!("videos/{}.mp4", p.fingerprint))
+    (config.episode.video_camera.is_some() && config.videos.wants(outcome.success))
+        .then(|| format!("videos/{}.mp4", p.fingerprint))
 }
 
 /// Encodes the episode's frames where `video_file` says (outside the sink's
@@ -548,7 +579,8 @@ fn save_trees(out_dir: &Path, record: &EpisodeRecord) -> Result<()> {
         }
         fs::create_dir_all(path.parent().expect("trees/ has a parent"))?;
         let dump = json!({"episode": &record.key, "fingerprint": &record.fingerprint, "decision": tree.decision, "step": tree.step, "tree": &tree.tree});
-        fs::write(&path, serde_json::to_string(&dump)?).with_context(|| format!("{}: cannot write it", path.display()))?;
+        fs::write(&path, serde_json::to_string(&dump)?)
+            .with_context(|| format!("{}: cannot write it", path.display()))?;
     }
     Ok(())
 }
@@ -596,7 +628,12 @@ pub fn read_finished(path: &Path) -> Result<Vec<EpisodeRecord>> {
     Ok(records.into_iter().enumerate().filter(|(i, r)| last[&r.key] == *i).map(|(_, r)| r).collect())
 }
 
-fn write_run_info(prepared: &[Prepared], options: &RunOptions, experiment_fingerprint: &str, shard: Option<ShardInfo>) -> Result<(), RunStop> {
+fn write_run_info(
+    prepared: &[Prepared],
+    options: &RunOptions,
+    experiment_fingerprint: &str,
+    shard: Option<ShardInfo>,
+) -> Result<(), RunStop> {
     let path = options.out_dir.join("run.json");
     if let Ok(text) = fs::read_to_string(&path) {
         let earlier: serde_json::Value = serde_json::from_str(&text)
@@ -693,7 +730,9 @@ fn check_plugins_unchanged(prepared: &[Prepared], earlier: &serde_json::Value, o
 fn check_inputs_unchanged(prepared: &[Prepared], earlier: &serde_json::Value, options: &RunOptions) -> Result<()> {
     let earlier_variants = earlier["variants"].as_array().map_or(&[][..], Vec::as_slice);
     for p in prepared {
-        let Some(before) = earlier_variants.iter().find(|v| v["name"].as_str() == Some(p.name.as_str())) else { continue };
+        let Some(before) = earlier_variants.iter().find(|v| v["name"].as_str() == Some(p.name.as_str())) else {
+            continue;
+        };
         let library = p.library.as_ref().map(|l| format!("the chunk library {}", l.source.display()));
         let inputs = [
             (format!("the model of [vla] ({})", p.vla.record.name), Some(p.vla_digest.as_str()), &before["vla_digest"]),
@@ -750,10 +789,16 @@ impl Progress {
         if self.terminal {
             let width = 30;
             let filled = width * self.finished / self.total.max(1);
-            let mut modes: Vec<String> =
-                self.successes.iter().map(|(m, (s, n))| format!("{m} {s}/{n}")).collect();
+            let mut modes: Vec<String> = self.successes.iter().map(|(m, (s, n))| format!("{m} {s}/{n}")).collect();
             modes.sort();
-            eprint!("\r[{}{}] {}/{} episodes  {}   ", "#".repeat(filled), "-".repeat(width - filled), self.finished, self.total, modes.join("  "));
+            eprint!(
+                "\r[{}{}] {}/{} episodes  {}   ",
+                "#".repeat(filled),
+                "-".repeat(width - filled),
+                self.finished,
+                self.total,
+                modes.join("  ")
+            );
         } else {
             let variant = if record.variant.is_empty() { String::new() } else { format!(" [{}]", record.variant) };
             eprintln!(

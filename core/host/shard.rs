@@ -23,7 +23,8 @@ impl Shard {
     /// `I/N` with 0 <= I < N.
     pub fn parse(text: &str) -> Result<Shard> {
         let (i, n) = text.split_once('/').with_context(|| format!("--shard {text}: expected I/N, e.g. 0/8"))?;
-        let parse = |s: &str| s.trim().parse::<usize>().with_context(|| format!("--shard {text}: `{s}` is not a number"));
+        let parse =
+            |s: &str| s.trim().parse::<usize>().with_context(|| format!("--shard {text}: `{s}` is not a number"));
         let shard = Shard { index: parse(i)?, count: parse(n)? };
         if shard.count == 0 || shard.index >= shard.count {
             bail!("--shard {text}: I must be in 0..N (shards are numbered from 0, as Slurm's array tasks are with --array=0-{})", shard.count.max(1) - 1);
@@ -34,7 +35,9 @@ impl Shard {
     /// A Slurm array task's shard, from `SLURM_ARRAY_TASK_ID` and `SLURM_ARRAY_TASK_COUNT`.
     pub fn from_slurm(get: impl Fn(&str) -> Option<String>) -> Result<Option<Shard>> {
         match (get("SLURM_ARRAY_TASK_ID"), get("SLURM_ARRAY_TASK_COUNT")) {
-            (Some(id), Some(count)) => Shard::parse(&format!("{id}/{count}")).map(Some).context("from SLURM_ARRAY_TASK_ID/SLURM_ARRAY_TASK_COUNT"),
+            (Some(id), Some(count)) => Shard::parse(&format!("{id}/{count}"))
+                .map(Some)
+                .context("from SLURM_ARRAY_TASK_ID/SLURM_ARRAY_TASK_COUNT"),
             _ => Ok(None),
         }
     }
@@ -51,7 +54,12 @@ impl Shard {
     pub fn select(self, planned: &[Planned]) -> Vec<(usize, Planned)> {
         let mut by_cost: Vec<usize> = (0..planned.len()).collect();
         by_cost.sort_by_key(|&i| (planned[i].mode != vlaps_search::Mode::Vlaps, i));
-        let mut mine: Vec<usize> = by_cost.into_iter().enumerate().filter(|(turn, _)| turn % self.count == self.index).map(|(_, i)| i).collect();
+        let mut mine: Vec<usize> = by_cost
+            .into_iter()
+            .enumerate()
+            .filter(|(turn, _)| turn % self.count == self.index)
+            .map(|(_, i)| i)
+            .collect();
         mine.sort_unstable();
         mine.into_iter().map(|i| (i, planned[i].clone())).collect()
     }
@@ -75,10 +83,17 @@ struct ShardRun {
 
 fn read_shard(dir: &Path) -> Result<ShardRun> {
     let path = dir.join("run.json");
-    let text = fs::read_to_string(&path).with_context(|| format!("{}: cannot read it (not a shard's output directory?)", path.display()))?;
-    let info: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))?;
-    let shard: ShardInfo = serde_json::from_value(info["shard"].clone())
-        .map_err(|_| anyhow!("{}: no shard in it: {} is a whole run, not a shard (run with --shard I/N)", path.display(), dir.display()))?;
+    let text = fs::read_to_string(&path)
+        .with_context(|| format!("{}: cannot read it (not a shard's output directory?)", path.display()))?;
+    let info: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))?;
+    let shard: ShardInfo = serde_json::from_value(info["shard"].clone()).map_err(|_| {
+        anyhow!(
+            "{}: no shard in it: {} is a whole run, not a shard (run with --shard I/N)",
+            path.display(),
+            dir.display()
+        )
+    })?;
     let records = read_finished(&dir.join("episodes.jsonl"))?;
     Ok(ShardRun { dir: dir.to_path_buf(), info, shard, records })
 }
@@ -110,7 +125,13 @@ pub fn merge(out: &Path, dirs: &[PathBuf]) -> Result<Merged> {
             );
         }
         if s.shard.shard.count != first.shard.shard.count {
-            bail!("{} is one of {} shards, {} one of {}", first.dir.display(), first.shard.shard.count, s.dir.display(), s.shard.shard.count);
+            bail!(
+                "{} is one of {} shards, {} one of {}",
+                first.dir.display(),
+                first.shard.shard.count,
+                s.dir.display(),
+                s.shard.shard.count
+            );
         }
     }
     let count = first.shard.shard.count;
@@ -139,7 +160,8 @@ pub fn merge(out: &Path, dirs: &[PathBuf]) -> Result<Merged> {
     let mut records: Vec<(&ShardRun, &EpisodeRecord)> = Vec::new();
     let mut missing = Vec::new();
     for s in &shards {
-        let finished: HashMap<&str, &EpisodeRecord> = s.records.iter().filter(|r| r.error.is_none()).map(|r| (r.key.as_str(), r)).collect();
+        let finished: HashMap<&str, &EpisodeRecord> =
+            s.records.iter().filter(|r| r.error.is_none()).map(|r| (r.key.as_str(), r)).collect();
         if let Some(stray) = s.records.iter().find(|r| !s.shard.planned.iter().any(|(_, k)| *k == r.key)) {
             bail!("{}: episode {} is not one of this shard's", s.dir.display(), stray.key);
         }
@@ -175,11 +197,15 @@ pub fn merge(out: &Path, dirs: &[PathBuf]) -> Result<Merged> {
             fs::copy(&from, &to).with_context(|| format!("copying {} to {}", from.display(), to.display()))?;
         }
     }
-    fs::write(out.join("episodes.jsonl"), lines).with_context(|| format!("writing {}", out.join("episodes.jsonl").display()))?;
+    fs::write(out.join("episodes.jsonl"), lines)
+        .with_context(|| format!("writing {}", out.join("episodes.jsonl").display()))?;
     let mut info = first.info.clone();
     let map = info.as_object_mut().expect("run.json is an object");
     map.remove("shard");
-    map.insert("merged_from".into(), serde_json::json!(shards.iter().map(|s| s.dir.display().to_string()).collect::<Vec<_>>()));
+    map.insert(
+        "merged_from".into(),
+        serde_json::json!(shards.iter().map(|s| s.dir.display().to_string()).collect::<Vec<_>>()),
+    );
     fs::write(out.join("run.json"), serde_json::to_string_pretty(&info)? + "\n")?;
     let variants = first.info["variants"].as_array().map_or(0, Vec::len);
     let swept = variants > 1 || first.info["variants"][0]["name"].as_str().is_some_and(|n| !n.is_empty());
@@ -200,10 +226,12 @@ mod tests {
         for bad in ["5/5", "1/0", "a/3", "3"] {
             assert!(Shard::parse(bad).is_err(), "{bad}");
         }
-        let env = |id: Option<&'static str>| move |name: &str| match name {
-            "SLURM_ARRAY_TASK_ID" => id.map(String::from),
-            "SLURM_ARRAY_TASK_COUNT" => Some("4".to_string()),
-            _ => None,
+        let env = |id: Option<&'static str>| {
+            move |name: &str| match name {
+                "SLURM_ARRAY_TASK_ID" => id.map(String::from),
+                "SLURM_ARRAY_TASK_COUNT" => Some("4".to_string()),
+                _ => None,
+            }
         };
         assert_eq!(Shard::from_slurm(env(Some("3"))).unwrap(), Some(Shard { index: 3, count: 4 }));
         assert_eq!(Shard::from_slurm(env(None)).unwrap(), None);

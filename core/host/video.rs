@@ -13,7 +13,9 @@ use vlaps_plugin_api::Image;
 pub fn check_encoder() -> Result<()> {
     match Command::new("ffmpeg").arg("-version").stdout(Stdio::null()).stderr(Stdio::null()).status() {
         Ok(status) if status.success() => Ok(()),
-        _ => bail!("videos need ffmpeg on the PATH: `tools/setup report` installs Debian's (or apt-get install ffmpeg)"),
+        _ => {
+            bail!("videos need ffmpeg on the PATH: `tools/setup report` installs Debian's (or apt-get install ffmpeg)")
+        }
     }
 }
 
@@ -21,8 +23,20 @@ pub fn check_encoder() -> Result<()> {
 pub fn write_mp4(path: &Path, frames: &[Image], fps: u32) -> Result<()> {
     let Some(first) = frames.first() else { bail!("{}: no frames to encode", path.display()) };
     let (width, height) = (first.width, first.height);
-    if let Some(odd) = frames.iter().find(|f| (f.width, f.height) != (width, height) || f.pixels.len() != (f.width * f.height * 3) as usize) {
-        bail!("{}: frames of camera \"{}\" change size ({}x{}, then {}x{} with {} bytes)", path.display(), odd.name, width, height, odd.width, odd.height, odd.pixels.len());
+    if let Some(odd) = frames
+        .iter()
+        .find(|f| (f.width, f.height) != (width, height) || f.pixels.len() != (f.width * f.height * 3) as usize)
+    {
+        bail!(
+            "{}: frames of camera \"{}\" change size ({}x{}, then {}x{} with {} bytes)",
+            path.display(),
+            odd.name,
+            width,
+            height,
+            odd.width,
+            odd.height,
+            odd.pixels.len()
+        );
     }
     std::fs::create_dir_all(path.parent().expect("a video path has a parent"))?;
     let partial = path.with_extension("partial.mp4");
@@ -43,7 +57,12 @@ pub fn write_mp4(path: &Path, frames: &[Image], fps: u32) -> Result<()> {
     let output = child.wait_with_output().context("ffmpeg")?;
     if !output.status.success() || fed.is_err() {
         let _ = std::fs::remove_file(&partial);
-        bail!("{}: ffmpeg failed ({}): {}", path.display(), output.status, String::from_utf8_lossy(&output.stderr).trim());
+        bail!(
+            "{}: ffmpeg failed ({}): {}",
+            path.display(),
+            output.status,
+            String::from_utf8_lossy(&output.stderr).trim()
+        );
     }
     std::fs::rename(&partial, path).with_context(|| format!("{}: cannot move the encoded video there", path.display()))
 }

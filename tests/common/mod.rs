@@ -28,7 +28,11 @@ pub fn host(args: &[&str]) -> Output {
     // Plugins may panic (the fault-injection tests make them); the host and the
     // search core (core/) must not, and no panic may reach the ffi boundary.
     assert!(!output.stderr.contains("panicked at core/"), "vlaps-host panicked:\n{}", output.stderr);
-    assert!(!output.stderr.contains("across the ffi boundary"), "a panic crossed the plugin boundary:\n{}", output.stderr);
+    assert!(
+        !output.stderr.contains("across the ffi boundary"),
+        "a panic crossed the plugin boundary:\n{}",
+        output.stderr
+    );
     output
 }
 
@@ -46,7 +50,8 @@ pub fn toy_config() -> String {
 
 /// `vlaps-host --config configs/toy.toml --out OUT --quiet ARGS... --set SET...`.
 pub fn toy_run(out: &Path, args: &[&str], sets: &[&str]) -> Output {
-    let mut all = vec!["--config".to_string(), toy_config(), "--out".into(), out.display().to_string(), "--quiet".into()];
+    let mut all =
+        vec!["--config".to_string(), toy_config(), "--out".into(), out.display().to_string(), "--quiet".into()];
     all.extend(args.iter().map(|a| a.to_string()));
     for set in sets {
         all.extend(["--set".to_string(), set.to_string()]);

@@ -27,7 +27,11 @@ impl Server {
         if script.ends_with("serve.py") {
             command.args(["--port", "0"]);
         }
-        let child = command.stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("the torch venv's python runs (tools/setup)");
+        let child = command
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("the torch venv's python runs (tools/setup)");
         let mut server = Server { child, port: 0 };
         let start = Instant::now();
         while server.port == 0 {

@@ -157,7 +157,8 @@ fn key_parts(dotted: &str) -> Option<Vec<String>> {
 
 /// Sets `dotted` in `table`, creating tables on the way.
 fn set_dotted(table: &mut toml::Table, dotted: &str, value: toml::Value) -> Result<(), String> {
-    let mut parts = key_parts(dotted).ok_or_else(|| format!("`{dotted}` is not a dotted key like search.iterations"))?;
+    let mut parts =
+        key_parts(dotted).ok_or_else(|| format!("`{dotted}` is not a dotted key like search.iterations"))?;
     let last = parts.pop().expect("a key has at least one part");
     let mut current = table;
     let mut walked = String::new();
@@ -228,9 +229,13 @@ pub fn ablation_list(table: &mut toml::Table) -> Result<Vec<(String, Vec<(String
             ));
         };
         if name.is_empty() || name == "base" || changes.is_empty() {
-            return Err(format!("ablations.{name}: the base config runs as `base`; name each ablation by what it changes"));
+            return Err(format!(
+                "ablations.{name}: the base config runs as `base`; name each ablation by what it changes"
+            ));
         }
-        if let Some(key) = changes.keys().find(|k| *k == "extends" || k.starts_with("sweep") || k.starts_with("ablations")) {
+        if let Some(key) =
+            changes.keys().find(|k| *k == "extends" || k.starts_with("sweep") || k.starts_with("ablations"))
+        {
             return Err(format!("ablations.{name}: `{key}` cannot be changed by an ablation"));
         }
         list.push((name, changes.into_iter().collect()));

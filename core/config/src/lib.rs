@@ -15,7 +15,6 @@ use std::time::Duration;
 use serde::Serialize;
 use vlaps_search::{EpisodeSettings, Mode, SearchSettings};
 
-
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ErrorKind {
     /// The file cannot be read.
@@ -161,7 +160,8 @@ impl ExperimentConfig {
     /// The note for a plugin's error when part of its table came from `--set`.
     pub fn plugin_table_origin(&self, section: &str, base_dir: &Path) -> String {
         let prefix = format!("{section}.config.");
-        let keys: Vec<&str> = self.set_on_command_line.iter().filter(|k| k.starts_with(&prefix)).map(String::as_str).collect();
+        let keys: Vec<&str> =
+            self.set_on_command_line.iter().filter(|k| k.starts_with(&prefix)).map(String::as_str).collect();
         if keys.is_empty() {
             return String::new();
         }
@@ -210,20 +210,24 @@ pub fn load(path: &Path, overrides: &[String]) -> Result<Experiment, ConfigError
     if let Some((name, key)) = ablations.iter().find_map(|(name, changes)| {
         changes.iter().find(|(k, _)| grid[0].iter().any(|(swept, _, _)| swept == k)).map(|(k, _)| (name, k))
     }) {
-        return Err(invalid(format!("ablations.{name} sets `{key}`, which [sweep] also sets: keep each key in one of them")));
+        return Err(invalid(format!(
+            "ablations.{name} sets `{key}`, which [sweep] also sets: keep each key in one of them"
+        )));
     }
     let top_dir = layers::parent_dir(path);
     let mut variants = Vec::with_capacity(ablations.len() * grid.len());
     for ((ablation, changes), assignments) in ablations.iter().flat_map(|a| grid.iter().map(move |g| (a, g))) {
         let mut variant = layered.clone();
-        let mut names: Vec<String> = (!ablation.is_empty()).then(|| format!("ablation={ablation}")).into_iter().collect();
+        let mut names: Vec<String> =
+            (!ablation.is_empty()).then(|| format!("ablation={ablation}")).into_iter().collect();
         for (key, value) in changes {
             layers::assign(&mut variant, key, value.clone(), &top_dir)
                 .map_err(|message| invalid(format!("ablations.{ablation}: {message}")))?;
         }
         for (key, value, shown) in assignments {
             names.push(format!("{key}={shown}"));
-            layers::assign(&mut variant, key, value.clone(), &top_dir).map_err(|message| invalid(format!("sweep: {message}")))?;
+            layers::assign(&mut variant, key, value.clone(), &top_dir)
+                .map_err(|message| invalid(format!("sweep: {message}")))?;
         }
         let name = names.join(", ");
         let mut config = validate::validate(&variant, path).map_err(|mut e| {
@@ -232,7 +236,8 @@ pub fn load(path: &Path, overrides: &[String]) -> Result<Experiment, ConfigError
             }
             e
         })?;
-        config.set_on_command_line = overrides.iter().filter_map(|o| o.split_once('=')).map(|(k, _)| k.trim().to_string()).collect();
+        config.set_on_command_line =
+            overrides.iter().filter_map(|o| o.split_once('=')).map(|(k, _)| k.trim().to_string()).collect();
         variants.push(Variant { name, config, resolved: variant.table });
     }
     Ok(Experiment { source: path.to_path_buf(), variants })

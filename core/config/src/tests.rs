@@ -98,7 +98,12 @@ fn semantic_errors_are_all_reported() {
     let err = load(&path, &[]).unwrap_err();
     assert_eq!(err.kind, ErrorKind::Invalid);
     let text = err.to_string();
-    for needle in ["search.epsilon must be in [0, 1], found 1.5", "search.candidates must be at least 1", "\"greedy\"", "\"fast\""] {
+    for needle in [
+        "search.epsilon must be in [0, 1], found 1.5",
+        "search.candidates must be at least 1",
+        "\"greedy\"",
+        "\"fast\"",
+    ] {
         assert!(text.contains(needle), "missing {needle:?} in {text}");
     }
 }
@@ -113,15 +118,20 @@ fn missing_sections_are_named() {
     let path = dir.file("world.toml", "[experiment]\nmodes = [\"vla_only\"]\n[world]\nplugin = \"w\"\n");
     assert!(load(&path, &[]).unwrap().variants[0].config.vla.is_none());
     // vla_only needs no library, distance or selection.
-    let path = dir.file("only.toml", "[experiment]\nmodes = [\"vla_only\"]\n[world]\nplugin = \"w\"\n[vla]\nplugin = \"v\"\n");
+    let path =
+        dir.file("only.toml", "[experiment]\nmodes = [\"vla_only\"]\n[world]\nplugin = \"w\"\n[vla]\nplugin = \"v\"\n");
     assert!(load(&path, &[]).is_ok());
 }
 
 #[test]
 fn extends_layers_and_paths_stay_relative_to_their_file() {
     let dir = Dir::new("extends");
-    dir.file("base/base.toml", &format!("{MINIMAL}[search]\niterations = 7\ncandidates = 4\n[world.config]\ntasks = [\"pit\"]\n"));
-    let path = dir.file("exp.toml", "extends = \"base/base.toml\"\n[search]\niterations = 9\n[world.config]\ninit_states = 3\n");
+    dir.file(
+        "base/base.toml",
+        &format!("{MINIMAL}[search]\niterations = 7\ncandidates = 4\n[world.config]\ntasks = [\"pit\"]\n"),
+    );
+    let path = dir
+        .file("exp.toml", "extends = \"base/base.toml\"\n[search]\niterations = 9\n[world.config]\ninit_states = 3\n");
     let config = load(&path, &[]).unwrap().variants.remove(0).config;
     assert_eq!(config.search.iterations, 9);
     assert_eq!(config.search.candidates, 4);
@@ -182,7 +192,10 @@ fn sweep_expands_a_grid_of_named_variants() {
     assert!(experiment.variants[3].resolved.get("sweep").is_none());
 
     // The same sweep from the command line, its keys quoted as TOML quotes them.
-    let sets = ["sweep.\"distance.plugin\"=[\"euclidean\", \"dtw\"]".to_string(), "sweep.\"search.candidates\"=[5, 10]".into()];
+    let sets = [
+        "sweep.\"distance.plugin\"=[\"euclidean\", \"dtw\"]".to_string(),
+        "sweep.\"search.candidates\"=[5, 10]".into(),
+    ];
     let from_sets = load(&dir.file("plain.toml", MINIMAL), &sets).unwrap();
     assert_eq!(from_sets.variants.iter().map(|v| v.name.as_str()).collect::<Vec<_>>(), names);
     for bad in ["sweep.\"search.candidates=[5]", "sweep..x=[5]", "sweep.\"a\"b=[5]"] {
@@ -226,7 +239,10 @@ fn ablations_run_the_base_and_each_change_beside_it_times_the_sweep() {
     let dtw = &experiment.variants[5].config;
     // Each ablation changes its own keys and nothing else.
     assert_eq!(dtw.distance.as_ref().unwrap().plugin, "dtw");
-    assert_eq!((dtw.search.alpha_beta, dtw.search.candidates, dtw.search.iterations), (5.0, base.search.candidates, 20));
+    assert_eq!(
+        (dtw.search.alpha_beta, dtw.search.candidates, dtw.search.iterations),
+        (5.0, base.search.candidates, 20)
+    );
     assert_eq!((k5.search.candidates, k5.search.alpha_beta), (5, base.search.alpha_beta));
     assert_eq!(k5.distance, base.distance);
     assert!(experiment.variants[4].resolved.get("ablations").is_none());
@@ -265,7 +281,8 @@ fn init_state_forms() {
 fn naming_another_plugin_drops_the_old_plugins_config() {
     let dir = Dir::new("replace");
     dir.file("base.toml", &format!("{MINIMAL}[distance.config]\nband = 2\n[vla.config]\nnoise = 0.5\n"));
-    let path = dir.file("exp.toml", "extends = \"base.toml\"\n[vla]\nplugin = \"torchscript\"\n[vla.config]\nmodel = \"m.pt\"\n");
+    let path = dir
+        .file("exp.toml", "extends = \"base.toml\"\n[vla]\nplugin = \"torchscript\"\n[vla.config]\nmodel = \"m.pt\"\n");
     let config = load(&path, &["distance.plugin=dtw".into()]).unwrap().variants.remove(0).config;
     assert_eq!(config.vla.as_ref().unwrap().config.len(), 1, "{:?}", config.vla.as_ref().unwrap().config);
     assert!(config.vla.as_ref().unwrap().config.contains_key("model"));
@@ -277,9 +294,11 @@ fn naming_another_plugin_drops_the_old_plugins_config() {
 
 #[test]
 fn swept_paths_are_named_by_what_tells_them_apart() {
-    let values: Vec<toml::Value> = ["/a/step_1/policy.pt", "/a/step_2/policy.pt"].iter().map(|s| toml::Value::String(s.to_string())).collect();
+    let values: Vec<toml::Value> =
+        ["/a/step_1/policy.pt", "/a/step_2/policy.pt"].iter().map(|s| toml::Value::String(s.to_string())).collect();
     assert_eq!(layers::display_names(&values), ["step_1/policy.pt", "step_2/policy.pt"]);
-    let values: Vec<toml::Value> = ["/x/lib.npy", "/x/other.npy"].iter().map(|s| toml::Value::String(s.to_string())).collect();
+    let values: Vec<toml::Value> =
+        ["/x/lib.npy", "/x/other.npy"].iter().map(|s| toml::Value::String(s.to_string())).collect();
     assert_eq!(layers::display_names(&values), ["lib.npy", "other.npy"]);
     assert_eq!(layers::display_names(&[toml::Value::Integer(5), toml::Value::Integer(10)]), ["5", "10"]);
 }

@@ -5,11 +5,16 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use vlaps_plugin_api::Perturbation;
-use vlaps_search::{EpisodeSettings, Mode, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchSettings, TreeDumps, VerifySettings};
+use vlaps_search::{
+    EpisodeSettings, Mode, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchSettings, TreeDumps, VerifySettings,
+};
 
 use crate::layers::{parent_dir, Layered};
 use crate::raw::{RawConfig, RawInitStates, RawPlugin};
-use crate::{ConfigError, ErrorKind, ExperimentConfig, InitStates, LibrarySpec, OnEpisodeError, PluginSpec, Videos, DEFAULT_PLUGIN_TIMEOUT};
+use crate::{
+    ConfigError, ErrorKind, ExperimentConfig, InitStates, LibrarySpec, OnEpisodeError, PluginSpec, Videos,
+    DEFAULT_PLUGIN_TIMEOUT,
+};
 
 /// Collects every semantic problem, so one run of `check` reports them all.
 struct Problems(Vec<String>);
@@ -36,11 +41,7 @@ pub fn validate(layered: &Layered, source: &Path) -> Result<ExperimentConfig, Co
     let config = build(raw, layered, source, &mut problems);
     match (config, problems.0.is_empty()) {
         (Some(config), true) => Ok(config),
-        _ => Err(ConfigError {
-            path: source.to_path_buf(),
-            kind: ErrorKind::Invalid,
-            message: problems.0.join("; "),
-        }),
+        _ => Err(ConfigError { path: source.to_path_buf(), kind: ErrorKind::Invalid, message: problems.0.join("; ") }),
     }
 }
 
@@ -56,7 +57,9 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
             "vlaps" => Some(Mode::Vlaps),
             "vla_only" => Some(Mode::VlaOnly),
             other => {
-                problems.0.push(format!("experiment.modes: unknown mode \"{other}\" (expected \"vlaps\" or \"vla_only\")"));
+                problems
+                    .0
+                    .push(format!("experiment.modes: unknown mode \"{other}\" (expected \"vlaps\" or \"vla_only\")"));
                 None
             }
         })
@@ -222,7 +225,13 @@ fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> Searc
             &[("mixture", ProposalSampling::Mixture), ("reference", ProposalSampling::Reference)],
             problems,
         ),
-        prior: choice("search.prior", raw.prior, d.prior, &[("softmax", Prior::Softmax), ("uniform", Prior::Uniform)], problems),
+        prior: choice(
+            "search.prior",
+            raw.prior,
+            d.prior,
+            &[("softmax", Prior::Softmax), ("uniform", Prior::Uniform)],
+            problems,
+        ),
         rollout: choice(
             "search.rollout",
             raw.rollout,
@@ -242,10 +251,17 @@ fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> Searc
     };
     problems.require(s.candidates >= 1, "search.candidates", "at least 1", s.candidates);
     problems.require(s.chunk_steps >= 1, "search.chunk_steps", "at least 1", s.chunk_steps);
-    problems.require(s.expansions_per_iteration >= 1, "search.expansions_per_iteration", "at least 1", s.expansions_per_iteration);
+    problems.require(
+        s.expansions_per_iteration >= 1,
+        "search.expansions_per_iteration",
+        "at least 1",
+        s.expansions_per_iteration,
+    );
     problems.require(s.parallel_leaves >= 1, "search.parallel_leaves", "at least 1", s.parallel_leaves);
     problems.require(s.threads >= 1, "search.threads", "at least 1", s.threads);
-    for (key, value) in [("search.alpha_beta", s.alpha_beta), ("search.alpha_psi", s.alpha_psi), ("search.temperature", s.temperature)] {
+    for (key, value) in
+        [("search.alpha_beta", s.alpha_beta), ("search.alpha_psi", s.alpha_psi), ("search.temperature", s.temperature)]
+    {
         problems.require(value.is_finite() && value >= 0.0, key, "a finite number >= 0", value);
     }
     for (key, value) in [("search.epsilon", s.epsilon), ("search.prior_epsilon", s.prior_epsilon)] {
@@ -273,10 +289,20 @@ fn verify_settings(raw: crate::raw::RawVerify, problems: &mut Problems) -> Verif
         damping: raw.damping.unwrap_or(0.0),
     };
     for (key, value) in [("qpos", p.qpos), ("qvel", p.qvel)] {
-        problems.require(value.is_finite() && value >= 0.0, &format!("search.verify.{key}"), "a standard deviation >= 0", value);
+        problems.require(
+            value.is_finite() && value >= 0.0,
+            &format!("search.verify.{key}"),
+            "a standard deviation >= 0",
+            value,
+        );
     }
     for (key, value) in [("friction", p.friction), ("mass", p.mass), ("damping", p.damping)] {
-        problems.require((0.0..1.0).contains(&value), &format!("search.verify.{key}"), "a relative half-width in [0, 1)", value);
+        problems.require(
+            (0.0..1.0).contains(&value),
+            &format!("search.verify.{key}"),
+            "a relative half-width in [0, 1)",
+            value,
+        );
     }
     VerifySettings { copies, min_successes, perturbation: p }
 }

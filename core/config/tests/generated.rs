@@ -7,7 +7,24 @@ use vlaps_search::rng::Rng;
 
 /// Every section and its keys, plus misspellings that must be reported.
 const SECTIONS: &[(&str, &[&str])] = &[
-    ("experiment", &["name", "modes", "seeds", "tasks", "init_states", "workers", "out", "save_actions", "videos", "video_camera", "video_fps", "on_episode_error", "wokers"]),
+    (
+        "experiment",
+        &[
+            "name",
+            "modes",
+            "seeds",
+            "tasks",
+            "init_states",
+            "workers",
+            "out",
+            "save_actions",
+            "videos",
+            "video_camera",
+            "video_fps",
+            "on_episode_error",
+            "wokers",
+        ],
+    ),
     ("world", &["plugin", "config", "timeout_s", "plugn"]),
     ("real_world", &["plugin", "config", "timeout_s"]),
     ("vla", &["plugin", "config", "timeout_s"]),
@@ -17,9 +34,27 @@ const SECTIONS: &[(&str, &[&str])] = &[
     (
         "search",
         &[
-            "iterations", "candidates", "max_depth", "max_rollout_steps", "chunk_steps", "expansions_per_iteration",
-            "alpha_beta", "alpha_psi", "epsilon", "prior_epsilon", "include_vla_chunk", "proposal", "prior", "rollout",
-            "gamma", "stop_on_success", "temperature", "decision_time_s", "itrations", "verify", "dump_trees",
+            "iterations",
+            "candidates",
+            "max_depth",
+            "max_rollout_steps",
+            "chunk_steps",
+            "expansions_per_iteration",
+            "alpha_beta",
+            "alpha_psi",
+            "epsilon",
+            "prior_epsilon",
+            "include_vla_chunk",
+            "proposal",
+            "prior",
+            "rollout",
+            "gamma",
+            "stop_on_success",
+            "temperature",
+            "decision_time_s",
+            "itrations",
+            "verify",
+            "dump_trees",
         ],
     ),
     ("episode", &["max_steps", "wait_steps", "wait_action", "replan_steps", "time_limit_s", "max_step"]),
@@ -28,7 +63,20 @@ const SECTIONS: &[(&str, &[&str])] = &[
 ];
 
 fn value(rng: &mut Rng, depth: u32) -> String {
-    let words = ["vlaps", "vla_only", "toy-world", "euclidean", "all", "0..5", "softmax", "uniform", "stop", "continue", "x/y.so", ""];
+    let words = [
+        "vlaps",
+        "vla_only",
+        "toy-world",
+        "euclidean",
+        "all",
+        "0..5",
+        "softmax",
+        "uniform",
+        "stop",
+        "continue",
+        "x/y.so",
+        "",
+    ];
     match rng.below(if depth > 1 { 9 } else { 11 }) {
         0 => (rng.below(2000) as i64 - 1000).to_string(),
         1 => format!("{}", rng.next_f64() * 40.0 - 20.0),
@@ -64,7 +112,11 @@ fn generated_configs_never_panic_and_every_rejection_names_file_and_key() {
     let dir = std::env::temp_dir().join(format!("vlaps-config-generated-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     // Half the cases extend a valid base, so that merging is exercised and some pass.
-    std::fs::write(dir.join("base.toml"), "[experiment]\nmodes = [\"vla_only\"]\n[world]\nplugin = \"toy-world\"\n[vla]\nplugin = \"toy-vla\"\n").unwrap();
+    std::fs::write(
+        dir.join("base.toml"),
+        "[experiment]\nmodes = [\"vla_only\"]\n[world]\nplugin = \"toy-world\"\n[vla]\nplugin = \"toy-vla\"\n",
+    )
+    .unwrap();
     let mut rng = Rng::new(2026);
     let (mut accepted, mut rejected) = (0, 0);
     for case in 0..3000 {

@@ -58,9 +58,7 @@ pub fn parse(bytes: &[u8]) -> Result<Array, String> {
         v => return Err(format!("unsupported .npy format version {v}")),
     };
     let data_start = header_start + header_len;
-    let header = bytes
-        .get(header_start..data_start)
-        .ok_or("truncated .npy header")?;
+    let header = bytes.get(header_start..data_start).ok_or("truncated .npy header")?;
     let header = std::str::from_utf8(header).map_err(|_| "the .npy header is not text")?;
     let dtype = header_value(header, "descr")?.trim_matches(|c| c == '\'' || c == '"').to_string();
     if header_value(header, "fortran_order")? != "False" {
@@ -92,17 +90,10 @@ pub fn parse(bytes: &[u8]) -> Result<Array, String> {
 /// The text after `'key':` up to the next top-level comma of the header dict.
 fn header_value<'a>(header: &'a str, key: &str) -> Result<&'a str, String> {
     let pattern = format!("'{key}':");
-    let start = header
-        .find(&pattern)
-        .ok_or_else(|| format!("the .npy header has no '{key}'"))?
-        + pattern.len();
+    let start = header.find(&pattern).ok_or_else(|| format!("the .npy header has no '{key}'"))? + pattern.len();
     let rest = header[start..].trim_start();
-    let end = if rest.starts_with('(') {
-        rest.find(')').map(|i| i + 1)
-    } else {
-        rest.find([',', '}'])
-    }
-    .ok_or_else(|| format!("malformed '{key}' in the .npy header"))?;
+    let end = if rest.starts_with('(') { rest.find(')').map(|i| i + 1) } else { rest.find([',', '}']) }
+        .ok_or_else(|| format!("malformed '{key}' in the .npy header"))?;
     Ok(rest[..end].trim())
 }
 

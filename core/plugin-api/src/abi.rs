@@ -187,7 +187,11 @@ impl From<WorldInfo> for AbiWorldInfo {
         AbiWorldInfo {
             action_dim: w.action_dim,
             tasks: w.tasks.into_iter().map(Into::into).collect(),
-            cameras: w.cameras.into_iter().map(|c| AbiCameraInfo { name: c.name.into(), height: c.height, width: c.width }).collect(),
+            cameras: w
+                .cameras
+                .into_iter()
+                .map(|c| AbiCameraInfo { name: c.name.into(), height: c.height, width: c.width })
+                .collect(),
         }
     }
 }
@@ -197,7 +201,11 @@ impl From<AbiWorldInfo> for WorldInfo {
         WorldInfo {
             action_dim: w.action_dim,
             tasks: w.tasks.into_iter().map(Into::into).collect(),
-            cameras: w.cameras.into_iter().map(|c| CameraInfo { name: c.name.into(), height: c.height, width: c.width }).collect(),
+            cameras: w
+                .cameras
+                .into_iter()
+                .map(|c| CameraInfo { name: c.name.into(), height: c.height, width: c.width })
+                .collect(),
         }
     }
 }
@@ -264,9 +272,18 @@ impl From<&Observation> for AbiObservation {
             images: o
                 .images
                 .iter()
-                .map(|i| AbiImage { name: i.name.as_str().into(), height: i.height, width: i.width, pixels: i.pixels.as_slice().into() })
+                .map(|i| AbiImage {
+                    name: i.name.as_str().into(),
+                    height: i.height,
+                    width: i.width,
+                    pixels: i.pixels.as_slice().into(),
+                })
                 .collect(),
-            vectors: o.vectors.iter().map(|v| AbiNamedVector { name: v.name.as_str().into(), values: v.values.as_slice().into() }).collect(),
+            vectors: o
+                .vectors
+                .iter()
+                .map(|v| AbiNamedVector { name: v.name.as_str().into(), values: v.values.as_slice().into() })
+                .collect(),
         }
     }
 }
@@ -277,9 +294,18 @@ impl From<&AbiObservation> for Observation {
             images: o
                 .images
                 .iter()
-                .map(|i| Image { name: i.name.to_string(), height: i.height, width: i.width, pixels: i.pixels.to_vec() })
+                .map(|i| Image {
+                    name: i.name.to_string(),
+                    height: i.height,
+                    width: i.width,
+                    pixels: i.pixels.to_vec(),
+                })
                 .collect(),
-            vectors: o.vectors.iter().map(|v| NamedVector { name: v.name.to_string(), values: v.values.to_vec() }).collect(),
+            vectors: o
+                .vectors
+                .iter()
+                .map(|v| NamedVector { name: v.name.to_string(), values: v.values.to_vec() })
+                .collect(),
         }
     }
 }
@@ -329,13 +355,23 @@ pub trait AbiVla: Send {
     fn spec(&self) -> RResult<AbiVlaSpec, RString>;
     fn counters(&self) -> RResult<RVec<AbiCounter>, RString>;
     #[sabi(last_prefix_field)]
-    fn predict(&mut self, observations: RSlice<'_, AbiObservation>, instruction: RStr<'_>, seed: u64) -> RResult<RVec<f32>, RString>;
+    fn predict(
+        &mut self,
+        observations: RSlice<'_, AbiObservation>,
+        instruction: RStr<'_>,
+        seed: u64,
+    ) -> RResult<RVec<f32>, RString>;
 }
 
 #[sabi_trait]
 pub trait AbiChunkDistance: Send + Sync {
     #[sabi(last_prefix_field)]
-    fn distances(&self, query: RSlice<'_, f32>, chunks: RSlice<'_, f32>, shape: ChunkShape) -> RResult<RVec<f64>, RString>;
+    fn distances(
+        &self,
+        query: RSlice<'_, f32>,
+        chunks: RSlice<'_, f32>,
+        shape: ChunkShape,
+    ) -> RResult<RVec<f64>, RString>;
 }
 
 #[sabi_trait]
@@ -490,9 +526,16 @@ impl<T: Vla + 'static> AbiVla for Guarded<T> {
         guard(|| self.0.spec().map(Into::into))
     }
     fn counters(&self) -> RResult<RVec<AbiCounter>, RString> {
-        guard(|| Ok(self.0.counters()?.into_iter().map(|c| AbiCounter { name: c.name.into(), value: c.value }).collect()))
+        guard(|| {
+            Ok(self.0.counters()?.into_iter().map(|c| AbiCounter { name: c.name.into(), value: c.value }).collect())
+        })
     }
-    fn predict(&mut self, observations: RSlice<'_, AbiObservation>, instruction: RStr<'_>, seed: u64) -> RResult<RVec<f32>, RString> {
+    fn predict(
+        &mut self,
+        observations: RSlice<'_, AbiObservation>,
+        instruction: RStr<'_>,
+        seed: u64,
+    ) -> RResult<RVec<f32>, RString> {
         guard(|| {
             let observations: Vec<Observation> = observations.iter().map(Observation::from).collect();
             self.0.predict(&observations, instruction.as_str(), seed).map(Into::into)
@@ -501,7 +544,12 @@ impl<T: Vla + 'static> AbiVla for Guarded<T> {
 }
 
 impl<T: ChunkDistance + 'static> AbiChunkDistance for Guarded<T> {
-    fn distances(&self, query: RSlice<'_, f32>, chunks: RSlice<'_, f32>, shape: ChunkShape) -> RResult<RVec<f64>, RString> {
+    fn distances(
+        &self,
+        query: RSlice<'_, f32>,
+        chunks: RSlice<'_, f32>,
+        shape: ChunkShape,
+    ) -> RResult<RVec<f64>, RString> {
         guard(|| self.0.distances(query.as_slice(), chunks.as_slice(), shape).map(Into::into))
     }
 }
@@ -602,7 +650,10 @@ mod tests {
 
         let PluginInstance::Distance(distance) = PluginInstance::distance(Faulty) else { unreachable!() };
         let shape = ChunkShape { steps: 1, action_dim: 1 };
-        assert_eq!(err(distance.distances(RSlice::from_slice(&[]), RSlice::from_slice(&[]), shape)), "panicked: distances broke");
+        assert_eq!(
+            err(distance.distances(RSlice::from_slice(&[]), RSlice::from_slice(&[]), shape)),
+            "panicked: distances broke"
+        );
 
         let PluginInstance::Selection(selection) = PluginInstance::selection(Faulty) else { unreachable!() };
         assert_eq!(err(selection.select(RSlice::from_slice(&[]), 0)), "panicked: select broke");

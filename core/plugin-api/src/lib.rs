@@ -56,7 +56,11 @@ pub const API_VERSION: &str = env!("CARGO_PKG_VERSION");
 /// What a world's `step` checks first: `actions` holds whole actions of
 /// `action_dim` floats, all finite. The error says which rule was broken.
 pub fn check_actions(actions: &[f32], action_dim: usize) -> Result<()> {
-    ensure!(actions.len() % action_dim == 0, "{} values is not a whole number of {action_dim}-D actions", actions.len());
+    ensure!(
+        actions.len() % action_dim == 0,
+        "{} values is not a whole number of {action_dim}-D actions",
+        actions.len()
+    );
     if let Some(bad) = actions.iter().find(|x| !x.is_finite()) {
         bail!("action value {bad} is not finite");
     }

@@ -242,7 +242,9 @@ pub fn argmax(children: &[ChildStats], scores: impl IntoIterator<Item = f64>) ->
     for (i, score) in scores.into_iter().enumerate() {
         let better = match best {
             None => true,
-            Some((b, best_score)) => score > best_score || (score == best_score && children[i].prior > children[b].prior),
+            Some((b, best_score)) => {
+                score > best_score || (score == best_score && children[i].prior > children[b].prior)
+            }
         };
         if better {
             best = Some((i, score));
@@ -279,7 +281,11 @@ impl PortableState {
     /// The values of `name`, which must hold `len` numbers.
     pub fn expect(&self, name: &str, len: usize) -> crate::Result<&[f64]> {
         let values = self.get(name).ok_or_else(|| anyhow::anyhow!("the state has no field '{name}'"))?;
-        anyhow::ensure!(values.len() == len, "state field '{name}' holds {} values, this world expects {len}", values.len());
+        anyhow::ensure!(
+            values.len() == len,
+            "state field '{name}' holds {} values, this world expects {len}",
+            values.len()
+        );
         Ok(values)
     }
 

@@ -27,10 +27,12 @@ impl Layout {
                 (true, Some(variant)) => variant.to_string(),
                 _ => g.name(),
             };
-            let index = |names: &mut Vec<String>, name: String| names.iter().position(|n| *n == name).unwrap_or_else(|| {
-                names.push(name);
-                names.len() - 1
-            });
+            let index = |names: &mut Vec<String>, name: String| {
+                names.iter().position(|n| *n == name).unwrap_or_else(|| {
+                    names.push(name);
+                    names.len() - 1
+                })
+            };
             places.push((index(&mut slots, slot), index(&mut modes, g.mode.to_string())));
         }
         Layout { slots, modes, places }
@@ -77,7 +79,11 @@ fn failed<E: std::fmt::Debug>(e: E) -> anyhow::Error {
 const FONT: (&str, u32) = ("sans-serif", 14);
 
 /// Runs `draw` on a white `width` x `height` SVG and returns the SVG text.
-fn svg(width: u32, height: u32, draw: impl FnOnce(&DrawingArea<SVGBackend<'_>, Shift>) -> Result<()>) -> Result<String> {
+fn svg(
+    width: u32,
+    height: u32,
+    draw: impl FnOnce(&DrawingArea<SVGBackend<'_>, Shift>) -> Result<()>,
+) -> Result<String> {
     let mut text = String::new();
     {
         let root = SVGBackend::with_string(&mut text, (width, height)).into_drawing_area();
@@ -126,7 +132,8 @@ fn width_for(layout: &Layout) -> u32 {
 pub fn success_rates(groups: &[Group<'_>]) -> Result<String> {
     let layout = Layout::of(groups);
     svg(width_for(&layout), 360, |root| {
-        let mut chart = slot_chart(root, &layout, "Success rate (95% Wilson intervals)", 50, 0f64..1.0, Some("success rate"))?;
+        let mut chart =
+            slot_chart(root, &layout, "Success rate (95% Wilson intervals)", 50, 0f64..1.0, Some("success rate"))?;
         for (m, mode) in layout.modes.iter().enumerate() {
             let members: Vec<usize> = (0..groups.len()).filter(|&i| layout.places[i].1 == m).collect();
             let fill = colour(mode, m);
@@ -147,7 +154,13 @@ pub fn success_rates(groups: &[Group<'_>]) -> Result<String> {
                 }))
                 .map_err(failed)?;
         }
-        chart.configure_series_labels().border_style(BLACK).background_style(WHITE).label_font(FONT).draw().map_err(failed)?;
+        chart
+            .configure_series_labels()
+            .border_style(BLACK)
+            .background_style(WHITE)
+            .label_font(FONT)
+            .draw()
+            .map_err(failed)?;
         Ok(())
     })
 }
@@ -160,13 +173,16 @@ pub fn runtimes(groups: &[Group<'_>]) -> Result<String> {
     let top = runtimes.iter().flatten().cloned().fold(0.0, f64::max).max(1e-3) * 1.08;
     svg(width_for(&layout), 360, |root| {
         let caption = "Runtime per success (s): each success, quartiles, extremes";
-        let mut chart = slot_chart(root, &layout, caption, 60, 0f64..top, Some("wall time of a successful episode (s)"))?;
+        let mut chart =
+            slot_chart(root, &layout, caption, 60, 0f64..top, Some("wall time of a successful episode (s)"))?;
         for (i, values) in runtimes.iter().enumerate() {
             let Some([low, q1, median, q3, high]) = five_numbers(values) else { continue };
             let (x, w) = layout.x(i);
             let line = colour(groups[i].mode, layout.places[i].1);
             let half = w * 0.35;
-            chart.draw_series([Rectangle::new([(x - half, q1), (x + half, q3)], line.mix(0.25).filled())]).map_err(failed)?;
+            chart
+                .draw_series([Rectangle::new([(x - half, q1), (x + half, q3)], line.mix(0.25).filled())])
+                .map_err(failed)?;
             chart
                 .draw_series([
                     PathElement::new(vec![(x - half, median), (x + half, median)], line.stroke_width(3)),
@@ -190,8 +206,14 @@ pub fn runtimes(groups: &[Group<'_>]) -> Result<String> {
 pub fn work(groups: &[Group<'_>]) -> Result<String> {
     let layout = Layout::of(groups);
     let panels: [(&str, Vec<f64>); 2] = [
-        ("VLA chunks computed per episode", groups.iter().map(|g| g.mean("mean_vla_computed").unwrap_or(0.0)).collect()),
-        ("simulated steps per episode (search)", groups.iter().map(|g| g.episode_means("sim_steps").unwrap_or(0.0)).collect()),
+        (
+            "VLA chunks computed per episode",
+            groups.iter().map(|g| g.mean("mean_vla_computed").unwrap_or(0.0)).collect(),
+        ),
+        (
+            "simulated steps per episode (search)",
+            groups.iter().map(|g| g.episode_means("sim_steps").unwrap_or(0.0)).collect(),
+        ),
     ];
     svg(width_for(&layout) * 2, 340, |root| {
         for (area, (title, values)) in root.split_evenly((1, 2)).iter().zip(panels.iter()) {
@@ -199,7 +221,10 @@ pub fn work(groups: &[Group<'_>]) -> Result<String> {
             slot_chart(area, &layout, title, 70, 0f64..top, None)?
                 .draw_series(values.iter().enumerate().map(|(i, &v)| {
                     let (x, w) = layout.x(i);
-                    Rectangle::new([(x - w / 2.0, 0.0), (x + w / 2.0, v)], colour(groups[i].mode, layout.places[i].1).filled())
+                    Rectangle::new(
+                        [(x - w / 2.0, 0.0), (x + w / 2.0, v)],
+                        colour(groups[i].mode, layout.places[i].1).filled(),
+                    )
                 }))
                 .map_err(failed)?;
         }
@@ -227,7 +252,13 @@ pub fn sweep(groups: &[Group<'_>]) -> Result<Option<String>> {
             .y_label_area_size(50)
             .build_cartesian_2d(x_range.clone(), 0f64..1.0)
             .map_err(failed)?;
-        rates.configure_mesh().x_labels(layout.slots.len()).x_label_formatter(&|x| layout.slot_label(*x)).label_style(FONT).draw().map_err(failed)?;
+        rates
+            .configure_mesh()
+            .x_labels(layout.slots.len())
+            .x_label_formatter(&|x| layout.slot_label(*x))
+            .label_style(FONT)
+            .draw()
+            .map_err(failed)?;
         let mut times = ChartBuilder::on(&areas[1])
             .caption("Median runtime per success (s)", FONT)
             .margin(16)
@@ -235,25 +266,49 @@ pub fn sweep(groups: &[Group<'_>]) -> Result<Option<String>> {
             .y_label_area_size(60)
             .build_cartesian_2d(x_range.clone(), 0f64..top)
             .map_err(failed)?;
-        times.configure_mesh().x_labels(layout.slots.len()).x_label_formatter(&|x| layout.slot_label(*x)).label_style(FONT).draw().map_err(failed)?;
+        times
+            .configure_mesh()
+            .x_labels(layout.slots.len())
+            .x_label_formatter(&|x| layout.slot_label(*x))
+            .label_style(FONT)
+            .draw()
+            .map_err(failed)?;
         for (m, mode) in layout.modes.iter().enumerate() {
             let line = colour(mode, m);
             let members: Vec<usize> = (0..groups.len()).filter(|&i| layout.places[i].1 == m).collect();
             let at = |i: usize| layout.places[i].0 as f64;
-            let bands: Vec<(f64, (f64, f64))> =
-                members.iter().filter_map(|&i| Some((at(i), wilson(groups[i].count("successes"), groups[i].count("episodes"))?))).collect();
-            let band: Vec<(f64, f64)> = bands.iter().map(|(x, (l, _))| (*x, *l)).chain(bands.iter().rev().map(|(x, (_, h))| (*x, *h))).collect();
+            let bands: Vec<(f64, (f64, f64))> = members
+                .iter()
+                .filter_map(|&i| Some((at(i), wilson(groups[i].count("successes"), groups[i].count("episodes"))?)))
+                .collect();
+            let band: Vec<(f64, f64)> = bands
+                .iter()
+                .map(|(x, (l, _))| (*x, *l))
+                .chain(bands.iter().rev().map(|(x, (_, h))| (*x, *h)))
+                .collect();
             rates.draw_series([Polygon::new(band, line.mix(0.15).filled())]).map_err(failed)?;
             rates
-                .draw_series(LineSeries::new(members.iter().map(|&i| (at(i), groups[i].mean("success_rate").unwrap_or(0.0))), line.stroke_width(2)))
+                .draw_series(LineSeries::new(
+                    members.iter().map(|&i| (at(i), groups[i].mean("success_rate").unwrap_or(0.0))),
+                    line.stroke_width(2),
+                ))
                 .map_err(failed)?
                 .label(mode.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 14, y)], line.stroke_width(2)));
             times
-                .draw_series(LineSeries::new(members.iter().filter_map(|&i| Some((at(i), medians[i]?))), line.stroke_width(2)))
+                .draw_series(LineSeries::new(
+                    members.iter().filter_map(|&i| Some((at(i), medians[i]?))),
+                    line.stroke_width(2),
+                ))
                 .map_err(failed)?;
         }
-        rates.configure_series_labels().border_style(BLACK).background_style(WHITE).label_font(FONT).draw().map_err(failed)?;
+        rates
+            .configure_series_labels()
+            .border_style(BLACK)
+            .background_style(WHITE)
+            .label_font(FONT)
+            .draw()
+            .map_err(failed)?;
         Ok(())
     })?;
     Ok(Some(text))

@@ -52,7 +52,8 @@ pub fn write(runs: &[Run], out: &Path) -> Result<Written> {
     }
     let videos = videos(runs)?;
     let page = out.join("index.html");
-    std::fs::write(&page, html(runs, &groups, &figures, videos.as_deref(), &trees)).with_context(|| format!("{}: cannot write it", page.display()))?;
+    std::fs::write(&page, html(runs, &groups, &figures, videos.as_deref(), &trees))
+        .with_context(|| format!("{}: cannot write it", page.display()))?;
     Ok(Written { page, figures: files })
 }
 
@@ -95,19 +96,33 @@ fn provenance(runs: &[Run]) -> String {
                 .into_iter()
                 .flatten()
                 .flat_map(|v| v["plugins"].as_array().into_iter().flatten())
-                .map(|p| format!("{} {} ({})", text(&p["name"]), text(&p["version"]), &text(&p["sha256"])[..12.min(text(&p["sha256"]).len())]))
+                .map(|p| {
+                    format!(
+                        "{} {} ({})",
+                        text(&p["name"]),
+                        text(&p["version"]),
+                        &text(&p["sha256"])[..12.min(text(&p["sha256"]).len())]
+                    )
+                })
                 .collect();
             vec![
                 r.label.clone(),
                 r.dir.display().to_string(),
                 text(&r.info["git_revision"]),
-                format!("vlaps-host {}, plugin API {}", text(&r.info["vlaps_host_version"]), text(&r.info["plugin_api_version"])),
+                format!(
+                    "vlaps-host {}, plugin API {}",
+                    text(&r.info["vlaps_host_version"]),
+                    text(&r.info["plugin_api_version"])
+                ),
                 text(&r.info["experiment_fingerprint"]),
                 plugins.into_iter().collect::<Vec<_>>().join("; "),
             ]
         })
         .collect();
-    table(&["run", "directory", "git revision", "versions", "experiment fingerprint", "plugins (version, SHA-256)"], &rows)
+    table(
+        &["run", "directory", "git revision", "versions", "experiment fingerprint", "plugins (version, SHA-256)"],
+        &rows,
+    )
 }
 
 fn results(groups: &[Group<'_>]) -> String {
@@ -115,7 +130,8 @@ fn results(groups: &[Group<'_>]) -> String {
         .iter()
         .map(|g| {
             let (successes, n) = (g.count("successes"), g.count("episodes"));
-            let interval = wilson(successes, n).map_or("-".into(), |(l, h)| format!("[{}, {}]", percent(l), percent(h)));
+            let interval =
+                wilson(successes, n).map_or("-".into(), |(l, h)| format!("[{}, {}]", percent(l), percent(h)));
             let median = five_numbers(&g.success_runtimes()).map(|f| f[2]);
             vec![
                 g.name(),
@@ -126,7 +142,11 @@ fn results(groups: &[Group<'_>]) -> String {
                 seconds(g.mean("mean_runtime_s_success")),
                 seconds(median),
                 format!("{:.1}", g.mean("mean_steps").unwrap_or(0.0)),
-                format!("{:.1} ({:.1})", g.mean("mean_vla_chunks").unwrap_or(0.0), g.mean("mean_vla_computed").unwrap_or(0.0)),
+                format!(
+                    "{:.1} ({:.1})",
+                    g.mean("mean_vla_chunks").unwrap_or(0.0),
+                    g.mean("mean_vla_computed").unwrap_or(0.0)
+                ),
                 format!("{:.0}", g.episode_means("sim_steps").unwrap_or(0.0)),
             ]
         })
@@ -151,7 +171,8 @@ fn results(groups: &[Group<'_>]) -> String {
 fn per_task(groups: &[Group<'_>]) -> String {
     let counts: Vec<_> = groups.iter().map(Group::per_task).collect();
     let tasks: BTreeSet<&String> = counts.iter().flat_map(|c| c.keys()).collect();
-    let header: Vec<String> = std::iter::once("task".to_string()).chain(groups.iter().map(|g| format!("{} {}", g.name(), g.mode))).collect();
+    let header: Vec<String> =
+        std::iter::once("task".to_string()).chain(groups.iter().map(|g| format!("{} {}", g.name(), g.mode))).collect();
     let rows: Vec<Vec<String>> = tasks
         .iter()
         .map(|task| {
@@ -203,11 +224,19 @@ figcaption{font-size:90%;color:#555}.note{color:#555;font-size:90%}\
 const MAX_VIDEOS: usize = 8;
 
 fn videos(runs: &[Run]) -> Result<Option<String>> {
-    let filmed: Vec<(&Run, &Value)> = runs.iter().flat_map(|r| r.episodes.iter().map(move |e| (r, e))).filter(|(_, e)| e["video_file"].is_string()).collect();
+    let filmed: Vec<(&Run, &Value)> = runs
+        .iter()
+        .flat_map(|r| r.episodes.iter().map(move |e| (r, e)))
+        .filter(|(_, e)| e["video_file"].is_string())
+        .collect();
     if filmed.is_empty() {
         return Ok(None);
     }
-    let mut chosen: Vec<&(&Run, &Value)> = filmed.iter().filter(|(_, e)| e["success"] != true).chain(filmed.iter().filter(|(_, e)| e["success"] == true)).collect();
+    let mut chosen: Vec<&(&Run, &Value)> = filmed
+        .iter()
+        .filter(|(_, e)| e["success"] != true)
+        .chain(filmed.iter().filter(|(_, e)| e["success"] == true))
+        .collect();
     chosen.truncate(MAX_VIDEOS);
     let mut html = format!(
         "<h2>Episode videos</h2>\n<p class=\"note\">{} of the {} filmed episodes (experiment.videos), failures first; \
@@ -218,8 +247,13 @@ fn videos(runs: &[Run]) -> Result<Option<String>> {
     for (run, episode) in chosen {
         let file = episode["video_file"].as_str().expect("filtered on it");
         let path = run.dir.join(file);
-        let bytes = std::fs::read(&path).with_context(|| format!("{}: cannot read the episode's video", path.display()))?;
-        let outcome = if episode["success"] == true { "success".to_string() } else { episode["failure"].as_str().unwrap_or("failure").to_string() };
+        let bytes =
+            std::fs::read(&path).with_context(|| format!("{}: cannot read the episode's video", path.display()))?;
+        let outcome = if episode["success"] == true {
+            "success".to_string()
+        } else {
+            episode["failure"].as_str().unwrap_or("failure").to_string()
+        };
         let _ = writeln!(
             html,
             "<figure><video controls muted loop preload=\"metadata\" src=\"data:video/mp4;base64,{}\"></video>\
@@ -241,7 +275,8 @@ const MAX_TREES: usize = 12;
 const VIEWER: &str = include_str!("tree.js");
 
 fn tree_viewer(trees: &[DumpedTree]) -> String {
-    let mut chosen: Vec<&DumpedTree> = trees.iter().filter(|t| !t.episode_success).chain(trees.iter().filter(|t| t.episode_success)).collect();
+    let mut chosen: Vec<&DumpedTree> =
+        trees.iter().filter(|t| !t.episode_success).chain(trees.iter().filter(|t| t.episode_success)).collect();
     chosen.truncate(MAX_TREES);
     let mut html = format!(
         "<h2>Search trees</h2>\n<p class=\"note\">{} of the {} dumped trees (search.dump_trees), those of failed episodes first; \
@@ -262,7 +297,13 @@ fn tree_viewer(trees: &[DumpedTree]) -> String {
     html
 }
 
-fn html(runs: &[Run], groups: &[Group<'_>], figures: &[(&str, &str, String)], videos: Option<&str>, trees: &[DumpedTree]) -> String {
+fn html(
+    runs: &[Run],
+    groups: &[Group<'_>],
+    figures: &[(&str, &str, String)],
+    videos: Option<&str>,
+    trees: &[DumpedTree],
+) -> String {
     let mut page = format!("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>vlaps report</title>\n<style>{STYLE}</style>\n</head>\n<body>\n");
     let names: Vec<&str> = runs.iter().map(|r| r.label.as_str()).collect();
     let _ = writeln!(page, "<h1>vlaps report: {}</h1>", escape(&names.join(", ")));
@@ -274,7 +315,11 @@ fn html(runs: &[Run], groups: &[Group<'_>], figures: &[(&str, &str, String)], vi
     for (name, title, svg) in figures {
         let svg = svg.trim_start_matches(|c| c != '<');
         let svg = svg.strip_prefix("<?xml").map_or(svg, |rest| rest.split_once("?>").map_or(rest, |(_, s)| s));
-        let _ = write!(page, "<figure id=\"{name}\">\n{svg}\n<figcaption>{} ({name}.svg)</figcaption>\n</figure>\n", escape(title));
+        let _ = write!(
+            page,
+            "<figure id=\"{name}\">\n{svg}\n<figcaption>{} ({name}.svg)</figcaption>\n</figure>\n",
+            escape(title)
+        );
     }
     page.push_str("<h2>Per task</h2>\n");
     page.push_str(&per_task(groups));

@@ -54,9 +54,10 @@ impl Group<'_> {
 
     /// This group's episodes with a result.
     pub fn episodes(&self) -> impl Iterator<Item = &Value> {
-        self.run.episodes.iter().filter(move |e| {
-            e["mode"] == self.mode && self.variant.is_none_or(|v| e["variant"].as_str() == Some(v))
-        })
+        self.run
+            .episodes
+            .iter()
+            .filter(move |e| e["mode"] == self.mode && self.variant.is_none_or(|v| e["variant"].as_str() == Some(v)))
     }
 
     /// Wall times of the successful episodes (the runtime per success).
@@ -83,7 +84,8 @@ impl Group<'_> {
 
 fn last_components(dir: &Path, n: usize) -> String {
     let full = dir.canonicalize().unwrap_or_else(|_| dir.to_path_buf());
-    let names: Vec<String> = full.components().rev().take(n).map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+    let names: Vec<String> =
+        full.components().rev().take(n).map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
     names.into_iter().rev().collect::<Vec<_>>().join("/")
 }
 
@@ -108,11 +110,15 @@ impl Run {
         let text = std::fs::read_to_string(&path).with_context(|| format!("{}: cannot read it", path.display()))?;
         let mut all = Vec::new();
         for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-            all.push(serde_json::from_str::<Value>(line).with_context(|| format!("{} line {}: not an episode record", path.display(), i + 1))?);
+            all.push(
+                serde_json::from_str::<Value>(line)
+                    .with_context(|| format!("{} line {}: not an episode record", path.display(), i + 1))?,
+            );
         }
         // As the host decides it: several variants, or one named by a sweep.
         let variants = info["variants"].as_array().map_or(&[][..], Vec::as_slice);
-        let swept = variants.len() > 1 || variants.first().is_some_and(|v| v["name"].as_str().is_some_and(|n| !n.is_empty()));
+        let swept =
+            variants.len() > 1 || variants.first().is_some_and(|v| v["name"].as_str().is_some_and(|n| !n.is_empty()));
         let summary = summarize(&all, swept).with_context(|| format!("{}: its episodes", path.display()))?;
         let episodes = all.into_iter().filter(|e| e.get("error").is_none_or(Value::is_null)).collect();
         let label = last_components(dir, 1);
@@ -139,11 +145,16 @@ impl Run {
     pub fn trees(&self) -> Result<Vec<DumpedTree>> {
         // In episode order, not completion order, so the same run gives the same page.
         let mut episodes: Vec<&Value> = self.episodes.iter().collect();
-        episodes.sort_by_key(|e| (e["variant"].to_string(), e["mode"].to_string(), e["task"].to_string(), e["init_state"].as_u64()));
+        episodes.sort_by_key(|e| {
+            (e["variant"].to_string(), e["mode"].to_string(), e["task"].to_string(), e["init_state"].as_u64())
+        });
         let mut trees = Vec::new();
         for episode in episodes {
             for file in episode["tree_files"].as_array().into_iter().flatten().filter_map(Value::as_str) {
-                trees.push(DumpedTree { dump: read_json(&self.dir.join(file))?, episode_success: episode["success"] == true });
+                trees.push(DumpedTree {
+                    dump: read_json(&self.dir.join(file))?,
+                    episode_success: episode["success"] == true,
+                });
             }
         }
         Ok(trees)
@@ -153,8 +164,11 @@ impl Run {
     /// checkpoint sweep stays in training order), else per mode; VLA-only
     /// first, as the paper lists the baseline first.
     pub fn groups(&self) -> Vec<Group<'_>> {
-        let Some(variants) = self.summary["variants"].as_object() else { return self.of_modes(None, &self.summary["modes"]) };
-        let swept: Vec<&str> = self.info["variants"].as_array().into_iter().flatten().filter_map(|v| v["name"].as_str()).collect();
+        let Some(variants) = self.summary["variants"].as_object() else {
+            return self.of_modes(None, &self.summary["modes"]);
+        };
+        let swept: Vec<&str> =
+            self.info["variants"].as_array().into_iter().flatten().filter_map(|v| v["name"].as_str()).collect();
         let mut names: Vec<&String> = variants.keys().collect();
         names.sort_by_key(|n| swept.iter().position(|s| s == n).unwrap_or(usize::MAX));
         names.into_iter().flat_map(|name| self.of_modes(Some(name), &variants[name]["modes"])).collect()

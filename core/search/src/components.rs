@@ -4,8 +4,8 @@
 
 use std::collections::hash_map::DefaultHasher;
 use std::collections::{BTreeMap, HashMap};
-use std::hash::{Hash, Hasher};
 use std::fmt;
+use std::hash::{Hash, Hasher};
 use std::time::{Duration, Instant};
 
 use vlaps_plugin_api::{ChunkShape, EpisodeDefaults, Observation, PortableState, StepOutcome, Vla, WorldModel};
@@ -99,9 +99,10 @@ impl<'a> Sim<'a> {
 
     pub fn task_defaults(&self, task: u32) -> Result<EpisodeDefaults, SearchError> {
         let info = self.world.info().map_err(world_error)?;
-        info.tasks.get(task as usize).map(|t| t.defaults.clone()).ok_or_else(|| {
-            SearchError::World(format!("task index {task} out of range ({} tasks)", info.tasks.len()))
-        })
+        info.tasks
+            .get(task as usize)
+            .map(|t| t.defaults.clone())
+            .ok_or_else(|| SearchError::World(format!("task index {task} out of range ({} tasks)", info.tasks.len())))
     }
 }
 
@@ -199,7 +200,12 @@ impl<'a> Policy<'a> {
         Ok(chunks.into_iter().map(|c| c.expect("every chunk was cached or computed")).collect())
     }
 
-    fn predict(&mut self, observations: &[Observation], instruction: &str, seed: u64) -> Result<Vec<Vec<f32>>, SearchError> {
+    fn predict(
+        &mut self,
+        observations: &[Observation],
+        instruction: &str,
+        seed: u64,
+    ) -> Result<Vec<Vec<f32>>, SearchError> {
         *self.batch_sizes.entry(observations.len()).or_insert(0) += 1;
         let start = Instant::now();
         let flat = self.vla.predict(observations, instruction, seed).map_err(vla_error);
@@ -258,7 +264,13 @@ mod tests {
 
     impl Vla for Echo {
         fn spec(&self) -> Result<VlaSpec> {
-            Ok(VlaSpec { chunk_len: 2, action_dim: 1, images: Vec::new(), deterministic: self.deterministic, digest: String::new() })
+            Ok(VlaSpec {
+                chunk_len: 2,
+                action_dim: 1,
+                images: Vec::new(),
+                deterministic: self.deterministic,
+                digest: String::new(),
+            })
         }
         fn predict(&mut self, observations: &[Observation], _: &str, _: u64) -> Result<Vec<f32>> {
             self.computed.push(observations.len());
@@ -276,7 +288,10 @@ mod tests {
         let mut policy = Policy::new(&mut vla, true).unwrap();
         assert_eq!(policy.chunks(&[at(1.0), at(2.0)], "go", 0).unwrap(), vec![vec![1.0; 2], vec![2.0; 2]]);
         // Only the new observation reaches the VLA, and answers keep their order.
-        assert_eq!(policy.chunks(&[at(2.0), at(3.0), at(1.0)], "go", 1).unwrap(), vec![vec![2.0; 2], vec![3.0; 2], vec![1.0; 2]]);
+        assert_eq!(
+            policy.chunks(&[at(2.0), at(3.0), at(1.0)], "go", 1).unwrap(),
+            vec![vec![2.0; 2], vec![3.0; 2], vec![1.0; 2]]
+        );
         // The instruction is part of the key.
         policy.chunks(&[at(1.0)], "stop", 2).unwrap();
         // A fully cached query makes no call.

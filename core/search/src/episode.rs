@@ -131,11 +131,7 @@ impl EpisodeSettings {
         EpisodeLimits {
             max_steps: self.max_steps.or(task.max_steps).unwrap_or(DEFAULT_MAX_STEPS),
             wait_steps: self.wait_steps.or(task.wait_steps).unwrap_or(0),
-            wait_action: self
-                .wait_action
-                .clone()
-                .or(task.wait_action.clone())
-                .unwrap_or_else(|| vec![0.0; action_dim]),
+            wait_action: self.wait_action.clone().or(task.wait_action.clone()).unwrap_or_else(|| vec![0.0; action_dim]),
         }
     }
 }
@@ -315,7 +311,10 @@ pub fn run_episode(
     let mut policy = Policy::new(parts.vla, settings.vla_cache)?;
     let mut worlds = match copies {
         0 => None,
-        _ => Some(Worlds::new(forks.iter_mut().map(|f| f.as_mut() as &mut dyn WorldModel).collect(), policy.images.clone())?),
+        _ => Some(Worlds::new(
+            forks.iter_mut().map(|f| f.as_mut() as &mut dyn WorldModel).collect(),
+            policy.images.clone(),
+        )?),
     };
     let counters_before = policy.counters()?;
     let a = real.action_dim;
@@ -351,7 +350,9 @@ pub fn run_episode(
                 let (Some(distance), Some(selection), Some(library), Some(worlds)) =
                     (parts.distance, parts.selection, parts.library, worlds.as_mut())
                 else {
-                    return Err(SearchError::Setup("mode vlaps needs a distance, a selection rule and a library".into()));
+                    return Err(SearchError::Setup(
+                        "mode vlaps needs a distance, a selection rule and a library".into(),
+                    ));
                 };
                 let root = match model.as_mut() {
                     Some(model) => {
@@ -510,7 +511,10 @@ pub fn record_episode(
         }
     }
     if let Some(noise) = record.execution_noise.as_ref().filter(|n| n.dims.end > a) {
-        return Err(SearchError::Setup(format!("execution noise on dimensions {}..{}: the actions have {a}", noise.dims.start, noise.dims.end)));
+        return Err(SearchError::Setup(format!(
+            "execution noise on dimensions {}..{}: the actions have {a}",
+            noise.dims.start, noise.dims.end
+        )));
     }
     let limits = settings.limits(&real.task_defaults(task)?, a);
     if settle(&mut real, &limits)?.is_some() {
@@ -558,13 +562,20 @@ fn sync(real: &mut Sim<'_>, model: &mut Sim<'_>) -> Result<Vec<u8>, SearchError>
 fn frame(real: &mut Sim<'_>, camera: &str) -> Result<Image, SearchError> {
     let observation = real.observe(&[camera.to_string()])?;
     observation.images.into_iter().find(|i| i.name == camera).ok_or_else(|| {
-        SearchError::World(format!("asked to observe camera \"{camera}\" for the episode's video, it returned no such image"))
+        SearchError::World(format!(
+            "asked to observe camera \"{camera}\" for the episode's video, it returned no such image"
+        ))
     })
 }
 
 /// `plan` one action at a time, with a frame after each; the outcome is the
 /// one stepping the whole plan at once gives.
-fn step_filmed(real: &mut Sim<'_>, plan: &[f32], camera: &str, frames: &mut Vec<Image>) -> Result<StepOutcome, SearchError> {
+fn step_filmed(
+    real: &mut Sim<'_>,
+    plan: &[f32],
+    camera: &str,
+    frames: &mut Vec<Image>,
+) -> Result<StepOutcome, SearchError> {
     let mut total = StepOutcome { reward: 0.0, success: false, terminal: false, steps_executed: 0, failure: None };
     for action in plan.chunks(real.action_dim) {
         let outcome = real.step(action)?;
@@ -586,7 +597,13 @@ fn settle(real: &mut Sim<'_>, limits: &EpisodeLimits) -> Result<Option<StepOutco
     if limits.wait_steps == 0 {
         return Ok(None);
     }
-    let waits: Vec<f32> = limits.wait_action.iter().copied().cycle().take(limits.wait_action.len() * limits.wait_steps as usize).collect();
+    let waits: Vec<f32> = limits
+        .wait_action
+        .iter()
+        .copied()
+        .cycle()
+        .take(limits.wait_action.len() * limits.wait_steps as usize)
+        .collect();
     let outcome = real.step(&waits)?;
     Ok(outcome.terminal.then_some(outcome))
 }
@@ -631,7 +648,8 @@ mod tests {
     fn vla_only(world: &mut dyn WorldModel, settings: &EpisodeSettings) -> EpisodeOutcome {
         let shape = ChunkShape { steps: 2, action_dim: 1 };
         let mut vla = ConstantVla { chunk: vec![0.5, 0.5], shape };
-        let parts = EpisodeParts { real: world, model: None, vla: &mut vla, distance: None, selection: None, library: None };
+        let parts =
+            EpisodeParts { real: world, model: None, vla: &mut vla, distance: None, selection: None, library: None };
         let search = SearchSettings { chunk_steps: 2, ..SearchSettings::default() };
         run_episode(Mode::VlaOnly, parts, &search, settings, 0, 0, 1).unwrap()
     }
@@ -656,9 +674,13 @@ mod tests {
     }
     #[test]
     fn limits_take_the_experiment_then_the_task_then_the_defaults() {
-        let libero = EpisodeDefaults { max_steps: Some(280), wait_steps: Some(10), wait_action: Some(vec![0.0, 0.0, -1.0]) };
+        let libero =
+            EpisodeDefaults { max_steps: Some(280), wait_steps: Some(10), wait_action: Some(vec![0.0, 0.0, -1.0]) };
         let none = EpisodeSettings::default();
-        assert_eq!(none.limits(&libero, 3), EpisodeLimits { max_steps: 280, wait_steps: 10, wait_action: vec![0.0, 0.0, -1.0] });
+        assert_eq!(
+            none.limits(&libero, 3),
+            EpisodeLimits { max_steps: 280, wait_steps: 10, wait_action: vec![0.0, 0.0, -1.0] }
+        );
         assert_eq!(
             none.limits(&EpisodeDefaults::default(), 2),
             EpisodeLimits { max_steps: DEFAULT_MAX_STEPS, wait_steps: 0, wait_action: vec![0.0, 0.0] }

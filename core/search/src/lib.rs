@@ -16,10 +16,12 @@ mod worlds;
 
 pub use components::{Policy, SearchError, Sim};
 pub use episode::{
-    record_episode, run_episode, DecisionTree, EpisodeLimits, ExecutionNoise, EpisodeOutcome, EpisodeParts, EpisodeSettings, Mode, ModelWorld, RecordSettings, Recording,
-    TimeProfile, TreeDumps,
-    DEFAULT_MAX_STEPS,
+    record_episode, run_episode, DecisionTree, EpisodeLimits, EpisodeOutcome, EpisodeParts, EpisodeSettings,
+    ExecutionNoise, Mode, ModelWorld, RecordSettings, Recording, TimeProfile, TreeDumps, DEFAULT_MAX_STEPS,
 };
 pub use library::{ChunkLibrary, Normalization};
-pub use search::{search, CarriedTree, Decision, DecisionBudget, DumpedNode, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchParts, SearchSettings, SearchStats, TreeDump, VerifySettings};
+pub use search::{
+    search, CarriedTree, Decision, DecisionBudget, DumpedNode, Prior, Proposal, ProposalSampling, RolloutPolicy,
+    SearchParts, SearchSettings, SearchStats, TreeDump, VerifySettings,
+};
 pub use worlds::{WorldJob, WorldResult, Worlds};

@@ -33,7 +33,10 @@ impl Normalization {
         };
         for (name, values) in names.iter().zip(columns) {
             if values.len() != action_dim {
-                return Err(format!("normalization `{name}` has {} values but actions have {action_dim} dimensions", values.len()));
+                return Err(format!(
+                    "normalization `{name}` has {} values but actions have {action_dim} dimensions",
+                    values.len()
+                ));
             }
             if let Some(bad) = values.iter().find(|v| !v.is_finite()) {
                 return Err(format!("normalization `{name}` holds a non-finite value ({bad})"));
@@ -220,8 +223,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("phi.npy");
         vlaps_npy::write(&path, &[2, 1, 2], &[0.0, 1.0, -1.0, 0.5], vlaps_npy::Dtype::F64).unwrap();
-        std::fs::write(dir.join("phi.norm.json"), r#"{"scheme": "z_score", "mean": [1, 0], "std": [2, 1]}"#)
-            .unwrap();
+        std::fs::write(dir.join("phi.norm.json"), r#"{"scheme": "z_score", "mean": [1, 0], "std": [2, 1]}"#).unwrap();
         let lib = ChunkLibrary::load(&path, None).unwrap();
         assert_eq!(lib.len(), 2);
         assert_eq!(lib.actions(1), &[-1.0, 0.5]);

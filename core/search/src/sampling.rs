@@ -122,10 +122,7 @@ mod tests {
         // beta = 0.9 * softmax + 0.1 / 3
         let beta = epsilon_softmax(&[0.0, 1.0, 2.0], 1.0, 0.1);
         let z = 1.0 + (-1f64).exp() + (-2f64).exp();
-        close(
-            &beta,
-            &[0.9 / z + 0.1 / 3.0, 0.9 * (-1f64).exp() / z + 0.1 / 3.0, 0.9 * (-2f64).exp() / z + 0.1 / 3.0],
-        );
+        close(&beta, &[0.9 / z + 0.1 / 3.0, 0.9 * (-1f64).exp() / z + 0.1 / 3.0, 0.9 * (-2f64).exp() / z + 0.1 / 3.0]);
         assert!((beta[0] - 0.632050).abs() < 1e-6);
         assert!((beta[2] - 0.114361).abs() < 1e-6);
         assert!((beta.iter().sum::<f64>() - 1.0).abs() < 1e-12);
@@ -194,9 +191,17 @@ mod tests {
         for i in 0..3 {
             for j in (0..3).filter(|&j| j != i) {
                 let by_hand = (eps / 3.0 + (1.0 - eps) * w(i) / z) * (eps / 2.0 + (1.0 - eps) * w(j) / (z - w(i)));
-                assert!((reference[i][j] - by_hand).abs() < 0.004, "P({i}, {j}) = {} by sampling, {by_hand} by hand", reference[i][j]);
+                assert!(
+                    (reference[i][j] - by_hand).abs() < 0.004,
+                    "P({i}, {j}) = {} by sampling, {by_hand} by hand",
+                    reference[i][j]
+                );
                 let successive = beta[i] * beta[j] / (1.0 - beta[i]);
-                assert!((mixture[i][j] - successive).abs() < 0.004, "mixture P({i}, {j}) = {}, {successive} by hand", mixture[i][j]);
+                assert!(
+                    (mixture[i][j] - successive).abs() < 0.004,
+                    "mixture P({i}, {j}) = {}, {successive} by hand",
+                    mixture[i][j]
+                );
             }
         }
         // The two differ where it matters: the second draw after the nearest chunk

@@ -440,9 +440,25 @@ struct Tree<'p, 'a, 'b> {
 }
 
 impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
-    fn new(parts: SearchParts<'a, 'b>, settings: &'p SearchSettings, rng: &'p mut Rng, deadline: Option<Instant>, steps_left: Option<u32>) -> Self {
+    fn new(
+        parts: SearchParts<'a, 'b>,
+        settings: &'p SearchSettings,
+        rng: &'p mut Rng,
+        deadline: Option<Instant>,
+        steps_left: Option<u32>,
+    ) -> Self {
         let verification = SearchStats::default();
-        Tree { parts, settings, rng, nodes: Vec::new(), solution: None, solution_node: None, deadline, steps_left, verification }
+        Tree {
+            parts,
+            settings,
+            rng,
+            nodes: Vec::new(),
+            solution: None,
+            solution_node: None,
+            deadline,
+            steps_left,
+            verification,
+        }
     }
 
     fn out_of_time(&self) -> bool {
@@ -493,7 +509,9 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
             (Proposal::Softmax, ProposalSampling::Reference) => {
                 sampling::sample_coin_then_softmax(&distances, s.alpha_beta, s.epsilon, from_library, self.rng)
             }
-            (Proposal::Uniform, _) => sampling::sample_without_replacement(&vec![0.0; library.len()], from_library, self.rng),
+            (Proposal::Uniform, _) => {
+                sampling::sample_without_replacement(&vec![0.0; library.len()], from_library, self.rng)
+            }
         };
 
         let mut chunks: Vec<Vec<f32>> = Vec::with_capacity(drawn.len() + 1);
@@ -564,7 +582,8 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
                 return Ok(Selected::BackedUp);
             }
             if node.expanded < node.candidates.len() {
-                let end = (node.expanded + self.settings.expansions_per_iteration.max(1) as usize).min(node.candidates.len());
+                let end =
+                    (node.expanded + self.settings.expansions_per_iteration.max(1) as usize).min(node.candidates.len());
                 let candidates = node.expansion_order[node.expanded..end].to_vec();
                 self.nodes[id].expanded = end;
                 return Ok(Selected::Expand { node: id, candidates });
@@ -587,7 +606,8 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
             })
             .collect();
         let parent_visits = node.visits + node.virtual_visits;
-        let chosen = self.parts.selection.select(&stats, parent_visits).map_err(|e| SearchError::Selection(format!("{e:#}")))?;
+        let chosen =
+            self.parts.selection.select(&stats, parent_visits).map_err(|e| SearchError::Selection(format!("{e:#}")))?;
         node.candidates
             .get(chosen)
             .and_then(|c| c.child)
@@ -644,7 +664,9 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
 
         if !self.solved() {
             // One batched VLA query for every new non-terminal child.
-            let mut vla_chunks = if observations.is_empty() { Vec::new() } else { self.vla_chunks(observations, instruction)? }.into_iter();
+            let mut vla_chunks =
+                if observations.is_empty() { Vec::new() } else { self.vla_chunks(observations, instruction)? }
+                    .into_iter();
             for child in children.iter_mut() {
                 if self.nodes[child.id].terminal {
                     continue;
@@ -701,7 +723,12 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
                 };
                 let n = (s.chunk_steps.min(s.max_rollout_steps - rollout.steps) as usize * a).min(chunk.len());
                 let observe_below = (s.rollout == RolloutPolicy::Vla).then(|| s.max_rollout_steps - rollout.steps);
-                let job = WorldJob { line: child.id, state: std::mem::take(&mut rollout.state), actions: chunk[..n].to_vec(), observe_below };
+                let job = WorldJob {
+                    line: child.id,
+                    state: std::mem::take(&mut rollout.state),
+                    actions: chunk[..n].to_vec(),
+                    observe_below,
+                };
                 jobs.push((child.slot, job));
                 played.push(chunk);
             }
@@ -718,7 +745,10 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
                 rollout.discount *= s.gamma.powi(outcome.steps_executed as i32);
                 rollout.steps += outcome.steps_executed;
                 rollout.state = result.state;
-                let ended = outcome.success || outcome.terminal || outcome.steps_executed == 0 || rollout.steps >= s.max_rollout_steps;
+                let ended = outcome.success
+                    || outcome.terminal
+                    || outcome.steps_executed == 0
+                    || rollout.steps >= s.max_rollout_steps;
                 if outcome.success {
                     let mut plan = self.plan_to(id);
                     plan.extend_from_slice(&rollout.executed);
@@ -734,8 +764,10 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
                 continue;
             }
             let sent = Instant::now();
-            self.parts.policy.batch_wait += waiting.iter().map(|(_, _, ready)| sent.duration_since(*ready)).sum::<Duration>();
-            let (slots, observations): (Vec<usize>, Vec<Observation>) = waiting.into_iter().map(|(i, o, _)| (i, o)).unzip();
+            self.parts.policy.batch_wait +=
+                waiting.iter().map(|(_, _, ready)| sent.duration_since(*ready)).sum::<Duration>();
+            let (slots, observations): (Vec<usize>, Vec<Observation>) =
+                waiting.into_iter().map(|(i, o, _)| (i, o)).unzip();
             for (i, chunk) in slots.into_iter().zip(self.vla_chunks(observations, instruction)?) {
                 children[i].rollout.as_mut().expect("playing rollouts exist").chunk = Some(chunk);
             }
@@ -783,7 +815,8 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
         }
         if let Some(verify) = self.settings.verify {
             let seeds: Vec<u64> = (0..verify.copies).map(|_| self.rng.next_u64()).collect();
-            let checks = self.parts.worlds.replay_perturbed(&self.nodes[0].state, &plan, &verify.perturbation, &seeds)?;
+            let checks =
+                self.parts.worlds.replay_perturbed(&self.nodes[0].state, &plan, &verify.perturbation, &seeds)?;
             self.verification.plans_verified += 1;
             self.verification.verify_steps += checks.iter().map(|c| c.steps_executed as u64).sum::<u64>();
             if (checks.iter().filter(|c| c.success).count() as u32) < verify.min_successes {
@@ -846,11 +879,8 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
     /// temperature; `None` when no child was visited.
     fn root_choice(&mut self) -> Option<usize> {
         let root = &self.nodes[0];
-        let visits: Vec<f64> = root
-            .candidates
-            .iter()
-            .map(|c| c.child.map_or(0.0, |child| self.nodes[child].visits as f64))
-            .collect();
+        let visits: Vec<f64> =
+            root.candidates.iter().map(|c| c.child.map_or(0.0, |child| self.nodes[child].visits as f64)).collect();
         if visits.iter().all(|v| *v == 0.0) {
             None
         } else if self.settings.temperature <= 0.0 {
@@ -925,8 +955,8 @@ mod tests {
     use super::*;
     use crate::library::Normalization;
     use crate::testing::{ConstantVla, LineWorld, Puct, L2};
-    use vlaps_plugin_api::WorldModel;
     use vlaps_plugin_api::ChunkShape;
+    use vlaps_plugin_api::WorldModel;
 
     const SHAPE: ChunkShape = ChunkShape { steps: 2, action_dim: 1 };
 
@@ -970,7 +1000,13 @@ mod tests {
         let mut worlds = Worlds::new(vec![&mut f.world], Vec::new()).unwrap();
         let mut policy = Policy::new(&mut f.vla, false).unwrap();
         let mut rng = Rng::new(9);
-        let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
+        let parts = SearchParts {
+            worlds: &mut worlds,
+            policy: &mut policy,
+            distance: &f.distance,
+            selection: &f.selection,
+            library: &f.library,
+        };
         let mut tree = Tree::new(parts, settings, &mut rng, None, None);
         tree.nodes.push(Node::new(0.0f64.to_le_bytes().to_vec(), 0, None));
         tree.set_candidates(0, vec![0.3, 0.3]).unwrap();
@@ -1069,7 +1105,8 @@ mod tests {
         s.temperature = 0.001; // (n)^(1/T) would overflow to inf for every candidate
         with_tree(&mut f, &s, 40, |tree| {
             let root = &tree.nodes[0];
-            let visits: Vec<u32> = root.candidates.iter().map(|c| c.child.map_or(0, |id| tree.nodes[id].visits)).collect();
+            let visits: Vec<u32> =
+                root.candidates.iter().map(|c| c.child.map_or(0, |id| tree.nodes[id].visits)).collect();
             let most = (0..visits.len()).max_by_key(|&i| (visits[i], std::cmp::Reverse(i))).unwrap();
             let expected = root.candidates[most].actions.clone();
             for _ in 0..20 {
@@ -1087,7 +1124,13 @@ mod tests {
     fn search_within(f: &mut Fixture, seed: u64, dump_tree: bool, budget: DecisionBudget) -> Decision {
         let mut worlds = Worlds::new(vec![&mut f.world], Vec::new()).unwrap();
         let mut policy = Policy::new(&mut f.vla, false).unwrap();
-        let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
+        let parts = SearchParts {
+            worlds: &mut worlds,
+            policy: &mut policy,
+            distance: &f.distance,
+            selection: &f.selection,
+            library: &f.library,
+        };
         search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(seed), budget, dump_tree).unwrap()
     }
 
@@ -1145,7 +1188,10 @@ mod tests {
             assert_eq!(decision.solved, solved);
             let tree = decision.tree.expect("asked for");
             assert_eq!(tree.nodes.len(), decision.stats.nodes);
-            assert_eq!((tree.nodes[0].parent, tree.nodes[0].depth, tree.root_vla_chunk.clone()), (None, 0, vec![0.3, 0.3]));
+            assert_eq!(
+                (tree.nodes[0].parent, tree.nodes[0].depth, tree.root_vla_chunk.clone()),
+                (None, 0, vec![0.3, 0.3])
+            );
             for node in &tree.nodes[1..] {
                 let parent = &tree.nodes[node.parent.unwrap()];
                 assert_eq!(node.depth, parent.depth + 1);
@@ -1226,11 +1272,27 @@ mod tests {
         let run = |copies: usize| {
             let mut f = fixture(Some(4.0));
             let mut forks: Vec<LineWorld> = (0..copies).map(|_| f.world.clone()).collect();
-            let mut worlds = Worlds::new(forks.iter_mut().map(|w| w as &mut dyn WorldModel).collect(), Vec::new()).unwrap();
+            let mut worlds =
+                Worlds::new(forks.iter_mut().map(|w| w as &mut dyn WorldModel).collect(), Vec::new()).unwrap();
             let mut policy = Policy::new(&mut f.vla, false).unwrap();
-            let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &f.distance, selection: &f.selection, library: &f.library };
+            let parts = SearchParts {
+                worlds: &mut worlds,
+                policy: &mut policy,
+                distance: &f.distance,
+                selection: &f.selection,
+                library: &f.library,
+            };
             let s = SearchSettings { parallel_leaves: 3, max_rollout_steps: 6, max_depth: 8, ..settings() };
-            let d = search(parts, &s, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(5), DecisionBudget::default(), false).unwrap();
+            let d = search(
+                parts,
+                &s,
+                0.0f64.to_le_bytes().to_vec(),
+                None,
+                &mut Rng::new(5),
+                DecisionBudget::default(),
+                false,
+            )
+            .unwrap();
             (d.actions, d.solved, d.stats.nodes, d.stats.sim_steps, d.stats.vla_calls, d.stats.iterations)
         };
         let one = run(1);

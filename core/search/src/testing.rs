@@ -24,7 +24,8 @@ impl LineWorld {
 
 impl WorldModel for LineWorld {
     fn info(&self) -> Result<WorldInfo> {
-        let task = TaskInfo { name: "line".into(), instruction: "go right".into(), num_init_states: 1, ..Default::default() };
+        let task =
+            TaskInfo { name: "line".into(), instruction: "go right".into(), num_init_states: 1, ..Default::default() };
         Ok(WorldInfo { action_dim: self.action_dim, tasks: vec![task], cameras: Vec::new() })
     }
     fn reset(&mut self, _task: u32, _init_state: u32) -> Result<()> {
@@ -69,7 +70,13 @@ pub struct ConstantVla {
 
 impl Vla for ConstantVla {
     fn spec(&self) -> Result<VlaSpec> {
-        Ok(VlaSpec { chunk_len: self.shape.steps, action_dim: self.shape.action_dim, images: Vec::new(), deterministic: true, digest: String::new() })
+        Ok(VlaSpec {
+            chunk_len: self.shape.steps,
+            action_dim: self.shape.action_dim,
+            images: Vec::new(),
+            deterministic: true,
+            digest: String::new(),
+        })
     }
     fn predict(&mut self, observations: &[Observation], _: &str, _: u64) -> Result<Vec<f32>> {
         Ok(self.chunk.iter().copied().cycle().take(self.chunk.len() * observations.len()).collect())

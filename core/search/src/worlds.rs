@@ -101,14 +101,23 @@ impl<'a> Worlds<'a> {
     /// Replays `actions` from `state` on one fresh fork per seed, each
     /// perturbed with its seed, the forks spread over the copies' threads;
     /// the outcomes in seed order. Forks, so the copies' physics stay unperturbed.
-    pub fn replay_perturbed(&mut self, state: &[u8], actions: &[f32], perturbation: &Perturbation, seeds: &[u64]) -> Result<Vec<StepOutcome>, SearchError> {
+    pub fn replay_perturbed(
+        &mut self,
+        state: &[u8],
+        actions: &[f32],
+        perturbation: &Perturbation,
+        seeds: &[u64],
+    ) -> Result<Vec<StepOutcome>, SearchError> {
         let start = Instant::now();
         let mut forks = Vec::with_capacity(seeds.len());
         for i in 0..seeds.len() {
             forks.push(self.sims[i % self.sims.len()].fork()?);
         }
         let check = |fork: &mut Box<dyn WorldModel>, seed: u64| -> Result<StepOutcome, SearchError> {
-            fork.restore_state(state).and_then(|()| fork.perturb(perturbation, seed)).and_then(|()| fork.step(actions)).map_err(world_error)
+            fork.restore_state(state)
+                .and_then(|()| fork.perturb(perturbation, seed))
+                .and_then(|()| fork.step(actions))
+                .map_err(world_error)
         };
         let copies = self.sims.len().min(seeds.len()).max(1);
         let mut outcomes: Vec<(usize, Result<StepOutcome, SearchError>)> = Vec::with_capacity(seeds.len());
@@ -119,7 +128,11 @@ impl<'a> Worlds<'a> {
             }
             let handles: Vec<_> = queues
                 .into_iter()
-                .map(|queue| scope.spawn(move || queue.into_iter().map(|(i, fork)| (i, check(fork, seeds[i]))).collect::<Vec<_>>()))
+                .map(|queue| {
+                    scope.spawn(move || {
+                        queue.into_iter().map(|(i, fork)| (i, check(fork, seeds[i]))).collect::<Vec<_>>()
+                    })
+                })
                 .collect();
             for handle in handles {
                 outcomes.extend(handle.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)));
@@ -193,7 +206,12 @@ fn run_queue(
     results
 }
 
-fn run_job(sim: &mut Sim<'_>, holding: &mut Option<usize>, job: WorldJob, images: &[String]) -> Result<WorldResult, SearchError> {
+fn run_job(
+    sim: &mut Sim<'_>,
+    holding: &mut Option<usize>,
+    job: WorldJob,
+    images: &[String],
+) -> Result<WorldResult, SearchError> {
     if *holding != Some(job.line) {
         sim.restore(&job.state)?;
     }

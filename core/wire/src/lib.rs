@@ -135,7 +135,9 @@ pub fn read_frame(input: &mut impl Read) -> std::io::Result<Option<Vec<u8>>> {
     }
     let len = u32::from_le_bytes(len) as usize;
     if len > MAX_FRAME_BYTES {
-        return Err(std::io::Error::other(format!("a frame announces {len} bytes, more than the {MAX_FRAME_BYTES} allowed")));
+        return Err(std::io::Error::other(format!(
+            "a frame announces {len} bytes, more than the {MAX_FRAME_BYTES} allowed"
+        )));
     }
     let mut frame = vec![0; len];
     input.read_exact(&mut frame)?;
@@ -174,7 +176,10 @@ pub struct Decoded {
 /// The numpy array packed in `value`.
 pub fn decode_array(value: &Value) -> Result<Decoded, String> {
     if entry(value, "__ndarray__").and_then(Value::as_bool) != Some(true) {
-        return Err(format!("expected a numpy array ({{__ndarray__: true, data, dtype, shape}}), found {}", summarize(value)));
+        return Err(format!(
+            "expected a numpy array ({{__ndarray__: true, data, dtype, shape}}), found {}",
+            summarize(value)
+        ));
     }
     let dtype = entry(value, "dtype").and_then(Value::as_str).ok_or("the array has no str `dtype`")?;
     let data = match entry(value, "data") {
@@ -200,7 +205,11 @@ pub fn decode_array(value: &Value) -> Result<Decoded, String> {
     };
     let count: usize = shape.iter().product();
     if data.len() != count * size {
-        return Err(format!("the array of shape {shape:?} and dtype {dtype} holds {} bytes, expected {}", data.len(), count * size));
+        return Err(format!(
+            "the array of shape {shape:?} and dtype {dtype} holds {} bytes, expected {}",
+            data.len(),
+            count * size
+        ));
     }
     Ok(Decoded { shape, values: data.chunks_exact(size).map(read).collect() })
 }
@@ -258,7 +267,10 @@ mod tests {
     #[test]
     fn arrays_round_trip_and_bad_ones_are_named() {
         let array = Array::floats(Dtype::F64, vec![2, 3], &[1.0, 2.0, 3.0, 4.0, 5.0, 6.5]);
-        let decoded = decode_array(&decode(&encode_request(&[("x".into(), Field::Array(array))])).unwrap().as_map().unwrap()[0].1).unwrap();
+        let decoded = decode_array(
+            &decode(&encode_request(&[("x".into(), Field::Array(array))])).unwrap().as_map().unwrap()[0].1,
+        )
+        .unwrap();
         assert_eq!(decoded, Decoded { shape: vec![2, 3], values: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.5] });
         let mut short = Array::floats(Dtype::F32, vec![3], &[1.0, 2.0, 3.0]).to_value();
         if let Value::Map(entries) = &mut short {
@@ -270,7 +282,10 @@ mod tests {
 
     #[test]
     fn frames_round_trip_on_a_pipe_and_a_cut_one_is_an_error() {
-        let frame = encode_request(&[("state".into(), Field::Map(vec![("qpos".into(), Field::Array(Array::floats(Dtype::F64, vec![1], &[0.5])))]))]);
+        let frame = encode_request(&[(
+            "state".into(),
+            Field::Map(vec![("qpos".into(), Field::Array(Array::floats(Dtype::F64, vec![1], &[0.5])))]),
+        )]);
         let mut pipe = Vec::new();
         write_frame(&mut pipe, &frame).unwrap();
         write_frame(&mut pipe, b"").unwrap();

@@ -26,7 +26,9 @@ impl ChunkDistance for Manhattan {
             ensure!(w.len() == a, "weights has {} values but actions have {a}", w.len());
         }
         let weight = |i: usize| self.weights.as_ref().map_or(1.0, |w| w[i % a]);
-        let l1 = |chunk: &[f32]| query.iter().zip(chunk).enumerate().map(|(i, (x, y))| weight(i) * (x - y).abs() as f64).sum();
+        let l1 = |chunk: &[f32]| {
+            query.iter().zip(chunk).enumerate().map(|(i, (x, y))| weight(i) * (x - y).abs() as f64).sum()
+        };
         Ok(chunks.chunks_exact(shape.len()).map(l1).collect())
     }
 }

@@ -107,7 +107,8 @@ impl Child {
                 ));
             }
         };
-        let answer = wire::decode(&frame).map_err(|e| format!("LIBERO's env answered `{method}` with a frame that is {e}"))?;
+        let answer =
+            wire::decode(&frame).map_err(|e| format!("LIBERO's env answered `{method}` with a frame that is {e}"))?;
         if let Some(ok) = wire::entry(&answer, "ok") {
             return Ok(ok.clone());
         }
@@ -126,7 +127,10 @@ impl Child {
             Ok(status) => status.to_string(),
             Err(e) => format!("unknown status ({e})"),
         };
-        format!("LIBERO's env (child process {pid}) {what} during `{method}`: it ended with {status}; {}", self.stderr_tail())
+        format!(
+            "LIBERO's env (child process {pid}) {what} during `{method}`: it ended with {status}; {}",
+            self.stderr_tail()
+        )
     }
 }
 

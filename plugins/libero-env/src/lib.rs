@@ -16,8 +16,8 @@ use std::time::Duration;
 
 use serde::Deserialize;
 use vlaps_plugin_api::{
-    anyhow, bail, check_actions, export_plugin, parse_plugin_config, CameraInfo, EpisodeDefaults, Image, NamedVector, Observation,
-    PluginContext, PortableState, StateField, StepOutcome, TaskInfo, WorldInfo, WorldModel,
+    anyhow, bail, check_actions, export_plugin, parse_plugin_config, CameraInfo, EpisodeDefaults, Image, NamedVector,
+    Observation, PluginContext, PortableState, StateField, StepOutcome, TaskInfo, WorldInfo, WorldModel,
 };
 use vlaps_wire::{self as wire, Array, Dtype, Field, Value};
 
@@ -96,15 +96,25 @@ fn locate(base_dir: &Path, given: &Option<PathBuf>, default: &str, what: &str) -
         .chain(std::iter::once(repo.as_path()))
         .map(|d| d.join(default))
         .find(|p| p.exists())
-        .ok_or_else(|| format!("no {default} above {} (set `{what}`); tools/libero/setup makes the LIBERO venv", base_dir.display()))
+        .ok_or_else(|| {
+            format!(
+                "no {default} above {} (set `{what}`); tools/libero/setup makes the LIBERO venv",
+                base_dir.display()
+            )
+        })
 }
 
 fn text(value: &Value, key: &str) -> Result<String, String> {
-    wire::entry(value, key).and_then(Value::as_str).map(str::to_string).ok_or_else(|| format!("no str \"{key}\" in {}", wire::summarize(value)))
+    wire::entry(value, key)
+        .and_then(Value::as_str)
+        .map(str::to_string)
+        .ok_or_else(|| format!("no str \"{key}\" in {}", wire::summarize(value)))
 }
 
 fn number(value: &Value, key: &str) -> Result<u64, String> {
-    wire::entry(value, key).and_then(Value::as_u64).ok_or_else(|| format!("no integer \"{key}\" in {}", wire::summarize(value)))
+    wire::entry(value, key)
+        .and_then(Value::as_u64)
+        .ok_or_else(|| format!("no integer \"{key}\" in {}", wire::summarize(value)))
 }
 
 fn array(value: &Value, key: &str) -> Result<wire::Decoded, String> {
@@ -114,11 +124,15 @@ fn array(value: &Value, key: &str) -> Result<wire::Decoded, String> {
 
 /// The arrays of a map (name -> array), in the child's order.
 fn arrays(value: &Value) -> Result<Vec<(String, wire::Decoded)>, String> {
-    let entries = value.as_map().ok_or_else(|| format!("expected a map of arrays, found {}", wire::summarize(value)))?;
+    let entries =
+        value.as_map().ok_or_else(|| format!("expected a map of arrays, found {}", wire::summarize(value)))?;
     entries
         .iter()
         .map(|(k, v)| {
-            let name = k.as_str().map(str::to_string).unwrap_or_else(|| String::from_utf8_lossy(k.as_slice().unwrap_or_default()).into_owned());
+            let name = k
+                .as_str()
+                .map(str::to_string)
+                .unwrap_or_else(|| String::from_utf8_lossy(k.as_slice().unwrap_or_default()).into_owned());
             wire::decode_array(v).map(|a| (name.clone(), a)).map_err(|e| format!("\"{name}\": {e}"))
         })
         .collect()
@@ -131,7 +145,13 @@ fn portable(value: &Value) -> Result<PortableState, String> {
 }
 
 fn state_fields(state: &PortableState) -> Field {
-    Field::Map(state.fields.iter().map(|f| (f.name.clone(), Field::Array(Array::floats(Dtype::F64, vec![f.values.len()], &f.values)))).collect())
+    Field::Map(
+        state
+            .fields
+            .iter()
+            .map(|f| (f.name.clone(), Field::Array(Array::floats(Dtype::F64, vec![f.values.len()], &f.values))))
+            .collect(),
+    )
 }
 
 fn parse_info(hello: &Value) -> Result<WorldInfo, String> {
@@ -152,10 +172,17 @@ fn parse_info(hello: &Value) -> Result<WorldInfo, String> {
             })
         })
         .collect::<Result<Vec<_>, String>>()?;
-    let cameras = wire::entry(hello, "cameras").and_then(Value::as_array).ok_or("the hello answer has no camera list")?;
+    let cameras =
+        wire::entry(hello, "cameras").and_then(Value::as_array).ok_or("the hello answer has no camera list")?;
     let cameras = cameras
         .iter()
-        .map(|c| Ok(CameraInfo { name: text(c, "name")?, height: number(c, "height")? as u32, width: number(c, "width")? as u32 }))
+        .map(|c| {
+            Ok(CameraInfo {
+                name: text(c, "name")?,
+                height: number(c, "height")? as u32,
+                width: number(c, "width")? as u32,
+            })
+        })
         .collect::<Result<Vec<_>, String>>()?;
     Ok(WorldInfo { action_dim: number(hello, "action_dim")? as u32, tasks, cameras })
 }
@@ -289,12 +316,19 @@ impl WorldModel for LiberoEnv {
 
     fn observe(&mut self, images: &[String]) -> vlaps_plugin_api::Result<Observation> {
         let answer = self.call("observe", vec![("images".into(), Field::Texts(images.to_vec()))])?;
-        let part = |key: &str| wire::entry(&answer, key).ok_or_else(|| anyhow!("observe: no \"{key}\" in {}", wire::summarize(&answer)));
+        let part = |key: &str| {
+            wire::entry(&answer, key).ok_or_else(|| anyhow!("observe: no \"{key}\" in {}", wire::summarize(&answer)))
+        };
         let vectors = arrays(part("vectors")?).map_err(|e| anyhow!("observe: {e}"))?;
-        let vectors = vectors.into_iter().map(|(name, a)| NamedVector { name, values: a.values.into_iter().map(|x| x as f32).collect() }).collect();
+        let vectors = vectors
+            .into_iter()
+            .map(|(name, a)| NamedVector { name, values: a.values.into_iter().map(|x| x as f32).collect() })
+            .collect();
         let mut rendered = Vec::new();
         for (name, a) in arrays(part("images")?).map_err(|e| anyhow!("observe: {e}"))? {
-            let [height, width, 3] = a.shape[..] else { bail!("observe: image '{name}' has shape {:?}, expected (H, W, 3)", a.shape) };
+            let [height, width, 3] = a.shape[..] else {
+                bail!("observe: image '{name}' has shape {:?}, expected (H, W, 3)", a.shape)
+            };
             let pixels = a.values.into_iter().map(|x| x as u8).collect();
             rendered.push(Image { name, height: height as u32, width: width as u32, pixels });
         }

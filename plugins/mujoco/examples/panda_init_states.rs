@@ -26,12 +26,21 @@ fn main() {
         data.reset_keyframe(home).unwrap();
         // Within 15 degrees of the gripper's yaw, so a top-down grasp closes on two faces.
         let yaw = std::f64::consts::FRAC_PI_6 * (rng.next_f64() - 0.5);
-        data.qpos_mut()[cube..cube + 7].copy_from_slice(&[c[0], c[1], 0.82, (yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()]);
+        data.qpos_mut()[cube..cube + 7].copy_from_slice(&[
+            c[0],
+            c[1],
+            0.82,
+            (yaw / 2.0).cos(),
+            0.0,
+            0.0,
+            (yaw / 2.0).sin(),
+        ]);
         data.qpos_mut()[plate..plate + 7].copy_from_slice(&[p[0], p[1], 0.805, 1.0, 0.0, 0.0, 0.0]);
         rows.push(0.0);
         rows.extend_from_slice(data.qpos());
         rows.extend(std::iter::repeat_n(0.0, nv));
     }
-    vlaps_npy::write(std::path::Path::new(&out), &[count, 1 + nq + nv], &rows, vlaps_npy::Dtype::F64).unwrap_or_else(|e| panic!("{e}"));
+    vlaps_npy::write(std::path::Path::new(&out), &[count, 1 + nq + nv], &rows, vlaps_npy::Dtype::F64)
+        .unwrap_or_else(|e| panic!("{e}"));
     println!("wrote {count} initial states of {} values to {out}", 1 + nq + nv);
 }

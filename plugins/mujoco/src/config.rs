@@ -99,12 +99,7 @@ pub enum PredicateConfig {
     /// `object` rests on `target`, a body or a region site. For a site: `size`
     /// replaces the site's half-extents, and the object must touch `support`
     /// (LIBERO: the fixture the region belongs to) if given.
-    On {
-        object: String,
-        target: String,
-        size: Option<[f64; 3]>,
-        support: Option<String>,
-    },
+    On { object: String, target: String, size: Option<[f64; 3]>, support: Option<String> },
     /// `object` is inside the region site `region` (`size`: as for `On`).
     In { object: String, region: String, size: Option<[f64; 3]> },
     /// Any of `joints` is past the threshold (`above` or `below`).

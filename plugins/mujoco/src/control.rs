@@ -13,7 +13,7 @@
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
-use mujoco_rs::mujoco_c::{mj_jacSite, mjData, mjModel};
+use mujoco_rs::mujoco_c::{mjData, mjModel, mj_jacSite};
 use mujoco_rs::prelude::*;
 
 use vlaps_plugin_api::PortableState;
@@ -41,8 +41,7 @@ impl Arm {
             arm.dofs.push(model.jnt_dofadr()[joint] as usize);
             let actuator = (0..model.ffi().nu as usize)
                 .find(|&a| {
-                    model.actuator_trnid()[a][0] == joint as i32
-                        && model.actuator_trntype()[a] == MjtTrn::mjTRN_JOINT
+                    model.actuator_trnid()[a][0] == joint as i32 && model.actuator_trntype()[a] == MjtTrn::mjTRN_JOINT
                 })
                 .ok_or_else(|| format!("no actuator drives arm joint '{name}'"))?;
             arm.actuators.push(actuator);
@@ -98,7 +97,13 @@ impl Gripper {
     }
 
     fn apply(&mut self, command: f64, ctrl: &mut [f64]) {
-        let sign = if command > 0.0 { 1.0 } else if command < 0.0 { -1.0 } else { 0.0 };
+        let sign = if command > 0.0 {
+            1.0
+        } else if command < 0.0 {
+            -1.0
+        } else {
+            0.0
+        };
         for (i, &a) in self.actuators.iter().enumerate() {
             self.current[i] = (self.current[i] + self.close_signs[i] * self.speed * sign).clamp(-1.0, 1.0);
             let [low, high] = self.ranges[i];
@@ -229,23 +234,27 @@ impl Controller {
             } => {
                 let arm = Arm::find(model, arm_joints)?;
                 if rest_qpos.len() != arm.len() {
-                    return Err(format!("controller.rest_qpos has {} values for {} arm joints", rest_qpos.len(), arm.len()));
+                    return Err(format!(
+                        "controller.rest_qpos has {} values for {} arm joints",
+                        rest_qpos.len(),
+                        arm.len()
+                    ));
                 }
                 let n = arm.len();
                 let mut osc = Osc {
-                        site: find(model, MjtObjBase::mjOBJ_SITE, site, "site")?,
-                        kp: *kp,
-                        kd: 2.0 * kp.sqrt() * damping_ratio,
-                        output_max: *output_max,
-                        nullspace_kp: *nullspace_kp,
-                        nullspace_kd: 2.0 * nullspace_kp.sqrt(),
-                        rest_qpos: rest_qpos.clone(),
-                        goal_pos: [0.0; 3],
-                        goal_ori: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                        rest: None,
-                        stale: false,
-                        ws: OscWorkspace::new(n, nv),
-                        arm,
+                    site: find(model, MjtObjBase::mjOBJ_SITE, site, "site")?,
+                    kp: *kp,
+                    kd: 2.0 * kp.sqrt() * damping_ratio,
+                    output_max: *output_max,
+                    nullspace_kp: *nullspace_kp,
+                    nullspace_kd: 2.0 * nullspace_kp.sqrt(),
+                    rest_qpos: rest_qpos.clone(),
+                    goal_pos: [0.0; 3],
+                    goal_ori: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                    rest: None,
+                    stale: false,
+                    ws: OscWorkspace::new(n, nv),
+                    arm,
                 };
                 if *robosuite_reset_cache {
                     // robosuite builds the controller on a fresh model with the arm at its rest pose.
@@ -453,7 +462,8 @@ fn rotation_from_axis_angle(v: [f64; 3]) -> [f64; 9] {
     }
     let s = (angle / 2.0).sin();
     // (w, x, y, z) in float32, as quat2mat casts it.
-    let mut q = [(angle / 2.0).cos() as f32, (v[0] / angle * s) as f32, (v[1] / angle * s) as f32, (v[2] / angle * s) as f32];
+    let mut q =
+        [(angle / 2.0).cos() as f32, (v[0] / angle * s) as f32, (v[1] / angle * s) as f32, (v[2] / angle * s) as f32];
     let n: f32 = q.iter().map(|x| x * x).sum();
     if (n as f64) < f64::EPSILON * 4.0 {
         return [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
@@ -599,7 +609,10 @@ impl Osc {
         let posture = &mut ws.posture;
         for r in 0..n {
             posture[r] = (0..n)
-                .map(|c| arm.mass[(r, c)] * (self.nullspace_kp * (self.rest_qpos[c] - arm.q[c]) - self.nullspace_kd * arm.qd[c]))
+                .map(|c| {
+                    arm.mass[(r, c)]
+                        * (self.nullspace_kp * (self.rest_qpos[c] - arm.q[c]) - self.nullspace_kd * arm.qd[c])
+                })
                 .sum();
         }
         for r in 0..n {

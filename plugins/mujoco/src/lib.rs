@@ -23,8 +23,8 @@ use std::sync::{Arc, OnceLock};
 use mujoco_rs::mujoco_c::mju_mat2Quat;
 use mujoco_rs::prelude::*;
 use vlaps_plugin_api::{
-    anyhow, check_actions, export_plugin, parse_plugin_config, CameraInfo, EpisodeDefaults, Image, NamedVector, Observation, Perturbation,
-    PluginContext, PortableState, StepOutcome, TaskInfo, WorldInfo, WorldModel,
+    anyhow, check_actions, export_plugin, parse_plugin_config, CameraInfo, EpisodeDefaults, Image, NamedVector,
+    Observation, Perturbation, PluginContext, PortableState, StepOutcome, TaskInfo, WorldInfo, WorldModel,
 };
 
 pub use config::Config;
@@ -55,7 +55,8 @@ impl Shared {
     fn scene(&self, task: usize) -> Result<Arc<Scene>, String> {
         self.scenes[task]
             .get_or_init(|| {
-                Scene::load(&self.config, &self.config.tasks[task], &self.base_dir, self.init_states[task].clone()).map(Arc::new)
+                Scene::load(&self.config, &self.config.tasks[task], &self.base_dir, self.init_states[task].clone())
+                    .map(Arc::new)
             })
             .clone()
     }
@@ -112,7 +113,8 @@ impl Active {
             vectors.push(vector("robot0_joint_pos", arm.iter().map(|&i| data.qpos()[i]).collect()));
         }
         if let Some(gripper) = &self.controller.gripper {
-            vectors.push(vector("robot0_gripper_qpos", gripper.joints(model).iter().map(|&i| data.qpos()[i]).collect()));
+            vectors
+                .push(vector("robot0_gripper_qpos", gripper.joints(model).iter().map(|&i| data.qpos()[i]).collect()));
         }
         for (name, body) in &self.scene.libero.objects {
             vectors.push(vector(&format!("{name}_pos"), data.xpos()[*body].to_vec()));
@@ -193,7 +195,12 @@ impl MujocoWorld {
             let timestep = scene.model.opt().timestep;
             // robosuite samples at the control frequency.
             let control_hz = (1.0 / (scene.substeps as f64 * timestep)).round();
-            Sample { clock: Clock::new(1.0 / control_hz, timestep), vectors: Vec::new(), qpos: Vec::new(), scratch: None }
+            Sample {
+                clock: Clock::new(1.0 / control_hz, timestep),
+                vectors: Vec::new(),
+                qpos: Vec::new(),
+                scratch: None,
+            }
         });
         let mut active = Active { task, scene, data, controller, derived_current: false, action: Vec::new(), sample };
         active.data.forward();
@@ -374,7 +381,10 @@ impl MujocoWorld {
             };
             let camera = a.scene.cameras.iter().find(|c| c.name == base).ok_or_else(|| {
                 let known: Vec<&str> = a.scene.cameras.iter().map(|c| c.name.as_str()).collect();
-                format!("camera '{name}' is not in observation.cameras (configured: {})", if known.is_empty() { "none".into() } else { known.join(", ") })
+                format!(
+                    "camera '{name}' is not in observation.cameras (configured: {})",
+                    if known.is_empty() { "none".into() } else { known.join(", ") }
+                )
             })?;
             let pixels = match &mut a.sample {
                 Some(sample) => {
@@ -427,7 +437,10 @@ impl MujocoWorld {
         let expected = a.scene.model.state_size(STATE_SPEC) + a.controller.state_len() + a.sample_len();
         let values: Vec<f64> = bytes[12..].chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap())).collect();
         if physics_len != a.scene.model.state_size(STATE_SPEC) || values.len() != expected {
-            return Err(format!("a saved state of {} values does not fit this scene ({expected} expected)", values.len()));
+            return Err(format!(
+                "a saved state of {} values does not fit this scene ({expected} expected)",
+                values.len()
+            ));
         }
         a.data.set_state(&values[..physics_len], STATE_SPEC).map_err(|e| format!("restoring the MuJoCo state: {e}"))?;
         let controller_len = a.controller.state_len();
@@ -452,7 +465,13 @@ fn task_digest(task: &config::TaskConfig, base_dir: &std::path::Path) -> Result<
         let path = base_dir.join(path);
         feed(&std::fs::read(&path).map_err(|e| format!("task '{}': {}: {e}", task.name, path.display()))?);
     }
-    feed(format!("{:?}{:?}{:?}{:?}{:?}{:?}", task.instruction, task.goal, task.keyframe, task.max_steps, task.wait_steps, task.wait_action).as_bytes());
+    feed(
+        format!(
+            "{:?}{:?}{:?}{:?}{:?}{:?}",
+            task.instruction, task.goal, task.keyframe, task.max_steps, task.wait_steps, task.wait_action
+        )
+        .as_bytes(),
+    );
     Ok(format!("fnv1a64:{hash:016x}"))
 }
 
@@ -498,7 +517,11 @@ impl WorldModel for MujocoWorld {
                 name: t.name.clone(),
                 instruction: t.instruction.clone(),
                 num_init_states: s.len() as u32,
-                defaults: EpisodeDefaults { max_steps: t.max_steps, wait_steps: t.wait_steps, wait_action: t.wait_action.clone() },
+                defaults: EpisodeDefaults {
+                    max_steps: t.max_steps,
+                    wait_steps: t.wait_steps,
+                    wait_action: t.wait_action.clone(),
+                },
                 digest: digest.clone(),
             })
             .collect();
@@ -509,7 +532,11 @@ impl WorldModel for MujocoWorld {
             .iter()
             .flat_map(|c| {
                 let libero = self.active.sample.is_some().then(|| format!("{}{LIBERO_IMAGE_SUFFIX}", c.name));
-                std::iter::once(c.name.clone()).chain(libero).map(|name| CameraInfo { name, height: c.height, width: c.width })
+                std::iter::once(c.name.clone()).chain(libero).map(|name| CameraInfo {
+                    name,
+                    height: c.height,
+                    width: c.width,
+                })
             })
             .collect();
         Ok(WorldInfo { action_dim, tasks, cameras })

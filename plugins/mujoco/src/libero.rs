@@ -34,23 +34,25 @@ fn locate(config: &Config, base_dir: &Path) -> Result<PathBuf, String> {
     if let Some((source, dir)) = named {
         return match dir.join("world.toml").is_file() {
             true => Ok(dir),
-            false => Err(format!("{source} = {}: no exported LIBERO bundles there (world.toml missing); {export_hint}", dir.display())),
+            false => Err(format!(
+                "{source} = {}: no exported LIBERO bundles there (world.toml missing); {export_hint}",
+                dir.display()
+            )),
         };
     }
-    base_dir
-        .ancestors()
-        .map(|d| d.join(".deps/libero"))
-        .find(|d| d.join("world.toml").is_file())
-        .ok_or_else(|| {
-            format!("no LIBERO bundles in .deps/libero above {} (nor libero_dir, nor ${DIR_VARIABLE}); {export_hint}", base_dir.display())
-        })
+    base_dir.ancestors().map(|d| d.join(".deps/libero")).find(|d| d.join("world.toml").is_file()).ok_or_else(|| {
+        format!(
+            "no LIBERO bundles in .deps/libero above {} (nor libero_dir, nor ${DIR_VARIABLE}); {export_hint}",
+            base_dir.display()
+        )
+    })
 }
 
 /// The exported task folders a pattern names, in index order.
 fn task_dirs(root: &Path, pattern: &str) -> Result<Vec<PathBuf>, String> {
-    let (suite, index) = pattern
-        .split_once('/')
-        .ok_or_else(|| format!("libero = \"{pattern}\": expected \"suite/index\" or \"suite/*\", e.g. \"libero_object/0\""))?;
+    let (suite, index) = pattern.split_once('/').ok_or_else(|| {
+        format!("libero = \"{pattern}\": expected \"suite/index\" or \"suite/*\", e.g. \"libero_object/0\"")
+    })?;
     let suite_dir = root.join(suite);
     let mut exported: Vec<(u32, PathBuf)> = std::fs::read_dir(&suite_dir)
         .map_err(|_| {
@@ -61,7 +63,11 @@ fn task_dirs(root: &Path, pattern: &str) -> Result<Vec<PathBuf>, String> {
                 .filter(|e| e.path().is_dir() && e.file_name() != "assets")
                 .map(|e| e.file_name().to_string_lossy().into_owned())
                 .collect();
-            format!("libero = \"{pattern}\": suite '{suite}' is not exported in {} (exported: {})", root.display(), suites.join(", "))
+            format!(
+                "libero = \"{pattern}\": suite '{suite}' is not exported in {} (exported: {})",
+                root.display(),
+                suites.join(", ")
+            )
         })?
         .flatten()
         .filter_map(|e| Some((e.file_name().to_str()?.parse().ok()?, e.path())))
@@ -71,10 +77,13 @@ fn task_dirs(root: &Path, pattern: &str) -> Result<Vec<PathBuf>, String> {
     if index == "*" {
         return Ok(exported.into_iter().map(|(_, p)| p).collect());
     }
-    let wanted: u32 = index.parse().map_err(|_| format!("libero = \"{pattern}\": '{index}' is neither a task index nor *"))?;
+    let wanted: u32 =
+        index.parse().map_err(|_| format!("libero = \"{pattern}\": '{index}' is neither a task index nor *"))?;
     match exported.into_iter().find(|(i, _)| *i == wanted) {
         Some((_, path)) => Ok(vec![path]),
-        None => Err(format!("libero = \"{pattern}\": task {wanted} of {suite} is not exported in {}", suite_dir.display())),
+        None => {
+            Err(format!("libero = \"{pattern}\": task {wanted} of {suite} is not exported in {}", suite_dir.display()))
+        }
     }
 }
 

@@ -3,8 +3,8 @@
 
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::evd::{
-    pseudoinverse_from_self_adjoint_evd_scratch, pseudoinverse_from_self_adjoint_evd_with_tolerance,
-    self_adjoint_evd, self_adjoint_evd_scratch, ComputeEigenvectors,
+    pseudoinverse_from_self_adjoint_evd_scratch, pseudoinverse_from_self_adjoint_evd_with_tolerance, self_adjoint_evd,
+    self_adjoint_evd_scratch, ComputeEigenvectors,
 };
 use faer::{Col, Mat, MatMut, MatRef, Par};
 

@@ -53,15 +53,17 @@ impl Placement {
     /// From the first predicate that places an object; an error for goals
     /// without one (a drawer to open, a stove to turn on).
     pub fn new(model: &std::sync::Arc<MjModel>, goal: &Goal) -> Result<Self, String> {
-        let (object, target) = goal
-            .placement()
-            .ok_or("observation.goal needs a goal that puts an object on or in something (an `on` or `in` predicate)")?;
+        let (object, target) = goal.placement().ok_or(
+            "observation.goal needs a goal that puts an object on or in something (an `on` or `in` predicate)",
+        )?;
         let mut data = MjData::new(model.clone());
         data.forward();
         let object_box = body_box(model, &data, object)?;
         let (target, target_box, inside) = match target {
             PlacementTarget::Body(b) => (Frame::Body(b), body_box(model, &data, b)?, false),
-            PlacementTarget::Region { site, size, inside } => (Frame::Site(site), [0.0, 0.0, 0.0, size[0], size[1], size[2]], inside),
+            PlacementTarget::Region { site, size, inside } => {
+                (Frame::Site(site), [0.0, 0.0, 0.0, size[0], size[1], size[2]], inside)
+            }
         };
         let surroundings = surroundings(model, object);
         Ok(Placement { object, object_box, target, target_box, inside, surroundings })
@@ -123,9 +125,19 @@ impl Placement {
             let mut normal = [0.0; 3];
             let hit = match model.geom_type()[g] {
                 // SAFETY: the ids and arrays are the model's and data's own, of the sizes MuJoCo reads.
-                MjtGeomBase::mjGEOM_MESH => unsafe { mj_rayMesh(model.ffi(), data.ffi(), g as i32, &from, &ray, &mut normal) },
+                MjtGeomBase::mjGEOM_MESH => unsafe {
+                    mj_rayMesh(model.ffi(), data.ffi(), g as i32, &from, &ray, &mut normal)
+                },
                 kind => unsafe {
-                    mju_rayGeom(&data.geom_xpos()[g], &data.geom_xmat()[g], &model.geom_size()[g], &from, &ray, kind as i32, &mut normal)
+                    mju_rayGeom(
+                        &data.geom_xpos()[g],
+                        &data.geom_xmat()[g],
+                        &model.geom_size()[g],
+                        &from,
+                        &ray,
+                        kind as i32,
+                        &mut normal,
+                    )
                 },
             };
             if hit >= 0.0 && hit < nearest {

@@ -100,7 +100,8 @@ impl Goal {
                 .collect::<Result<Vec<_>, _>>()
         };
         let region = |name: &str, size: &Option<[f64; 3]>| {
-            find(model, MjtObjBase::mjOBJ_SITE, name, "site").map(|site| Region { site, size: size.unwrap_or(model.site_size()[site]) })
+            find(model, MjtObjBase::mjOBJ_SITE, name, "site")
+                .map(|site| Region { site, size: size.unwrap_or(model.site_size()[site]) })
         };
         let predicates = specs
             .iter()
@@ -112,7 +113,11 @@ impl Goal {
                             Some(b) if size.is_none() && support.is_none() => {
                                 Predicate::OnObject { object, target: Subtree::new(model, b) }
                             }
-                            Some(_) => return Err(format!("On: '{target}' is a body; `size` and `support` apply to region sites only")),
+                            Some(_) => {
+                                return Err(format!(
+                                    "On: '{target}' is a body; `size` and `support` apply to region sites only"
+                                ))
+                            }
                             None if model.name_to_id(MjtObjBase::mjOBJ_SITE, target).is_none() => {
                                 return Err(format!("On: the scene has no body or site named '{target}'"))
                             }
@@ -155,7 +160,9 @@ impl Goal {
             Predicate::OnRegion { object, site, .. } => {
                 Some((object.body, PlacementTarget::Region { site: site.site, size: site.size, inside: false }))
             }
-            Predicate::In { object, site } => Some((object.body, PlacementTarget::Region { site: site.site, size: site.size, inside: true })),
+            Predicate::In { object, site } => {
+                Some((object.body, PlacementTarget::Region { site: site.site, size: site.size, inside: true }))
+            }
             _ => None,
         })
     }
@@ -187,16 +194,16 @@ impl Predicate {
         match self {
             Predicate::OnObject { object, target } => {
                 let (a, b) = (data.xpos()[object.body], data.xpos()[target.body]);
-                b[2] <= a[2] && in_contact(data, target, object) && ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() < 0.03
+                b[2] <= a[2]
+                    && in_contact(data, target, object)
+                    && ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() < 0.03
             }
             Predicate::OnRegion { object, site: Region { site, size }, support } => {
                 let p = data.xpos()[object.body];
                 let s = data.site_xpos()[*site];
                 let d = rotate(&data.site_xmat()[*site], [p[0] - s[0], p[1] - s[1], p[2] - s[2]]);
-                let within = size[2] - 0.005 < d[2]
-                    && d[2] < size[2] + 0.10
-                    && d[0].abs() < size[0]
-                    && d[1].abs() < size[1];
+                let within =
+                    size[2] - 0.005 < d[2] && d[2] < size[2] + 0.10 && d[0].abs() < size[0] && d[1].abs() < size[1];
                 within && support.as_ref().is_none_or(|f| in_contact(data, f, object))
             }
             Predicate::In { object, site: Region { site, size } } => {

@@ -6,9 +6,9 @@ use std::sync::Arc;
 use mujoco_rs::prelude::*;
 
 use crate::config::{Config, PhysicsScale, TaskConfig};
-use crate::portable::{scale_physics, Quantity};
 use crate::control::find;
 use crate::placement::Placement;
+use crate::portable::{scale_physics, Quantity};
 use crate::predicates::Goal;
 
 #[derive(Debug, Clone)]
@@ -59,7 +59,11 @@ impl InitStates {
                 let path = base_dir.join(path);
                 let array = vlaps_npy::read(&path).map_err(|e| e.to_string())?;
                 let [n, width] = array.shape[..] else {
-                    return Err(format!("{}: initial states must have shape (N, 1 + nq + nv), found {:?}", path.display(), array.shape));
+                    return Err(format!(
+                        "{}: initial states must have shape (N, 1 + nq + nv), found {:?}",
+                        path.display(),
+                        array.shape
+                    ));
                 };
                 if n == 0 {
                     return Err(format!("{}: no initial states", path.display()));
@@ -83,7 +87,8 @@ impl Scene {
         if !path.is_file() {
             return Err(format!("task '{}': scene file not found: {}", task.name, path.display()));
         }
-        let mut model = MjModel::from_xml(&path).map_err(|e| format!("{}: MuJoCo cannot load this scene: {e}", path.display()))?;
+        let mut model =
+            MjModel::from_xml(&path).map_err(|e| format!("{}: MuJoCo cannot load this scene: {e}", path.display()))?;
         let scale = config.physics_scale;
         if scale != PhysicsScale::default() {
             if [scale.friction, scale.mass, scale.damping].iter().any(|&x| !(x.is_finite() && x > 0.0)) {
@@ -136,7 +141,10 @@ impl Scene {
         let goal = Goal::compile(&model, &task.goal).map_err(|e| format!("task '{}' goal: {e}", task.name))?;
         let hidden_geom_groups = config.observation.hidden_geom_groups.clone().unwrap_or_default();
         if let Some(bad) = hidden_geom_groups.iter().find(|&&g| g >= mujoco_rs::mujoco_c::mjNGROUP as usize) {
-            return Err(format!("observation.hidden_geom_groups: {bad} is not a geom group (0..{})", mujoco_rs::mujoco_c::mjNGROUP));
+            return Err(format!(
+                "observation.hidden_geom_groups: {bad} is not a geom group (0..{})",
+                mujoco_rs::mujoco_c::mjNGROUP
+            ));
         }
         let libero = LiberoBodies::find(&model);
         let model = Arc::new(model);

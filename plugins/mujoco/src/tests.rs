@@ -89,7 +89,12 @@ fn osc_reaches_a_target_pose_within_a_centimetre_and_holds_it() {
             distance = (0..3).map(|k| (p[k] - target[k]).powi(2)).sum::<f64>().sqrt();
             let e = rotation_error(&target_rotation, &eef_rotation(&mut world));
             angle = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt().to_degrees();
-            assert!(distance < 0.01, "after {} steps the end effector is {:.1} mm from the target", t + 1, distance * 1000.0);
+            assert!(
+                distance < 0.01,
+                "after {} steps the end effector is {:.1} mm from the target",
+                t + 1,
+                distance * 1000.0
+            );
             assert!(angle < 2.0, "after {} steps the orientation is {angle:.2} degrees off", t + 1);
         }
     }
@@ -104,7 +109,11 @@ fn random_actions(seed: u64, steps: usize) -> Vec<f32> {
         .map(|i| {
             state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             let x = ((state >> 33) as f64 / (1u64 << 31) as f64) * 2.0 - 1.0;
-            if i % 7 == 6 { x.signum() as f32 } else { (x * 0.6) as f32 }
+            if i % 7 == 6 {
+                x.signum() as f32
+            } else {
+                (x * 0.6) as f32
+            }
         })
         .collect()
 }
@@ -300,10 +309,16 @@ fn each_predicate_true_and_false_on_constructed_states() {
 
     // Joints: open below -1.3, closed above -0.005; turned on at >= 0.5, off below 0.
     let hinge = w.qpos_address("door_hinge");
-    for (q, open, close, on, off) in [(-1.5, true, false, false, true), (0.0, false, true, false, false), (-0.004, false, true, false, true)] {
+    for (q, open, close, on, off) in
+        [(-1.5, true, false, false, true), (0.0, false, true, false, false), (-0.004, false, true, false, true)]
+    {
         w.data.qpos_mut()[hinge] = q;
         assert_eq!(w.holds(r#"{ predicate = "open", joints = ["door_hinge"], below = -1.3 }"#), open, "open at {q}");
-        assert_eq!(w.holds(r#"{ predicate = "close", joints = ["door_hinge"], above = -0.005 }"#), close, "close at {q}");
+        assert_eq!(
+            w.holds(r#"{ predicate = "close", joints = ["door_hinge"], above = -0.005 }"#),
+            close,
+            "close at {q}"
+        );
         assert_eq!(w.holds(r#"{ predicate = "turn_on", joints = ["door_hinge"] }"#), on, "on at {q}");
         assert_eq!(w.holds(r#"{ predicate = "turn_off", joints = ["door_hinge"] }"#), off, "off at {q}");
     }
@@ -313,7 +328,8 @@ fn each_predicate_true_and_false_on_constructed_states() {
     // Up: at least 1 m high by default; And of several predicates.
     w.place(0.0, 0.0, 1.2);
     assert!(w.holds(r#"{ predicate = "up", object = "block" }"#));
-    assert!(!w.holds(r#"{ predicate = "up", object = "block" }, { predicate = "in", object = "block", region = "basket" }"#));
+    assert!(!w
+        .holds(r#"{ predicate = "up", object = "block" }, { predicate = "in", object = "block", region = "basket" }"#));
     w.place(0.0, 0.0, 0.9);
     assert!(!w.holds(r#"{ predicate = "up", object = "block" }"#));
 
@@ -327,7 +343,9 @@ fn each_predicate_true_and_false_on_constructed_states() {
 
 #[test]
 fn renders_the_requested_cameras_only() {
-    let mut world = panda("[observation]\ncameras = { agentview = [64, 64], robot0_eye_in_hand = [32, 48] }\nobjects = [\"cube\"]\n");
+    let mut world = panda(
+        "[observation]\ncameras = { agentview = [64, 64], robot0_eye_in_hand = [32, 48] }\nobjects = [\"cube\"]\n",
+    );
     let none = world.observation(&[]).unwrap();
     assert!(none.images.is_empty());
     assert_eq!(none.vector("object_pos/cube").unwrap().len(), 3);
@@ -349,7 +367,11 @@ fn bundle(name: &str) -> PathBuf {
     let root = std::env::temp_dir().join(format!("vlaps-bundle-{name}-{}", std::process::id()));
     let scene = repo().join("configs/panda/scene.xml");
     std::fs::create_dir_all(&root).unwrap();
-    std::fs::write(root.join("world.toml"), "[controller]\ntype = \"osc_pose\"\n[observation]\ncameras = { agentview = [32, 32] }\n").unwrap();
+    std::fs::write(
+        root.join("world.toml"),
+        "[controller]\ntype = \"osc_pose\"\n[observation]\ncameras = { agentview = [32, 32] }\n",
+    )
+    .unwrap();
     for index in 0..2 {
         let dir = root.join(format!("suite_a/{index}"));
         std::fs::create_dir_all(&dir).unwrap();
@@ -417,8 +439,9 @@ fn robosuite_reset_cache_sets_the_first_goal_from_the_rest_pose() {
     // A rest pose away from the keyframe the episode starts in.
     let rest = "rest_qpos = [0.3, 0.19634954, 0.0, -2.61799388, 0.0, 2.94159265, 0.78539816]";
     let moved = |cache: bool| {
-        let mut world =
-            panda(&format!("[controller]\ntype = \"osc_pose\"\n{rest}\nrobosuite_reset_cache = {cache}\n[controller.gripper]\n"));
+        let mut world = panda(&format!(
+            "[controller]\ntype = \"osc_pose\"\n{rest}\nrobosuite_reset_cache = {cache}\n[controller.gripper]\n"
+        ));
         let before = eef(&mut world);
         step(&mut world, &[0.0; 7]);
         let after = eef(&mut world);
@@ -449,7 +472,8 @@ fn robosuites_clock_takes_liberos_observations_one_substep_early_and_restores_wi
     world.restore_state(&saved).unwrap();
     let after = world.observation(&["agentview".into(), "agentview_image".into()]).unwrap();
     // (The world's own vectors are recomputed after a restore; LIBERO's come with the state.)
-    let libero = |o: &Observation| o.vectors.iter().filter(|v| v.name.starts_with("robot0_")).cloned().collect::<Vec<_>>();
+    let libero =
+        |o: &Observation| o.vectors.iter().filter(|v| v.name.starts_with("robot0_")).cloned().collect::<Vec<_>>();
     assert_eq!(libero(&before).len(), 3);
     assert_eq!(libero(&before), libero(&after));
     assert_eq!(before.images[0], after.images[0]);
@@ -521,9 +545,21 @@ fn perturbations_are_seeded_and_as_large_as_asked() {
     let masses = |w: &MujocoWorld| w.active.scene.model.body_mass().to_vec();
     let nominal = masses(&world);
     world.perturb(&Perturbation { mass: 0.2, ..Perturbation::default() }, 3).unwrap();
-    let ratios: Vec<f64> = masses(&world).iter().zip(&nominal).skip(1).filter(|(_, n)| **n > 0.0).map(|(m, n)| m / n).collect();
-    assert!(ratios.iter().all(|r| (0.8..=1.2).contains(r)) && ratios.iter().any(|r| (r - 1.0).abs() > 0.01), "{ratios:?}");
-    assert_eq!(qpos(&world), qpos(&{ let mut w = panda(""); w.restore(&saved).unwrap(); w }), "physics alone leave the state");
+    let ratios: Vec<f64> =
+        masses(&world).iter().zip(&nominal).skip(1).filter(|(_, n)| **n > 0.0).map(|(m, n)| m / n).collect();
+    assert!(
+        ratios.iter().all(|r| (0.8..=1.2).contains(r)) && ratios.iter().any(|r| (r - 1.0).abs() > 0.01),
+        "{ratios:?}"
+    );
+    assert_eq!(
+        qpos(&world),
+        qpos(&{
+            let mut w = panda("");
+            w.restore(&saved).unwrap();
+            w
+        }),
+        "physics alone leave the state"
+    );
     assert_eq!(masses(&panda("")), nominal);
 }
 
@@ -533,7 +569,10 @@ fn physics_scale_makes_a_deliberately_wrong_model() {
     let text = std::fs::read_to_string(repo().join("configs/panda.toml")).unwrap();
     let table: toml::Table = text.parse().unwrap();
     let mut world = table["world"]["config"].as_table().unwrap().clone();
-    world.insert("physics_scale".into(), toml::Value::Table([("mass".to_string(), toml::Value::Float(1.2))].into_iter().collect()));
+    world.insert(
+        "physics_scale".into(),
+        toml::Value::Table([("mass".to_string(), toml::Value::Float(1.2))].into_iter().collect()),
+    );
     let config: Config = parse_plugin_config(&toml::to_string(&world).unwrap()).unwrap();
     let heavy = MujocoWorld::new(config, repo().join("configs")).unwrap().active.scene.model.body_mass().to_vec();
     for (h, n) in heavy.iter().zip(&nominal).skip(1) {

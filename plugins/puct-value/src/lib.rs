@@ -4,7 +4,9 @@
 //! Q from the child's own state; here c defaults to 1.0 (set `c = 1.4` to match).
 
 use serde::Deserialize;
-use vlaps_plugin_api::{argmax, ensure, export_plugin, parse_plugin_config, ChildStats, PluginContext, Result, SelectionRule};
+use vlaps_plugin_api::{
+    argmax, ensure, export_plugin, parse_plugin_config, ChildStats, PluginContext, Result, SelectionRule,
+};
 
 pub struct PuctValue {
     pub c: f64,

@@ -25,7 +25,8 @@ impl Rgb {
             return self.clone();
         }
         let ratio = f64::max(self.width as f64 / width as f64, self.height as f64 / height as f64);
-        let (resized_height, resized_width) = ((self.height as f64 / ratio) as usize, (self.width as f64 / ratio) as usize);
+        let (resized_height, resized_width) =
+            ((self.height as f64 / ratio) as usize, (self.width as f64 / ratio) as usize);
         let resized = self.resize_bilinear(resized_height, resized_width);
         let pad_top = (height.saturating_sub(resized_height) as f64 / 2.0) as usize;
         let pad_left = (width.saturating_sub(resized_width) as f64 / 2.0) as usize;
@@ -94,7 +95,11 @@ impl Taps {
             let raw: Vec<f64> = (min..max)
                 .map(|i| {
                     let x = ((i as f64 - center + 0.5) * inverse_scale).abs();
-                    if x < 1.0 { 1.0 - x } else { 0.0 }
+                    if x < 1.0 {
+                        1.0 - x
+                    } else {
+                        0.0
+                    }
                 })
                 .collect();
             let sum: f64 = raw.iter().sum();
@@ -103,7 +108,11 @@ impl Taps {
                 .iter()
                 .map(|&w| {
                     let w = if sum != 0.0 { w / sum } else { w };
-                    if w < 0.0 { (-0.5 + w * unit) as i32 } else { (0.5 + w * unit) as i32 }
+                    if w < 0.0 {
+                        (-0.5 + w * unit) as i32
+                    } else {
+                        (0.5 + w * unit) as i32
+                    }
                 })
                 .collect();
             first.push(min);

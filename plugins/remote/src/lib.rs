@@ -21,13 +21,15 @@ use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use serde::Deserialize;
-use vlaps_plugin_api::{anyhow, bail, ensure, export_plugin, parse_plugin_config, Counter, Observation, PluginContext, Result, Vla, VlaSpec};
+use vlaps_plugin_api::{
+    anyhow, bail, ensure, export_plugin, parse_plugin_config, Counter, Observation, PluginContext, Result, Vla, VlaSpec,
+};
 use vlaps_search::Normalization;
 
 use crate::pool::{Pool, Settings};
 use crate::request::{ImageInput, Layout, StateInput};
-use vlaps_wire::{self as wire, Field};
 use vlaps_wire::Value;
+use vlaps_wire::{self as wire, Field};
 
 /// `[vla.config]` of `plugin = "remote"`.
 #[derive(Debug, Clone, Deserialize)]
@@ -153,12 +155,18 @@ impl RemoteVla {
         let prompt = Some(config.prompt.clone()).filter(|p| !p.is_empty());
         let layout = Layout::new(config.images.clone(), config.state.clone(), prompt).map_err(|e| anyhow!(e))?;
         let pool = Pool::open(&urls, config.connections, settings).map_err(|e| anyhow!(e))?;
-        let advertised = wire::entry(&pool.metadata, "vlaps_batch").and_then(|b| wire::entry(b, "max")).and_then(Value::as_u64);
+        let advertised =
+            wire::entry(&pool.metadata, "vlaps_batch").and_then(|b| wire::entry(b, "max")).and_then(Value::as_u64);
         let batch_max = advertised.filter(|&m| config.batch && m > 1).map(|m| m as usize);
         Ok(RemoteVla { config, layout, dims, pool, batch_max })
     }
 
-    fn requests(&self, observations: &[Observation], instruction: &str, seed: u64) -> Result<(Vec<Vec<u8>>, Vec<String>), String> {
+    fn requests(
+        &self,
+        observations: &[Observation],
+        instruction: &str,
+        seed: u64,
+    ) -> Result<(Vec<Vec<u8>>, Vec<String>), String> {
         let groups: Vec<&[Observation]> = match self.batch_max {
             Some(max) => observations.chunks(max).collect(),
             None => observations.chunks(1).collect(),

@@ -7,11 +7,11 @@ use std::net::{TcpStream, ToSocketAddrs};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
-use vlaps_wire::Value;
 use tungstenite::client::IntoClientRequest;
 use tungstenite::http::HeaderValue;
 use tungstenite::protocol::WebSocketConfig;
 use tungstenite::{Message, WebSocket};
+use vlaps_wire::Value;
 
 use vlaps_wire as wire;
 
@@ -97,22 +97,33 @@ impl Connection {
         loop {
             match socket.read() {
                 Ok(Message::Binary(bytes)) => {
-                    return wire::decode(&bytes).map_err(|e| Failure::Server(format!("the server sent a frame that is {e}")));
+                    return wire::decode(&bytes)
+                        .map_err(|e| Failure::Server(format!("the server sent a frame that is {e}")));
                 }
                 Ok(Message::Text(text)) => {
                     // openpi's server sends its traceback as text, then closes with 1011.
                     self.socket = None;
-                    return Err(Failure::Server(format!("the server reported an error:\n{}", text.as_str().trim_end())));
+                    return Err(Failure::Server(format!(
+                        "the server reported an error:\n{}",
+                        text.as_str().trim_end()
+                    )));
                 }
                 Ok(Message::Close(frame)) => {
                     self.socket = None;
-                    let why = frame.map_or("no close frame".to_string(), |f| format!("code {}: {}", u16::from(f.code), f.reason.as_str()));
+                    let why = frame.map_or("no close frame".to_string(), |f| {
+                        format!("code {}: {}", u16::from(f.code), f.reason.as_str())
+                    });
                     return Err(Failure::Transport(format!("the server closed the connection ({why})")));
                 }
                 Ok(_) => continue, // ping, pong: tungstenite answers pings itself
-                Err(tungstenite::Error::Io(e)) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+                Err(tungstenite::Error::Io(e))
+                    if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) =>
+                {
                     self.socket = None;
-                    return Err(Failure::Transport(format!("no answer within timeout_s = {}", settings.timeout.as_secs_f64())));
+                    return Err(Failure::Transport(format!(
+                        "no answer within timeout_s = {}",
+                        settings.timeout.as_secs_f64()
+                    )));
                 }
                 Err(e) => {
                     self.socket = None;
@@ -151,7 +162,9 @@ impl Pool {
     /// so that a wrong address fails at start-up.
     pub fn open(urls: &[String], connections: usize, settings: Settings) -> Result<Pool, String> {
         let mut pool = Pool {
-            connections: (0..connections).map(|i| Connection { url: urls[i % urls.len()].clone(), socket: None }).collect(),
+            connections: (0..connections)
+                .map(|i| Connection { url: urls[i % urls.len()].clone(), socket: None })
+                .collect(),
             settings,
             metadata: Value::Nil,
             reconnections: AtomicU64::new(0),
@@ -174,7 +187,11 @@ impl Pool {
 
     /// Sends every request and returns the responses in order, each with the
     /// URL that answered it. `describe(i)` says what request `i` carried, for errors.
-    pub fn call(&mut self, requests: &[Vec<u8>], describe: &(dyn Fn(usize) -> String + Sync)) -> Result<Vec<(String, Value)>, String> {
+    pub fn call(
+        &mut self,
+        requests: &[Vec<u8>],
+        describe: &(dyn Fn(usize) -> String + Sync),
+    ) -> Result<Vec<(String, Value)>, String> {
         self.requests.fetch_add(requests.len() as u64, Ordering::Relaxed);
         // Request i goes to connection i % busy; only a call with work for
         // several connections pays for threads.
@@ -224,7 +241,11 @@ impl Pool {
 
 /// Runs `attempt`, reopening after transport failures up to `settings.retries`
 /// times with doubling waits; a server error ends it at once.
-fn with_retries(settings: &Settings, reconnections: &AtomicU64, mut attempt: impl FnMut() -> Result<Value, Failure>) -> Result<Value, String> {
+fn with_retries(
+    settings: &Settings,
+    reconnections: &AtomicU64,
+    mut attempt: impl FnMut() -> Result<Value, Failure>,
+) -> Result<Value, String> {
     let mut wait = settings.backoff;
     let mut tries = 0;
     loop {

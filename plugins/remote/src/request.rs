@@ -68,7 +68,8 @@ impl Part {
 
 impl Layout {
     pub fn new(images: Vec<ImageInput>, states: Vec<StateInput>, prompt: Option<String>) -> Result<Layout, String> {
-        let mut keys: Vec<&str> = images.iter().map(|i| i.key.as_str()).chain(states.iter().map(|s| s.key.as_str())).collect();
+        let mut keys: Vec<&str> =
+            images.iter().map(|i| i.key.as_str()).chain(states.iter().map(|s| s.key.as_str())).collect();
         keys.extend(prompt.as_deref());
         for (i, key) in keys.iter().enumerate() {
             if keys[..i].contains(key) {
@@ -78,8 +79,9 @@ impl Layout {
         let states = states
             .into_iter()
             .map(|s| {
-                let dtype = Dtype::parse_float(&s.dtype)
-                    .ok_or_else(|| format!("state \"{}\": dtype \"{}\" (expected \"float32\" or \"float64\")", s.key, s.dtype))?;
+                let dtype = Dtype::parse_float(&s.dtype).ok_or_else(|| {
+                    format!("state \"{}\": dtype \"{}\" (expected \"float32\" or \"float64\")", s.key, s.dtype)
+                })?;
                 let parts = s.vectors.iter().map(|v| Part::parse(v)).collect();
                 Ok((s, dtype, parts))
             })
@@ -100,7 +102,12 @@ impl Layout {
 
     /// The request for `observations`: one observation with openpi's shapes,
     /// or, with `batched`, arrays with a leading batch dimension and a list of prompts.
-    pub fn request(&self, observations: &[&Observation], instruction: &str, batched: bool) -> Result<Vec<(String, Field)>, String> {
+    pub fn request(
+        &self,
+        observations: &[&Observation],
+        instruction: &str,
+        batched: bool,
+    ) -> Result<Vec<(String, Field)>, String> {
         assert!(batched || observations.len() == 1, "an unbatched request carries one observation");
         let lead = |shape: Vec<usize>| if batched { [vec![observations.len()], shape].concat() } else { shape };
         let mut fields = Vec::new();
@@ -135,12 +142,18 @@ impl Layout {
     }
 
     fn image(&self, observation: &Observation, input: &ImageInput) -> Result<Rgb, String> {
-        let image = observation
-            .image(&input.camera)
-            .ok_or_else(|| format!("the observation has no image of camera \"{}\" (for \"{}\")", input.camera, input.key))?;
+        let image = observation.image(&input.camera).ok_or_else(|| {
+            format!("the observation has no image of camera \"{}\" (for \"{}\")", input.camera, input.key)
+        })?;
         let mut rgb = Rgb { height: image.height as usize, width: image.width as usize, pixels: image.pixels.clone() };
         if rgb.pixels.len() != rgb.height * rgb.width * 3 {
-            return Err(format!("camera \"{}\": {} bytes for {}x{} RGB", input.camera, rgb.pixels.len(), rgb.height, rgb.width));
+            return Err(format!(
+                "camera \"{}\": {} bytes for {}x{} RGB",
+                input.camera,
+                rgb.pixels.len(),
+                rgb.height,
+                rgb.width
+            ));
         }
         if input.rotate_180 {
             rgb = rgb.rotate_180();
@@ -164,9 +177,9 @@ impl Part {
         match self {
             Part::Vector(_) => out.extend(values.iter().map(|&v| v as f64)),
             Part::AxisAngle(_) => {
-                let [x, y, z, w]: [f32; 4] = values
-                    .try_into()
-                    .map_err(|_| format!("axis_angle({name}): expected a quaternion (x, y, z, w), found {} values", values.len()))?;
+                let [x, y, z, w]: [f32; 4] = values.try_into().map_err(|_| {
+                    format!("axis_angle({name}): expected a quaternion (x, y, z, w), found {} values", values.len())
+                })?;
                 out.extend(axis_angle([x as f64, y as f64, z as f64, w as f64]));
             }
         }
@@ -199,13 +212,21 @@ mod tests {
             vectors: vec![
                 NamedVector { name: "robot0_eef_pos".into(), values: vec![0.1, 0.2, 0.3] },
                 // 90 degrees about z.
-                NamedVector { name: "robot0_eef_quat".into(), values: vec![0.0, 0.0, std::f32::consts::FRAC_1_SQRT_2, std::f32::consts::FRAC_1_SQRT_2] },
+                NamedVector {
+                    name: "robot0_eef_quat".into(),
+                    values: vec![0.0, 0.0, std::f32::consts::FRAC_1_SQRT_2, std::f32::consts::FRAC_1_SQRT_2],
+                },
             ],
         }
     }
 
     fn layout(batched_prompt: Option<&str>) -> Layout {
-        let images = vec![ImageInput { key: "observation/image".into(), camera: "agentview".into(), rotate_180: true, resize_with_pad: None }];
+        let images = vec![ImageInput {
+            key: "observation/image".into(),
+            camera: "agentview".into(),
+            rotate_180: true,
+            resize_with_pad: None,
+        }];
         let states = vec![StateInput {
             key: "observation/state".into(),
             vectors: vec!["robot0_eef_pos".into(), "axis_angle(robot0_eef_quat)".into()],
@@ -246,7 +267,12 @@ mod tests {
         let e = layout(None).request(&[&o], "go", false).unwrap_err();
         assert!(e.contains("no vector \"robot0_eef_quat\"") && e.contains("robot0_eef_pos"), "{e}");
         let e = Layout::new(Vec::new(), Vec::new(), Some("x".into())).map(|_| ()).and_then(|_| {
-            Layout::new(vec![ImageInput { key: "x".into(), camera: "c".into(), rotate_180: false, resize_with_pad: None }], Vec::new(), Some("x".into())).map(|_| ())
+            Layout::new(
+                vec![ImageInput { key: "x".into(), camera: "c".into(), rotate_180: false, resize_with_pad: None }],
+                Vec::new(),
+                Some("x".into()),
+            )
+            .map(|_| ())
         });
         assert!(e.unwrap_err().contains("\"x\" is used twice"));
     }

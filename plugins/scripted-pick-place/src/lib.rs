@@ -21,7 +21,9 @@ use std::f64::consts::FRAC_PI_2;
 
 use geometry::{hand_frame, nearest_equivalent, plan_grasp, rotation_between, xy_distance, yaw_of, Hand, Solid, View};
 use serde::Deserialize;
-use vlaps_plugin_api::{anyhow, ensure, export_plugin, parse_plugin_config, Observation, PluginContext, Result, Vla, VlaSpec};
+use vlaps_plugin_api::{
+    anyhow, ensure, export_plugin, parse_plugin_config, Observation, PluginContext, Result, Vla, VlaSpec,
+};
 use vlaps_search::rng::Rng;
 
 #[derive(Debug, Clone, Deserialize)]
@@ -175,15 +177,29 @@ impl ScriptedPickPlace {
         };
         let point = |v: &[f32]| [v[0] as f64, v[1] as f64, v[2] as f64];
         let gripper = vector("gripper_qpos", 2)?;
-        let object = Solid::from_observation(vector("goal/object_pos", 3)?, vector("goal/object_quat", 4)?, vector("goal/object_box", 6)?);
-        let target = Solid::from_observation(vector("goal/target_pos", 3)?, vector("goal/target_quat", 4)?, vector("goal/target_box", 6)?);
+        let object = Solid::from_observation(
+            vector("goal/object_pos", 3)?,
+            vector("goal/object_quat", 4)?,
+            vector("goal/object_box", 6)?,
+        );
+        let target = Solid::from_observation(
+            vector("goal/target_pos", 3)?,
+            vector("goal/target_quat", 4)?,
+            vector("goal/target_box", 6)?,
+        );
         let inside = vector("goal/target_inside", 1)?[0] > 0.5;
         let eef_quat = vector("eef_quat", 4)?;
         let eef_frame = geometry::quat_to_mat([eef_quat[3], eef_quat[0], eef_quat[1], eef_quat[2]].map(|x| x as f64));
         let obstacles = observation
             .vectors
             .iter()
-            .filter(|v| v.name.ends_with("_pos") && !v.name.contains('/') && !v.name.starts_with("robot0_") && v.name != "eef_pos" && v.values.len() == 3)
+            .filter(|v| {
+                v.name.ends_with("_pos")
+                    && !v.name.contains('/')
+                    && !v.name.starts_with("robot0_")
+                    && v.name != "eef_pos"
+                    && v.values.len() == 3
+            })
             .map(|v| point(&v.values))
             .filter(|p| xy_distance(*p, object.pos) > 1e-4)
             .collect();
@@ -195,7 +211,16 @@ impl ScriptedPickPlace {
             .map(|&x| x as f64)
             .collect();
         let support = vector("goal/object_support", 1)?[0] as f64;
-        let view = View { eef: point(vector("eef_pos", 3)?), eef_frame, opening: (gripper[0] - gripper[1]) as f64, object, target, obstacles, clearance, support };
+        let view = View {
+            eef: point(vector("eef_pos", 3)?),
+            eef_frame,
+            opening: (gripper[0] - gripper[1]) as f64,
+            object,
+            target,
+            obstacles,
+            clearance,
+            support,
+        };
         Ok((view, inside))
     }
 
@@ -206,7 +231,8 @@ impl ScriptedPickPlace {
         let level = |yaw: f64| rotation_between(&v.eef_frame, &hand_frame(yaw));
         let grasp = plan_grasp(v, &self.hand, REST_YAW);
         let (bottom, top) = v.object.z_range();
-        let held = v.opening > c.empty_opening && v.opening < grasp.width + c.held_margin && v.object.distance(eef) < 0.02;
+        let held =
+            v.opening > c.empty_opening && v.opening < grasp.width + c.held_margin && v.object.distance(eef) < 0.02;
         let (target_bottom, target_top) = v.target.z_range();
         // Travel at one altitude above the object and the target, rising and
         // descending vertically, so that the hand clears the fixtures between.
@@ -326,7 +352,15 @@ mod tests {
 
     impl Scene {
         fn new(eef: [f32; 3], opening: f32, object: [f32; 3]) -> Scene {
-            Scene { eef, opening, object, half: [0.02, 0.03, 0.02], plate: [0.0, 0.2, 0.8], neighbours: Vec::new(), clearance: vec![0.3; 16] }
+            Scene {
+                eef,
+                opening,
+                object,
+                half: [0.02, 0.03, 0.02],
+                plate: [0.0, 0.2, 0.8],
+                neighbours: Vec::new(),
+                clearance: vec![0.3; 16],
+            }
         }
 
         fn observation(&self) -> Observation {
@@ -405,7 +439,10 @@ mod tests {
         let scene = Scene::new([0.0, 0.0, 1.0], 0.08, [0.0, 0.0, 0.82]);
         let grasp = scene.grasp();
         assert!(grasp.yaw.cos().abs() > 0.95 && grasp.width < 0.05, "{grasp:?}");
-        assert!(grasp.yaw.cos().abs() < 1.0 - 1e-9, "the near-narrowest yaw nearest to rest, not the narrowest: {grasp:?}");
+        assert!(
+            grasp.yaw.cos().abs() < 1.0 - 1e-9,
+            "the near-narrowest yaw nearest to rest, not the narrowest: {grasp:?}"
+        );
         // A square one closes along y (the hand's rest yaw), unless a neighbour
         // lies on that line.
         let mut square = Scene { half: [0.02, 0.02, 0.02], ..scene };

@@ -12,19 +12,31 @@ fn main() {
     let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
     for threads in [1, 2] {
         let config: Config =
-            parse_plugin_config(&format!("model = \"configs/panda/policy/step_500/policy.pt\"\nthreads = {threads}")).unwrap();
+            parse_plugin_config(&format!("model = \"configs/panda/policy/step_500/policy.pt\"\nthreads = {threads}"))
+                .unwrap();
         let mut vla = TorchVla::load(&config, &repo).unwrap();
         let spec = vla.spec().unwrap();
         let observation = |i: usize| Observation {
             images: spec
                 .images
                 .iter()
-                .map(|name| Image { name: name.clone(), height: 64, width: 64, pixels: vec![(i * 7 % 255) as u8; 64 * 64 * 3].into() })
+                .map(|name| Image {
+                    name: name.clone(),
+                    height: 64,
+                    width: 64,
+                    pixels: vec![(i * 7 % 255) as u8; 64 * 64 * 3].into(),
+                })
                 .collect(),
-            vectors: [("eef_pos", 3), ("eef_axis_angle", 3), ("gripper_qpos", 2), ("object_pos/cube", 3), ("object_pos/plate", 3)]
-                .iter()
-                .map(|(name, dim)| NamedVector { name: (*name).into(), values: vec![i as f32 * 0.01; *dim].into() })
-                .collect(),
+            vectors: [
+                ("eef_pos", 3),
+                ("eef_axis_angle", 3),
+                ("gripper_qpos", 2),
+                ("object_pos/cube", 3),
+                ("object_pos/plate", 3),
+            ]
+            .iter()
+            .map(|(name, dim)| NamedVector { name: (*name).into(), values: vec![i as f32 * 0.01; *dim].into() })
+            .collect(),
         };
         for batch in [1usize, 8, 32] {
             let observations: Vec<Observation> = (0..batch).map(observation).collect();

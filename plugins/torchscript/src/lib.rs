@@ -95,7 +95,8 @@ impl TorchVla {
         let contract_path = model_path.with_extension("json");
         let text = std::fs::read_to_string(&contract_path)
             .map_err(|e| format!("{}: cannot read the model's contract: {e}", contract_path.display()))?;
-        let contract: Contract = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", contract_path.display()))?;
+        let contract: Contract =
+            serde_json::from_str(&text).map_err(|e| format!("{}: {e}", contract_path.display()))?;
         if contract.format != FORMAT {
             return Err(format!("{}: format \"{}\", expected \"{FORMAT}\"", contract_path.display(), contract.format));
         }
@@ -105,9 +106,13 @@ impl TorchVla {
                 .map_err(|e| format!("{}: action_normalization: {e}", contract_path.display()))?;
         }
         tch::set_num_threads(config.threads.max(1));
-        let module = CModule::load(&model_path)
-            .map_err(|e| format!("{}: not a loadable TorchScript model: {}", model_path.display(), first_line(&e.to_string())))?;
-        let digest = digest_of(&[&std::fs::read(&model_path).map_err(|e| format!("{}: {e}", model_path.display()))?, text.as_bytes()]);
+        let module = CModule::load(&model_path).map_err(|e| {
+            format!("{}: not a loadable TorchScript model: {}", model_path.display(), first_line(&e.to_string()))
+        })?;
+        let digest = digest_of(&[
+            &std::fs::read(&model_path).map_err(|e| format!("{}: {e}", model_path.display()))?,
+            text.as_bytes(),
+        ]);
         let mut vla = TorchVla { module, contract, model_path, digest };
         vla.probe()?;
         Ok(vla)
@@ -128,7 +133,11 @@ impl TorchVla {
                 "{}: the model rejected a probe batch shaped by its contract \
                  (images {:?}, state [B, {state_dim}], instruction List[str]): {e}",
                 self.model_path.display(),
-                self.contract.cameras.iter().map(|c| format!("u8 [B, 3, {}, {}]", c.height, c.width)).collect::<Vec<_>>()
+                self.contract
+                    .cameras
+                    .iter()
+                    .map(|c| format!("u8 [B, 3, {}, {}]", c.height, c.width))
+                    .collect::<Vec<_>>()
             )
         })?;
         let expected = [2, self.contract.chunk_len as i64, self.contract.action_dim as i64];
@@ -180,7 +189,8 @@ impl TorchVla {
                 }
                 pixels.extend_from_slice(&image.pixels);
             }
-            let hwc = Tensor::from_slice(&pixels).view([batch.len() as i64, camera.height as i64, camera.width as i64, 3]);
+            let hwc =
+                Tensor::from_slice(&pixels).view([batch.len() as i64, camera.height as i64, camera.width as i64, 3]);
             images.push(hwc.permute([0, 3, 1, 2]).contiguous());
         }
         let mut state = Vec::new();
@@ -190,7 +200,12 @@ impl TorchVla {
                     format!("the model reads the state vector '{}', which the observation does not have", input.name)
                 })?;
                 if v.len() != input.dim {
-                    return Err(format!("state vector '{}' has {} values, the model expects {}", input.name, v.len(), input.dim));
+                    return Err(format!(
+                        "state vector '{}' has {} values, the model expects {}",
+                        input.name,
+                        v.len(),
+                        input.dim
+                    ));
                 }
                 state.extend_from_slice(v);
             }
@@ -247,7 +262,12 @@ impl Vla for TorchVla {
         })
     }
 
-    fn predict(&mut self, observations: &[Observation], instruction: &str, seed: u64) -> vlaps_plugin_api::Result<Vec<f32>> {
+    fn predict(
+        &mut self,
+        observations: &[Observation],
+        instruction: &str,
+        seed: u64,
+    ) -> vlaps_plugin_api::Result<Vec<f32>> {
         let batch: Vec<&Observation> = observations.iter().collect();
         self.run(&batch, instruction, seed).map_err(|e| anyhow!("{}: {e}", self.model_path.display()))
     }

@@ -4,7 +4,9 @@
 //! alone: the kind of slip VLAPS is meant to catch.
 
 use serde::Deserialize;
-use vlaps_plugin_api::{export_plugin, parse_plugin_config, ensure, Context, Observation, PluginContext, Result, Vla, VlaSpec};
+use vlaps_plugin_api::{
+    ensure, export_plugin, parse_plugin_config, Context, Observation, PluginContext, Result, Vla, VlaSpec,
+};
 use vlaps_search::rng::Rng;
 use vlaps_search::testing::Fault;
 
@@ -61,7 +63,10 @@ impl ToyVla {
         ensure!(config.chunk_len > 0, "chunk_len must be at least 1");
         if let Some(l) = config.latency {
             let valid = |ms: f64| ms.is_finite() && ms >= 0.0;
-            ensure!(valid(l.per_call_ms) && valid(l.per_item_ms), "latency: milliseconds must be finite and >= 0, found {l:?}");
+            ensure!(
+                valid(l.per_call_ms) && valid(l.per_item_ms),
+                "latency: milliseconds must be finite and >= 0, found {l:?}"
+            );
         }
         Ok(ToyVla { config, episode: None, calls_in_episode: 0 })
     }
@@ -118,7 +123,9 @@ impl Vla for ToyVla {
             action_dim: 2,
             images: self.config.images.clone(),
             // Injected faults count calls, which a cache would change.
-            deterministic: self.config.noise == 0.0 && self.config.panic_at_call.is_none() && self.config.hang_at_call.is_none(),
+            deterministic: self.config.noise == 0.0
+                && self.config.panic_at_call.is_none()
+                && self.config.hang_at_call.is_none(),
             digest: String::new(),
         })
     }
@@ -185,7 +192,8 @@ mod tests {
         let batch = vec![observation([0.0, 0.0], [1.0, 0.0]); 4];
         let served = vla("latency = { per_call_ms = 1, per_item_ms = 0.5 }").predict(&batch, "", 3).unwrap();
         assert_eq!(served, vla("").predict(&batch, "", 3).unwrap());
-        let err = ToyVla::new(parse_plugin_config("latency = { per_call_ms = -1 }").unwrap()).err().unwrap().to_string();
+        let err =
+            ToyVla::new(parse_plugin_config("latency = { per_call_ms = -1 }").unwrap()).err().unwrap().to_string();
         assert!(err.contains("latency"), "{err}");
     }
 
@@ -209,7 +217,8 @@ mod tests {
         }
         v.predict(std::slice::from_ref(&target), "", 0).unwrap();
         v.predict(std::slice::from_ref(&target), "", 0).unwrap();
-        let panic = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| v.predict(std::slice::from_ref(&target), "", 0)));
+        let panic =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| v.predict(std::slice::from_ref(&target), "", 0)));
         assert!(panic.is_err(), "call 2 of pit#1 panics");
     }
 }

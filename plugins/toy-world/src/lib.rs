@@ -12,8 +12,8 @@
 
 use serde::Deserialize;
 use vlaps_plugin_api::{
-    bail, ensure, export_plugin, parse_plugin_config, CameraInfo, Context, Image, NamedVector, Observation, Perturbation,
-    PluginContext, PortableState, Result, StepOutcome, TaskInfo, WorldInfo, WorldModel,
+    bail, ensure, export_plugin, parse_plugin_config, CameraInfo, Context, Image, NamedVector, Observation,
+    Perturbation, PluginContext, PortableState, Result, StepOutcome, TaskInfo, WorldInfo, WorldModel,
 };
 use vlaps_search::rng::Rng;
 use vlaps_search::testing::Fault;
@@ -34,10 +34,7 @@ impl Rect {
     }
 
     fn sample(&self, rng: &mut Rng) -> [f64; 2] {
-        [
-            self.x[0] + rng.next_f64() * (self.x[1] - self.x[0]),
-            self.y[0] + rng.next_f64() * (self.y[1] - self.y[0]),
-        ]
+        [self.x[0] + rng.next_f64() * (self.x[1] - self.x[0]), self.y[0] + rng.next_f64() * (self.y[1] - self.y[0])]
     }
 }
 
@@ -180,7 +177,11 @@ impl ToyWorld {
                 })
                 .collect::<Result<_>>()?,
         };
-        ensure!(config.step_size > 0.0 && config.step_size < 1.0, "step_size must be in (0, 1), found {}", config.step_size);
+        ensure!(
+            config.step_size > 0.0 && config.step_size < 1.0,
+            "step_size must be in (0, 1), found {}",
+            config.step_size
+        );
         let state = State { task: 0, position: [0.0; 2], goal: [1.0; 2], steps: 0 };
         let step_size = config.step_size;
         let mut world = ToyWorld { config, layouts, state, step_size, init_state: 0 };
@@ -193,9 +194,10 @@ impl ToyWorld {
     }
 
     fn reset_to(&mut self, task: u32, init_state: u32) -> Result<()> {
-        let layout = *self.layouts.get(task as usize).with_context(|| {
-            format!("task index {task} out of range (toy-world has {} tasks)", self.layouts.len())
-        })?;
+        let layout = *self
+            .layouts
+            .get(task as usize)
+            .with_context(|| format!("task index {task} out of range (toy-world has {} tasks)", self.layouts.len()))?;
         ensure!(
             init_state < self.config.init_states,
             "initial state {init_state} out of range (task '{}' has {})",
@@ -211,7 +213,9 @@ impl ToyWorld {
     }
 
     fn blocked(&self, p: [f64; 2]) -> bool {
-        !(0.0..=1.0).contains(&p[0]) || !(0.0..=1.0).contains(&p[1]) || self.layout().walls.iter().any(|w| w.contains(p))
+        !(0.0..=1.0).contains(&p[0])
+            || !(0.0..=1.0).contains(&p[1])
+            || self.layout().walls.iter().any(|w| w.contains(p))
     }
 
     /// Moves by one action, one axis at a time so that walls are slid along.
@@ -257,7 +261,8 @@ impl ToyWorld {
 
     /// The injected faults, checked before each action.
     fn inject_faults(&self) {
-        let at = || format!("step {} of task {} initial state {}", self.state.steps, self.layout().name, self.init_state);
+        let at =
+            || format!("step {} of task {} initial state {}", self.state.steps, self.layout().name, self.init_state);
         if self.strikes(&self.config.panic_at_step) {
             panic!("injected panic at {}", at());
         }
@@ -286,7 +291,11 @@ impl WorldModel for ToyWorld {
             })
             .collect();
         let size = self.config.image_size;
-        Ok(WorldInfo { action_dim: 2, tasks, cameras: vec![CameraInfo { name: CAMERA.into(), height: size, width: size }] })
+        Ok(WorldInfo {
+            action_dim: 2,
+            tasks,
+            cameras: vec![CameraInfo { name: CAMERA.into(), height: size, width: size }],
+        })
     }
 
     fn reset(&mut self, task: u32, init_state: u32) -> Result<()> {
@@ -368,7 +377,12 @@ impl WorldModel for ToyWorld {
         let pair = |name: &str| -> Result<[f64; 2]> { Ok(state.expect(name, 2)?.try_into().expect("checked length")) };
         let task = state.expect("task", 1)?[0] as u32;
         ensure!(task == self.state.task, "a state of task {task} given to a world reset to task {}", self.state.task);
-        self.state = State { task, position: pair("position")?, goal: pair("goal")?, steps: state.expect("steps", 1)?[0] as u32 };
+        self.state = State {
+            task,
+            position: pair("position")?,
+            goal: pair("goal")?,
+            steps: state.expect("steps", 1)?[0] as u32,
+        };
         Ok(())
     }
 
@@ -481,7 +495,13 @@ mod tests {
 
     impl vlaps_plugin_api::Vla for Homing {
         fn spec(&self) -> Result<vlaps_plugin_api::VlaSpec> {
-            Ok(vlaps_plugin_api::VlaSpec { chunk_len: 2, action_dim: 2, images: Vec::new(), deterministic: true, digest: String::new() })
+            Ok(vlaps_plugin_api::VlaSpec {
+                chunk_len: 2,
+                action_dim: 2,
+                images: Vec::new(),
+                deterministic: true,
+                digest: String::new(),
+            })
         }
         fn predict(&mut self, observations: &[Observation], _: &str, _: u64) -> Result<Vec<f32>> {
             Ok(observations
@@ -497,24 +517,47 @@ mod tests {
 
     /// One decision on the corridor's initial state 0 under `verify`.
     fn verified_search(verify: Option<vlaps_search::VerifySettings>) -> vlaps_search::Decision {
-        use vlaps_search::{search, ChunkLibrary, DecisionBudget, Normalization, Policy, SearchParts, SearchSettings, Worlds};
+        use vlaps_search::{
+            search, ChunkLibrary, DecisionBudget, Normalization, Policy, SearchParts, SearchSettings, Worlds,
+        };
         let mut w = world("tasks = [\"corridor\"]");
         w.reset(0, 0).unwrap();
         let root = w.save_state().unwrap();
-        let directions: Vec<f32> = [[1.0, 0.0], [1.0, 0.5], [1.0, -0.5], [0.5, 1.0], [0.5, -1.0], [-1.0, 0.0]].iter().flat_map(|d| d.repeat(2)).collect();
+        let directions: Vec<f32> = [[1.0, 0.0], [1.0, 0.5], [1.0, -0.5], [0.5, 1.0], [0.5, -1.0], [-1.0, 0.0]]
+            .iter()
+            .flat_map(|d| d.repeat(2))
+            .collect();
         let shape = vlaps_plugin_api::ChunkShape { steps: 2, action_dim: 2 };
         let library = ChunkLibrary::new(shape, directions, Normalization::Identity, "test".into()).unwrap();
         let mut vla = Homing;
         let mut copy = w.clone();
         let mut worlds = Worlds::new(vec![&mut copy], Vec::new()).unwrap();
         let mut policy = Policy::new(&mut vla, false).unwrap();
-        let settings = SearchSettings { iterations: 30, candidates: 3, max_depth: 10, max_rollout_steps: 60, chunk_steps: 2, verify, ..SearchSettings::default() };
-        let parts = SearchParts { worlds: &mut worlds, policy: &mut policy, distance: &vlaps_search::testing::L2, selection: &vlaps_search::testing::Puct, library: &library };
+        let settings = SearchSettings {
+            iterations: 30,
+            candidates: 3,
+            max_depth: 10,
+            max_rollout_steps: 60,
+            chunk_steps: 2,
+            verify,
+            ..SearchSettings::default()
+        };
+        let parts = SearchParts {
+            worlds: &mut worlds,
+            policy: &mut policy,
+            distance: &vlaps_search::testing::L2,
+            selection: &vlaps_search::testing::Puct,
+            library: &library,
+        };
         search(parts, &settings, root, None, &mut Rng::new(5), DecisionBudget::default(), false).unwrap()
     }
 
     fn verify(copies: u32, min_successes: u32, qpos: f64) -> Option<vlaps_search::VerifySettings> {
-        Some(vlaps_search::VerifySettings { copies, min_successes, perturbation: Perturbation { qpos, ..Perturbation::default() } })
+        Some(vlaps_search::VerifySettings {
+            copies,
+            min_successes,
+            perturbation: Perturbation { qpos, ..Perturbation::default() },
+        })
     }
 
     #[test]

@@ -84,7 +84,11 @@ pub fn collect(sources: &[Source], steps: usize, stride: usize, synthetic_dim: u
                     [_, a] => add(&values, a, true, &path.display().to_string())?,
                     [_, h, a] if h == steps => add(&values, a, false, &path.display().to_string())?,
                     [_, h, _] => bail!("{}: chunks of {h} steps, but --chunk-len is {steps}", path.display()),
-                    _ => bail!("{}: expected (T, A) actions or (N, H, A) chunks, found shape {:?}", path.display(), array.shape),
+                    _ => bail!(
+                        "{}: expected (T, A) actions or (N, H, A) chunks, found shape {:?}",
+                        path.display(),
+                        array.shape
+                    ),
                 }
             }
             Source::Synthetic { count, seed } => {

@@ -178,7 +178,8 @@ fn kmedoids_plus_plus(matrix: &LowerTriangle<f32>, k: usize, rng: &mut Rng) -> V
         let total: f64 = nearest.iter().sum();
         let mut best: Option<(f64, usize, Vec<f64>)> = None;
         for _ in 0..trials {
-            let candidate = if total > 0.0 { vlaps_search::sampling::sample_index(&nearest, rng) } else { rng.below(n) };
+            let candidate =
+                if total > 0.0 { vlaps_search::sampling::sample_index(&nearest, rng) } else { rng.below(n) };
             let updated: Vec<f64> = nearest.iter().enumerate().map(|(i, &d)| d.min(squared(i, candidate))).collect();
             let potential: f64 = updated.iter().sum();
             if best.as_ref().is_none_or(|(b, _, _)| potential < *b) {
@@ -215,7 +216,9 @@ pub fn cluster(chunks: &Chunks, settings: &Settings) -> Result<Clustering> {
         let subset = distinct_sample(n, subset_size, &mut rng);
         let rows = parallel_map(subset_size, |i| {
             (0..i)
-                .map(|j| settings.metric.distance(chunks.chunk(subset[i]), chunks.chunk(subset[j]), chunks.action_dim) as f32)
+                .map(|j| {
+                    settings.metric.distance(chunks.chunk(subset[i]), chunks.chunk(subset[j]), chunks.action_dim) as f32
+                })
                 .collect::<Vec<f32>>()
         });
         let matrix = LowerTriangle { n: subset_size, data: rows.concat() };
@@ -278,7 +281,8 @@ mod tests {
             .collect();
         let matrix = LowerTriangle { n, data: rows };
         for seed in 0..5 {
-            let mut groups: Vec<usize> = kmedoids_plus_plus(&matrix, 3, &mut Rng::new(seed)).iter().map(|m| m / 20).collect();
+            let mut groups: Vec<usize> =
+                kmedoids_plus_plus(&matrix, 3, &mut Rng::new(seed)).iter().map(|m| m / 20).collect();
             groups.sort();
             assert_eq!(groups, vec![0, 1, 2], "seed {seed}");
         }
@@ -288,7 +292,8 @@ mod tests {
     fn medoids_find_the_groups_and_beat_random_chunks() {
         let chunks = blobs();
         for method in [Method::FasterPam, Method::Alternating] {
-            let settings = Settings { k: 3, metric: Metric::Euclidean, method, sample: 1000, repeats: 1, max_iter: 100, seed: 3 };
+            let settings =
+                Settings { k: 3, metric: Metric::Euclidean, method, sample: 1000, repeats: 1, max_iter: 100, seed: 3 };
             let result = cluster(&chunks, &settings).unwrap();
             let mut groups: Vec<usize> = result.medoids.iter().map(|m| m / 20).collect();
             groups.sort();
@@ -301,7 +306,15 @@ mod tests {
     #[test]
     fn clara_subsets_still_find_the_groups() {
         let chunks = blobs();
-        let settings = Settings { k: 3, metric: Metric::Euclidean, method: Method::FasterPam, sample: 15, repeats: 5, max_iter: 100, seed: 1 };
+        let settings = Settings {
+            k: 3,
+            metric: Metric::Euclidean,
+            method: Method::FasterPam,
+            sample: 15,
+            repeats: 5,
+            max_iter: 100,
+            seed: 1,
+        };
         let result = cluster(&chunks, &settings).unwrap();
         assert_eq!((result.subset_size, result.subsets), (15, 5));
         assert!(result.mean_loss < 0.3, "{}", result.mean_loss);

@@ -64,7 +64,8 @@ pub fn build(request: &BuildRequest) -> Result<BuildReport> {
     );
     let result = cluster::cluster(&normalized, settings)?;
 
-    let prototypes: Vec<f64> = result.medoids.iter().flat_map(|&m| normalized.chunk(m).iter().map(|&x| x as f64)).collect();
+    let prototypes: Vec<f64> =
+        result.medoids.iter().flat_map(|&m| normalized.chunk(m).iter().map(|&x| x as f64)).collect();
     vlaps_npy::write(out, &[settings.k, steps, chunks.action_dim], &prototypes, vlaps_npy::Dtype::F32)?;
     let norm_path = sidecar(out, "norm.json");
     std::fs::write(&norm_path, serde_json::to_string_pretty(&normalization)? + "\n")
@@ -87,6 +88,7 @@ pub fn build(request: &BuildRequest) -> Result<BuildReport> {
         "peak_memory_mib": peak,
     });
     let meta_path = sidecar(out, "meta.json");
-    std::fs::write(&meta_path, serde_json::to_string_pretty(&meta)? + "\n").with_context(|| format!("writing {}", meta_path.display()))?;
+    std::fs::write(&meta_path, serde_json::to_string_pretty(&meta)? + "\n")
+        .with_context(|| format!("writing {}", meta_path.display()))?;
     Ok(BuildReport { chunks: chunks.len(), clustering: result, peak_memory_mib: peak })
 }

@@ -127,7 +127,11 @@ impl Flags {
     }
 
     fn metric(&self) -> Result<Metric> {
-        let band = self.get("--band").map(|b| b.parse()).transpose().map_err(|_| anyhow::anyhow!("--band expects a number of steps"))?;
+        let band = self
+            .get("--band")
+            .map(|b| b.parse())
+            .transpose()
+            .map_err(|_| anyhow::anyhow!("--band expects a number of steps"))?;
         match self.get("--metric").unwrap_or("euclidean") {
             "euclidean" => Ok(Metric::Euclidean),
             "dtw" => Ok(Metric::Dtw { band }),
@@ -142,7 +146,19 @@ fn build(args: &[String]) -> Result<()> {
     let known: Vec<&str> = SOURCE_FLAGS
         .iter()
         .copied()
-        .chain(["--chunk-len", "--out", "--k", "--stride", "--normalize", "--metric", "--band", "--method", "--sample", "--repeats", "--max-iter"])
+        .chain([
+            "--chunk-len",
+            "--out",
+            "--k",
+            "--stride",
+            "--normalize",
+            "--metric",
+            "--band",
+            "--method",
+            "--sample",
+            "--repeats",
+            "--max-iter",
+        ])
         .collect();
     let flags = Flags::parse(args, &known)?;
     if let Some(extra) = flags.positional.first() {
@@ -201,23 +217,38 @@ fn proposals(args: &[String]) -> Result<()> {
     let flags = Flags::parse(args, &["--alpha", "--epsilon", "--draws", "--near", "--noise", "--trials", "--seed"])?;
     let [path] = &flags.positional[..] else { bail!("proposals takes one library file\n\n{USAGE}") };
     let library = ChunkLibrary::load(Path::new(path), None).map_err(anyhow::Error::msg)?;
-    let (alpha, epsilon, noise) = (flags.number("--alpha", 10.0)?, flags.number("--epsilon", 0.1)?, flags.number("--noise", 0.0)?);
-    let (draws, near, trials) = (flags.number("--draws", 9usize)?, flags.number("--near", 20usize)?, flags.number("--trials", 2000usize)?);
+    let (alpha, epsilon, noise) =
+        (flags.number("--alpha", 10.0)?, flags.number("--epsilon", 0.1)?, flags.number("--noise", 0.0)?);
+    let (draws, near, trials) =
+        (flags.number("--draws", 9usize)?, flags.number("--near", 20usize)?, flags.number("--trials", 2000usize)?);
     let mut rng = Rng::new(flags.number("--seed", 0u64)?);
     let (mut mixture, mut reference) = (0usize, 0usize);
     for _ in 0..trials {
-        let vla: Vec<f32> = library.normalized_chunk(rng.below(library.len())).iter().map(|&x| x + (noise * rng.normal()) as f32).collect();
-        let distances: Vec<f64> = (0..library.len()).map(|i| vlaps_distances::euclidean(&vla, library.normalized_chunk(i))).collect();
+        let vla: Vec<f32> = library
+            .normalized_chunk(rng.below(library.len()))
+            .iter()
+            .map(|&x| x + (noise * rng.normal()) as f32)
+            .collect();
+        let distances: Vec<f64> =
+            (0..library.len()).map(|i| vlaps_distances::euclidean(&vla, library.normalized_chunk(i))).collect();
         let mut order: Vec<usize> = (0..library.len()).collect();
         order.sort_by(|&x, &y| distances[x].total_cmp(&distances[y]));
         let mut nearest = vec![false; library.len()];
         order.iter().take(near).for_each(|&i| nearest[i] = true);
         let log_beta = sampling::log_epsilon_softmax(&distances, alpha, epsilon);
-        mixture += sampling::sample_without_replacement(&log_beta, draws, &mut rng).iter().filter(|&&i| nearest[i]).count();
-        reference += sampling::sample_coin_then_softmax(&distances, alpha, epsilon, draws, &mut rng).iter().filter(|&&i| nearest[i]).count();
+        mixture +=
+            sampling::sample_without_replacement(&log_beta, draws, &mut rng).iter().filter(|&&i| nearest[i]).count();
+        reference += sampling::sample_coin_then_softmax(&distances, alpha, epsilon, draws, &mut rng)
+            .iter()
+            .filter(|&&i| nearest[i])
+            .count();
     }
     println!("{path}: {} chunks; alpha {alpha}, epsilon {epsilon}, {draws} draws, VLA chunk = a library chunk + noise {noise}, {trials} trials", library.len());
-    println!("mean draws among the {near} nearest chunks: mixture {:.2}, reference {:.2}", mixture as f64 / trials as f64, reference as f64 / trials as f64);
+    println!(
+        "mean draws among the {near} nearest chunks: mixture {:.2}, reference {:.2}",
+        mixture as f64 / trials as f64,
+        reference as f64 / trials as f64
+    );
     Ok(())
 }
 
@@ -230,17 +261,22 @@ fn inspect(args: &[String]) -> Result<()> {
     let (h, a) = (library.shape.steps as usize, library.shape.action_dim as usize);
     println!("{}: {} chunks of {h} steps x {a} action dims", path.display(), library.len());
     println!("normalization: {}", serde_json::to_string(&library.normalization)?);
-    let meta: Option<serde_json::Value> = std::fs::read_to_string(sidecar(&path, "meta.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let meta: Option<serde_json::Value> =
+        std::fs::read_to_string(sidecar(&path, "meta.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
     if let Some(meta) = &meta {
         println!(
             "built from {} chunks; mean loss {:.4} (K random chunks {:.4})",
-            meta["chunks"], meta["mean_loss"].as_f64().unwrap_or(f64::NAN), meta["random_mean_loss"].as_f64().unwrap_or(f64::NAN)
+            meta["chunks"],
+            meta["mean_loss"].as_f64().unwrap_or(f64::NAN),
+            meta["random_mean_loss"].as_f64().unwrap_or(f64::NAN)
         );
     }
     println!("{:>4}  {:>22}  {:>22}", "dim", "normalized [min, max]", "actions [min, max]");
     let actions: Vec<f32> = (0..library.len()).flat_map(|i| library.actions(i).to_vec()).collect();
     for d in 0..a {
-        let range = |v: &[f32]| v.iter().skip(d).step_by(a).fold((f32::INFINITY, f32::NEG_INFINITY), |(l, u), &x| (l.min(x), u.max(x)));
+        let range = |v: &[f32]| {
+            v.iter().skip(d).step_by(a).fold((f32::INFINITY, f32::NEG_INFINITY), |(l, u), &x| (l.min(x), u.max(x)))
+        };
         let (nl, nu) = range(library.normalized());
         let (al, au) = range(&actions);
         println!("{d:>4}  [{nl:>9.3}, {nu:>9.3}]  [{al:>9.3}, {au:>9.3}]");
@@ -255,7 +291,8 @@ fn inspect(args: &[String]) -> Result<()> {
     };
     if let Some(data) = &data {
         // The metric the library was built with, unless --metric says otherwise.
-        let built_with = meta.as_ref().and_then(|m| serde_json::from_value::<Metric>(m["settings"]["metric"].clone()).ok());
+        let built_with =
+            meta.as_ref().and_then(|m| serde_json::from_value::<Metric>(m["settings"]["metric"].clone()).ok());
         let metric = match (flags.get("--metric"), built_with) {
             (None, Some(metric)) => metric,
             _ => flags.metric()?,
@@ -267,7 +304,13 @@ fn inspect(args: &[String]) -> Result<()> {
     if let Some(png) = flags.get("--png") {
         let empty = Vec::new();
         let points = data.as_ref().map_or(&empty, |d| &d.data);
-        plot::write(Path::new(png), if points.is_empty() { library.normalized() } else { points }, library.normalized(), h * a, a)?;
+        plot::write(
+            Path::new(png),
+            if points.is_empty() { library.normalized() } else { points },
+            library.normalized(),
+            h * a,
+            a,
+        )?;
         println!(
             "{png}: histograms of each normalized action dimension (data grey, prototypes red), then data (grey) and \
              prototypes (red) on the data's first two principal components"
@@ -287,7 +330,10 @@ fn bench(args: &[String]) -> Result<()> {
     let dir = std::env::temp_dir().join(format!("vlaps-library-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let exe = std::env::current_exe()?;
-    println!("{:>8}  {:>6}  {:>8}  {:>10}  {:>10}  {:>12}", "chunks", "k", "subset", "seconds", "peak MiB", "loss/random");
+    println!(
+        "{:>8}  {:>6}  {:>8}  {:>10}  {:>10}  {:>12}",
+        "chunks", "k", "subset", "seconds", "peak MiB", "loss/random"
+    );
     for n in sizes {
         let out = dir.join(format!("lib_{n}.npy"));
         let k = flags.get("--k").unwrap_or("2000");
@@ -295,7 +341,12 @@ fn bench(args: &[String]) -> Result<()> {
             .args(["build", "--synthetic", &n.to_string(), "--k", k, "--out"])
             .arg(&out)
             .args(["--chunk-len", flags.get("--chunk-len").unwrap_or("4"), "--dim", flags.get("--dim").unwrap_or("7")])
-            .args(["--sample", flags.get("--sample").unwrap_or("8000"), "--metric", flags.get("--metric").unwrap_or("euclidean")])
+            .args([
+                "--sample",
+                flags.get("--sample").unwrap_or("8000"),
+                "--metric",
+                flags.get("--metric").unwrap_or("euclidean"),
+            ])
             .stdout(std::process::Stdio::null())
             .status()?;
         if !status.success() {

@@ -12,7 +12,8 @@ fn scratch(name: &str) -> PathBuf {
 
 fn run(args: &[&str]) -> (i32, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_vlaps-library")).args(args).output().unwrap();
-    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned());
+    let (stdout, stderr) =
+        (String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned());
     assert!(!stderr.contains("panicked"), "{stderr}");
     (out.status.code().unwrap_or(-1), stdout, stderr)
 }
@@ -38,13 +39,22 @@ fn builds_from_recorded_episodes_and_the_host_can_load_it() {
     episodes(&dir.join("run"));
     let lib = dir.join("lib.npy");
     let (code, stdout, stderr) = run(&[
-        "build", "--episodes", dir.join("run").to_str().unwrap(), "--chunk-len", "4", "--k", "5", "--out", lib.to_str().unwrap(),
+        "build",
+        "--episodes",
+        dir.join("run").to_str().unwrap(),
+        "--chunk-len",
+        "4",
+        "--k",
+        "5",
+        "--out",
+        lib.to_str().unwrap(),
     ]);
     assert_eq!(code, 0, "{stderr}");
     assert!(stdout.contains("5 prototypes"), "{stdout}");
     // 27 windows of the successful episode only (the failed one is left out).
     assert!(stderr.contains("clustering 27 chunks of 4 x 2"), "{stderr}");
-    let meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("lib.meta.json")).unwrap()).unwrap();
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("lib.meta.json")).unwrap()).unwrap();
     assert!(meta["space"].as_str().unwrap().starts_with("normalized"));
     assert!(meta["mean_loss"].as_f64().unwrap() <= meta["random_mean_loss"].as_f64().unwrap());
     let library = vlaps_search::ChunkLibrary::load(&lib, None).unwrap();
@@ -59,8 +69,16 @@ fn builds_from_recorded_episodes_and_the_host_can_load_it() {
     }
 
     let (code, _, stderr) = run(&[
-        "build", "--episodes", dir.join("run").to_str().unwrap(), "--include-failures", "--chunk-len", "4", "--k", "5",
-        "--out", dir.join("all.npy").to_str().unwrap(),
+        "build",
+        "--episodes",
+        dir.join("run").to_str().unwrap(),
+        "--include-failures",
+        "--chunk-len",
+        "4",
+        "--k",
+        "5",
+        "--out",
+        dir.join("all.npy").to_str().unwrap(),
     ]);
     assert_eq!(code, 0, "{stderr}");
     assert!(stderr.contains("clustering 34 chunks"), "{stderr}");
@@ -73,13 +91,33 @@ fn reads_chunks_another_tool_wrote_and_inspects_them() {
     vlaps_npy::write(&dir.join("chunks.npy"), &[40, 3, 3], &chunks, vlaps_npy::Dtype::F64).unwrap();
     let lib = dir.join("lib.npy");
     let (code, _, stderr) = run(&[
-        "build", "--actions", dir.join("chunks.npy").to_str().unwrap(), "--chunk-len", "3", "--k", "4",
-        "--normalize", "z_score", "--metric", "dtw", "--band", "1", "--method", "alternating", "--out", lib.to_str().unwrap(),
+        "build",
+        "--actions",
+        dir.join("chunks.npy").to_str().unwrap(),
+        "--chunk-len",
+        "3",
+        "--k",
+        "4",
+        "--normalize",
+        "z_score",
+        "--metric",
+        "dtw",
+        "--band",
+        "1",
+        "--method",
+        "alternating",
+        "--out",
+        lib.to_str().unwrap(),
     ]);
     assert_eq!(code, 0, "{stderr}");
     let png = dir.join("lib.png");
     let (code, stdout, stderr) = run(&[
-        "inspect", lib.to_str().unwrap(), "--actions", dir.join("chunks.npy").to_str().unwrap(), "--png", png.to_str().unwrap(),
+        "inspect",
+        lib.to_str().unwrap(),
+        "--actions",
+        dir.join("chunks.npy").to_str().unwrap(),
+        "--png",
+        png.to_str().unwrap(),
     ]);
     assert_eq!(code, 0, "{stderr}");
     assert!(stdout.contains("4 chunks of 3 steps x 3 action dims"), "{stdout}");
@@ -97,11 +135,40 @@ fn bad_input_is_a_clear_error() {
     let c = dir.join("c.npy");
     let out = dir.join("l.npy");
     for (args, needle) in [
-        (vec!["build", "--actions", c.to_str().unwrap(), "--chunk-len", "2", "--k", "9", "--out", out.to_str().unwrap()], "k = 9"),
-        (vec!["build", "--actions", c.to_str().unwrap(), "--chunk-len", "3", "--k", "2", "--out", out.to_str().unwrap()], "chunks of 2 steps, but --chunk-len is 3"),
+        (
+            vec![
+                "build",
+                "--actions",
+                c.to_str().unwrap(),
+                "--chunk-len",
+                "2",
+                "--k",
+                "9",
+                "--out",
+                out.to_str().unwrap(),
+            ],
+            "k = 9",
+        ),
+        (
+            vec![
+                "build",
+                "--actions",
+                c.to_str().unwrap(),
+                "--chunk-len",
+                "3",
+                "--k",
+                "2",
+                "--out",
+                out.to_str().unwrap(),
+            ],
+            "chunks of 2 steps, but --chunk-len is 3",
+        ),
         (vec!["build", "--actions", c.to_str().unwrap(), "--chunk-len", "2"], "--out LIB.npy is required"),
         (vec!["build", "--actions", "nope.npy", "--chunk-len", "2", "--out", out.to_str().unwrap()], "nope.npy"),
-        (vec!["build", "--episodes", dir.to_str().unwrap(), "--chunk-len", "2", "--out", out.to_str().unwrap()], "episodes.jsonl"),
+        (
+            vec!["build", "--episodes", dir.to_str().unwrap(), "--chunk-len", "2", "--out", out.to_str().unwrap()],
+            "episodes.jsonl",
+        ),
         (vec!["build", "--metric", "cosine", "--chunk-len", "2", "--out", out.to_str().unwrap()], "euclidean or dtw"),
         (vec!["frobnicate"], "unknown command"),
     ] {
@@ -117,7 +184,9 @@ fn the_reference_sampler_draws_more_near_the_vla_chunk_than_the_mixture() {
     let (code, stdout, stderr) = run(&["proposals", library.to_str().unwrap(), "--trials", "300"]);
     assert_eq!(code, 0, "{stderr}");
     let line = stdout.lines().find(|l| l.starts_with("mean draws among the 20 nearest")).expect(&stdout);
-    let mean = |name: &str| -> f64 { line.split(&format!("{name} ")).nth(1).unwrap().split(',').next().unwrap().parse().unwrap() };
+    let mean = |name: &str| -> f64 {
+        line.split(&format!("{name} ")).nth(1).unwrap().split(',').next().unwrap().parse().unwrap()
+    };
     let (mixture, reference) = (mean("mixture"), mean("reference"));
     // Of 9 draws, the reference lands ~0.9 x 9 near the VLA chunk (every tails
     // draw, alpha 10 being sharp); successive sampling of the mixture far fewer.
