@@ -337,7 +337,7 @@ mod tests {
 
     const UP: [f32; 4] = [0.0, 0.0, 0.0, 1.0];
     /// The hand at rest: pointing down, closing along world y.
-    const HAND_AT_REST: [f32; 4] = [0.7071068, 0.7071068, 0.0, 0.0];
+    const HAND_AT_REST: [f32; 4] = [std::f32::consts::FRAC_1_SQRT_2, std::f32::consts::FRAC_1_SQRT_2, 0.0, 0.0];
 
     struct Scene {
         eef: [f32; 3],
