@@ -130,7 +130,7 @@ struct Args {
 }
 
 enum Parsed {
-    Run(Args),
+    Run(Box<Args>),
     Exit(&'static str),
 }
 
@@ -213,7 +213,7 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
         }
         first = false;
     }
-    Ok(Parsed::Run(args))
+    Ok(Parsed::Run(Box::new(args)))
 }
 
 fn report(dirs: &[PathBuf], out: Option<PathBuf>) -> Result<(), Failure> {
@@ -240,7 +240,7 @@ fn report(dirs: &[PathBuf], out: Option<PathBuf>) -> Result<(), Failure> {
 /// Exit codes: see USAGE.
 fn main() -> ExitCode {
     let args = match parse_args(std::env::args().skip(1)) {
-        Ok(Parsed::Run(args)) => args,
+        Ok(Parsed::Run(args)) => *args,
         Ok(Parsed::Exit(text)) => {
             println!("{text}");
             return ExitCode::SUCCESS;

@@ -166,7 +166,7 @@ fn summarize_model(records: &[&EpisodeRecord]) -> Option<ModelSummary> {
     })
 }
 
-fn by_mode<'a>(records: &[&'a EpisodeRecord]) -> BTreeMap<String, ModeSummary> {
+fn by_mode(records: &[&EpisodeRecord]) -> BTreeMap<String, ModeSummary> {
     let mut modes: Vec<&str> = records.iter().map(|r| r.mode.as_str()).collect();
     modes.sort();
     modes.dedup();

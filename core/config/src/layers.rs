@@ -182,13 +182,19 @@ pub fn assign(layered: &mut Layered, dotted: &str, mut value: toml::Value, dir: 
     set_dotted(&mut layered.table, dotted, value)
 }
 
+/// One point of a `[sweep]`: (dotted key, value, the value's display name) per swept key.
+pub type SweepCombination = Vec<(String, toml::Value, String)>;
+
+/// An ablation's name and its (dotted key, value) assignments.
+pub type Ablation = (String, Vec<(String, toml::Value)>);
+
 /// Removes `[sweep]` and returns every combination of its values, in key order
 /// (the last key varies fastest). No sweep gives one empty combination.
-pub fn sweep_grid(table: &mut toml::Table) -> Result<Vec<Vec<(String, toml::Value, String)>>, String> {
+pub fn sweep_grid(table: &mut toml::Table) -> Result<Vec<SweepCombination>, String> {
     let Some(toml::Value::Table(sweep)) = table.remove("sweep") else {
         return Ok(vec![Vec::new()]);
     };
-    let mut grid: Vec<Vec<(String, toml::Value, String)>> = vec![Vec::new()];
+    let mut grid: Vec<SweepCombination> = vec![Vec::new()];
     for (key, values) in sweep {
         let values = match values {
             toml::Value::Array(values) if !values.is_empty() => values,
@@ -217,7 +223,7 @@ pub fn sweep_grid(table: &mut toml::Table) -> Result<Vec<Vec<(String, toml::Valu
 /// by each named ablation's dotted assignments, in the order given. No
 /// `[ablations]` gives the base alone, unnamed, so that variants keep their
 /// sweep names alone.
-pub fn ablation_list(table: &mut toml::Table) -> Result<Vec<(String, Vec<(String, toml::Value)>)>, String> {
+pub fn ablation_list(table: &mut toml::Table) -> Result<Vec<Ablation>, String> {
     let Some(toml::Value::Table(ablations)) = table.remove("ablations") else {
         return Ok(vec![(String::new(), Vec::new())]);
     };

@@ -486,6 +486,7 @@ pub struct RecordSettings {
 
 /// Runs the VLA alone as `run_episode` does in mode `vla_only`, but one action at
 /// a time, recording the observation (with the cameras rendered) before each.
+#[allow(clippy::too_many_arguments)] // run_episode's arguments and the recording's
 pub fn record_episode(
     real: &mut dyn WorldModel,
     vla: &mut dyn Vla,

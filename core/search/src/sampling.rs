@@ -178,9 +178,9 @@ mod tests {
         // d = [0, 1, 2], alpha = 1, eps = 0.1, two draws. By hand:
         // P(first = i) = eps/3 + (1 - eps) e^-d_i / Z (Z = 1 + e^-1 + e^-2), as beta;
         // P(second = j | first = i) = eps/2 + (1 - eps) e^-d_j / (Z - e^-d_i).
-        let d = [0.0, 1.0, 2.0];
+        let d = [0.0f64, 1.0, 2.0];
         let (eps, z) = (0.1, 1.0 + (-1f64).exp() + (-2f64).exp());
-        let w = |i: usize| (-d[i] as f64).exp();
+        let w = |i: usize| (-d[i]).exp();
         let mut rng = Rng::new(11);
         let n = 200_000;
         let reference = pair_frequencies(n, || sample_coin_then_softmax(&d, 1.0, eps, 2, &mut rng));

@@ -1156,7 +1156,7 @@ mod tests {
         // The same search, one step short of that plan: whatever it returns fits.
         let budget = |left| DecisionBudget { steps_left: Some(left), ..DecisionBudget::default() };
         let short = search_within(&mut fixture(Some(1.5)), 1, false, budget(shortest - 1));
-        assert!(!short.solved || short.actions.len() as u32 <= shortest - 1, "a plan of {} steps", short.actions.len());
+        assert!(!short.solved || (short.actions.len() as u32) < shortest, "a plan of {} steps", short.actions.len());
         // No chunk moves 1.5 in one step: nothing is solved and the budget is spent.
         let one = search_within(&mut fixture(Some(1.5)), 1, false, budget(1));
         assert!(!one.solved);

@@ -607,8 +607,8 @@ impl Osc {
         }
         // Posture in the nullspace: N^T M (kp (q0 - q) - kd qdot).
         let posture = &mut ws.posture;
-        for r in 0..n {
-            posture[r] = (0..n)
+        for (r, value) in posture[..n].iter_mut().enumerate() {
+            *value = (0..n)
                 .map(|c| {
                     arm.mass[(r, c)]
                         * (self.nullspace_kp * (self.rest_qpos[c] - arm.q[c]) - self.nullspace_kd * arm.qd[c])

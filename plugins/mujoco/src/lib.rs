@@ -125,9 +125,11 @@ impl Active {
 
     /// The current (fresh) state as robosuite's forced update samples it.
     fn take_sample(&mut self) {
-        if self.sample.is_some() {
-            let (vectors, qpos) = (self.libero_vectors(), self.data.qpos().to_vec());
-            let sample = self.sample.as_mut().expect("checked");
+        if self.sample.is_none() {
+            return;
+        }
+        let (vectors, qpos) = (self.libero_vectors(), self.data.qpos().to_vec());
+        if let Some(sample) = self.sample.as_mut() {
             (sample.vectors, sample.qpos) = (vectors, qpos);
         }
     }

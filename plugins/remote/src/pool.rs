@@ -15,6 +15,9 @@ use vlaps_wire::Value;
 
 use vlaps_wire as wire;
 
+/// One request's answer: the URL that answered and the response, or the error.
+type Answer = Result<(String, Value), String>;
+
 /// How connections behave.
 #[derive(Debug, Clone)]
 pub struct Settings {
@@ -216,7 +219,7 @@ impl Pool {
             }
             answered
         };
-        let answered: Vec<(usize, Result<(String, Value), String>)> = match busy {
+        let answered: Vec<(usize, Answer)> = match busy {
             0 => Vec::new(),
             1 => send(0, &mut self.connections[0]),
             _ => std::thread::scope(|scope| {
@@ -229,7 +232,7 @@ impl Pool {
                 handles.into_iter().flat_map(|h| h.join().expect("a pool thread does not panic")).collect()
             }),
         };
-        let mut answers: Vec<Option<Result<(String, Value), String>>> = (0..requests.len()).map(|_| None).collect();
+        let mut answers: Vec<Option<Answer>> = (0..requests.len()).map(|_| None).collect();
         for (i, answer) in answered {
             answers[i] = Some(answer);
         }

@@ -24,7 +24,7 @@ fn main() {
                     name: name.clone(),
                     height: 64,
                     width: 64,
-                    pixels: vec![(i * 7 % 255) as u8; 64 * 64 * 3].into(),
+                    pixels: vec![(i * 7 % 255) as u8; 64 * 64 * 3],
                 })
                 .collect(),
             vectors: [
@@ -35,7 +35,7 @@ fn main() {
                 ("object_pos/plate", 3),
             ]
             .iter()
-            .map(|(name, dim)| NamedVector { name: (*name).into(), values: vec![i as f32 * 0.01; *dim].into() })
+            .map(|(name, dim)| NamedVector { name: (*name).into(), values: vec![i as f32 * 0.01; *dim] })
             .collect(),
         };
         for batch in [1usize, 8, 32] {

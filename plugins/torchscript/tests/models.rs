@@ -33,14 +33,8 @@ fn load(name: &str, extra: &str) -> Result<TorchVla, String> {
 
 fn observation(brightness: u8, eef: [f32; 3]) -> Observation {
     Observation {
-        images: vec![Image {
-            name: "agentview".into(),
-            height: 8,
-            width: 8,
-            pixels: vec![brightness; 8 * 8 * 3].into(),
-        }]
-        .into(),
-        vectors: vec![NamedVector { name: "eef_pos".into(), values: eef.to_vec().into() }].into(),
+        images: vec![Image { name: "agentview".into(), height: 8, width: 8, pixels: vec![brightness; 8 * 8 * 3] }],
+        vectors: vec![NamedVector { name: "eef_pos".into(), values: eef.to_vec() }],
     }
 }
 

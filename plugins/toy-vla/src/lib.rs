@@ -81,9 +81,9 @@ impl ToyVla {
         let to_goal = [goal[0] - position[0], goal[1] - position[1]];
         let norm = (to_goal[0].powi(2) + to_goal[1].powi(2)).sqrt().max(1e-6);
         for _ in 0..self.config.chunk_len {
-            for axis in 0..2 {
+            for component in to_goal {
                 let noise = rng.normal() * self.config.noise;
-                let action = (to_goal[axis] / norm) as f64 + noise;
+                let action = (component / norm) as f64 + noise;
                 out.push(if self.config.emit_nan { f32::NAN } else { action.clamp(-1.0, 1.0) as f32 });
             }
         }

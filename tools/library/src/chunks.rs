@@ -18,6 +18,10 @@ impl Chunks {
         self.data.len() / (self.steps * self.action_dim)
     }
 
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
     pub fn chunk(&self, i: usize) -> &[f32] {
         let n = self.steps * self.action_dim;
         &self.data[i * n..(i + 1) * n]
@@ -97,7 +101,7 @@ pub fn collect(sources: &[Source], steps: usize, stride: usize, synthetic_dim: u
         }
     }
     let chunks = chunks.context("no chunk sources given")?;
-    if chunks.len() == 0 {
+    if chunks.is_empty() {
         bail!("the sources hold no complete chunk of {steps} actions");
     }
     Ok(chunks)

@@ -65,7 +65,7 @@ fn principal_axes(data: &[f32], dim: usize) -> (Vec<f64>, [Vec<f64>; 2]) {
         }
     }
     let mut axes: [Vec<f64>; 2] = [vec![0.0; dim], vec![0.0; dim]];
-    for axis in 0..2 {
+    for axis in &mut axes {
         let mut v: Vec<f64> = (0..dim).map(|i| 1.0 + i as f64 * 0.01).collect();
         for _ in 0..200 {
             let mut w: Vec<f64> = (0..dim).map(|i| (0..dim).map(|j| cov[i * dim + j] * v[j]).sum()).collect();
@@ -79,7 +79,7 @@ fn principal_axes(data: &[f32], dim: usize) -> (Vec<f64>, [Vec<f64>; 2]) {
                 cov[i * dim + j] -= lambda * v[i] * v[j];
             }
         }
-        axes[axis] = v;
+        *axis = v;
     }
     (mean, axes)
 }

@@ -87,7 +87,7 @@ fn builds_from_recorded_episodes_and_the_host_can_load_it() {
 #[test]
 fn reads_chunks_another_tool_wrote_and_inspects_them() {
     let dir = scratch("external");
-    let chunks: Vec<f64> = (0..40).flat_map(|i| vec![(i % 4) as f64, (i / 4) as f64 * 0.1, 0.5].repeat(3)).collect();
+    let chunks: Vec<f64> = (0..40).flat_map(|i| [(i % 4) as f64, (i / 4) as f64 * 0.1, 0.5].repeat(3)).collect();
     vlaps_npy::write(&dir.join("chunks.npy"), &[40, 3, 3], &chunks, vlaps_npy::Dtype::F64).unwrap();
     let lib = dir.join("lib.npy");
     let (code, _, stderr) = run(&[
