@@ -122,6 +122,31 @@ fn slot_chart<'a, 'b>(
     Ok(chart)
 }
 
+/// A chart with the layout's slots at the integers along x, for lines through them.
+fn line_chart<'a, 'b>(
+    area: &'a DrawingArea<SVGBackend<'b>, Shift>,
+    layout: &Layout,
+    caption: &str,
+    y_label_width: u32,
+    y: std::ops::Range<f64>,
+) -> Result<Chart<'a, 'b>> {
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, FONT)
+        .margin(16)
+        .x_label_area_size(40)
+        .y_label_area_size(y_label_width)
+        .build_cartesian_2d(-0.25f64..(layout.slots.len() - 1) as f64 + 0.25, y)
+        .map_err(failed)?;
+    chart
+        .configure_mesh()
+        .x_labels(layout.slots.len())
+        .x_label_formatter(&|x| layout.slot_label(*x))
+        .label_style(FONT)
+        .draw()
+        .map_err(failed)?;
+    Ok(chart)
+}
+
 fn width_for(layout: &Layout) -> u32 {
     // Room for each slot's label under it.
     let longest = layout.slots.iter().map(|s| s.chars().count()).max().unwrap_or(0) as u32;
@@ -242,37 +267,11 @@ pub fn sweep(groups: &[Group<'_>]) -> Result<Option<String>> {
     }
     let medians: Vec<Option<f64>> = groups.iter().map(|g| five_numbers(&g.success_runtimes()).map(|f| f[2])).collect();
     let top = medians.iter().flatten().cloned().fold(0.0, f64::max).max(1e-3) * 1.1;
-    let x_range = -0.25f64..(layout.slots.len() - 1) as f64 + 0.25;
     let text = svg(width_for(&layout), 720, |root| {
         let areas = root.split_evenly((2, 1));
-        let mut rates = ChartBuilder::on(&areas[0])
-            .caption("Success rate against run / variant (95% Wilson band)", FONT)
-            .margin(16)
-            .x_label_area_size(40)
-            .y_label_area_size(50)
-            .build_cartesian_2d(x_range.clone(), 0f64..1.0)
-            .map_err(failed)?;
-        rates
-            .configure_mesh()
-            .x_labels(layout.slots.len())
-            .x_label_formatter(&|x| layout.slot_label(*x))
-            .label_style(FONT)
-            .draw()
-            .map_err(failed)?;
-        let mut times = ChartBuilder::on(&areas[1])
-            .caption("Median runtime per success (s)", FONT)
-            .margin(16)
-            .x_label_area_size(40)
-            .y_label_area_size(60)
-            .build_cartesian_2d(x_range.clone(), 0f64..top)
-            .map_err(failed)?;
-        times
-            .configure_mesh()
-            .x_labels(layout.slots.len())
-            .x_label_formatter(&|x| layout.slot_label(*x))
-            .label_style(FONT)
-            .draw()
-            .map_err(failed)?;
+        let mut rates =
+            line_chart(&areas[0], &layout, "Success rate against run / variant (95% Wilson band)", 50, 0f64..1.0)?;
+        let mut times = line_chart(&areas[1], &layout, "Median runtime per success (s)", 60, 0f64..top)?;
         for (m, mode) in layout.modes.iter().enumerate() {
             let line = colour(mode, m);
             let members: Vec<usize> = (0..groups.len()).filter(|&i| layout.places[i].1 == m).collect();
