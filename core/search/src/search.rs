@@ -995,25 +995,35 @@ mod tests {
         }
     }
 
+    impl Fixture {
+        /// Hands `run` the search's parts over this fixture's world and `copies - 1` clones of it.
+        fn with_parts<R>(&mut self, copies: usize, run: impl FnOnce(SearchParts<'_, '_>) -> R) -> R {
+            let mut clones: Vec<LineWorld> = (1..copies).map(|_| self.world.clone()).collect();
+            let all = std::iter::once(&mut self.world).chain(clones.iter_mut()).map(|w| w as &mut dyn WorldModel);
+            let mut worlds = Worlds::new(all.collect(), Vec::new()).unwrap();
+            let mut policy = Policy::new(&mut self.vla, false).unwrap();
+            run(SearchParts {
+                worlds: &mut worlds,
+                policy: &mut policy,
+                distance: &self.distance,
+                selection: &self.selection,
+                library: &self.library,
+            })
+        }
+    }
+
     /// Runs `iterations` of a tree by hand and hands it to `inspect`.
     fn with_tree(f: &mut Fixture, settings: &SearchSettings, iterations: u32, inspect: impl FnOnce(&mut Tree)) {
-        let mut worlds = Worlds::new(vec![&mut f.world], Vec::new()).unwrap();
-        let mut policy = Policy::new(&mut f.vla, false).unwrap();
-        let mut rng = Rng::new(9);
-        let parts = SearchParts {
-            worlds: &mut worlds,
-            policy: &mut policy,
-            distance: &f.distance,
-            selection: &f.selection,
-            library: &f.library,
-        };
-        let mut tree = Tree::new(parts, settings, &mut rng, None, None);
-        tree.nodes.push(Node::new(0.0f64.to_le_bytes().to_vec(), 0, None));
-        tree.set_candidates(0, vec![0.3, 0.3]).unwrap();
-        for _ in 0..iterations {
-            tree.iterate(1, 1, "go right").unwrap();
-        }
-        inspect(&mut tree);
+        f.with_parts(1, |parts| {
+            let mut rng = Rng::new(9);
+            let mut tree = Tree::new(parts, settings, &mut rng, None, None);
+            tree.nodes.push(Node::new(0.0f64.to_le_bytes().to_vec(), 0, None));
+            tree.set_candidates(0, vec![0.3, 0.3]).unwrap();
+            for _ in 0..iterations {
+                tree.iterate(1, 1, "go right").unwrap();
+            }
+            inspect(&mut tree);
+        })
     }
 
     fn position(state: &[u8]) -> f64 {
@@ -1122,16 +1132,10 @@ mod tests {
     }
 
     fn search_within(f: &mut Fixture, seed: u64, dump_tree: bool, budget: DecisionBudget) -> Decision {
-        let mut worlds = Worlds::new(vec![&mut f.world], Vec::new()).unwrap();
-        let mut policy = Policy::new(&mut f.vla, false).unwrap();
-        let parts = SearchParts {
-            worlds: &mut worlds,
-            policy: &mut policy,
-            distance: &f.distance,
-            selection: &f.selection,
-            library: &f.library,
-        };
-        search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(seed), budget, dump_tree).unwrap()
+        f.with_parts(1, |parts| {
+            search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(seed), budget, dump_tree)
+                .unwrap()
+        })
     }
 
     #[test]
@@ -1270,29 +1274,11 @@ mod tests {
     #[test]
     fn world_copies_change_nothing_the_search_finds() {
         let run = |copies: usize| {
-            let mut f = fixture(Some(4.0));
-            let mut forks: Vec<LineWorld> = (0..copies).map(|_| f.world.clone()).collect();
-            let mut worlds =
-                Worlds::new(forks.iter_mut().map(|w| w as &mut dyn WorldModel).collect(), Vec::new()).unwrap();
-            let mut policy = Policy::new(&mut f.vla, false).unwrap();
-            let parts = SearchParts {
-                worlds: &mut worlds,
-                policy: &mut policy,
-                distance: &f.distance,
-                selection: &f.selection,
-                library: &f.library,
-            };
             let s = SearchSettings { parallel_leaves: 3, max_rollout_steps: 6, max_depth: 8, ..settings() };
-            let d = search(
-                parts,
-                &s,
-                0.0f64.to_le_bytes().to_vec(),
-                None,
-                &mut Rng::new(5),
-                DecisionBudget::default(),
-                false,
-            )
-            .unwrap();
+            let d = fixture(Some(4.0)).with_parts(copies, |parts| {
+                let start = 0.0f64.to_le_bytes().to_vec();
+                search(parts, &s, start, None, &mut Rng::new(5), DecisionBudget::default(), false).unwrap()
+            });
             (d.actions, d.solved, d.stats.nodes, d.stats.sim_steps, d.stats.vla_calls, d.stats.iterations)
         };
         let one = run(1);
