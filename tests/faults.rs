@@ -7,29 +7,15 @@ mod common;
 use std::collections::BTreeSet;
 use std::path::Path;
 
-use common::{host, repo, scratch, toy_config, toy_run, Output};
+use common::{repo, run_info, scratch, toy_config, toy_run, Output};
 
 /// The toy experiment cut to six VLA-only episodes of one task.
+const SIX_EPISODES: [&str; 3] =
+    ["experiment.modes=[\"vla_only\"]", "experiment.tasks=[\"corridor\"]", "experiment.init_states=\"0..6\""];
+
+/// The six episodes with the `extra` settings.
 fn run(out: &Path, extra: &[&str]) -> Output {
-    let out = out.to_str().unwrap().to_string();
-    let mut args = vec![
-        "--config".to_string(),
-        toy_config(),
-        "--out".into(),
-        out,
-        "--quiet".into(),
-        "--set".into(),
-        "experiment.modes=[\"vla_only\"]".into(),
-        "--set".into(),
-        "experiment.tasks=[\"corridor\"]".into(),
-        "--set".into(),
-        "experiment.init_states=\"0..6\"".into(),
-    ];
-    for e in extra {
-        args.push("--set".into());
-        args.push(e.to_string());
-    }
-    host(&args.iter().map(String::as_str).collect::<Vec<_>>())
+    toy_run(out, &[], &[&SIX_EPISODES[..], extra].concat())
 }
 
 /// The initial states of the episodes in `episodes.jsonl`, and of those with an error.
@@ -160,8 +146,7 @@ fn resuming_with_a_changed_plugin_library_is_refused() {
     let plugin = format!("vla.plugin={}", library.display());
     let first = run(&out.join("run"), &[&plugin]);
     assert_eq!(first.code, 0, "{}", first.stderr);
-    let run_json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("run/run.json")).unwrap()).unwrap();
+    let run_json = run_info(&out.join("run"));
     let sha = run_json["variants"][0]["plugins"][1]["sha256"].as_str().unwrap().to_string();
     assert_eq!(sha.len(), 64);
 
@@ -175,21 +160,12 @@ fn resuming_with_a_changed_plugin_library_is_refused() {
         &refused,
         &["plugin vlaps-plugin-toy-vla", "changed since this run started", &sha[..12], "--allow-changed-plugins"],
     );
-    let allowed = host(&[
-        "--config",
+    let allowed = common::run(
         &toy_config(),
-        "--out",
-        out.join("run").to_str().unwrap(),
-        "--allow-changed-plugins",
-        "--set",
-        "experiment.modes=[\"vla_only\"]",
-        "--set",
-        "experiment.tasks=[\"corridor\"]",
-        "--set",
-        "experiment.init_states=\"0..6\"",
-        "--set",
-        &plugin,
-    ]);
+        &out.join("run"),
+        &["--allow-changed-plugins"],
+        &[&SIX_EPISODES[..], &[&plugin]].concat(),
+    );
     assert_eq!(allowed.code, 0, "{}", allowed.stderr);
     assert_names(&allowed, &["warning: resuming with a changed plugin vlaps-plugin-toy-vla", "resuming: 6 of 6"]);
 }
@@ -208,8 +184,7 @@ fn resuming_with_a_changed_chunk_library_is_refused() {
     let sets: Vec<&str> = sets.iter().map(String::as_str).collect();
     let first = toy_run(&out.join("run"), &[], &sets);
     assert_eq!(first.code, 0, "{}", first.stderr);
-    let run_json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("run/run.json")).unwrap()).unwrap();
+    let run_json = run_info(&out.join("run"));
     let sha = run_json["variants"][0]["library"]["sha256"].as_str().unwrap().to_string();
     assert_eq!(sha.len(), 64);
 
@@ -235,26 +210,11 @@ fn resuming_with_a_changed_vla_model_is_refused() {
     }
     let config = repo().join("configs/panda.toml").display().to_string();
     let model = format!("vla.config.model=\"{}\"", out.join("policy.pt").display());
-    let run_dir = out.join("run").display().to_string();
-    let args = [
-        "--config",
-        &config,
-        "--out",
-        &run_dir,
-        "--quiet",
-        "--set",
-        "experiment.modes=[\"vla_only\"]",
-        "--set",
-        "experiment.init_states=[0]",
-        "--set",
-        "episode.max_steps=8",
-        "--set",
-        &model,
-    ];
-    let first = host(&args);
+    let sets = ["experiment.modes=[\"vla_only\"]", "experiment.init_states=[0]", "episode.max_steps=8", &model];
+    let run_model = || common::run(&config, &out.join("run"), &["--quiet"], &sets);
+    let first = run_model();
     assert_eq!(first.code, 0, "{}", first.stderr);
-    let run_json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("run/run.json")).unwrap()).unwrap();
+    let run_json = run_info(&out.join("run"));
     let digest = run_json["variants"][0]["vla_digest"].as_str().unwrap().to_string();
     assert_eq!(digest.len(), 64);
 
@@ -262,7 +222,7 @@ fn resuming_with_a_changed_vla_model_is_refused() {
     let contract = out.join("policy.json");
     let text = std::fs::read_to_string(&contract).unwrap();
     std::fs::write(&contract, text + "\n").unwrap();
-    let refused = host(&args);
+    let refused = run_model();
     assert_eq!(refused.code, 2, "{}", refused.stderr);
     assert_names(
         &refused,

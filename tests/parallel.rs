@@ -3,15 +3,11 @@
 //! search, batches reach the VLA as batches, and trees carry over between decisions.
 
 mod common;
-use common::{host, records, repo, scratch, toy_config};
+use common::{records, repo, scratch, toy_config};
 
 fn run(name: &str, config: &str, sets: &[&str]) -> Vec<serde_json::Value> {
     let out = scratch(name);
-    let mut args = vec!["--config", config, "--out", out.to_str().unwrap(), "--quiet"];
-    for set in sets {
-        args.extend(["--set", set]);
-    }
-    let result = host(&args);
+    let result = common::run(config, &out, &["--quiet"], sets);
     assert_eq!(result.code, 0, "{}", result.stderr);
     records(&out)
 }
@@ -118,18 +114,8 @@ fn the_thread_count_changes_nothing_but_the_time() {
 fn a_batch_of_leaves_reaches_the_vla_as_one_query() {
     let out = scratch("batch-sizes");
     let config = toy_config();
-    let args = [
-        "--config",
-        &config,
-        "--out",
-        out.to_str().unwrap(),
-        "--quiet",
-        "--set",
-        "search.parallel_leaves=4",
-        "--set",
-        "experiment.modes=[\"vlaps\"]",
-    ];
-    assert_eq!(host(&args).code, 0);
+    let sets = ["search.parallel_leaves=4", "experiment.modes=[\"vlaps\"]"];
+    assert_eq!(common::run(&config, &out, &["--quiet"], &sets).code, 0);
     let text = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
     let mut sizes = std::collections::BTreeMap::new();
     for line in text.lines() {

@@ -5,28 +5,13 @@
 
 mod common;
 
-use common::{host, records, repo, scratch, summary, toy_config};
+use common::{records, repo, scratch, summary};
 
 fn toy_run(name: &str, extra: &[String]) -> (common::Output, std::path::PathBuf) {
     let out = scratch(name);
-    let mut args = vec![
-        "--config".to_string(),
-        toy_config(),
-        "--out".into(),
-        out.display().to_string(),
-        "--quiet".into(),
-        "--set".into(),
-        "experiment.tasks=[\"corridor\"]".into(),
-        "--set".into(),
-        "experiment.init_states=\"0..4\"".into(),
-        "--set".into(),
-        "search.iterations=30".into(),
-    ];
-    for e in extra {
-        args.push("--set".into());
-        args.push(e.clone());
-    }
-    (host(&args.iter().map(String::as_str).collect::<Vec<_>>()), out)
+    let mut sets = vec!["experiment.tasks=[\"corridor\"]", "experiment.init_states=\"0..4\"", "search.iterations=30"];
+    sets.extend(extra.iter().map(String::as_str));
+    (common::toy_run(&out, &[], &sets), out)
 }
 
 #[test]

@@ -9,18 +9,13 @@ mod policy_server;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use common::{host, records, repo, scratch, summary, toy_config};
+use common::{records, repo, run_info, scratch, summary, toy_config};
 use policy_server::{python, Server};
 
 fn run(name: &str, config: &str, sets: &[String]) -> (common::Output, PathBuf) {
     let out = scratch(name);
-    let mut args =
-        vec!["--config".to_string(), config.to_string(), "--out".into(), out.display().to_string(), "--quiet".into()];
-    for set in sets {
-        args.extend(["--set".to_string(), set.clone()]);
-    }
-    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
-    (host(&refs), out)
+    let sets: Vec<&str> = sets.iter().map(String::as_str).collect();
+    (common::run(config, &out, &["--quiet"], &sets), out)
 }
 
 /// Records without what depends on the plugins' identity (fingerprints and
@@ -57,8 +52,7 @@ fn assert_same_episodes(name: &str, config: &str, sets: &[&str], remote_sets: &[
     assert_eq!(local.code, 0, "{}", local.stderr);
     let (remote, remote_out) = run(&format!("{name}-remote"), config, &[&sets[..], remote_sets].concat());
     assert_eq!(remote.code, 0, "{}", remote.stderr);
-    let info: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(remote_out.join("run.json")).unwrap()).unwrap();
+    let info = run_info(&remote_out);
     assert_eq!(info["variants"][0]["plugins"][1]["name"], "vlaps-plugin-remote");
     assert_eq!(comparable(&local_out), comparable(&remote_out));
     assert_eq!(actions(&local_out), actions(&remote_out));

@@ -2,12 +2,12 @@
 
 mod common;
 
-use common::{host, records, repo, scratch, summary, toy_config};
+use common::{host, records, repo, run, run_info, scratch, summary, toy_config};
 
 #[test]
 fn toy_experiment_vlaps_beats_vla_only_by_30_points() {
     let out = scratch("toy-default");
-    let result = host(&["--config", &toy_config(), "--out", out.to_str().unwrap()]);
+    let result = run(&toy_config(), &out, &[], &[]);
     assert_eq!(result.code, 0, "{}", result.stderr);
     let summary = summary(&out);
     let vlaps = &summary["modes"]["vlaps"];
@@ -18,8 +18,7 @@ fn toy_experiment_vlaps_beats_vla_only_by_30_points() {
     assert!(gain >= 0.30, "VLAPS gains only {:.0} points:\n{}", gain * 100.0, result.stdout);
     // The table is printed, and run.json records what the results depend on.
     assert!(result.stdout.contains("vla_only") && result.stdout.contains("vlaps"), "{}", result.stdout);
-    let info: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let info = run_info(&out);
     assert!(info["git_revision"].as_str().unwrap().len() >= 7);
     let plugins = info["variants"][0]["plugins"].as_array().unwrap();
     let names: Vec<&str> = plugins.iter().map(|p| p["name"].as_str().unwrap()).collect();
@@ -46,35 +45,27 @@ fn toy_experiment_vlaps_beats_vla_only_by_30_points() {
 
 #[test]
 fn same_config_and_seed_give_the_same_results_whatever_the_workers() {
-    let small = ["--set", "experiment.init_states=\"0..6\"", "--set", "search.iterations=40"];
-    let (a, b) = (scratch("determinism-a"), scratch("determinism-b"));
-    let config = toy_config();
-    let mut args_a = vec!["--config", config.as_str(), "--out", a.to_str().unwrap(), "--set", "experiment.workers=1"];
-    args_a.extend(small);
-    let mut args_b = vec!["--config", config.as_str(), "--out", b.to_str().unwrap(), "--set", "experiment.workers=2"];
-    args_b.extend(small);
-    assert_eq!(host(&args_a).code, 0);
-    assert_eq!(host(&args_b).code, 0);
-    let (ra, rb) = (records(&a), records(&b));
+    let small = |out: &std::path::Path, set: &str| {
+        let result = run(&toy_config(), out, &[], &["experiment.init_states=\"0..6\"", "search.iterations=40", set]);
+        assert_eq!(result.code, 0, "{}", result.stderr);
+        records(out)
+    };
+    let ra = small(&scratch("determinism-a"), "experiment.workers=1");
     assert_eq!(ra.len(), 24);
-    assert_eq!(ra, rb);
+    assert_eq!(ra, small(&scratch("determinism-b"), "experiment.workers=2"));
     // Another seed changes the episodes.
-    let c = scratch("determinism-c");
-    let mut args_c = vec!["--config", config.as_str(), "--out", c.to_str().unwrap(), "--set", "experiment.seeds=[1]"];
-    args_c.extend(small);
-    assert_eq!(host(&args_c).code, 0);
+    let rc = small(&scratch("determinism-c"), "experiment.seeds=[1]");
     let steps = |r: &[serde_json::Value]| r.iter().map(|x| x["steps"].as_u64().unwrap()).collect::<Vec<_>>();
-    assert_ne!(steps(&ra), steps(&records(&c)));
+    assert_ne!(steps(&ra), steps(&rc));
 }
 
 #[test]
 fn an_interrupted_run_resumes_without_losing_or_repeating_episodes() {
-    let small = ["--set", "experiment.init_states=\"0..5\"", "--set", "search.iterations=40"];
-    let config = toy_config();
+    let small = |out: &std::path::Path, iterations: &str| {
+        run(&toy_config(), out, &[], &["experiment.init_states=\"0..5\"", &format!("search.iterations={iterations}")])
+    };
     let full = scratch("resume-full");
-    let mut args = vec!["--config", config.as_str(), "--out", full.to_str().unwrap()];
-    args.extend(small);
-    assert_eq!(host(&args).code, 0);
+    assert_eq!(small(&full, "40").code, 0);
     let expected = records(&full);
     assert_eq!(expected.len(), 20);
 
@@ -85,17 +76,13 @@ fn an_interrupted_run_resumes_without_losing_or_repeating_episodes() {
     let lines: Vec<&str> = text.lines().collect();
     let torn = format!("{}\n{}", lines[..7].join("\n"), &lines[7][..lines[7].len() / 2]);
     std::fs::write(cut.join("episodes.jsonl"), torn).unwrap();
-    let mut args = vec!["--config", config.as_str(), "--out", cut.to_str().unwrap()];
-    args.extend(small);
-    let resumed = host(&args);
+    let resumed = small(&cut, "40");
     assert_eq!(resumed.code, 0, "{}", resumed.stderr);
     assert!(resumed.stderr.contains("resuming: 7 of 20"), "{}", resumed.stderr);
     assert_eq!(records(&cut), expected);
 
     // A different experiment in the same directory is refused, not mixed in.
-    let mut args = vec!["--config", config.as_str(), "--out", cut.to_str().unwrap(), "--set", "search.iterations=41"];
-    args.extend(&small[..2]);
-    let refused = host(&args);
+    let refused = small(&cut, "41");
     assert_ne!(refused.code, 0);
     assert!(refused.stderr.contains("different experiment"), "{}", refused.stderr);
 }
@@ -113,7 +100,7 @@ fn a_sweep_runs_every_variant_and_tabulates_them() {
         ),
     )
     .unwrap();
-    let result = host(&["--config", config.to_str().unwrap(), "--out", out.join("run").to_str().unwrap()]);
+    let result = run(config.to_str().unwrap(), &out.join("run"), &[], &[]);
     assert_eq!(result.code, 0, "{}", result.stderr);
     let summary = summary(&out.join("run"));
     let variants = summary["variants"].as_object().unwrap();
@@ -135,16 +122,7 @@ fn a_sweep_runs_every_variant_and_tabulates_them() {
 #[test]
 fn an_unstable_simulation_fails_the_episode_and_the_run_goes_on() {
     let out = scratch("unstable");
-    let result = host(&[
-        "--config",
-        &toy_config(),
-        "--out",
-        out.to_str().unwrap(),
-        "--set",
-        "experiment.init_states=[0, 1]",
-        "--set",
-        "world.config.unstable_at_step=6",
-    ]);
+    let result = run(&toy_config(), &out, &[], &["experiment.init_states=[0, 1]", "world.config.unstable_at_step=6"]);
     assert_eq!(result.code, 0, "{}", result.stderr);
     let records = records(&out);
     assert_eq!(records.len(), 8);
@@ -165,23 +143,19 @@ fn check_validates_without_running() {
 #[test]
 fn the_example_plugin_loads_as_a_third_party_distance() {
     let out = scratch("example-plugin");
-    let result = host(&[
-        "--config",
+    let result = run(
         &toy_config(),
-        "--out",
-        out.to_str().unwrap(),
-        "--set",
-        "distance.plugin=example-manhattan",
-        "--set",
-        "distance.config.weights=[1.0, 2.0]",
-        "--set",
-        "experiment.init_states=[0, 1]",
-        "--set",
-        "experiment.modes=[\"vlaps\"]",
-    ]);
+        &out,
+        &[],
+        &[
+            "distance.plugin=example-manhattan",
+            "distance.config.weights=[1.0, 2.0]",
+            "experiment.init_states=[0, 1]",
+            "experiment.modes=[\"vlaps\"]",
+        ],
+    );
     assert_eq!(result.code, 0, "{}", result.stderr);
-    let info: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let info = run_info(&out);
     assert_eq!(info["variants"][0]["plugins"][2]["name"], "vlaps-plugin-example-manhattan");
     assert_eq!(summary(&out)["modes"]["vlaps"]["episodes"], 4);
 }
@@ -190,26 +164,15 @@ fn the_example_plugin_loads_as_a_third_party_distance() {
 fn the_mujoco_world_and_scripted_policy_run_as_loaded_plugins() {
     let out = scratch("mujoco-scripted");
     let config = repo().join("configs/panda-scripted.toml").display().to_string();
-    let result = host(&[
-        "--config",
-        &config,
-        "--out",
-        out.to_str().unwrap(),
-        "--set",
-        "experiment.init_states=[0, 1]",
-        "--set",
-        "search.iterations=5",
-        "--set",
-        "episode.max_steps=40",
-    ]);
+    let result =
+        run(&config, &out, &[], &["experiment.init_states=[0, 1]", "search.iterations=5", "episode.max_steps=40"]);
     assert_eq!(result.code, 0, "{}", result.stderr);
     let records = records(&out);
     assert_eq!(records.len(), 4);
     assert!(records.iter().all(|r| r["steps"].as_u64().unwrap() > 0));
     let vlaps = records.iter().find(|r| r["mode"] == "vlaps").unwrap();
     assert!(vlaps["sim_steps"].as_u64().unwrap() > 40, "{vlaps}");
-    let info: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let info = run_info(&out);
     assert_eq!(info["variants"][0]["plugins"][0]["name"], "vlaps-plugin-mujoco");
 }
 
@@ -220,20 +183,17 @@ fn a_library_built_from_recorded_successes_drives_vlaps() {
 
     let dir = scratch("library-from-runs");
     let record = dir.join("record");
-    let result = host(&[
-        "--config",
+    let result = run(
         &toy_config(),
-        "--out",
-        record.to_str().unwrap(),
-        "--set",
-        "experiment.modes=[\"vla_only\"]",
-        "--set",
-        "experiment.save_actions=true",
-        "--set",
-        "vla.config.noise=0.3",
-        "--set",
-        "experiment.init_states=\"0..10\"",
-    ]);
+        &record,
+        &[],
+        &[
+            "experiment.modes=[\"vla_only\"]",
+            "experiment.save_actions=true",
+            "vla.config.noise=0.3",
+            "experiment.init_states=\"0..10\"",
+        ],
+    );
     assert_eq!(result.code, 0, "{}", result.stderr);
     let recorded = records(&record);
     let success = recorded.iter().find(|r| r["success"] == true).expect("some successes to learn from");
@@ -262,19 +222,14 @@ fn a_library_built_from_recorded_successes_drives_vlaps() {
     assert!(report.clustering.mean_loss < report.clustering.random_mean_loss);
 
     let out = dir.join("vlaps");
-    let result = host(&[
-        "--config",
+    let result = run(
         &toy_config(),
-        "--out",
-        out.to_str().unwrap(),
-        "--set",
-        &format!("library.path={}", library.display()),
-        "--set",
-        "experiment.init_states=\"10..16\"",
-    ]);
+        &out,
+        &[],
+        &[&format!("library.path={}", library.display()), "experiment.init_states=\"10..16\""],
+    );
     assert_eq!(result.code, 0, "{}", result.stderr);
-    let info: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let info = run_info(&out);
     assert_eq!(info["variants"][0]["library"]["chunks"], 24);
     assert_eq!(info["variants"][0]["library"]["normalization"]["scheme"], "bounds");
     let summary = summary(&out);
@@ -289,21 +244,10 @@ fn a_library_built_from_recorded_successes_drives_vlaps() {
 fn the_panda_experiment_runs_the_trained_torchscript_policy() {
     let out = scratch("panda-torchscript");
     let config = repo().join("configs/panda.toml").display().to_string();
-    let result = host(&[
-        "--config",
-        &config,
-        "--out",
-        out.to_str().unwrap(),
-        "--set",
-        "experiment.init_states=[0]",
-        "--set",
-        "search.iterations=4",
-        "--set",
-        "episode.max_steps=24",
-    ]);
+    let result =
+        run(&config, &out, &[], &["experiment.init_states=[0]", "search.iterations=4", "episode.max_steps=24"]);
     assert_eq!(result.code, 0, "{}", result.stderr);
-    let info: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let info = run_info(&out);
     assert_eq!(info["variants"][0]["plugins"][1]["name"], "vlaps-plugin-torchscript");
     let summary = summary(&out);
     // The host's cache answers the observations the search sees again (the root's,

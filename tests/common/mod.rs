@@ -48,15 +48,25 @@ pub fn toy_config() -> String {
     repo().join("configs/toy.toml").display().to_string()
 }
 
+/// `vlaps-host --config CONFIG --out OUT ARGS... --set SET...`.
+pub fn run(config: &str, out: &Path, args: &[&str], sets: &[&str]) -> Output {
+    let out = out.to_str().unwrap();
+    let mut all = vec!["--config", config, "--out", out];
+    all.extend(args);
+    for set in sets {
+        all.extend(["--set", set]);
+    }
+    host(&all)
+}
+
 /// `vlaps-host --config configs/toy.toml --out OUT --quiet ARGS... --set SET...`.
 pub fn toy_run(out: &Path, args: &[&str], sets: &[&str]) -> Output {
-    let mut all =
-        vec!["--config".to_string(), toy_config(), "--out".into(), out.display().to_string(), "--quiet".into()];
-    all.extend(args.iter().map(|a| a.to_string()));
-    for set in sets {
-        all.extend(["--set".to_string(), set.to_string()]);
-    }
-    host(&all.iter().map(String::as_str).collect::<Vec<_>>())
+    run(&toy_config(), out, &[&["--quiet"], args].concat(), sets)
+}
+
+/// The run's run.json: what its results depend on.
+pub fn run_info(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap()
 }
 
 /// Episode records without the wall-clock fields (times and the time profile), sorted by key.
