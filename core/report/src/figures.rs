@@ -147,6 +147,11 @@ fn line_chart<'a, 'b>(
     Ok(chart)
 }
 
+/// The chart's legend: its series' labels in a white box.
+fn legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>) -> Result<()> {
+    chart.configure_series_labels().border_style(BLACK).background_style(WHITE).label_font(FONT).draw().map_err(failed)
+}
+
 fn width_for(layout: &Layout) -> u32 {
     // Room for each slot's label under it.
     let longest = layout.slots.iter().map(|s| s.chars().count()).max().unwrap_or(0) as u32;
@@ -179,13 +184,7 @@ pub fn success_rates(groups: &[Group<'_>]) -> Result<String> {
                 }))
                 .map_err(failed)?;
         }
-        chart
-            .configure_series_labels()
-            .border_style(BLACK)
-            .background_style(WHITE)
-            .label_font(FONT)
-            .draw()
-            .map_err(failed)?;
+        legend(&mut chart)?;
         Ok(())
     })
 }
@@ -301,13 +300,7 @@ pub fn sweep(groups: &[Group<'_>]) -> Result<Option<String>> {
                 ))
                 .map_err(failed)?;
         }
-        rates
-            .configure_series_labels()
-            .border_style(BLACK)
-            .background_style(WHITE)
-            .label_font(FONT)
-            .draw()
-            .map_err(failed)?;
+        legend(&mut rates)?;
         Ok(())
     })?;
     Ok(Some(text))
