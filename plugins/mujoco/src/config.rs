@@ -34,6 +34,22 @@ pub struct Config {
     /// for a search world whose objects are 20% too heavy.
     #[serde(default)]
     pub physics_scale: PhysicsScale,
+    /// What a step earns: 1 on success (LIBERO's), or that plus progress.
+    #[serde(default)]
+    pub reward: Reward,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Reward {
+    /// 1 when the goal holds, else 0.
+    #[default]
+    Success,
+    /// Also the decrease, over the step, of the hand's distance to the goal's
+    /// object plus the object's distance to its target (m): potential-based
+    /// shaping, so the return of a plan is the distance it covers, and
+    /// rollout values (`puct-value`) can tell unfinished plans apart.
+    Progress,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]

@@ -27,7 +27,7 @@ use vlaps_plugin_api::{
     Observation, Perturbation, PluginContext, PortableState, StepOutcome, TaskInfo, WorldInfo, WorldModel,
 };
 
-pub use config::Config;
+pub use config::{Config, Reward};
 use control::Controller;
 use sampling::Clock;
 use scene::{InitStates, Scene};
@@ -339,6 +339,17 @@ impl MujocoWorld {
         }
     }
 
+    /// With the `progress` reward: what is left to do (`Placement::remaining`).
+    fn remaining(&mut self) -> Option<f64> {
+        if self.shared.config.reward != Reward::Progress {
+            return None;
+        }
+        self.ensure_derived();
+        let a = &self.active;
+        let hand = a.controller.site().map(|site| a.data.site_xpos()[site]);
+        a.scene.placement.as_ref().map(|placement| placement.remaining(&a.data, hand))
+    }
+
     fn observation(&mut self, images: &[String]) -> Result<Observation, String> {
         self.ensure_derived();
         let a = &mut self.active;
@@ -370,7 +381,7 @@ impl MujocoWorld {
             vectors.push(vector(&format!("object_pos/{name}"), a.data.xpos()[*body].to_vec()));
             vectors.push(vector(&format!("object_quat/{name}"), wxyz_to_xyzw(a.data.xquat()[*body]).to_vec()));
         }
-        if let Some(placement) = &a.scene.placement {
+        if let Some(placement) = a.scene.placement.as_ref().filter(|_| self.shared.config.observation.goal) {
             vectors.extend(placement.vectors(&a.data).into_iter().map(|(name, values)| vector(name, values)));
         }
         let mut rendered = Vec::new();
@@ -559,17 +570,25 @@ impl WorldModel for MujocoWorld {
     fn step(&mut self, actions: &[f32]) -> vlaps_plugin_api::Result<StepOutcome> {
         let dim = self.active.controller.action_dim();
         check_actions(actions, dim)?;
+        let before = self.remaining();
         let mut executed = 0;
+        let mut outcome = StepOutcome::ongoing(0);
         for action in actions.chunks_exact(dim) {
             if let Some(reason) = self.control_step(action, None) {
                 return Ok(StepOutcome::failed(reason, executed));
             }
             executed += 1;
             if self.active.scene.goal.holds(&self.active.data) {
-                return Ok(StepOutcome::succeeded(executed));
+                outcome = StepOutcome::succeeded(executed);
+                break;
             }
         }
-        Ok(StepOutcome::ongoing(executed))
+        outcome.steps_executed = executed;
+        // The shaping terms telescope: the step earns the distance it covered.
+        if let (Some(before), Some(after)) = (before, self.remaining()) {
+            outcome.reward += before - after;
+        }
+        Ok(outcome)
     }
 
     fn observe(&mut self, images: &[String]) -> vlaps_plugin_api::Result<Observation> {

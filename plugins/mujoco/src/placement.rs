@@ -54,7 +54,7 @@ impl Placement {
     /// without one (a drawer to open, a stove to turn on).
     pub fn new(model: &std::sync::Arc<MjModel>, goal: &Goal) -> Result<Self, String> {
         let (object, target) = goal.placement().ok_or(
-            "observation.goal needs a goal that puts an object on or in something (an `on` or `in` predicate)",
+            "observation.goal and reward = \"progress\" need a goal that puts an object on or in something (an `on` or `in` predicate)",
         )?;
         let mut data = MjData::new(model.clone());
         data.forward();
@@ -69,10 +69,27 @@ impl Placement {
         Ok(Placement { object, object_box, target, target_box, inside, surroundings })
     }
 
+    fn target_pos(&self, data: &Data) -> [f64; 3] {
+        match self.target {
+            Frame::Body(b) => data.xpos()[b],
+            Frame::Site(s) => data.site_xpos()[s],
+        }
+    }
+
+    /// What is left to do, in metres: from the hand (when there is one) to the
+    /// object, plus from the object to the target's centre. The `progress`
+    /// reward is its decrease.
+    pub fn remaining(&self, data: &Data, hand: Option<[f64; 3]>) -> f64 {
+        let object = data.xpos()[self.object];
+        let distance = |a: [f64; 3], b: [f64; 3]| a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+        hand.map_or(0.0, |hand| distance(hand, object)) + distance(object, self.target_pos(data))
+    }
+
     pub fn vectors(&self, data: &Data) -> Vec<(&'static str, Vec<f64>)> {
-        let (target_pos, target_quat) = match self.target {
-            Frame::Body(b) => (data.xpos()[b], xyzw(data.xquat()[b])),
-            Frame::Site(s) => (data.site_xpos()[s], xyzw(mat_to_quat(&data.site_xmat()[s]))),
+        let target_pos = self.target_pos(data);
+        let target_quat = match self.target {
+            Frame::Body(b) => xyzw(data.xquat()[b]),
+            Frame::Site(s) => xyzw(mat_to_quat(&data.site_xmat()[s])),
         };
         [
             ("goal/object_pos", data.xpos()[self.object].to_vec()),

@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use mujoco_rs::prelude::*;
 
-use crate::config::{Config, PhysicsScale, TaskConfig};
+use crate::config::{Config, PhysicsScale, Reward, TaskConfig};
 use crate::control::find;
 use crate::placement::Placement;
 use crate::portable::{scale_physics, Quantity};
@@ -29,7 +29,7 @@ pub struct Scene {
     pub objects: Vec<(String, usize)>,
     /// What LIBERO's env observes under robosuite's names.
     pub libero: LiberoBodies,
-    /// With `observation.goal`.
+    /// With `observation.goal` or the `progress` reward.
     pub placement: Option<Placement>,
     pub hidden_geom_groups: Vec<usize>,
     pub substeps: u32,
@@ -148,7 +148,7 @@ impl Scene {
         }
         let libero = LiberoBodies::find(&model);
         let model = Arc::new(model);
-        let placement = match config.observation.goal {
+        let placement = match config.observation.goal || config.reward == Reward::Progress {
             true => Some(Placement::new(&model, &goal).map_err(|e| format!("task '{}': {e}", task.name))?),
             false => None,
         };

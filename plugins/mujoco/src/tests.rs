@@ -8,8 +8,13 @@ fn repo() -> PathBuf {
 
 /// The shipped pick-and-place task, with `extra` TOML appended to its config.
 fn panda(extra: &str) -> MujocoWorld {
+    panda_with("", extra)
+}
+
+/// The same with `top` TOML (top-level keys) before the task.
+fn panda_with(top: &str, extra: &str) -> MujocoWorld {
     let text = format!(
-        r#"
+        r#"{top}
 [[tasks]]
 name = "pick-place"
 scene = "configs/panda/scene.xml"
@@ -605,6 +610,41 @@ fn the_goal_observation_gives_the_placed_object_and_its_target_with_their_boxes(
     world.step(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]).unwrap();
     let later = world.observation(&[]).unwrap();
     assert_eq!(later.vector("goal/object_box").unwrap(), get("goal/object_box"));
+}
+
+#[test]
+fn the_progress_reward_is_the_distance_a_step_covers() {
+    let objects = "[observation]\nobjects = [\"cube\", \"plate\"]";
+    let mut world = panda_with("reward = \"progress\"", objects);
+    let mut plain = panda(objects);
+    let remaining = |world: &mut MujocoWorld| {
+        let obs = world.observation(&[]).unwrap();
+        let get = |name: &str| obs.vector(name).unwrap().iter().map(|&x| x as f64).collect::<Vec<_>>();
+        let distance = |a: Vec<f64>, b: Vec<f64>| a.iter().zip(&b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+        distance(get("eef_pos"), get("object_pos/cube")) + distance(get("object_pos/cube"), get("object_pos/plate"))
+    };
+    world.reset(0, 0).unwrap();
+    plain.reset(0, 0).unwrap();
+    let cube = world.observation(&[]).unwrap().vector("object_pos/cube").unwrap().to_vec();
+    let mut total = 0.0;
+    let start = remaining(&mut world);
+    for sign in [1.0, 1.0, -1.0] {
+        // Two chunks towards the cube, then one away from it.
+        let eef = eef(&mut world);
+        let towards: Vec<f32> = (0..3).map(|k| (sign * (cube[k] as f64 - eef[k])).clamp(-1.0, 1.0) as f32).collect();
+        let chunk: Vec<f32> = (0..4).flat_map(|_| [&towards[..], &[0.0, 0.0, 0.0, -1.0]].concat()).collect();
+        let before = remaining(&mut world);
+        let outcome = step(&mut world, &chunk);
+        let covered = before - remaining(&mut world);
+        assert!((outcome.reward - covered).abs() < 1e-5, "{} against {covered}", outcome.reward);
+        assert_eq!(covered > 0.0, sign > 0.0, "towards the cube gains, away loses: {covered}");
+        total += outcome.reward;
+        // The physics is the same; only the reward differs.
+        let plain_outcome = step(&mut plain, &chunk);
+        assert_eq!((plain_outcome.reward, plain_outcome.steps_executed), (0.0, 4));
+        assert_eq!(plain.save(), world.save());
+    }
+    assert!((total - (start - remaining(&mut world))).abs() < 1e-5, "the rewards telescope");
 }
 
 #[test]
