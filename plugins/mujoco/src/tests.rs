@@ -645,6 +645,19 @@ fn the_progress_reward_is_the_distance_a_step_covers() {
         assert_eq!(plain.save(), world.save());
     }
     assert!((total - (start - remaining(&mut world))).abs() < 1e-5, "the rewards telescope");
+
+    // A success earns 1 besides: the cube set down 1 mm above the plate.
+    let plate = world.observation(&[]).unwrap().vector("object_pos/plate").unwrap().to_vec();
+    let model = world.active.scene.model.clone();
+    let at = model.jnt_qposadr()[model.name_to_id(MjtObjBase::mjOBJ_JOINT, "cube_joint").unwrap()] as usize;
+    let pose = [plate[0] as f64, plate[1] as f64, plate[2] as f64 + 0.026, 1.0, 0.0, 0.0, 0.0];
+    world.active.data.qpos_mut()[at..at + 7].copy_from_slice(&pose);
+    world.active.derived_current = false;
+    let before = remaining(&mut world);
+    let outcome = step(&mut world, &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0].repeat(4));
+    assert!(outcome.success, "{outcome:?}");
+    let covered = before - remaining(&mut world);
+    assert!((outcome.reward - 1.0 - covered).abs() < 1e-5, "{} against 1 + {covered}", outcome.reward);
 }
 
 #[test]
