@@ -12,8 +12,10 @@ the episodes each ablation solved that base did not and the reverse (every
 variant runs the same episodes). A run
 with a [real_world] (configs/table1-object-libero.toml) adds the transfer: of
 the VLAPS episodes the search world judged successful, how many were in the
-real world. Read from
-episodes.jsonl, so a run still going shows its finished episodes."""
+real world. With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
+also paired with that ablation run's base (configs/table1-object-progress.toml
+against configs/table1-object-ablations.toml: the same episodes and seeds).
+Read from episodes.jsonl, so a run still going shows its finished episodes."""
 
 import json
 import re
@@ -59,14 +61,34 @@ def episode_id(episode):
     return episode["task"], episode["init_state"], episode["seed"]
 
 
+def read_cells(run):
+    """Finished episodes per (variant, mode), and all of them."""
+    episodes = [json.loads(line) for line in (Path(run) / "episodes.jsonl").read_text().splitlines()]
+    cells = defaultdict(list)
+    for e in episodes:
+        if e.get("error") is None:
+            cells[(e["variant"], e["mode"])].append(e)
+    return cells, episodes
+
+
+def base_of(run, cells):
+    """An ablation run's base VLAPS episodes (its first variant)."""
+    return cells.get((variant_order(run)[0], "vlaps"), [])
+
+
+def paired(vlaps, base):
+    """Episodes solved here and not in `base`, the reverse, and how many pair up."""
+    base_success = {episode_id(e): e["success"] for e in base}
+    pairs = [(e["success"], base_success[episode_id(e)]) for e in vlaps if episode_id(e) in base_success]
+    return sum(v and not b for v, b in pairs), sum(b and not v for v, b in pairs), len(pairs)
+
+
 def ablation_table(run, cells):
     """One row per ablation, in the config's order, against `base`."""
     order = variant_order(run)
     ablation = lambda variant: variant.split(",")[0].removeprefix("ablation=")
-    base = cells.get((order[0], "vlaps"), [])
+    base = base_of(run, cells)
     base_rate = sum(e["success"] for e in base) / len(base) if base else None
-    # Every variant runs the same episodes, so each one pairs with base's.
-    base_success = {episode_id(e): e["success"] for e in base}
     print(f"### {run} (ablations)\n")
     print("| ablation | VLAPS | against base (points) | episodes gained / lost against base "
           "| s per success | sim steps per episode | VLA chunks per episode |")
@@ -75,20 +97,32 @@ def ablation_table(run, cells):
         vlaps = cells.get((variant, "vlaps"), [])
         wins = sum(e["success"] for e in vlaps)
         against = "-" if not vlaps or base_rate is None or variant == order[0] else f"{100 * (wins / len(vlaps) - base_rate):+.0f}"
-        paired = [(e["success"], base_success[episode_id(e)]) for e in vlaps if episode_id(e) in base_success]
-        gained, lost = sum(v and not b for v, b in paired), sum(b and not v for v, b in paired)
-        changes = "-" if variant == order[0] or not paired else f"{gained} / {lost} of {len(paired)}"
+        # Every variant runs the same episodes, so each one pairs with base's.
+        gained, lost, pairs = paired(vlaps, base)
+        changes = "-" if variant == order[0] or not pairs else f"{gained} / {lost} of {pairs}"
         print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {against} | {changes} {cost_cells(vlaps_cost(vlaps))}")
     print()
 
 
-def main(runs):
+def against_base(run, cells, ablations):
+    """The run's VLAPS episodes paired with the ablation run's base."""
+    base_cells, _ = read_cells(ablations)
+    base = base_of(ablations, base_cells)
+    vlaps = [e for (_, mode), group in cells.items() if mode == "vlaps" for e in group]
+    gained, lost, pairs = paired(vlaps, base)
+    mine = [e for e in vlaps if episode_id(e) in {episode_id(b) for b in base}]
+    theirs = [b for b in base if episode_id(b) in {episode_id(e) for e in vlaps}]
+    print(f"Against the base of {ablations}, on the {pairs} episodes both ran: "
+          f"{rate(sum(e['success'] for e in mine), len(mine))} here, {rate(sum(e['success'] for e in theirs), len(theirs))} there; "
+          f"{gained} gained, {lost} lost; sim steps per episode {number(mean([e['sim_steps'] for e in mine]), 0)} here, "
+          f"{number(mean([e['sim_steps'] for e in theirs]), 0)} there.\n")
+
+
+def main(runs, ablations=None):
     for run in runs:
-        episodes = [json.loads(line) for line in (Path(run) / "episodes.jsonl").read_text().splitlines()]
-        cells = defaultdict(list)
-        for e in episodes:
-            if e.get("error") is None:
-                cells[(e["variant"], e["mode"])].append(e)
+        cells, episodes = read_cells(run)
+        if ablations:
+            against_base(run, cells, ablations)
         if any(variant.startswith("ablation=") for variant, _ in cells):
             ablation_table(run, cells)
             continue
@@ -135,6 +169,14 @@ def main(runs):
 
 
 if __name__ == "__main__":
-    if len(sys.argv) < 2:
+    args = sys.argv[1:]
+    ablations = None
+    if "--against" in args:
+        at = args.index("--against")
+        if at + 1 >= len(args):
+            sys.exit("--against needs an ablation run's directory")
+        ablations = args[at + 1]
+        del args[at:at + 2]
+    if not args:
         sys.exit(__doc__)
-    main(sys.argv[1:])
+    main(args, ablations)
