@@ -55,7 +55,7 @@ impl Layout {
         self.slots.get(slot as usize).cloned().unwrap_or_default()
     }
 
-    fn x_range(&self) -> std::ops::Range<f64> {
+    fn x_range(&self) -> Range {
         -0.5..self.slots.len() as f64 - 0.5
     }
 }
@@ -96,22 +96,35 @@ fn svg(
 
 type Chart<'a, 'b> = ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
+type Range = std::ops::Range<f64>;
+
+/// A chart on `area` with its caption, margin and label areas, before its mesh is drawn.
+fn chart_on<'a, 'b>(
+    area: &'a DrawingArea<SVGBackend<'b>, Shift>,
+    caption: &str,
+    margin: u32,
+    y_label_width: u32,
+    (x, y): (Range, Range),
+) -> Result<Chart<'a, 'b>> {
+    ChartBuilder::on(area)
+        .caption(caption, FONT)
+        .margin(margin)
+        .x_label_area_size(40)
+        .y_label_area_size(y_label_width)
+        .build_cartesian_2d(x, y)
+        .map_err(failed)
+}
+
 /// A chart with the layout's slots along x, each labelled under it, and `y` up.
 fn slot_chart<'a, 'b>(
     area: &'a DrawingArea<SVGBackend<'b>, Shift>,
     layout: &Layout,
     caption: &str,
     y_label_width: u32,
-    y: std::ops::Range<f64>,
+    y: Range,
     y_desc: Option<&str>,
 ) -> Result<Chart<'a, 'b>> {
-    let mut chart = ChartBuilder::on(area)
-        .caption(caption, FONT)
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(y_label_width)
-        .build_cartesian_2d(layout.x_range(), y)
-        .map_err(failed)?;
+    let mut chart = chart_on(area, caption, 12, y_label_width, (layout.x_range(), y))?;
     let label = |x: &f64| layout.slot_label(*x);
     let mut mesh = chart.configure_mesh();
     mesh.disable_x_mesh().x_labels(layout.slots.len().max(2) * 2 + 1).x_label_formatter(&label).label_style(FONT);
@@ -128,15 +141,10 @@ fn line_chart<'a, 'b>(
     layout: &Layout,
     caption: &str,
     y_label_width: u32,
-    y: std::ops::Range<f64>,
+    y: Range,
 ) -> Result<Chart<'a, 'b>> {
-    let mut chart = ChartBuilder::on(area)
-        .caption(caption, FONT)
-        .margin(16)
-        .x_label_area_size(40)
-        .y_label_area_size(y_label_width)
-        .build_cartesian_2d(-0.25f64..(layout.slots.len() - 1) as f64 + 0.25, y)
-        .map_err(failed)?;
+    let x = -0.25..(layout.slots.len() - 1) as f64 + 0.25;
+    let mut chart = chart_on(area, caption, 16, y_label_width, (x, y))?;
     chart
         .configure_mesh()
         .x_labels(layout.slots.len())
