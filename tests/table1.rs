@@ -1,0 +1,108 @@
+//! tools/libero/table1.py, the script that writes Table I and its findings, on
+//! small runs written here: what it counts, pairs and concludes.
+
+mod common;
+use std::path::Path;
+use std::process::Command;
+
+use common::{repo, scratch};
+
+/// One finished episode: (task, initial state, success, simulated steps).
+type Episode = (u32, u32, bool, u64);
+
+/// A run directory holding `variants` (name, mode, episodes) as the host writes them.
+fn run_dir(name: &str, variants: &[(&str, &str, &[Episode])]) -> std::path::PathBuf {
+    let dir = scratch(name);
+    let mut names: Vec<&str> = variants.iter().map(|v| v.0).collect();
+    names.dedup();
+    let info =
+        serde_json::json!({ "variants": names.iter().map(|n| serde_json::json!({ "name": n })).collect::<Vec<_>>() });
+    std::fs::write(dir.join("run.json"), info.to_string()).unwrap();
+    let lines: Vec<String> = variants
+        .iter()
+        .flat_map(|(variant, mode, episodes)| {
+            episodes.iter().map(move |&(task, init_state, success, sim_steps)| {
+                serde_json::json!({
+                    "variant": variant, "mode": mode, "task": format!("libero_object/{task}"),
+                    "init_state": init_state, "seed": 0, "success": success,
+                    "wall_time_s": 2.0, "sim_steps": sim_steps, "vla_chunks": sim_steps / 4,
+                })
+                .to_string()
+            })
+        })
+        .collect();
+    std::fs::write(dir.join("episodes.jsonl"), lines.join("\n") + "\n").unwrap();
+    dir
+}
+
+fn table1(args: &[&Path]) -> String {
+    let output =
+        Command::new("python3").arg(repo().join("tools/libero/table1.py")).args(args).output().expect("python3 runs");
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    String::from_utf8(output.stdout).unwrap()
+}
+
+/// Four episodes of one task, the first `wins` of them successful.
+fn four(wins: usize, sim_steps: u64) -> Vec<Episode> {
+    (0..4).map(|i| (0, i, (i as usize) < wins, sim_steps)).collect()
+}
+
+#[test]
+fn the_table_states_each_finding_as_held_or_not() {
+    let (weak_alone, weak_vlaps, strong_alone, strong_vlaps) = (four(1, 0), four(3, 900), four(3, 0), four(4, 300));
+    let run = run_dir(
+        "table1-findings",
+        &[
+            ("vla.config.model=step_200/policy.pt", "vla_only", &strong_alone),
+            ("vla.config.model=step_200/policy.pt", "vlaps", &strong_vlaps),
+            ("vla.config.model=step_100/policy.pt", "vla_only", &weak_alone),
+            ("vla.config.model=step_100/policy.pt", "vlaps", &weak_vlaps),
+        ],
+    );
+    let text = table1(&[&run]);
+    // Checkpoints in training order, with N.
+    let weak = text.find("| step 100 | 25% (1/4) | 75% (3/4) | +50 |").expect(&text);
+    let strong = text.find("| step 200 | 75% (3/4) | 100% (4/4) | +25 |").expect(&text);
+    assert!(weak < strong, "{text}");
+    assert!(text.contains("Search improves every checkpoint: held (gains +50, +25 points)"), "{text}");
+    assert!(text.contains("The gain is largest for the weakest policy: held"), "{text}");
+    assert!(
+        text.contains("Search work falls as the policy improves: held (simulated steps per VLAPS episode 900"),
+        "{text}"
+    );
+
+    // A checkpoint where search loses: the first finding no longer holds.
+    let worse = four(0, 300);
+    let run = run_dir(
+        "table1-findings-worse",
+        &[
+            ("vla.config.model=step_100/policy.pt", "vla_only", &weak_alone),
+            ("vla.config.model=step_100/policy.pt", "vlaps", &weak_vlaps),
+            ("vla.config.model=step_200/policy.pt", "vla_only", &strong_alone),
+            ("vla.config.model=step_200/policy.pt", "vlaps", &worse),
+        ],
+    );
+    assert!(table1(&[&run]).contains("Search improves every checkpoint: did not hold (gains +50, -75 points)"));
+}
+
+#[test]
+fn ablations_pair_every_episode_with_base() {
+    let base: Vec<Episode> = vec![(0, 0, true, 100), (0, 1, false, 500), (1, 0, true, 100), (1, 1, false, 500)];
+    // Solves both of base's failures and loses one of its successes.
+    let changed: Vec<Episode> = vec![(0, 0, false, 500), (0, 1, true, 200), (1, 0, true, 100), (1, 1, true, 200)];
+    let run = run_dir(
+        "table1-ablations",
+        &[
+            ("ablation=base, vla.config.model=policy.pt", "vlaps", &base),
+            ("ablation=k5, vla.config.model=policy.pt", "vlaps", &changed),
+        ],
+    );
+    let text = table1(&[&run]);
+    assert!(text.contains("| base | 50% (2/4) | - | - |"), "{text}");
+    assert!(text.contains("| k5 | 75% (3/4) | +25 | 2 / 1 of 4 |"), "{text}");
+
+    // Another run of the same episodes, paired with that base.
+    let other = run_dir("table1-against", &[("vla.config.model=policy.pt", "vlaps", &changed[1..])]);
+    let text = table1(&[&other, Path::new("--against"), &run]);
+    assert!(text.contains("on the 3 episodes both ran: 100% (3/3) here, 33% (1/3) there; 2 gained, 0 lost"), "{text}");
+}
