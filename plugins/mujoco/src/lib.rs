@@ -571,19 +571,18 @@ impl WorldModel for MujocoWorld {
         let dim = self.active.controller.action_dim();
         check_actions(actions, dim)?;
         let before = self.remaining();
-        let mut executed = 0;
-        let mut outcome = StepOutcome::ongoing(0);
+        let (mut executed, mut success) = (0, false);
         for action in actions.chunks_exact(dim) {
             if let Some(reason) = self.control_step(action, None) {
                 return Ok(StepOutcome::failed(reason, executed));
             }
             executed += 1;
-            if self.active.scene.goal.holds(&self.active.data) {
-                outcome = StepOutcome::succeeded(executed);
+            success = self.active.scene.goal.holds(&self.active.data);
+            if success {
                 break;
             }
         }
-        outcome.steps_executed = executed;
+        let mut outcome = if success { StepOutcome::succeeded(executed) } else { StepOutcome::ongoing(executed) };
         // The shaping terms telescope: the step earns the distance it covered.
         if let (Some(before), Some(after)) = (before, self.remaining()) {
             outcome.reward += before - after;
