@@ -47,18 +47,22 @@ fn four(wins: usize, sim_steps: u64) -> Vec<Episode> {
     (0..4).map(|i| (0, i, (i as usize) < wins, sim_steps)).collect()
 }
 
+/// A checkpoint sweep: per (step, the policy alone, VLAPS) its two cells.
+fn sweep_dir(name: &str, checkpoints: &[(u32, &[Episode], &[Episode])]) -> std::path::PathBuf {
+    let variants: Vec<String> =
+        checkpoints.iter().map(|c| format!("vla.config.model=step_{}/policy.pt", c.0)).collect();
+    let cells: Vec<(&str, &str, &[Episode])> = checkpoints
+        .iter()
+        .zip(&variants)
+        .flat_map(|(&(_, alone, vlaps), v)| [(v.as_str(), "vla_only", alone), (v.as_str(), "vlaps", vlaps)])
+        .collect();
+    run_dir(name, &cells)
+}
+
 #[test]
 fn the_table_states_each_finding_as_held_or_not() {
     let (weak_alone, weak_vlaps, strong_alone, strong_vlaps) = (four(1, 0), four(3, 900), four(3, 0), four(4, 300));
-    let run = run_dir(
-        "table1-findings",
-        &[
-            ("vla.config.model=step_200/policy.pt", "vla_only", &strong_alone),
-            ("vla.config.model=step_200/policy.pt", "vlaps", &strong_vlaps),
-            ("vla.config.model=step_100/policy.pt", "vla_only", &weak_alone),
-            ("vla.config.model=step_100/policy.pt", "vlaps", &weak_vlaps),
-        ],
-    );
+    let run = sweep_dir("table1-findings", &[(200, &strong_alone, &strong_vlaps), (100, &weak_alone, &weak_vlaps)]);
     let text = table1(&[&run]);
     // Checkpoints in training order, with N.
     let weak = text.find("| step 100 | 25% (1/4) | 75% (3/4) | +50 |").expect(&text);
@@ -73,15 +77,7 @@ fn the_table_states_each_finding_as_held_or_not() {
 
     // A checkpoint where search loses: the first finding no longer holds.
     let worse = four(0, 300);
-    let run = run_dir(
-        "table1-findings-worse",
-        &[
-            ("vla.config.model=step_100/policy.pt", "vla_only", &weak_alone),
-            ("vla.config.model=step_100/policy.pt", "vlaps", &weak_vlaps),
-            ("vla.config.model=step_200/policy.pt", "vla_only", &strong_alone),
-            ("vla.config.model=step_200/policy.pt", "vlaps", &worse),
-        ],
-    );
+    let run = sweep_dir("table1-findings-worse", &[(100, &weak_alone, &weak_vlaps), (200, &strong_alone, &worse)]);
     assert!(table1(&[&run]).contains("Search improves every checkpoint: did not hold (gains +50, -75 points)"));
 }
 

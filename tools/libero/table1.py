@@ -104,14 +104,13 @@ def ablation_table(run, cells):
     print()
 
 
-def against_base(run, cells, ablations):
-    """The run's VLAPS episodes paired with the ablation run's base."""
-    base_cells, _ = read_cells(ablations)
-    base = base_of(ablations, base_cells)
+def against_base(cells, ablations, base):
+    """The run's VLAPS episodes paired with `base`, the ablation run's."""
     vlaps = [e for (_, mode), group in cells.items() if mode == "vlaps" for e in group]
     gained, lost, pairs = paired(vlaps, base)
-    mine = [e for e in vlaps if episode_id(e) in {episode_id(b) for b in base}]
-    theirs = [b for b in base if episode_id(b) in {episode_id(e) for e in vlaps}]
+    both = {episode_id(e) for e in vlaps} & {episode_id(b) for b in base}
+    mine = [e for e in vlaps if episode_id(e) in both]
+    theirs = [b for b in base if episode_id(b) in both]
     print(f"Against the base of {ablations}, on the {pairs} episodes both ran: "
           f"{rate(sum(e['success'] for e in mine), len(mine))} here, {rate(sum(e['success'] for e in theirs), len(theirs))} there; "
           f"{gained} gained, {lost} lost; sim steps per episode {number(mean([e['sim_steps'] for e in mine]), 0)} here, "
@@ -119,10 +118,11 @@ def against_base(run, cells, ablations):
 
 
 def main(runs, ablations=None):
+    base = base_of(ablations, read_cells(ablations)[0]) if ablations else None
     for run in runs:
         cells, episodes = read_cells(run)
         if ablations:
-            against_base(run, cells, ablations)
+            against_base(cells, ablations, base)
         if any(variant.startswith("ablation=") for variant, _ in cells):
             ablation_table(run, cells)
             continue
