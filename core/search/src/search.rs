@@ -420,6 +420,9 @@ struct Rollout {
     value: f64,
     discount: f64,
     steps: u32,
+    /// The most steps it may play (`search.max_rollout_steps`, or fewer near
+    /// the step limit).
+    limit: u32,
     /// Its value is final (`false`: still playing, or cut short and not backed up).
     finished: bool,
 }
@@ -673,6 +676,7 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
                 }
                 let chunk = vla_chunks.next().expect("one chunk per observation");
                 self.set_candidates(child.id, chunk.clone())?;
+                let limit = self.rollout_limit(child.id);
                 child.rollout = Some(Rollout {
                     state: self.nodes[child.id].state.clone(),
                     chunk: Some(chunk),
@@ -680,7 +684,8 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
                     value: 0.0,
                     discount: 1.0,
                     steps: 0,
-                    finished: self.settings.rollout == RolloutPolicy::None,
+                    limit,
+                    finished: self.settings.rollout == RolloutPolicy::None || limit == 0,
                 });
             }
             self.rollouts(&mut children, instruction)?;
@@ -721,8 +726,8 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
                     RolloutPolicy::Vla => rollout.chunk.take().expect("a playing VLA rollout has its next chunk"),
                     _ => self.parts.library.actions(self.rng.below(self.parts.library.len())).to_vec(),
                 };
-                let n = (s.chunk_steps.min(s.max_rollout_steps - rollout.steps) as usize * a).min(chunk.len());
-                let observe_below = (s.rollout == RolloutPolicy::Vla).then(|| s.max_rollout_steps - rollout.steps);
+                let n = (s.chunk_steps.min(rollout.limit - rollout.steps) as usize * a).min(chunk.len());
+                let observe_below = (s.rollout == RolloutPolicy::Vla).then(|| rollout.limit - rollout.steps);
                 let job = WorldJob {
                     line: child.id,
                     state: std::mem::take(&mut rollout.state),
@@ -748,7 +753,7 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
                 let ended = outcome.success
                     || outcome.terminal
                     || outcome.steps_executed == 0
-                    || rollout.steps >= s.max_rollout_steps;
+                    || rollout.steps >= rollout.limit;
                 if outcome.success {
                     let mut plan = self.plan_to(id);
                     plan.extend_from_slice(&rollout.executed);
@@ -786,6 +791,20 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
             node.value_sum += value;
             current = node.parent.map(|(p, _)| p);
         }
+    }
+
+    /// The steps a rollout from `id` may play: `search.max_rollout_steps`,
+    /// cut to the steps the episode has left after the edges to `id`, since a
+    /// success further away would be refused (`offer_solution`).
+    fn rollout_limit(&self, id: usize) -> u32 {
+        let mut to_node = 0u32;
+        let mut current = id;
+        while let Some((parent, _)) = self.nodes[current].parent {
+            to_node += self.nodes[current].edge_steps;
+            current = parent;
+        }
+        let max = self.settings.max_rollout_steps;
+        self.steps_left.map_or(max, |left| max.min(left.saturating_sub(to_node)))
     }
 
     /// The actions executed on the edges from the root to `id`.
@@ -1165,6 +1184,32 @@ mod tests {
         let one = search_within(&mut fixture(Some(1.5)), 1, false, budget(1));
         assert!(!one.solved);
         assert_eq!(one.stats.iterations, settings().iterations);
+    }
+
+    #[test]
+    fn rollouts_stop_at_the_steps_the_episode_has_left() {
+        // No goal: nothing is solved, so every rollout plays to its limit.
+        let s = SearchSettings { max_rollout_steps: 6, ..settings() };
+        let run = |steps_left| {
+            let budget = DecisionBudget { steps_left, ..DecisionBudget::default() };
+            fixture(None).with_parts(1, |parts| {
+                search(parts, &s, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(1), budget, false).unwrap()
+            })
+        };
+        let free = run(None);
+        let roomy = run(Some(2 * s.max_depth + s.max_rollout_steps));
+        let cut = run(Some(3));
+        for decision in [&roomy, &cut] {
+            assert_eq!(
+                (&decision.actions, decision.stats.nodes, decision.stats.iterations),
+                (&free.actions, free.stats.nodes, free.stats.iterations),
+                "the limit saves steps and changes no choice"
+            );
+        }
+        assert_eq!(roomy.stats.sim_steps, free.stats.sim_steps);
+        // Two steps per edge; of 3 steps left, the root's 4 children roll out
+        // 1 step each, and deeper nodes none.
+        assert_eq!(cut.stats.sim_steps, 2 * (cut.stats.nodes as u64 - 1) + 4);
     }
 
     #[test]
