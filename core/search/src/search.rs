@@ -1147,13 +1147,18 @@ mod tests {
 
     /// One whole search on `f` from position 0.
     fn search_on(f: &mut Fixture, seed: u64, dump_tree: bool) -> Decision {
-        search_within(f, seed, dump_tree, DecisionBudget::default())
+        search_within(f, &settings(), seed, dump_tree, DecisionBudget::default())
     }
 
-    fn search_within(f: &mut Fixture, seed: u64, dump_tree: bool, budget: DecisionBudget) -> Decision {
+    fn search_within(
+        f: &mut Fixture,
+        s: &SearchSettings,
+        seed: u64,
+        dump_tree: bool,
+        budget: DecisionBudget,
+    ) -> Decision {
         f.with_parts(1, |parts| {
-            search(parts, &settings(), 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(seed), budget, dump_tree)
-                .unwrap()
+            search(parts, s, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(seed), budget, dump_tree).unwrap()
         })
     }
 
@@ -1178,10 +1183,10 @@ mod tests {
         assert!(shortest > 1);
         // The same search, one step short of that plan: whatever it returns fits.
         let budget = |left| DecisionBudget { steps_left: Some(left), ..DecisionBudget::default() };
-        let short = search_within(&mut fixture(Some(1.5)), 1, false, budget(shortest - 1));
+        let short = search_within(&mut fixture(Some(1.5)), &settings(), 1, false, budget(shortest - 1));
         assert!(!short.solved || (short.actions.len() as u32) < shortest, "a plan of {} steps", short.actions.len());
         // No chunk moves 1.5 in one step: nothing is solved and the budget is spent.
-        let one = search_within(&mut fixture(Some(1.5)), 1, false, budget(1));
+        let one = search_within(&mut fixture(Some(1.5)), &settings(), 1, false, budget(1));
         assert!(!one.solved);
         assert_eq!(one.stats.iterations, settings().iterations);
     }
@@ -1192,9 +1197,7 @@ mod tests {
         let s = SearchSettings { max_rollout_steps: 6, ..settings() };
         let run = |steps_left| {
             let budget = DecisionBudget { steps_left, ..DecisionBudget::default() };
-            fixture(None).with_parts(1, |parts| {
-                search(parts, &s, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(1), budget, false).unwrap()
-            })
+            search_within(&mut fixture(None), &s, 1, false, budget)
         };
         let free = run(None);
         let roomy = run(Some(2 * s.max_depth + s.max_rollout_steps));
