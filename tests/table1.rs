@@ -64,11 +64,15 @@ fn the_table_states_each_finding_as_held_or_not() {
     let (weak_alone, weak_vlaps, strong_alone, strong_vlaps) = (four(1, 0), four(3, 900), four(3, 0), four(4, 300));
     let run = sweep_dir("table1-findings", &[(200, &strong_alone, &strong_vlaps), (100, &weak_alone, &weak_vlaps)]);
     let text = table1(&[&run]);
-    // Checkpoints in training order, with N.
-    let weak = text.find("| step 100 | 25% (1/4) | 75% (3/4) | +50 |").expect(&text);
-    let strong = text.find("| step 200 | 75% (3/4) | 100% (4/4) | +25 |").expect(&text);
+    // Checkpoints in training order, with N and the paired episodes: the sign
+    // test's p for 2 gained, 0 lost is 2 * (1/2)^2.
+    let weak = text.find("| step 100 | 25% (1/4) | 75% (3/4) | +50 | 2 / 0 of 4 (p = 0.500) |").expect(&text);
+    let strong = text.find("| step 200 | 75% (3/4) | 100% (4/4) | +25 | 1 / 0 of 4 (p = 1.000) |").expect(&text);
     assert!(weak < strong, "{text}");
-    assert!(text.contains("Search improves every checkpoint: held (gains +50, +25 points)"), "{text}");
+    assert!(
+        text.contains("Search improves every checkpoint: held (gains +50, +25 points; 0 of 2 at p < 0.05"),
+        "{text}"
+    );
     assert!(text.contains("The gain is largest for the weakest policy: held"), "{text}");
     assert!(
         text.contains("Search work falls as the policy improves: held (simulated steps per VLAPS episode 900"),
@@ -78,7 +82,7 @@ fn the_table_states_each_finding_as_held_or_not() {
     // A checkpoint where search loses: the first finding no longer holds.
     let worse = four(0, 300);
     let run = sweep_dir("table1-findings-worse", &[(100, &weak_alone, &weak_vlaps), (200, &strong_alone, &worse)]);
-    assert!(table1(&[&run]).contains("Search improves every checkpoint: did not hold (gains +50, -75 points)"));
+    assert!(table1(&[&run]).contains("Search improves every checkpoint: did not hold (gains +50, -75 points;"));
 }
 
 #[test]
@@ -95,10 +99,30 @@ fn ablations_pair_every_episode_with_base() {
     );
     let text = table1(&[&run]);
     assert!(text.contains("| base | 50% (2/4) | - | - |"), "{text}");
-    assert!(text.contains("| k5 | 75% (3/4) | +25 | 2 / 1 of 4 |"), "{text}");
+    // 2 gained, 1 lost: p = 2 * (C(3,0) + C(3,1)) / 2^3, capped at 1.
+    assert!(text.contains("| k5 | 75% (3/4) | +25 | 2 / 1 of 4 (p = 1.000) |"), "{text}");
 
     // Another run of the same episodes, paired with that base.
     let other = run_dir("table1-against", &[("vla.config.model=policy.pt", "vlaps", &changed[1..])]);
     let text = table1(&[&other, Path::new("--against"), &run]);
-    assert!(text.contains("on the 3 episodes both ran: 100% (3/3) here, 33% (1/3) there; 2 gained, 0 lost"), "{text}");
+    assert!(
+        text.contains("on the 3 episodes both ran: 100% (3/3) here, 33% (1/3) there; 2 gained, 0 lost (p = 0.500)"),
+        "{text}"
+    );
+}
+
+#[test]
+fn the_sign_test_tells_a_consistent_gain_from_chance() {
+    // 6 gained, 0 lost: p = 2 / 2^6 = 0.031; 5 of 6 gained and 1 lost: 2 * 7 / 64 = 0.219.
+    let alone: Vec<Episode> = (0..8).map(|i| (0, i, false, 0)).collect();
+    let six: Vec<Episode> = (0..8).map(|i| (0, i, i < 6, 100)).collect();
+    let mut five_one = six.clone();
+    five_one[5].2 = false;
+    let mut alone_one = alone.clone();
+    alone_one[7].2 = true;
+    let run = sweep_dir("table1-sign-test", &[(100, &alone, &six), (200, &alone_one, &five_one)]);
+    let text = table1(&[&run]);
+    assert!(text.contains("| +75 | 6 / 0 of 8 (p = 0.031) |"), "{text}");
+    assert!(text.contains("| +50 | 5 / 1 of 8 (p = 0.219) |"), "{text}");
+    assert!(text.contains("1 of 2 at p < 0.05 by the sign test"), "{text}");
 }

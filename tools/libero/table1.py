@@ -3,7 +3,9 @@
     python3 tools/libero/table1.py results/table1-object [results/table1-spatial ...]
 
 Per run (suite) and checkpoint: the policy alone against VLAPS, as success
-rate with N, the gain, and VLAPS's cost per success (wall time, and the
+rate with N, the gain, the episodes VLAPS solved that the policy alone did not
+and the reverse (with the exact sign test's p: how often a split at least this
+uneven comes by chance if neither is better), and VLAPS's cost per success (wall time, and the
 machine-independent work: simulated steps and VLA chunks). Then the paper's
 three findings, each stated as held or not on these numbers. A run of
 configs/table1-object-ablations.toml (variants named `ablation=...`) gives the
@@ -18,6 +20,7 @@ against configs/table1-object-ablations.toml: the same episodes and seeds).
 Read from episodes.jsonl, so a run still going shows its finished episodes."""
 
 import json
+import math
 import re
 import sys
 from collections import defaultdict
@@ -83,6 +86,22 @@ def paired(vlaps, base):
     return sum(v and not b for v, b in pairs), sum(b and not v for v, b in pairs), len(pairs)
 
 
+def sign_test(gained, lost):
+    """Two-sided exact sign test (McNemar's) on the pairs that differ."""
+    n = gained + lost
+    tail = sum(math.comb(n, i) for i in range(min(gained, lost) + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
+
+
+def p_value(gained, lost):
+    p = sign_test(gained, lost)
+    return "p < 0.001" if p < 0.001 else f"p = {p:.3f}"
+
+
+def changes(gained, lost, pairs):
+    return f"{gained} / {lost} of {pairs} ({p_value(gained, lost)})"
+
+
 def ablation_table(run, cells):
     """One row per ablation, in the config's order, against `base`."""
     order = variant_order(run)
@@ -99,8 +118,8 @@ def ablation_table(run, cells):
         against = "-" if not vlaps or base_rate is None or variant == order[0] else f"{100 * (wins / len(vlaps) - base_rate):+.0f}"
         # Every variant runs the same episodes, so each one pairs with base's.
         gained, lost, pairs = paired(vlaps, base)
-        changes = "-" if variant == order[0] or not pairs else f"{gained} / {lost} of {pairs}"
-        print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {against} | {changes} {cost_cells(vlaps_cost(vlaps))}")
+        against_base = "-" if variant == order[0] or not pairs else changes(gained, lost, pairs)
+        print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {against} | {against_base} {cost_cells(vlaps_cost(vlaps))}")
     print()
 
 
@@ -113,7 +132,7 @@ def against_base(cells, ablations, base):
     theirs = [b for b in base if episode_id(b) in both]
     print(f"Against the base of {ablations}, on the {pairs} episodes both ran: "
           f"{rate(sum(e['success'] for e in mine), len(mine))} here, {rate(sum(e['success'] for e in theirs), len(theirs))} there; "
-          f"{gained} gained, {lost} lost; sim steps per episode {number(mean([e['sim_steps'] for e in mine]), 0)} here, "
+          f"{gained} gained, {lost} lost ({p_value(gained, lost)}); sim steps per episode {number(mean([e['sim_steps'] for e in mine]), 0)} here, "
           f"{number(mean([e['sim_steps'] for e in theirs]), 0)} there.\n")
 
 
@@ -133,9 +152,9 @@ def main(runs, ablations=None):
         # A run with a [real_world]: success is that world's, the model's verdict is beside it.
         real = any("model_success" in e for e in episodes)
         print(f"### {run} ({tasks} tasks{', executed in the real world' if real else ''})\n")
-        print("| checkpoint | policy alone | VLAPS | gain (points) | VLAPS s per success | sim steps per VLAPS episode | VLA chunks per VLAPS episode |"
+        print("| checkpoint | policy alone | VLAPS | gain (points) | episodes gained / lost | VLAPS s per success | sim steps per VLAPS episode | VLA chunks per VLAPS episode |"
               + (" VLAPS transfer (model successes that held) |" if real else ""))
-        print("|---|---|---|---|---|---|---|" + ("---|" if real else ""))
+        print("|---|---|---|---|---|---|---|---|" + ("---|" if real else ""))
         rows = []
         for v in variants:
             alone, vlaps = cells.get((v, "vla_only"), []), cells.get((v, "vlaps"), [])
@@ -143,13 +162,14 @@ def main(runs, ablations=None):
             ra = a / len(alone) if alone else None
             rs = s / len(vlaps) if vlaps else None
             gain = 100 * (rs - ra) if alone and vlaps else None
+            gained, lost, pairs = paired(vlaps, alone)
             cost = vlaps_cost(vlaps)
-            rows.append((v, ra, rs, gain, *cost[:2]))
+            rows.append((v, ra, rs, gain, *cost[:2], sign_test(gained, lost)))
             name = f"step {step_of(v)}" if step_of(v) >= 0 else (v or "-")
             believed = [e for e in vlaps if e.get("model_success")]
             transfer = f" {rate(sum(e['success'] for e in believed), len(believed))} |" if real else ""
             print(f"| {name} | {rate(a, len(alone))} | {rate(s, len(vlaps))} | {'-' if gain is None else f'{gain:+.0f}'} "
-                  f"{cost_cells(cost)}{transfer}")
+                  f"| {changes(gained, lost, pairs) if pairs else '-'} {cost_cells(cost)}{transfer}")
         done = [r for r in rows if r[3] is not None]
         print()
         if len(done) < 2:
@@ -157,7 +177,8 @@ def main(runs, ablations=None):
             continue
         improves = all(r[3] > 0 for r in done)
         print(f"- Search improves every checkpoint: {'held' if improves else 'did not hold'} "
-              f"(gains {', '.join(f'{r[3]:+.0f}' for r in done)} points).")
+              f"(gains {', '.join(f'{r[3]:+.0f}' for r in done)} points; "
+              f"{sum(r[6] < 0.05 for r in done)} of {len(done)} at p < 0.05 by the sign test).")
         by_strength = sorted(done, key=lambda r: r[1])
         weakest_largest = by_strength[0][3] == max(r[3] for r in done)
         print(f"- The gain is largest for the weakest policy: {'held' if weakest_largest else 'did not hold'} "
