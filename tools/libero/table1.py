@@ -11,7 +11,8 @@ three findings, each stated as held or not on these numbers. A run of
 configs/table1-object-ablations.toml (variants named `ablation=...`) gives the
 ablation table instead: VLAPS per ablation against the base config, with
 the episodes each ablation solved that base did not and the reverse (every
-variant runs the same episodes). A run
+variant runs the same episodes), then the episodes the ablations disagree on,
+solved or not per ablation. A run
 with a [real_world] (configs/table1-object-libero.toml) adds the transfer: of
 the VLAPS episodes the search world judged successful, how many were in the
 real world. With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
@@ -62,6 +63,12 @@ def variant_order(run):
 
 def episode_id(episode):
     return episode["task"], episode["init_state"], episode["seed"]
+
+
+def in_task_order(episode):
+    """Sorts libero_object/10 after libero_object/9."""
+    suite, _, number = episode[0].rpartition("/")
+    return (suite, int(number) if number.isdigit() else -1, number, *episode[1:])
 
 
 def read_cells(run):
@@ -120,6 +127,28 @@ def ablation_table(run, cells):
         gained, lost, pairs = paired(vlaps, base)
         against_base = "-" if variant == order[0] or not pairs else changes(gained, lost, pairs)
         print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {against} | {against_base} {cost_cells(vlaps_cost(vlaps))}")
+    print()
+    disputed_episodes(order, cells, ablation)
+
+
+def disputed_episodes(order, cells, name):
+    """Which episodes the ablations disagree on, solved (S) or not (.) per ablation:
+    a gain that several ablations share shows up as the same columns."""
+    solved = {v: {episode_id(e): e["success"] for e in cells.get((v, "vlaps"), [])} for v in order}
+    ids = sorted({i for outcomes in solved.values() for i in outcomes}, key=in_task_order)
+    verdicts = {i: {outcomes[i] for outcomes in solved.values() if i in outcomes} for i in ids}
+    disputed = [i for i in ids if len(verdicts[i]) > 1]
+    always, never = sum(verdicts[i] == {True} for i in ids), sum(verdicts[i] == {False} for i in ids)
+    print(f"Episodes (task/initial state/seed) the ablations disagree on; of the other {len(ids) - len(disputed)}, "
+          f"{always} solved and {never} failed by every ablation that ran them:\n")
+    if not disputed:
+        return
+    label = lambda i: f"{i[0].split('/')[-1]}/{i[1]}/{i[2]}"
+    print("| ablation | " + " | ".join(label(i) for i in disputed) + " |")
+    print("|---|" + "---|" * len(disputed))
+    for v in order:
+        marks = [{True: "S", False: "."}.get(solved[v].get(i), " ") for i in disputed]
+        print(f"| {name(v)} | " + " | ".join(marks) + " |")
     print()
 
 
