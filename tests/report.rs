@@ -24,6 +24,12 @@ fn report(runs: &[&Path], out: &Path) -> String {
     std::fs::read_to_string(out.join("index.html")).unwrap()
 }
 
+/// The texts of an SVG figure (captions, tick labels, legend).
+fn svg_texts(svg: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(svg).unwrap();
+    text.split("</text>").filter_map(|t| t.rsplit_once('>')).map(|(_, label)| label.trim().to_string()).collect()
+}
+
 /// The results row of `mode` as the page shows it, from summary.json's numbers.
 fn expected_cells(mode: &serde_json::Value) -> Vec<String> {
     let (successes, n) = (mode["successes"].as_u64().unwrap(), mode["episodes"].as_u64().unwrap());
@@ -97,6 +103,35 @@ fn runs_side_by_side_and_a_sweep_are_drawn_against_each_other() {
     // In the sweep's order, not the names' (which would put 20 before 5).
     let at = |name: &str| page.find(&format!("run / search.iterations={name}")).unwrap();
     assert!(at("5") < at("20"));
+    // The figures label each variant by its value alone: one key varies.
+    let labels = svg_texts(&out.join("success.svg"));
+    assert!(labels.contains(&"20".to_string()) && labels.contains(&"5".to_string()), "{labels:?}");
+    assert!(!labels.iter().any(|l| l.contains("search.iterations")), "{labels:?}");
+}
+
+#[test]
+fn ablations_are_labelled_by_name_and_drawn_as_categories() {
+    let run = toy_run(
+        "report-ablations",
+        &[
+            "ablations.k2={ \"search.candidates\" = 2 }",
+            "experiment.modes=[\"vlaps\"]",
+            "sweep.\"search.iterations\"=[20]",
+        ],
+    );
+    let out = run.parent().unwrap().join("report");
+    // A sweep figure left by an earlier report in the same place.
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("sweep.svg"), "<svg></svg>").unwrap();
+    let page = report(&[&run], &out);
+    assert!(page.contains("run / ablation=k2, search.iterations=20"));
+    // The part every variant shares (the one sweep point) is left off the labels.
+    let labels = svg_texts(&out.join("success.svg"));
+    assert!(labels.contains(&"base".to_string()) && labels.contains(&"k2".to_string()), "{labels:?}");
+    assert!(!labels.iter().any(|l| l.contains("ablation=") || l.contains("search.iterations")), "{labels:?}");
+    // No line joins base to k2: ablations have no order.
+    assert!(!out.join("sweep.svg").exists());
+    assert!(!page.contains("sweep.svg"));
 }
 
 #[test]

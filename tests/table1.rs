@@ -103,7 +103,12 @@ fn ablations_pair_every_episode_with_base() {
     assert!(text.contains("| k5 | 75% (3/4) | +25 | 2 / 1 of 4 (p = 1.000) |"), "{text}");
     // The episodes they disagree on, as columns; task 1 initial state 0 both solved.
     assert!(text.contains("of the other 1, 1 solved and 0 failed by every ablation"), "{text}");
-    assert!(text.contains("| ablation | 0/0/0 | 0/1/0 | 1/1/0 |\n|---|---|---|---|\n| base | S | . | . |\n| k5 | . | S | S |"), "{text}");
+    assert!(
+        text.contains(
+            "| ablation | 0/0/0 | 0/1/0 | 1/1/0 |\n|---|---|---|---|\n| base | S | . | . |\n| k5 | . | S | S |"
+        ),
+        "{text}"
+    );
 
     // Another run of the same episodes, paired with that base.
     let other = run_dir("table1-against", &[("vla.config.model=policy.pt", "vlaps", &changed[1..])]);

@@ -194,6 +194,29 @@ pub struct Experiment {
     pub variants: Vec<Variant>,
 }
 
+/// The part of a variant's name that names its `[ablations]` entry.
+pub const ABLATION: &str = "ablation";
+
+/// A variant's name: its ablation, then each swept key with its value as
+/// shown, as `key=value` parts joined by `, `.
+pub fn variant_name(parts: &[(String, String)]) -> String {
+    parts.iter().map(|(key, value)| format!("{key}={value}")).collect::<Vec<_>>().join(", ")
+}
+
+/// The `(key, value)` parts of a name `variant_name` wrote. A part starts
+/// where `, ` is followed by a key and `=`, so list values keep their commas.
+pub fn variant_parts(name: &str) -> Vec<(&str, &str)> {
+    let is_key = |text: &str| {
+        text.split_once('=').is_some_and(|(key, _)| {
+            !key.is_empty() && key.chars().all(|c| c.is_alphanumeric() || matches!(c, '_' | '-' | '.' | '"'))
+        })
+    };
+    let mut starts = vec![0];
+    starts.extend(name.match_indices(", ").map(|(at, _)| at + 2).filter(|&at| is_key(&name[at..])));
+    let ends = starts.iter().skip(1).map(|&at| at - 2).chain([name.len()]);
+    starts.iter().zip(ends).filter_map(|(&from, to)| name[from..to].split_once('=')).collect()
+}
+
 /// Loads `path` with its `extends` chain, applies `overrides` (`key=value`,
 /// TOML values; bare words are strings), expands `[ablations]` and `[sweep]` and
 /// validates each variant.
@@ -218,18 +241,18 @@ pub fn load(path: &Path, overrides: &[String]) -> Result<Experiment, ConfigError
     let mut variants = Vec::with_capacity(ablations.len() * grid.len());
     for ((ablation, changes), assignments) in ablations.iter().flat_map(|a| grid.iter().map(move |g| (a, g))) {
         let mut variant = layered.clone();
-        let mut names: Vec<String> =
-            (!ablation.is_empty()).then(|| format!("ablation={ablation}")).into_iter().collect();
+        let mut names: Vec<(String, String)> =
+            (!ablation.is_empty()).then(|| (ABLATION.to_string(), ablation.clone())).into_iter().collect();
         for (key, value) in changes {
             layers::assign(&mut variant, key, value.clone(), &top_dir)
                 .map_err(|message| invalid(format!("ablations.{ablation}: {message}")))?;
         }
         for (key, value, shown) in assignments {
-            names.push(format!("{key}={shown}"));
+            names.push((key.clone(), shown.clone()));
             layers::assign(&mut variant, key, value.clone(), &top_dir)
                 .map_err(|message| invalid(format!("sweep: {message}")))?;
         }
-        let name = names.join(", ");
+        let name = variant_name(&names);
         let mut config = validate::validate(&variant, path).map_err(|mut e| {
             if !name.is_empty() {
                 e.message = format!("in variant [{name}]: {}", e.message);

@@ -211,6 +211,29 @@ fn sweep_expands_a_grid_of_named_variants() {
 }
 
 #[test]
+fn variant_names_split_back_into_their_parts() {
+    let dir = Dir::new("variant-parts");
+    let path = dir.file(
+        "exp.toml",
+        &format!(
+            "{MINIMAL}[ablations]\nk5 = {{ \"search.candidates\" = 5 }}\n\
+             [sweep]\n\"experiment.init_states\" = [[0, 1], [2]]\n\"search.iterations\" = [10]\n"
+        ),
+    );
+    let experiment = load(&path, &[]).unwrap();
+    let last = &experiment.variants[3].name;
+    assert_eq!(last, "ablation=k5, experiment.init_states=[2], search.iterations=10");
+    assert_eq!(
+        variant_parts(&experiment.variants[0].name),
+        [(ABLATION, "base"), ("experiment.init_states", "[0, 1]"), ("search.iterations", "10")]
+    );
+    let parts: Vec<(String, String)> =
+        variant_parts(last).into_iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+    assert_eq!(&variant_name(&parts), last);
+    assert!(variant_parts("").is_empty());
+}
+
+#[test]
 fn ablations_run_the_base_and_each_change_beside_it_times_the_sweep() {
     let dir = Dir::new("ablations");
     let path = dir.file(

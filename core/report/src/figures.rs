@@ -1,5 +1,7 @@
 //! The report's figures, drawn with plotters as SVG text.
 
+use std::collections::{BTreeMap, BTreeSet};
+
 use anyhow::{anyhow, Result};
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
@@ -20,11 +22,12 @@ struct Layout {
 impl Layout {
     fn of(groups: &[Group<'_>]) -> Layout {
         let (mut slots, mut modes, mut places) = (Vec::<String>::new(), Vec::<String>::new(), Vec::new());
-        // Within one run the variant alone tells the slots apart.
-        let one_run = groups.iter().all(|g| std::ptr::eq(g.run, groups[0].run));
+        // Within one run the variant alone tells the slots apart, and only the
+        // parts of its name that differ between variants.
+        let labels = one_run_variants(groups).map(|variants| distinguishing_labels(&variants));
         for g in groups {
-            let slot = match (one_run, g.variant) {
-                (true, Some(variant)) => variant.to_string(),
+            let slot = match (&labels, g.variant) {
+                (Some(labels), Some(variant)) => labels[variant].clone(),
                 _ => g.name(),
             };
             let index = |names: &mut Vec<String>, name: String| {
@@ -58,6 +61,49 @@ impl Layout {
     fn x_range(&self) -> Range {
         -0.5..self.slots.len() as f64 - 0.5
     }
+}
+
+/// The variants' names when every group is a variant of one run.
+fn one_run_variants<'a>(groups: &[Group<'a>]) -> Option<Vec<&'a str>> {
+    let one_run = groups.iter().all(|g| std::ptr::eq(g.run, groups[0].run));
+    one_run.then(|| groups.iter().map(|g| g.variant).collect::<Option<Vec<_>>>()).flatten()
+}
+
+/// A label per variant name: its `key=value` parts that not every variant
+/// shares, and the value alone where a single key tells them apart (an
+/// ablation's name, a checkpoint's file).
+fn distinguishing_labels(names: &[&str]) -> BTreeMap<String, String> {
+    let parts: Vec<Vec<(&str, &str)>> = names.iter().map(|n| vlaps_config::variant_parts(n)).collect();
+    let differing: Vec<Vec<(&str, &str)>> = parts
+        .iter()
+        .map(|p| p.iter().filter(|part| !parts.iter().all(|q| q.contains(part))).cloned().collect())
+        .collect();
+    let one_key = differing.iter().all(|d| d.len() == 1 && d[0].0 == differing[0][0].0);
+    names
+        .iter()
+        .zip(&differing)
+        .map(|(name, d)| {
+            let label = match d.as_slice() {
+                [] => name.to_string(),
+                [(_, value)] if one_key => value.to_string(),
+                _ => vlaps_config::variant_name(
+                    &d.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect::<Vec<_>>(),
+                ),
+            };
+            (name.to_string(), label)
+        })
+        .collect()
+}
+
+/// Whether the groups are one run's ablations: categories, not points along an axis.
+fn ablations(groups: &[Group<'_>]) -> bool {
+    let Some(variants) = one_run_variants(groups) else { return false };
+    let named: BTreeSet<&str> = variants
+        .iter()
+        .filter_map(|v| vlaps_config::variant_parts(v).into_iter().find(|(k, _)| *k == vlaps_config::ABLATION))
+        .map(|(_, name)| name)
+        .collect();
+    named.len() > 1
 }
 
 /// A mode's colour: the baseline grey, VLAPS blue, anything else from a palette.
@@ -247,8 +293,8 @@ pub fn work(groups: &[Group<'_>]) -> Result<String> {
             groups.iter().map(|g| g.episode_means("sim_steps").unwrap_or(0.0)).collect(),
         ),
     ];
-    svg(width_for(&layout) * 2, 340, |root| {
-        for (area, (title, values)) in root.split_evenly((1, 2)).iter().zip(panels.iter()) {
+    svg(width_for(&layout), 680, |root| {
+        for (area, (title, values)) in root.split_evenly((2, 1)).iter().zip(panels.iter()) {
             let top = values.iter().cloned().fold(0.0, f64::max).max(1.0) * 1.1;
             slot_chart(area, &layout, title, 70, 0f64..top, None)?
                 .draw_series(values.iter().enumerate().map(|(i, &v)| {
@@ -269,7 +315,8 @@ pub fn work(groups: &[Group<'_>]) -> Result<String> {
 /// figures draw checkpoints.
 pub fn sweep(groups: &[Group<'_>]) -> Result<Option<String>> {
     let layout = Layout::of(groups);
-    if layout.slots.len() < 2 {
+    // Lines through ablations would join categories that have no order.
+    if layout.slots.len() < 2 || ablations(groups) {
         return Ok(None);
     }
     let medians: Vec<Option<f64>> = groups.iter().map(|g| five_numbers(&g.success_runtimes()).map(|f| f[2])).collect();
