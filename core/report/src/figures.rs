@@ -22,14 +22,7 @@ struct Layout {
 impl Layout {
     fn of(groups: &[Group<'_>]) -> Layout {
         let (mut slots, mut modes, mut places) = (Vec::<String>::new(), Vec::<String>::new(), Vec::new());
-        // Within one run the variant alone tells the slots apart, and only the
-        // parts of its name that differ between variants.
-        let labels = one_run_variants(groups).map(|variants| distinguishing_labels(&variants));
-        for g in groups {
-            let slot = match (&labels, g.variant) {
-                (Some(labels), Some(variant)) => labels[variant].clone(),
-                _ => g.name(),
-            };
+        for (g, slot) in groups.iter().zip(slot_labels(groups)) {
             let index = |names: &mut Vec<String>, name: String| {
                 names.iter().position(|n| *n == name).unwrap_or_else(|| {
                     names.push(name);
@@ -61,6 +54,19 @@ impl Layout {
     fn x_range(&self) -> Range {
         -0.5..self.slots.len() as f64 - 0.5
     }
+}
+
+/// What tells each group's run or variant apart from the others': within one
+/// run, only the parts of the variant's name that differ between variants.
+pub fn slot_labels(groups: &[Group<'_>]) -> Vec<String> {
+    let labels = one_run_variants(groups).map(|variants| distinguishing_labels(&variants));
+    groups
+        .iter()
+        .map(|g| match (&labels, g.variant) {
+            (Some(labels), Some(variant)) => labels[variant].clone(),
+            _ => g.name(),
+        })
+        .collect()
 }
 
 /// The variants' names when every group is a variant of one run.

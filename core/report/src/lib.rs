@@ -178,8 +178,9 @@ fn results(groups: &[Group<'_>]) -> String {
 fn per_task(groups: &[Group<'_>]) -> String {
     let counts: Vec<_> = groups.iter().map(Group::per_task).collect();
     let tasks: BTreeSet<&String> = counts.iter().flat_map(|c| c.keys()).collect();
-    let header: Vec<String> =
-        std::iter::once("task".to_string()).chain(groups.iter().map(|g| format!("{} {}", g.name(), g.mode))).collect();
+    let header: Vec<String> = std::iter::once("task".to_string())
+        .chain(groups.iter().zip(figures::slot_labels(groups)).map(|(g, label)| format!("{label} {}", g.mode)))
+        .collect();
     let rows: Vec<Vec<String>> = tasks
         .iter()
         .map(|task| {
