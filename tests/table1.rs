@@ -12,25 +12,32 @@ type Episode = (u32, u32, bool, u64);
 
 /// A run directory holding `variants` (name, mode, episodes) as the host writes them.
 fn run_dir(name: &str, variants: &[(&str, &str, &[Episode])]) -> std::path::PathBuf {
+    let records = variants.iter().flat_map(|&(variant, mode, episodes)| {
+        episodes.iter().map(move |&(task, init_state, success, sim_steps)| {
+            record(variant, mode, (task, init_state, 0), success, sim_steps)
+        })
+    });
+    write_run(name, records.collect())
+}
+
+/// One episode's line of episodes.jsonl: `at` is (task, initial state, seed).
+fn record(variant: &str, mode: &str, at: (u32, u32, u32), success: bool, sim_steps: u64) -> serde_json::Value {
+    serde_json::json!({
+        "variant": variant, "mode": mode, "task": format!("libero_object/{}", at.0),
+        "init_state": at.1, "seed": at.2, "success": success,
+        "wall_time_s": 2.0, "sim_steps": sim_steps, "vla_chunks": sim_steps / 4,
+    })
+}
+
+/// A run directory of `records`, with the variants in their order of appearance.
+fn write_run(name: &str, records: Vec<serde_json::Value>) -> std::path::PathBuf {
     let dir = scratch(name);
-    let mut names: Vec<&str> = variants.iter().map(|v| v.0).collect();
+    let mut names: Vec<&str> = records.iter().map(|r| r["variant"].as_str().unwrap()).collect();
     names.dedup();
     let info =
         serde_json::json!({ "variants": names.iter().map(|n| serde_json::json!({ "name": n })).collect::<Vec<_>>() });
     std::fs::write(dir.join("run.json"), info.to_string()).unwrap();
-    let lines: Vec<String> = variants
-        .iter()
-        .flat_map(|(variant, mode, episodes)| {
-            episodes.iter().map(move |&(task, init_state, success, sim_steps)| {
-                serde_json::json!({
-                    "variant": variant, "mode": mode, "task": format!("libero_object/{task}"),
-                    "init_state": init_state, "seed": 0, "success": success,
-                    "wall_time_s": 2.0, "sim_steps": sim_steps, "vla_chunks": sim_steps / 4,
-                })
-                .to_string()
-            })
-        })
-        .collect();
+    let lines: Vec<String> = records.iter().map(|r| r.to_string()).collect();
     std::fs::write(dir.join("episodes.jsonl"), lines.join("\n") + "\n").unwrap();
     dir
 }
@@ -133,4 +140,25 @@ fn the_sign_test_tells_a_consistent_gain_from_chance() {
     assert!(text.contains("| +75 | 6 / 0 of 8 (p = 0.031) |"), "{text}");
     assert!(text.contains("| +50 | 5 / 1 of 8 (p = 0.219) |"), "{text}");
     assert!(text.contains("1 of 2 at p < 0.05 by the sign test"), "{text}");
+}
+
+#[test]
+fn a_run_over_seeds_lists_the_seeds_that_solved_each_episode() {
+    let variant = "vla.config.model=step_250/policy.pt";
+    // Task 2 initial state 0 solved by seeds 1 and 3 of three; task 10 after task 5.
+    let outcomes = [((2, 0), [true, false, true]), ((10, 1), [false, false, false]), ((5, 1), [true, true, true])];
+    let records = outcomes
+        .iter()
+        .flat_map(|&((task, init), solved)| {
+            (1..=3).zip(solved).map(move |(seed, success)| record(variant, "vlaps", (task, init, seed), success, 10))
+        })
+        .collect();
+    let text = table1(&[&write_run("table1-seeds", records)]);
+    let two = text.find("- 2/0: 2 of 3 (seeds 1, 2, 3: S.S)").expect(&text);
+    let five = text.find("- 5/1: 3 of 3 (seeds 1, 2, 3: SSS)").expect(&text);
+    let ten = text.find("- 10/1: 0 of 3 (seeds 1, 2, 3: ...)").expect(&text);
+    assert!(two < five && five < ten, "{text}");
+    // One seed per episode: nothing to list.
+    let single = table1(&[&sweep_dir("table1-one-seed", &[(100, &four(1, 0), &four(3, 9))])]);
+    assert!(!single.contains("Over seeds"), "{single}");
 }

@@ -12,7 +12,8 @@ configs/table1-object-ablations.toml (variants named `ablation=...`) gives the
 ablation table instead: VLAPS per ablation against the base config, with
 the episodes each ablation solved that base did not and the reverse (every
 variant runs the same episodes), then the episodes the ablations disagree on,
-solved or not per ablation. A run
+solved or not per ablation. A run with several seeds also lists, per
+episode, the seeds that solved it. A run
 with a [real_world] (configs/table1-object-libero.toml) adds the transfer: of
 the VLAPS episodes the search world judged successful, how many were in the
 real world. With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
@@ -165,6 +166,22 @@ def against_base(cells, ablations, base):
           f"{number(mean([e['sim_steps'] for e in theirs]), 0)} there.\n")
 
 
+def over_seeds(cells):
+    """With several seeds: per cell and episode, the seeds that solved it, so
+    that the search's own spread on one task and initial state shows."""
+    for (variant, mode), group in sorted(cells.items(), key=lambda c: (step_of(c[0][0]), c[0][1])):
+        by_episode = defaultdict(dict)
+        for e in group:
+            by_episode[(e["task"], e["init_state"])][e["seed"]] = e["success"]
+        if all(len(seeds) < 2 for seeds in by_episode.values()):
+            continue
+        print(f"Over seeds, {variant or '-'} {mode} (task/initial state: solved of seeds run, S/. per seed in order):\n")
+        for (task, init), seeds in sorted(by_episode.items(), key=lambda item: in_task_order(item[0])):
+            marks = "".join("S" if seeds[s] else "." for s in sorted(seeds))
+            print(f"- {task.split('/')[-1]}/{init}: {sum(seeds.values())} of {len(seeds)} (seeds {', '.join(map(str, sorted(seeds)))}: {marks})")
+        print()
+
+
 def main(runs, ablations=None):
     base = base_of(ablations, read_cells(ablations)[0]) if ablations else None
     for run in runs:
@@ -201,6 +218,7 @@ def main(runs, ablations=None):
                   f"| {changes(gained, lost, pairs) if pairs else '-'} {cost_cells(cost)}{transfer}")
         done = [r for r in rows if r[3] is not None]
         print()
+        over_seeds(cells)
         if len(done) < 2:
             print("Findings: fewer than two checkpoints with both modes so far.\n")
             continue
