@@ -96,7 +96,7 @@ fn the_table_states_each_finding_as_held_or_not() {
 fn ablations_pair_every_episode_with_base() {
     let base: Vec<Episode> = vec![(0, 0, true, 100), (0, 1, false, 500), (1, 0, true, 100), (1, 1, false, 500)];
     // Solves both of base's failures and loses one of its successes.
-    let changed: Vec<Episode> = vec![(0, 0, false, 500), (0, 1, true, 200), (1, 0, true, 100), (1, 1, true, 200)];
+    let changed: Vec<Episode> = vec![(0, 0, false, 500), (0, 1, true, 200), (1, 0, true, 50), (1, 1, true, 200)];
     let run = run_dir(
         "table1-ablations",
         &[
@@ -108,6 +108,8 @@ fn ablations_pair_every_episode_with_base() {
     assert!(text.contains("| base | 50% (2/4) | - | - |"), "{text}");
     // 2 gained, 1 lost: p = 2 * (C(3,0) + C(3,1)) / 2^3, capped at 1.
     assert!(text.contains("| k5 | 75% (3/4) | +25 | 2 / 1 of 4 (p = 1.000) |"), "{text}");
+    // Its cost where both solved (task 1 initial state 0): half of base's.
+    assert!(text.contains("| 50 / 100 (1 of 1) |"), "{text}");
     // The episodes they disagree on, as columns; task 1 initial state 0 both solved.
     assert!(text.contains("of the other 1, 1 solved and 0 failed by every ablation"), "{text}");
     assert!(

@@ -11,7 +11,8 @@ three findings, each stated as held or not on these numbers. A run of
 configs/table1-object-ablations.toml (variants named `ablation=...`) gives the
 ablation table instead: VLAPS per ablation against the base config, with
 the episodes each ablation solved that base did not and the reverse (every
-variant runs the same episodes), then the episodes the ablations disagree on,
+variant runs the same episodes), its simulated steps on the episodes both
+solved, then the episodes the ablations disagree on,
 solved or not per ablation. A run with several seeds also lists, per
 episode, the seeds that solved it. A run
 with a [real_world] (configs/table1-object-libero.toml) adds the transfer: of
@@ -110,6 +111,18 @@ def changes(gained, lost, pairs):
     return f"{gained} / {lost} of {pairs} ({p_value(gained, lost)})"
 
 
+def both_solved_cost(vlaps, base):
+    """Simulated steps on the episodes both solved: the search's cost apart from
+    its failures, which run to the step limit and dominate the means."""
+    base_steps = {episode_id(e): e["sim_steps"] for e in base if e["success"]}
+    both = [(e["sim_steps"], base_steps[episode_id(e)]) for e in vlaps if e["success"] and episode_id(e) in base_steps]
+    if not both:
+        return "-"
+    cheaper = sum(here < there for here, there in both)
+    return (f"{mean([h for h, _ in both]):.0f} / {mean([t for _, t in both]):.0f} "
+            f"({cheaper} of {len(both)})")
+
+
 def ablation_table(run, cells):
     """One row per ablation, in the config's order, against `base`."""
     order = variant_order(run)
@@ -118,8 +131,9 @@ def ablation_table(run, cells):
     base_rate = sum(e["success"] for e in base) / len(base) if base else None
     print(f"### {run} (ablations)\n")
     print("| ablation | VLAPS | against base (points) | episodes gained / lost against base "
-          "| s per success | sim steps per episode | VLA chunks per episode |")
-    print("|---|---|---|---|---|---|---|")
+          "| s per success | sim steps per episode | VLA chunks per episode "
+          "| sim steps where both solved, here / base (cheaper here) |")
+    print("|---|---|---|---|---|---|---|---|")
     for variant in order:
         vlaps = cells.get((variant, "vlaps"), [])
         wins = sum(e["success"] for e in vlaps)
@@ -127,7 +141,8 @@ def ablation_table(run, cells):
         # Every variant runs the same episodes, so each one pairs with base's.
         gained, lost, pairs = paired(vlaps, base)
         against_base = "-" if variant == order[0] or not pairs else changes(gained, lost, pairs)
-        print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {against} | {against_base} {cost_cells(vlaps_cost(vlaps))}")
+        print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {against} | {against_base} {cost_cells(vlaps_cost(vlaps))} "
+              f"{'-' if variant == order[0] else both_solved_cost(vlaps, base)} |")
     print()
     disputed_episodes(order, cells, ablation)
 
