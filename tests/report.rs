@@ -54,6 +54,9 @@ fn a_report_of_one_run_shows_its_summary_and_figures() {
         assert!(svg.contains("<svg") && svg.contains("</svg>"), "{figure}.svg");
         assert!(page.contains(&format!("<figure id=\"{figure}\">")), "{figure} is not on the page");
     }
+    // Two modes, told apart by the legend.
+    let labels = svg_texts(&out.join("success.svg"));
+    assert!(labels.contains(&"vla_only".to_string()) && labels.contains(&"vlaps".to_string()), "{labels:?}");
     // One run: nothing to sweep over.
     assert!(!out.join("sweep.svg").exists());
     let summary = summary(&run);
@@ -129,6 +132,8 @@ fn ablations_are_labelled_by_name_and_drawn_as_categories() {
     let labels = svg_texts(&out.join("success.svg"));
     assert!(labels.contains(&"base".to_string()) && labels.contains(&"k2".to_string()), "{labels:?}");
     assert!(!labels.iter().any(|l| l.contains("ablation=") || l.contains("search.iterations")), "{labels:?}");
+    // One mode: no legend to cover the bars.
+    assert!(!labels.contains(&"vlaps".to_string()), "{labels:?}");
     // No line joins base to k2: ablations have no order.
     assert!(!out.join("sweep.svg").exists());
     assert!(!page.contains("sweep.svg"));

@@ -207,8 +207,12 @@ fn line_chart<'a, 'b>(
     Ok(chart)
 }
 
-/// The chart's legend: its series' labels in a white box.
-fn legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>) -> Result<()> {
+/// The chart's legend: its series' labels in a white box, where there are
+/// modes to tell apart (one would only cover the data).
+fn legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>, layout: &Layout) -> Result<()> {
+    if layout.modes.len() < 2 {
+        return Ok(());
+    }
     chart.configure_series_labels().border_style(BLACK).background_style(WHITE).label_font(FONT).draw().map_err(failed)
 }
 
@@ -244,7 +248,7 @@ pub fn success_rates(groups: &[Group<'_>]) -> Result<String> {
                 }))
                 .map_err(failed)?;
         }
-        legend(&mut chart)?;
+        legend(&mut chart, &layout)?;
         Ok(())
     })
 }
@@ -361,7 +365,7 @@ pub fn sweep(groups: &[Group<'_>]) -> Result<Option<String>> {
                 ))
                 .map_err(failed)?;
         }
-        legend(&mut rates)?;
+        legend(&mut rates, &layout)?;
         Ok(())
     })?;
     Ok(Some(text))
