@@ -128,7 +128,6 @@ def ablation_table(run, cells):
     order = variant_order(run)
     ablation = lambda variant: variant.split(",")[0].removeprefix("ablation=")
     base = base_of(run, cells)
-    base_rate = sum(e["success"] for e in base) / len(base) if base else None
     print(f"### {run} (ablations)\n")
     print("| ablation | VLAPS | against base (points) | episodes gained / lost against base "
           "| s per success | sim steps per episode | VLA chunks per episode "
@@ -137,9 +136,10 @@ def ablation_table(run, cells):
     for variant in order:
         vlaps = cells.get((variant, "vlaps"), [])
         wins = sum(e["success"] for e in vlaps)
-        against = "-" if not vlaps or base_rate is None or variant == order[0] else f"{100 * (wins / len(vlaps) - base_rate):+.0f}"
-        # Every variant runs the same episodes, so each one pairs with base's.
+        # Every variant runs the same episodes, so each one pairs with base's;
+        # a variant still running is compared on those it finished.
         gained, lost, pairs = paired(vlaps, base)
+        against = "-" if not pairs or variant == order[0] else f"{100 * (gained - lost) / pairs:+.0f}"
         against_base = "-" if variant == order[0] or not pairs else changes(gained, lost, pairs)
         print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {against} | {against_base} {cost_cells(vlaps_cost(vlaps))} "
               f"{'-' if variant == order[0] else both_solved_cost(vlaps, base)} |")
