@@ -3,18 +3,18 @@
     python3 tools/libero/table1.py results/table1-object [results/table1-spatial ...]
 
 Per run (suite) and checkpoint: the policy alone against VLAPS, as success
-rate with N, the gain, the episodes VLAPS solved that the policy alone did not
-and the reverse (with the exact sign test's p: how often a split at least this
-uneven comes by chance if neither is better), and VLAPS's cost per success (wall time, and the
-machine-independent work: simulated steps and VLA chunks). Then the paper's
-three findings, each stated as held or not on these numbers. A run of
-configs/table1-object-ablations.toml (variants named `ablation=...`) gives the
-ablation table instead: VLAPS per ablation against the base config, with
-the episodes each ablation solved that base did not and the reverse (every
-variant runs the same episodes), its simulated steps on the episodes both
-solved, then the episodes the ablations disagree on,
-solved or not per ablation. A run with several seeds also lists, per
-episode, the seeds that solved it. A run
+rate with N, the gain, the episodes VLAPS solved that the policy alone did
+not and the reverse (with the exact sign test's p: how often a split at
+least this uneven comes by chance if neither is better), and VLAPS's cost
+per success (wall time, and the machine-independent work: simulated steps
+and VLA chunks). Then the paper's three findings, each stated as held or not
+on these numbers. A run of configs/table1-object-ablations.toml (variants
+named `ablation=...`) gives the ablation table instead: VLAPS per ablation
+against the base config, with the episodes each ablation solved that base
+did not and the reverse (every variant runs the same episodes) and its
+simulated steps on the episodes both solved, then the episodes the
+ablations disagree on, solved or not per ablation. A run with several seeds
+also lists, per episode, the seeds that solved it. A run
 with a [real_world] (configs/table1-object-libero.toml) adds the transfer: of
 the VLAPS episodes the search world judged successful, how many were in the
 real world. With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
@@ -139,10 +139,11 @@ def ablation_table(run, cells):
         # Every variant runs the same episodes, so each one pairs with base's;
         # a variant still running is compared on those it finished.
         gained, lost, pairs = paired(vlaps, base)
-        against = "-" if not pairs or variant == order[0] else f"{100 * (gained - lost) / pairs:+.0f}"
-        against_base = "-" if variant == order[0] or not pairs else changes(gained, lost, pairs)
-        print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {against} | {against_base} {cost_cells(vlaps_cost(vlaps))} "
-              f"{'-' if variant == order[0] else both_solved_cost(vlaps, base)} |")
+        versus = variant != order[0] and pairs
+        points = f"{100 * (gained - lost) / pairs:+.0f}" if versus else "-"
+        print(f"| {ablation(variant)} | {rate(wins, len(vlaps))} | {points} "
+              f"| {changes(gained, lost, pairs) if versus else '-'} {cost_cells(vlaps_cost(vlaps))} "
+              f"{both_solved_cost(vlaps, base) if versus else '-'} |")
     print()
     disputed_episodes(order, cells, ablation)
 
