@@ -35,8 +35,10 @@ fn with_host_cache_counts(mut records: Vec<serde_json::Value>) -> Vec<serde_json
 }
 
 /// Asserts that `now` has the records of `golden` (a file in tests/data written
-/// by the sequential search, the commit before batches existed, without
-/// fingerprints and wall-clock fields), fields added since aside.
+/// by the sequential search, without fingerprints and wall-clock fields),
+/// fields added since aside. Both were written the commit before batches
+/// existed; the toy's VLAPS records were written again when every node got its
+/// own random streams (which changed the library chunks its nodes draw).
 fn assert_same_as_before(now: Vec<serde_json::Value>, golden: &str) {
     let golden: Vec<serde_json::Value> = std::fs::read_to_string(repo().join("tests/data").join(golden))
         .unwrap()

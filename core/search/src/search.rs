@@ -267,12 +267,17 @@ struct Candidate {
     /// rho to the node's VLA chunk.
     distance: f64,
     child: Option<usize>,
+    /// The seed its child's streams derive from (`child_seed`).
+    seed: u64,
 }
 
 #[derive(Debug, Clone)]
 struct Node {
     state: Vec<u8>,
     depth: u32,
+    /// What this node's random draws derive from (`stream`): a function of
+    /// its path from the decision's root, not of the order the tree grew in.
+    seed: u64,
     /// Parent node and the index of the candidate that leads here.
     parent: Option<(usize, usize)>,
     edge_reward: f64,
@@ -299,10 +304,11 @@ struct Node {
 }
 
 impl Node {
-    fn new(state: Vec<u8>, depth: u32, parent: Option<(usize, usize)>) -> Self {
+    fn new(state: Vec<u8>, depth: u32, parent: Option<(usize, usize)>, seed: u64) -> Self {
         Node {
             state,
             depth,
+            seed,
             parent,
             edge_reward: 0.0,
             edge_steps: 0,
@@ -358,9 +364,11 @@ pub fn search(
         }
         carried => {
             stats.reuse_rejected = carried.is_some();
+            let seed = tree.rng.next_u64();
             let observation = tree.parts.worlds.observe_at(&root_state)?;
-            let vla_chunk = tree.vla_chunks(vec![observation], &instruction)?.remove(0);
-            tree.nodes.push(Node::new(root_state, 0, None));
+            let vla_seed = stream(seed, Stream::Vla).next_u64();
+            let vla_chunk = tree.vla_chunks(vec![observation], &instruction, vla_seed)?.remove(0);
+            tree.nodes.push(Node::new(root_state, 0, None, seed));
             tree.set_candidates(0, vla_chunk)?;
         }
     }
@@ -413,6 +421,8 @@ struct NewChild {
 
 /// A rollout in progress.
 struct Rollout {
+    /// Its uniform chunks' draws and its VLA queries' seeds.
+    rng: Rng,
     state: Vec<u8>,
     /// The chunk to play next (`None` while its VLA query is outstanding).
     chunk: Option<Vec<f32>>,
@@ -427,9 +437,38 @@ struct Rollout {
     finished: bool,
 }
 
+/// What a node's random draws are for. Each purpose has its own stream per
+/// node, so that changing one component (the rollouts' length, the selection
+/// rule) leaves the draws of every node both trees share as they were: an
+/// ablation then compares components on common random numbers.
+#[derive(Clone, Copy)]
+enum Stream {
+    /// Its library candidates.
+    Draws,
+    /// The seed of the VLA query at the node.
+    Vla,
+    /// The rollout from it.
+    Rollout,
+    /// The perturbed copies that verify a plan found through it.
+    Verify,
+}
+
+fn stream(seed: u64, purpose: Stream) -> Rng {
+    Rng::derive(seed, purpose as u64)
+}
+
+/// The seed of the child reached by a node's VLA chunk (`None`) or by library
+/// chunk `library_index`: the same edge from the same node gets the same seed
+/// whatever the candidates' order.
+fn child_seed(parent_seed: u64, library_index: Option<usize>) -> u64 {
+    const CHILDREN: u64 = 1 << 32;
+    Rng::derive(parent_seed, CHILDREN + library_index.map_or(0, |i| i as u64 + 1)).next_u64()
+}
+
 struct Tree<'p, 'a, 'b> {
     parts: SearchParts<'a, 'b>,
     settings: &'p SearchSettings,
+    /// The episode's stream: a fresh root's seed and the root choice's draw.
     rng: &'p mut Rng,
     nodes: Vec<Node>,
     /// The shortest simulated plan to success found so far.
@@ -476,9 +515,14 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
         self.settings.stop_on_success && self.solution.is_some()
     }
 
-    /// One batched VLA query, with one seed from the search's stream.
-    fn vla_chunks(&mut self, observations: Vec<Observation>, instruction: &str) -> Result<Vec<Vec<f32>>, SearchError> {
-        let seed = self.rng.next_u64();
+    /// One batched VLA query. The plugin takes one seed per query: that of
+    /// the query's first item, so a stochastic VLA's draws depend on the batching.
+    fn vla_chunks(
+        &mut self,
+        observations: Vec<Observation>,
+        instruction: &str,
+        seed: u64,
+    ) -> Result<Vec<Vec<f32>>, SearchError> {
         self.parts.policy.chunks(&observations, instruction, seed)
     }
 
@@ -504,28 +548,33 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
             return Err(SearchError::Distance(format!("returned NaN for library chunk {i}")));
         }
         let from_library = s.candidates.saturating_sub(s.include_vla_chunk as usize);
+        let node_seed = self.nodes[id].seed;
+        let rng = &mut stream(node_seed, Stream::Draws);
         let drawn = match (s.proposal, s.proposal_sampling) {
             (Proposal::Softmax, ProposalSampling::Mixture) => {
                 let log_beta = sampling::log_epsilon_softmax(&distances, s.alpha_beta, s.epsilon);
-                sampling::sample_without_replacement(&log_beta, from_library, self.rng)
+                sampling::sample_without_replacement(&log_beta, from_library, rng)
             }
             (Proposal::Softmax, ProposalSampling::Reference) => {
-                sampling::sample_coin_then_softmax(&distances, s.alpha_beta, s.epsilon, from_library, self.rng)
+                sampling::sample_coin_then_softmax(&distances, s.alpha_beta, s.epsilon, from_library, rng)
             }
             (Proposal::Uniform, _) => {
-                sampling::sample_without_replacement(&vec![0.0; library.len()], from_library, self.rng)
+                sampling::sample_without_replacement(&vec![0.0; library.len()], from_library, rng)
             }
         };
 
         let mut chunks: Vec<Vec<f32>> = Vec::with_capacity(drawn.len() + 1);
         let mut candidate_distances = Vec::with_capacity(drawn.len() + 1);
+        let mut seeds = Vec::with_capacity(drawn.len() + 1);
         if s.include_vla_chunk {
             chunks.push(vla_chunk.clone());
             candidate_distances.push(0.0);
+            seeds.push(child_seed(node_seed, None));
         }
         for &i in &drawn {
             chunks.push(library.actions(i).to_vec());
             candidate_distances.push(distances[i]);
+            seeds.push(child_seed(node_seed, Some(i)));
         }
         let prior = match s.prior {
             Prior::Softmax => sampling::epsilon_softmax(&candidate_distances, s.alpha_psi, s.prior_epsilon),
@@ -540,7 +589,8 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
             .into_iter()
             .zip(prior)
             .zip(candidate_distances)
-            .map(|((actions, prior), distance)| Candidate { actions, prior, distance, child: None })
+            .zip(seeds)
+            .map(|(((actions, prior), distance), seed)| Candidate { actions, prior, distance, child: None, seed })
             .collect();
         node.expansion_order = order;
         node.expanded = 0;
@@ -652,7 +702,8 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
         let edges = leaves.iter().flat_map(|(parent, candidates)| candidates.iter().map(move |&c| (*parent, c)));
         for (slot, ((parent, candidate), result)) in edges.zip(made).enumerate() {
             let id = self.nodes.len();
-            let mut node = Node::new(result.state, self.nodes[parent].depth + 1, Some((parent, candidate)));
+            let seed = self.nodes[parent].candidates[candidate].seed;
+            let mut node = Node::new(result.state, self.nodes[parent].depth + 1, Some((parent, candidate)), seed);
             node.edge_reward = result.outcome.reward;
             node.edge_steps = result.outcome.steps_executed;
             node.terminal = result.outcome.terminal || result.outcome.success;
@@ -667,9 +718,15 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
 
         if !self.solved() {
             // One batched VLA query for every new non-terminal child.
-            let mut vla_chunks =
-                if observations.is_empty() { Vec::new() } else { self.vla_chunks(observations, instruction)? }
-                    .into_iter();
+            let first = children.iter().find(|c| !self.nodes[c.id].terminal);
+            let mut vla_chunks = match first {
+                None => Vec::new(),
+                Some(first) => {
+                    let seed = stream(self.nodes[first.id].seed, Stream::Vla).next_u64();
+                    self.vla_chunks(observations, instruction, seed)?
+                }
+            }
+            .into_iter();
             for child in children.iter_mut() {
                 if self.nodes[child.id].terminal {
                     continue;
@@ -678,6 +735,7 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
                 self.set_candidates(child.id, chunk.clone())?;
                 let limit = self.rollout_limit(child.id);
                 child.rollout = Some(Rollout {
+                    rng: stream(self.nodes[child.id].seed, Stream::Rollout),
                     state: self.nodes[child.id].state.clone(),
                     chunk: Some(chunk),
                     executed: Vec::new(),
@@ -724,7 +782,7 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
                 let rollout = child.rollout.as_mut().expect("playing rollouts exist");
                 let chunk = match s.rollout {
                     RolloutPolicy::Vla => rollout.chunk.take().expect("a playing VLA rollout has its next chunk"),
-                    _ => self.parts.library.actions(self.rng.below(self.parts.library.len())).to_vec(),
+                    _ => self.parts.library.actions(rollout.rng.below(self.parts.library.len())).to_vec(),
                 };
                 let n = (s.chunk_steps.min(rollout.limit - rollout.steps) as usize * a).min(chunk.len());
                 let observe_below = (s.rollout == RolloutPolicy::Vla).then(|| rollout.limit - rollout.steps);
@@ -773,7 +831,12 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
                 waiting.iter().map(|(_, _, ready)| sent.duration_since(*ready)).sum::<Duration>();
             let (slots, observations): (Vec<usize>, Vec<Observation>) =
                 waiting.into_iter().map(|(i, o, _)| (i, o)).unzip();
-            for (i, chunk) in slots.into_iter().zip(self.vla_chunks(observations, instruction)?) {
+            // Every rollout draws its seed, so that its stream does not depend on the batching.
+            let seeds: Vec<u64> = slots
+                .iter()
+                .map(|&i| children[i].rollout.as_mut().expect("playing rollouts exist").rng.next_u64())
+                .collect();
+            for (i, chunk) in slots.into_iter().zip(self.vla_chunks(observations, instruction, seeds[0])?) {
                 children[i].rollout.as_mut().expect("playing rollouts exist").chunk = Some(chunk);
             }
         }
@@ -833,7 +896,8 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
             return Ok(());
         }
         if let Some(verify) = self.settings.verify {
-            let seeds: Vec<u64> = (0..verify.copies).map(|_| self.rng.next_u64()).collect();
+            let mut rng = stream(self.nodes[node].seed, Stream::Verify);
+            let seeds: Vec<u64> = (0..verify.copies).map(|_| rng.next_u64()).collect();
             let checks =
                 self.parts.worlds.replay_perturbed(&self.nodes[0].state, &plan, &verify.perturbation, &seeds)?;
             self.verification.plans_verified += 1;
@@ -974,6 +1038,7 @@ mod tests {
     use super::*;
     use crate::library::Normalization;
     use crate::testing::{ConstantVla, LineWorld, Puct, L2};
+    use std::collections::HashMap;
     use vlaps_plugin_api::ChunkShape;
     use vlaps_plugin_api::WorldModel;
 
@@ -1036,7 +1101,7 @@ mod tests {
         f.with_parts(1, |parts| {
             let mut rng = Rng::new(9);
             let mut tree = Tree::new(parts, settings, &mut rng, None, None);
-            tree.nodes.push(Node::new(0.0f64.to_le_bytes().to_vec(), 0, None));
+            tree.nodes.push(Node::new(0.0f64.to_le_bytes().to_vec(), 0, None, 9));
             tree.set_candidates(0, vec![0.3, 0.3]).unwrap();
             for _ in 0..iterations {
                 tree.iterate(1, 1, "go right").unwrap();
@@ -1319,20 +1384,53 @@ mod tests {
         });
     }
 
+    /// Every node's candidates, keyed by its path of candidate indices from the root.
+    fn candidates_by_path(s: &SearchSettings, leaves: usize) -> HashMap<Vec<usize>, Vec<Vec<f32>>> {
+        let mut found = HashMap::new();
+        with_tree(&mut fixture(None), s, 0, |tree| {
+            for _ in 0..30 {
+                tree.iterate(leaves, leaves as u32, "go right").unwrap();
+            }
+            for id in 0..tree.nodes.len() {
+                let path: Vec<usize> = tree.path_to(id)[1..].iter().map(|&n| tree.nodes[n].parent.unwrap().1).collect();
+                found.insert(path, tree.nodes[id].candidates.iter().map(|c| c.actions.clone()).collect());
+            }
+        });
+        found
+    }
+
+    #[test]
+    fn a_nodes_draws_depend_on_its_path_not_on_the_rest_of_the_search() {
+        // Rollouts (which query the VLA and so used to take seeds from the
+        // draws' stream) and batching change which nodes the tree grows in
+        // which order; the nodes both trees have drew the same candidates.
+        let base = candidates_by_path(&settings(), 1);
+        let rollouts = candidates_by_path(&SearchSettings { max_rollout_steps: 6, ..settings() }, 1);
+        let uniform = SearchSettings { max_rollout_steps: 6, rollout: RolloutPolicy::Uniform, ..settings() };
+        for other in [rollouts, candidates_by_path(&settings(), 3), candidates_by_path(&uniform, 1)] {
+            let shared: Vec<&Vec<usize>> = base.keys().filter(|path| other.contains_key(*path)).collect();
+            assert!(shared.len() > 10, "{} nodes in common", shared.len());
+            for path in shared {
+                assert_eq!(base[path], other[path], "node {path:?}");
+            }
+        }
+    }
+
     #[test]
     fn world_copies_change_nothing_the_search_finds() {
-        let run = |copies: usize| {
+        let run = |copies: usize, seed: u64| {
             let s = SearchSettings { parallel_leaves: 3, max_rollout_steps: 6, max_depth: 8, ..settings() };
             let d = fixture(Some(4.0)).with_parts(copies, |parts| {
                 let start = 0.0f64.to_le_bytes().to_vec();
-                search(parts, &s, start, None, &mut Rng::new(5), DecisionBudget::default(), false).unwrap()
+                search(parts, &s, start, None, &mut Rng::new(seed), DecisionBudget::default(), false).unwrap()
             });
             (d.actions, d.solved, d.stats.nodes, d.stats.sim_steps, d.stats.vla_calls, d.stats.iterations)
         };
-        let one = run(1);
-        assert!(one.1, "the goal is reachable");
-        assert_eq!(one, run(2));
-        assert_eq!(one, run(3));
+        // A seed whose search reaches the goal, so that the plan is compared too.
+        let seed = (0..20).find(|&seed| run(1, seed).1).expect("some seed reaches the goal");
+        let one = run(1, seed);
+        assert_eq!(one, run(2, seed));
+        assert_eq!(one, run(3, seed));
     }
 
     #[test]
