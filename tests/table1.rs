@@ -155,11 +155,29 @@ fn a_run_over_seeds_lists_the_seeds_that_solved_each_episode() {
             (1..=3).zip(solved).map(move |(seed, success)| record(variant, "vlaps", (task, init, seed), success, 10))
         })
         .collect();
-    let text = table1(&[&write_run("table1-seeds", records)]);
+    let seeds = write_run("table1-seeds", records);
+    let text = table1(&[&seeds]);
     let two = text.find("- 2/0: 2 of 3 (seeds 1, 2, 3: S.S)").expect(&text);
     let five = text.find("- 5/1: 3 of 3 (seeds 1, 2, 3: SSS)").expect(&text);
     let ten = text.find("- 10/1: 0 of 3 (seeds 1, 2, 3: ...)").expect(&text);
     assert!(two < five && five < ten, "{text}");
+    // Against an ablation run, its base's seed 0 joins the episodes both have.
+    let base = "ablation=base, vla.config.model=policy.pt";
+    let ablations = write_run(
+        "table1-seeds-base",
+        vec![
+            record(base, "vlaps", (2, 0, 0), false, 10),
+            record(base, "vlaps", (5, 1, 0), true, 10),
+            record(base, "vlaps", (7, 0, 0), true, 10),
+            record("ablation=k5, vla.config.model=policy.pt", "vlaps", (2, 0, 0), true, 10),
+        ],
+    );
+    let text = table1(&[&seeds, Path::new("--against"), &ablations]);
+    assert!(text.contains("seed 0 from the base of"), "{text}");
+    assert!(text.contains("- 2/0: 2 of 4 (seeds 0, 1, 2, 3: .S.S)"), "{text}");
+    assert!(text.contains("- 5/1: 4 of 4 (seeds 0, 1, 2, 3: SSSS)"), "{text}");
+    assert!(text.contains("- 10/1: 0 of 3 (seeds 1, 2, 3: ...)"), "{text}");
+    assert!(!text.contains("7/0"), "an episode the seeds run lacks is not listed: {text}");
     // One seed per episode: nothing to list.
     let single = table1(&[&sweep_dir("table1-one-seed", &[(100, &four(1, 0), &four(3, 9))])]);
     assert!(!single.contains("Over seeds"), "{single}");

@@ -174,6 +174,9 @@ def against_base(cells, ablations, base):
     vlaps = [e for (_, mode), group in cells.items() if mode == "vlaps" for e in group]
     gained, lost, pairs = paired(vlaps, base)
     both = {episode_id(e) for e in vlaps} & {episode_id(b) for b in base}
+    if not both:
+        print(f"No episode (task, initial state, seed) in common with the base of {ablations}.\n")
+        return
     mine = [e for e in vlaps if episode_id(e) in both]
     theirs = [b for b in base if episode_id(b) in both]
     print(f"Against the base of {ablations}, on the {pairs} episodes both ran: "
@@ -182,19 +185,29 @@ def against_base(cells, ablations, base):
           f"{number(mean([e['sim_steps'] for e in theirs]), 0)} there.\n")
 
 
-def over_seeds(cells):
+def over_seeds(cells, base=None, ablations=None):
     """With several seeds: per cell and episode, the seeds that solved it, so
-    that the search's own spread on one task and initial state shows."""
+    that the search's own spread on one task and initial state shows. With
+    `base` (the VLAPS episodes of `ablations`' base), its seeds of the same
+    episodes are listed too."""
     for (variant, mode), group in sorted(cells.items(), key=lambda c: (step_of(c[0][0]), c[0][1])):
         by_episode = defaultdict(dict)
         for e in group:
             by_episode[(e["task"], e["init_state"])][e["seed"]] = e["success"]
+        borrowed = set()
+        for b in (base or []) if mode == "vlaps" else []:
+            seeds = by_episode.get((b["task"], b["init_state"]))
+            if seeds is not None and b["seed"] not in seeds:
+                seeds[b["seed"]] = b["success"]
+                borrowed.add(b["seed"])
         if all(len(seeds) < 2 for seeds in by_episode.values()):
             continue
-        print(f"Over seeds, {variant or '-'} {mode} (task/initial state: solved of seeds run, S/. per seed in order):\n")
+        source = f"; seed {', '.join(map(str, sorted(borrowed)))} from the base of {ablations}" if borrowed else ""
+        print(f"Over seeds, {variant or '-'} {mode} (task/initial state: solved of seeds run, S/. per seed in order{source}):\n")
         for (task, init), seeds in sorted(by_episode.items(), key=lambda item: in_task_order(item[0])):
             marks = "".join("S" if seeds[s] else "." for s in sorted(seeds))
-            print(f"- {task.split('/')[-1]}/{init}: {sum(seeds.values())} of {len(seeds)} (seeds {', '.join(map(str, sorted(seeds)))}: {marks})")
+            listed = f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, sorted(seeds)))}"
+            print(f"- {task.split('/')[-1]}/{init}: {sum(seeds.values())} of {len(seeds)} ({listed}: {marks})")
         print()
 
 
@@ -213,7 +226,7 @@ def main(runs, ablations=None):
         tasks = len({e["task"] for e in episodes})
         # A run with a [real_world]: success is that world's, the model's verdict is beside it.
         real = any("model_success" in e for e in episodes)
-        print(f"### {run} ({tasks} tasks{', executed in the real world' if real else ''})\n")
+        print(f"### {run} ({tasks} task{'s' if tasks != 1 else ''}{', executed in the real world' if real else ''})\n")
         print("| checkpoint | policy alone | VLAPS | gain (points) | episodes gained / lost | VLAPS s per success | sim steps per VLAPS episode | VLA chunks per VLAPS episode |"
               + (" VLAPS transfer (model successes that held) |" if real else ""))
         print("|---|---|---|---|---|---|---|---|" + ("---|" if real else ""))
@@ -234,7 +247,7 @@ def main(runs, ablations=None):
                   f"| {changes(gained, lost, pairs) if pairs else '-'} {cost_cells(cost)}{transfer}")
         done = [r for r in rows if r[3] is not None]
         print()
-        over_seeds(cells)
+        over_seeds(cells, base, ablations)
         if len(done) < 2:
             print("Findings: fewer than two checkpoints with both modes so far.\n")
             continue
