@@ -141,6 +141,43 @@ fn check_validates_without_running() {
 }
 
 #[test]
+fn check_on_a_run_directory_says_what_a_resume_would_run_and_changes_nothing() {
+    let out = scratch("check-progress");
+    let done = run(&toy_config(), &out, &["--quiet"], &["experiment.init_states=[0, 1]"]);
+    assert_eq!(done.code, 0, "{}", done.stderr);
+    let successes = |mode: &str| records(&out).iter().filter(|r| r["mode"] == mode && r["success"] == true).count();
+    let (alone, vlaps) = (successes("vla_only"), successes("vlaps"));
+    // A line being written by a run that is still going: check must leave it.
+    let path = out.join("episodes.jsonl");
+    let mut text = std::fs::read_to_string(&path).unwrap();
+    text.push_str("{\"key\": \"half a rec");
+    std::fs::write(&path, &text).unwrap();
+
+    let out_arg = out.to_str().unwrap();
+    let sets = ["--set", "experiment.init_states=[0, 1, 2]"];
+    let result = host(&[&["check", "--config", &toy_config(), "--out", out_arg][..], &sets].concat());
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    assert!(result.stdout.contains("8 of 12 planned episodes finished"), "{}", result.stdout);
+    assert!(result.stdout.contains("resumes with the other 4"), "{}", result.stdout);
+    // Per mode: variant, mode, finished of planned, success so far, ...
+    let row = |mode: &str| -> Vec<String> {
+        let line = result.stdout.lines().find(|l| l.split_whitespace().nth(1) == Some(mode)).unwrap_or_default();
+        line.split_whitespace().map(String::from).collect()
+    };
+    for (mode, solved) in [("vla_only", alone), ("vlaps", vlaps)] {
+        let expected = ["-", mode, "4/6", &format!("{:.1}%", 25.0 * solved as f64), &format!("({solved}/4)")];
+        assert!(row(mode).starts_with(&expected.map(String::from)), "{mode}: {}", result.stdout);
+    }
+    assert_eq!(std::fs::read_to_string(&path).unwrap(), text, "check changed episodes.jsonl");
+
+    // Nothing run yet: no progress to report.
+    let empty = scratch("check-no-progress");
+    let result = host(&["check", "--config", &toy_config(), "--out", empty.to_str().unwrap()]);
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    assert!(!result.stdout.contains("planned episodes finished"), "{}", result.stdout);
+}
+
+#[test]
 fn the_example_plugin_loads_as_a_third_party_distance() {
     let out = scratch("example-plugin");
     let result = run(

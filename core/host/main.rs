@@ -3,6 +3,7 @@
 mod boundary;
 mod plugins;
 mod prepare;
+mod progress;
 mod record;
 mod records;
 mod replay;
@@ -21,7 +22,7 @@ vlaps-host: test-time search for VLA policies with a world model (VLAPS)
 
 USAGE:
     vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet] [--allow-changed-plugins] [--shard I/N]
-    vlaps-host check --config FILE [--set KEY=VALUE]...
+    vlaps-host check --config FILE [--out DIR] [--set KEY=VALUE]...
     vlaps-host record --config FILE --out DEMOS.hdf5 [--cameras A,B] [--all] [--execution-noise SIGMA [--noise-dims A..B]]
                       [--set KEY=VALUE]...
     vlaps-host replay --config FILE --actions A.npy --out TRACE.jsonl [--task NAME] [--init-state N] [--video OUT.mp4]
@@ -33,7 +34,9 @@ USAGE:
 
 COMMANDS:
     run      run every episode of the experiment (the default)
-    check    validate the config, load every plugin and the library, run nothing
+    check    validate the config, load every plugin and the library, run nothing;
+             if the run's output directory holds results, say per variant and
+             mode how many episodes are finished and about how long the rest take
     record   run the VLA alone (e.g. a scripted expert) and write its successful
              episodes as robomimic-style HDF5 demonstrations
     replay   step the world model (no VLA needed) through the actions of a .npy file
@@ -332,7 +335,11 @@ fn execute(args: Args) -> Result<(), Failure> {
         .map(prepare::prepare)
         .collect::<Result<Vec<_>>>()
         .map_err(|e| bad_input(e.context(config_path.display().to_string())))?;
-    let planned = run::plan(&prepared).len();
+    let plan = run::plan(&prepared);
+    let planned = plan.len();
+    let first = &prepared[0].config;
+    let out_dir =
+        args.out.clone().or_else(|| first.out.clone()).unwrap_or_else(|| PathBuf::from("runs").join(&first.name));
     if args.command == Command::Record {
         let out = args.out.ok_or_else(|| bad_input(anyhow::anyhow!("record needs --out DEMOS.hdf5")))?;
         let action_dim = prepared[0].chunk_shape.action_dim as usize;
@@ -368,10 +375,11 @@ fn execute(args: Args) -> Result<(), Failure> {
             prepared.len(),
             names.join(", ")
         );
+        if let Some(text) = progress::progress(&prepared, &plan, &out_dir).map_err(bad_input)? {
+            print!("{text}");
+        }
         return Ok(());
     }
-    let first = &prepared[0].config;
-    let out_dir = args.out.or_else(|| first.out.clone()).unwrap_or_else(|| PathBuf::from("runs").join(&first.name));
     if args.command == Command::Slurm {
         let shards = args.shards.ok_or_else(|| {
             bad_input(anyhow::anyhow!(

@@ -275,7 +275,7 @@ fn blocks_of(summary: &Summary) -> Vec<(&str, &BTreeMap<String, ModeSummary>)> {
 }
 
 /// A duration with its unit, 3 or 4 digits: "12.34 s", "5.2 ms", "310 us".
-fn seconds(t: f64) -> String {
+pub fn seconds(t: f64) -> String {
     if t >= 1.0 {
         format!("{t:.2} s")
     } else if t >= 1e-3 {
@@ -292,7 +292,7 @@ fn mean_batch(sizes: &[(usize, u64)]) -> Option<f64> {
 }
 
 /// Left-aligned columns under a dashed rule.
-fn render(rows: &[Vec<String>]) -> String {
+pub fn render(rows: &[Vec<String>]) -> String {
     let widths: Vec<usize> =
         (0..rows[0].len()).map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0)).collect();
     let mut out = String::new();

@@ -596,9 +596,27 @@ fn append(file: &mut File, record: &EpisodeRecord, path: &Path) -> Result<()> {
 /// key winning (a retried episode is appended again). A torn last line (the
 /// process died mid-write) is cut off so appending continues cleanly.
 pub fn read_finished(path: &Path) -> Result<Vec<EpisodeRecord>> {
-    let Ok(file) = File::open(path) else { return Ok(Vec::new()) };
+    let finished = parse_finished(path)?;
+    if let Some((good_bytes, error)) = finished.torn {
+        eprintln!("warning: {}: dropping an incomplete last line ({error})", path.display());
+        OpenOptions::new().write(true).open(path)?.set_len(good_bytes)?;
+    }
+    Ok(finished.records)
+}
+
+/// What an episodes.jsonl holds, read without changing it.
+pub struct Finished {
+    /// The last record of each key.
+    pub records: Vec<EpisodeRecord>,
+    /// An unreadable last line (being written, or torn): the bytes before it and why.
+    pub torn: Option<(u64, String)>,
+}
+
+pub fn parse_finished(path: &Path) -> Result<Finished> {
+    let Ok(file) = File::open(path) else { return Ok(Finished { records: Vec::new(), torn: None }) };
     let mut records = Vec::new();
     let mut good_bytes = 0u64;
+    let mut torn = None;
     for (i, line) in BufReader::new(file).lines().enumerate() {
         let line = line.with_context(|| format!("reading {}", path.display()))?;
         if line.trim().is_empty() {
@@ -613,8 +631,7 @@ pub fn read_finished(path: &Path) -> Result<Vec<EpisodeRecord>> {
             Err(e) => {
                 let total = fs::metadata(path)?.len();
                 if good_bytes + line.len() as u64 >= total {
-                    eprintln!("warning: {}: dropping an incomplete last line ({e})", path.display());
-                    OpenOptions::new().write(true).open(path)?.set_len(good_bytes)?;
+                    torn = Some((good_bytes, e.to_string()));
                     break;
                 }
                 bail!("{}: line {} is not an episode record: {e}", path.display(), i + 1);
@@ -625,7 +642,8 @@ pub fn read_finished(path: &Path) -> Result<Vec<EpisodeRecord>> {
     for (i, r) in records.iter().enumerate() {
         last.insert(r.key.clone(), i);
     }
-    Ok(records.into_iter().enumerate().filter(|(i, r)| last[&r.key] == *i).map(|(_, r)| r).collect())
+    let records = records.into_iter().enumerate().filter(|(i, r)| last[&r.key] == *i).map(|(_, r)| r).collect();
+    Ok(Finished { records, torn })
 }
 
 fn write_run_info(
