@@ -80,6 +80,10 @@ fn an_interrupted_run_resumes_without_losing_or_repeating_episodes() {
     assert_eq!(resumed.code, 0, "{}", resumed.stderr);
     assert!(resumed.stderr.contains("resuming: 7 of 20"), "{}", resumed.stderr);
     assert_eq!(records(&cut), expected);
+    // Every record names the build that wrote it (run.json keeps the first run's).
+    let build = run_info(&full)["git_revision"].clone();
+    assert!(build.as_str().is_some_and(|b| !b.is_empty()), "{build}");
+    assert!(expected.iter().all(|r| r["git_revision"] == build), "{:?}", expected[0]);
 
     // A different experiment in the same directory is refused, not mixed in.
     let refused = small(&cut, "41");

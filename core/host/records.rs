@@ -33,6 +33,11 @@ pub struct EpisodeRecord {
     /// resumed run tries it again.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
+    /// The git revision of the host that wrote the record: run.json keeps the
+    /// first run's, and a resume may be another build's
+    /// (`--allow-changed-plugins`). Empty in records from before the field.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub git_revision: String,
     #[serde(flatten)]
     pub outcome: EpisodeOutcome,
 }
@@ -337,6 +342,7 @@ mod tests {
             tree_files: Vec::new(),
             video_file: None,
             error: None,
+            git_revision: String::new(),
             outcome: EpisodeOutcome {
                 success,
                 wall_time_s: wall,

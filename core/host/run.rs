@@ -535,6 +535,7 @@ fn to_record(prepared: &[Prepared], p: &Planned, outcome: EpisodeOutcome, reused
         tree_files,
         video_file,
         error: None,
+        git_revision: env!("VLAPS_GIT_REVISION").into(),
         outcome,
     }
 }
