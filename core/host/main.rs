@@ -397,7 +397,7 @@ fn execute(args: Args) -> Result<(), Failure> {
             submit: args.submit,
         };
         let host = std::env::current_exe().map_err(|e| Failure { code: 1, error: e.into() })?;
-        let workers = prepared.iter().map(|p| p.config.workers).max().unwrap_or(1);
+        let workers = prepare::workers(&prepared);
         let scripts =
             slurm::write_scripts(&host, &config_path, &args.overrides, &out_dir, &first.name, workers, &options)
                 .map_err(|error| Failure { code: 1, error })?;

@@ -264,3 +264,8 @@ pub fn find_task(info: &WorldInfo, name: &str) -> Result<usize> {
         format!("the world has no task \"{name}\" (it has: {})", known.join(", "))
     })
 }
+
+/// The episodes a run plays at once: the most any variant asks for.
+pub fn workers(prepared: &[Prepared]) -> usize {
+    prepared.iter().map(|p| p.config.workers).max().unwrap_or(1)
+}

@@ -87,7 +87,7 @@ pub fn progress(prepared: &[Prepared], planned: &[Planned], out_dir: &Path) -> R
     }
     let total: usize = cells.values().map(|c| c.planned).sum();
     let done: usize = cells.values().map(|c| c.finished).sum();
-    let workers = prepared.iter().map(|p| p.config.workers).max().unwrap_or(1).max(1);
+    let workers = crate::prepare::workers(prepared).max(1);
     let mut text = format!("{}: {done} of {total} planned episodes finished", path.display());
     if done < total {
         text += &format!(

@@ -289,7 +289,7 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
         }
     }
 
-    let workers = prepared.iter().map(|p| p.config.workers).max().unwrap_or(1).min(jobs.len().max(1));
+    let workers = crate::prepare::workers(&prepared).min(jobs.len().max(1));
     let shared = Arc::new(Shared {
         prepared: prepared.clone(),
         queue: Mutex::new((0..jobs.len()).collect()),
