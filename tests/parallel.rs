@@ -153,3 +153,36 @@ fn a_reused_tree_carries_its_visits_and_a_mismatched_one_is_rebuilt() {
     assert!(rejected > 0);
     assert!(short.iter().all(|r| r.get("reused_visits").is_none()));
 }
+
+#[test]
+fn a_simulated_step_budget_cuts_the_same_episodes_at_the_same_point_on_any_thread_count() {
+    let toy = toy_config();
+    let sets = ["experiment.modes=[\"vlaps\"]", "search.parallel_leaves=4", "experiment.init_states=\"0..8\""];
+    let free = without_fingerprints(run("budget-free", &toy, &sets));
+    let mut spent: Vec<u64> = free.iter().map(|r| r["sim_steps"].as_u64().unwrap()).collect();
+    spent.sort();
+    let budget = spent[spent.len() / 2];
+    let with_budget = |name: &str, threads: u32| {
+        let extra = [format!("episode.max_sim_steps={budget}"), format!("search.threads={threads}")];
+        run(name, &toy, &[&sets[..], &extra.iter().map(String::as_str).collect::<Vec<_>>()].concat())
+    };
+    let one = with_budget("budget-1", 1);
+    assert_eq!(one, with_budget("budget-2", 2), "the budget is counted where no thread can reorder it");
+
+    let one = without_fingerprints(one);
+    let mut cut = 0;
+    for (capped, free) in one.iter().zip(&free) {
+        let steps = capped["sim_steps"].as_u64().unwrap();
+        if free["sim_steps"].as_u64().unwrap() < budget {
+            assert_eq!(capped, free, "an episode that never reaches the budget is unchanged");
+        } else if capped["success"] == true {
+            assert!(steps <= budget, "a success counts only within the budget: {capped}");
+        } else if capped["failure"] == "simulated-step budget spent" {
+            // The search stops within the round that spent it: at most one
+            // chunk (4 actions) for each of the batch's 4 leaves past the budget.
+            assert!((budget..budget + 16).contains(&steps), "{steps} against {budget}: {capped}");
+            cut += 1;
+        }
+    }
+    assert!(cut > 0, "half the episodes simulated more than {budget} steps without it: {one:?}");
+}

@@ -117,5 +117,6 @@ pub struct RawEpisode {
     pub wait_action: Option<Vec<f32>>,
     pub replan_steps: Option<u32>,
     pub time_limit_s: Option<f64>,
+    pub max_sim_steps: Option<u64>,
     pub vla_cache: Option<bool>,
 }

@@ -93,7 +93,10 @@ fn semantic_errors_are_all_reported() {
     let dir = Dir::new("invalid");
     let path = dir.file(
         "exp.toml",
-        &format!("{MINIMAL}[search]\nepsilon = 1.5\ncandidates = 0\nproposal = \"greedy\"\n[experiment]\nmodes = [\"fast\"]\n"),
+        &format!(
+            "{MINIMAL}[search]\nepsilon = 1.5\ncandidates = 0\nproposal = \"greedy\"\n[experiment]\nmodes = [\"fast\"]\n\
+             [episode]\nmax_sim_steps = 0\n"
+        ),
     );
     let err = load(&path, &[]).unwrap_err();
     assert_eq!(err.kind, ErrorKind::Invalid);
@@ -101,6 +104,7 @@ fn semantic_errors_are_all_reported() {
     for needle in [
         "search.epsilon must be in [0, 1], found 1.5",
         "search.candidates must be at least 1",
+        "episode.max_sim_steps must be at least 1",
         "\"greedy\"",
         "\"fast\"",
     ] {

@@ -326,6 +326,7 @@ fn episode_settings(raw: crate::raw::RawEpisode, dump_trees: TreeDumps, problems
         wait_action: raw.wait_action.or(d.wait_action),
         replan_steps: raw.replan_steps.or(d.replan_steps),
         time_limit: seconds("episode.time_limit_s", raw.time_limit_s, d.time_limit, problems),
+        max_sim_steps: raw.max_sim_steps.or(d.max_sim_steps),
         vla_cache: raw.vla_cache.unwrap_or(d.vla_cache),
         dump_trees,
         // The host names the camera once it knows the world's (experiment.videos).
@@ -336,6 +337,9 @@ fn episode_settings(raw: crate::raw::RawEpisode, dump_trees: TreeDumps, problems
     }
     if let Some(r) = e.replan_steps {
         problems.require(r >= 1, "episode.replan_steps", "at least 1", r);
+    }
+    if let Some(m) = e.max_sim_steps {
+        problems.require(m >= 1, "episode.max_sim_steps", "at least 1", m);
     }
     e
 }

@@ -57,7 +57,10 @@ const SECTIONS: &[(&str, &[&str])] = &[
             "dump_trees",
         ],
     ),
-    ("episode", &["max_steps", "wait_steps", "wait_action", "replan_steps", "time_limit_s", "max_step"]),
+    (
+        "episode",
+        &["max_steps", "wait_steps", "wait_action", "replan_steps", "time_limit_s", "max_sim_steps", "max_step"],
+    ),
     ("sweep", &["\"search.iterations\"", "\"episode.max_steps\"", "\"experiment.seeds\""]),
     ("serach", &["iterations"]),
 ];

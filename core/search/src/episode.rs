@@ -44,6 +44,11 @@ pub struct EpisodeSettings {
     pub replan_steps: Option<u32>,
     /// Wall-clock limit per episode (the paper: 600 s per task).
     pub time_limit: Option<Duration>,
+    /// Actions the search worlds may simulate per episode: a budget like the
+    /// time limit that is the same on every machine. Not serialized when
+    /// unset, so the episodes of configs without it keep their fingerprints.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_sim_steps: Option<u64>,
     /// Answer repeated observations of a deterministic VLA from a cache kept
     /// for the episode. Left out of what is recorded while on, as it changes
     /// no action, only the count of forward passes.
@@ -101,6 +106,7 @@ fn is_true(value: &bool) -> bool {
 pub const DEFAULT_MAX_STEPS: u32 = 300;
 
 const TIME_LIMIT: &str = "episode time limit reached";
+const SIM_STEP_BUDGET: &str = "simulated-step budget spent";
 
 impl Default for EpisodeSettings {
     fn default() -> Self {
@@ -110,6 +116,7 @@ impl Default for EpisodeSettings {
             wait_action: None,
             replan_steps: None,
             time_limit: Some(Duration::from_secs(600)),
+            max_sim_steps: None,
             vla_cache: true,
             dump_trees: TreeDumps::None,
             video_camera: None,
@@ -340,6 +347,10 @@ pub fn run_episode(
             result.failure = Some(TIME_LIMIT.into());
             break;
         }
+        if settings.max_sim_steps.is_some_and(|m| simulated(&worlds) >= m) {
+            result.failure = Some(SIM_STEP_BUDGET.into());
+            break;
+        }
         let mut plan = match mode {
             Mode::VlaOnly => {
                 let observation = real.observe(&policy.images)?;
@@ -364,9 +375,11 @@ pub fn run_episode(
                     }
                     None => real.save()?,
                 };
+                let sim_steps_left = settings.max_sim_steps.map(|m| m.saturating_sub(worlds.steps()));
                 let parts = SearchParts { worlds, policy: &mut policy, distance, selection, library };
                 let dump = settings.dump_trees.wants(result.decisions);
-                let budget = DecisionBudget { deadline, steps_left: Some(limits.max_steps - result.steps) };
+                let budget =
+                    DecisionBudget { deadline, steps_left: Some(limits.max_steps - result.steps), sim_steps_left };
                 let decision = search(parts, search_settings, root, carried.take(), &mut rng, budget, dump)?;
                 carried = decision.carry;
                 if let Some(tree) = decision.tree {
@@ -413,9 +426,12 @@ pub fn run_episode(
         result.actions.extend_from_slice(&plan[..outcome.steps_executed as usize * a]);
         result.steps += outcome.steps_executed;
         if outcome.success {
-            // A success after the deadline is not one: the budget ran out first.
+            // A success after the deadline, or found by simulating past the
+            // budget, is not one: the budget ran out first.
             if deadline.is_some_and(|d| Instant::now() >= d) {
                 result.failure = Some(TIME_LIMIT.into());
+            } else if settings.max_sim_steps.is_some_and(|m| simulated(&worlds) > m) {
+                result.failure = Some(SIM_STEP_BUDGET.into());
             } else {
                 result.success = true;
             }
@@ -444,7 +460,7 @@ pub fn run_episode(
             (name, value.saturating_sub(before))
         })
         .collect();
-    result.sim_steps = worlds.as_ref().map_or(0, Worlds::steps);
+    result.sim_steps = simulated(&worlds);
     result.wall_time_s = start.elapsed().as_secs_f64();
     let executing: Vec<&Sim<'_>> = std::iter::once(&real).chain(model.as_ref()).collect();
     result.profile = TimeProfile::of(result.wall_time_s, &executing, worlds.as_ref(), &policy);
@@ -592,6 +608,11 @@ fn step_filmed(
         }
     }
     Ok(total)
+}
+
+/// Actions the search worlds have simulated in the episode.
+fn simulated(worlds: &Option<Worlds>) -> u64 {
+    worlds.as_ref().map_or(0, Worlds::steps)
 }
 
 fn settle(real: &mut Sim<'_>, limits: &EpisodeLimits) -> Result<Option<StepOutcome>, SearchError> {

@@ -334,6 +334,10 @@ pub struct DecisionBudget {
     /// The steps the episode may still execute: a simulated success further
     /// away is not one, since the step limit would cut its plan short.
     pub steps_left: Option<u32>,
+    /// The actions the search worlds may still simulate in the episode
+    /// (`episode.max_sim_steps`). Checked where the deadline is, between
+    /// rounds of simulation, so a search stops at the same point on every machine.
+    pub sim_steps_left: Option<u64>,
 }
 
 /// Runs one search from `root_state`, starting from `carried` if it is given
@@ -355,7 +359,8 @@ pub fn search(
     let (sim_steps_before, vla_calls_before) = (parts.worlds.steps(), parts.policy.calls);
     parts.worlds.forget();
     let instruction = parts.worlds.instruction()?;
-    let mut tree = Tree::new(parts, settings, rng, decision_deadline, budget.steps_left);
+    let sim_step_cap = budget.sim_steps_left.map(|left| sim_steps_before + left);
+    let mut tree = Tree::new(parts, settings, rng, decision_deadline, sim_step_cap, budget.steps_left);
     let mut stats = SearchStats::default();
     match carried {
         Some(carried) if carried.nodes[0].state == root_state => {
@@ -373,7 +378,7 @@ pub fn search(
         }
     }
 
-    while stats.iterations < settings.iterations && !tree.out_of_time() && !tree.solved() {
+    while stats.iterations < settings.iterations && !tree.out_of_budget() && !tree.solved() {
         let leaves = settings.parallel_leaves.max(1) as usize;
         stats.iterations += tree.iterate(leaves, settings.iterations - stats.iterations, &instruction)?;
     }
@@ -476,6 +481,8 @@ struct Tree<'p, 'a, 'b> {
     /// The node whose edge or rollout reached it.
     solution_node: Option<usize>,
     deadline: Option<Instant>,
+    /// The search worlds' step count at which the episode's budget is spent.
+    sim_step_cap: Option<u64>,
     steps_left: Option<u32>,
     /// `plans_verified`, `plans_refused` and `verify_steps` so far.
     verification: SearchStats,
@@ -487,6 +494,7 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
         settings: &'p SearchSettings,
         rng: &'p mut Rng,
         deadline: Option<Instant>,
+        sim_step_cap: Option<u64>,
         steps_left: Option<u32>,
     ) -> Self {
         let verification = SearchStats::default();
@@ -498,13 +506,15 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
             solution: None,
             solution_node: None,
             deadline,
+            sim_step_cap,
             steps_left,
             verification,
         }
     }
 
-    fn out_of_time(&self) -> bool {
+    fn out_of_budget(&self) -> bool {
         self.deadline.is_some_and(|d| Instant::now() >= d)
+            || self.sim_step_cap.is_some_and(|cap| self.parts.worlds.steps() >= cap)
     }
 
     fn action_dim(&self) -> usize {
@@ -756,7 +766,7 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
                     self.nodes[child.id].leaf_value = rollout.value;
                     self.backup(child.id, rollout.value);
                 }
-                // Cut short by the deadline or by a solution elsewhere in the
+                // Cut short by the budget or by a solution elsewhere in the
                 // batch: its value would be a guess, so it is not backed up.
                 _ => {}
             }
@@ -773,7 +783,7 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
         loop {
             let playing: Vec<usize> =
                 (0..children.len()).filter(|&i| children[i].rollout.as_ref().is_some_and(|r| !r.finished)).collect();
-            if playing.is_empty() || self.out_of_time() || self.solved() {
+            if playing.is_empty() || self.out_of_budget() || self.solved() {
                 return Ok(());
             }
             let (mut jobs, mut played) = (Vec::with_capacity(playing.len()), Vec::with_capacity(playing.len()));
@@ -1100,7 +1110,7 @@ mod tests {
     fn with_tree(f: &mut Fixture, settings: &SearchSettings, iterations: u32, inspect: impl FnOnce(&mut Tree)) {
         f.with_parts(1, |parts| {
             let mut rng = Rng::new(9);
-            let mut tree = Tree::new(parts, settings, &mut rng, None, None);
+            let mut tree = Tree::new(parts, settings, &mut rng, None, None, None);
             tree.nodes.push(Node::new(0.0f64.to_le_bytes().to_vec(), 0, None, 9));
             tree.set_candidates(0, vec![0.3, 0.3]).unwrap();
             for _ in 0..iterations {
