@@ -92,6 +92,45 @@ fn an_interrupted_run_resumes_without_losing_or_repeating_episodes() {
 }
 
 #[test]
+fn rounds_play_every_cell_at_an_initial_state_before_the_next_and_change_no_result() {
+    let small = |out: &std::path::Path, order: &str| {
+        let sets = [
+            "experiment.init_states=\"0..3\"",
+            "search.iterations=20",
+            "experiment.workers=1",
+            "sweep.\"search.candidates\"=[5, 10]",
+            order,
+        ];
+        let result = run(&toy_config(), out, &[], &sets);
+        assert_eq!(result.code, 0, "{}", result.stderr);
+    };
+    let line_order = |out: &std::path::Path| -> Vec<u64> {
+        let text = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
+        text.lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["init_state"].as_u64().unwrap())
+            .collect()
+    };
+    let by_variant = scratch("order-variants");
+    small(&by_variant, "experiment.order=\"variants\"");
+    let in_rounds = scratch("order-rounds");
+    small(&in_rounds, "experiment.order=\"rounds\"");
+    // Per round: both tasks alone (one episode, shared by the two variants) and with VLAPS in each variant.
+    let rounds: Vec<u64> = (0..3).flat_map(|i| [i; 8]).collect();
+    assert_eq!(line_order(&in_rounds), rounds);
+    assert_ne!(line_order(&by_variant), rounds);
+    let expected = records(&by_variant);
+    assert_eq!(records(&in_rounds), expected, "fingerprints included: the order is no part of the experiment");
+
+    // A run stopped in one order resumes in the other.
+    let cut = scratch("order-switched");
+    std::fs::copy(by_variant.join("run.json"), cut.join("run.json")).unwrap();
+    let text = std::fs::read_to_string(by_variant.join("episodes.jsonl")).unwrap();
+    std::fs::write(cut.join("episodes.jsonl"), text.lines().take(5).collect::<Vec<_>>().join("\n") + "\n").unwrap();
+    small(&cut, "experiment.order=\"rounds\"");
+    assert_eq!(records(&cut), expected);
+}
+
+#[test]
 fn a_sweep_runs_every_variant_and_tabulates_them() {
     let out = scratch("sweep");
     let config = out.join("sweep.toml");

@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
-use vlaps_config::{ExperimentConfig, InitStates, Variant, Videos};
+use vlaps_config::{ExperimentConfig, InitStates, RunOrder, Variant, Videos};
 use vlaps_plugin_api::{ChunkDistance, ChunkShape, PluginKind, SelectionRule, TaskInfo, Vla, WorldInfo, WorldModel};
 use vlaps_search::{ChunkLibrary, Mode};
 
@@ -263,6 +263,14 @@ pub fn find_task(info: &WorldInfo, name: &str) -> Result<usize> {
         let known: Vec<&str> = info.tasks.iter().map(|t| t.name.as_str()).collect();
         format!("the world has no task \"{name}\" (it has: {})", known.join(", "))
     })
+}
+
+/// The order a run plays its episodes in: rounds if any variant asks for them.
+pub fn order(prepared: &[Prepared]) -> RunOrder {
+    match prepared.iter().any(|p| p.config.order == RunOrder::Rounds) {
+        true => RunOrder::Rounds,
+        false => RunOrder::Variants,
+    }
 }
 
 /// The episodes a run plays at once: the most any variant asks for.

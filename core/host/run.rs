@@ -4,7 +4,7 @@
 //! process; an interrupted run resumes where it stopped.
 //!
 //! A plugin error stops the run deterministically: every episode before the
-//! failed one (in plan order) is finished and kept, none after it is kept
+//! failed one (in run order) is finished and kept, none after it is kept
 //! (`experiment.on_episode_error = "continue"` records the error instead). A
 //! call that outlives its plugin's `timeout_s` is abandoned by the watchdog,
 //! which is the main thread.
@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
 use serde_json::json;
-use vlaps_config::OnEpisodeError;
+use vlaps_config::{OnEpisodeError, RunOrder};
 use vlaps_search::rng::Rng;
 use vlaps_search::{run_episode, EpisodeOutcome, EpisodeParts, Mode, ModelWorld, SearchError, SearchSettings};
 
@@ -45,6 +45,9 @@ pub struct Planned {
     pub task: String,
     pub init_state: u32,
     pub seed: u64,
+    /// The position of its initial state and seed in its task's rounds
+    /// (`experiment.order = "rounds"`).
+    pub round: usize,
     pub key: String,
     pub fingerprint: String,
 }
@@ -74,8 +77,8 @@ pub fn plan(prepared: &[Prepared]) -> Vec<Planned> {
                 }),
             };
             for (task_index, task) in &p.tasks {
-                for init_state in p.init_states(task) {
-                    for &seed in &c.seeds {
+                for (i, init_state) in p.init_states(task).into_iter().enumerate() {
+                    for (j, &seed) in c.seeds.iter().enumerate() {
                         let identity = json!({
                             "mode": mode.name(), "task": task.name.as_str(), "task_digest": task.digest.as_str(),
                             "init": init_state, "seed": seed,
@@ -87,6 +90,7 @@ pub fn plan(prepared: &[Prepared]) -> Vec<Planned> {
                             task: task.name.to_string(),
                             init_state,
                             seed,
+                            round: i * c.seeds.len() + j,
                             key: format!("{}|{}|{}|{init_state}|{seed}", p.name, mode.name(), task.name),
                             fingerprint: fingerprint(&json!({"identity": identity, "config": depends_on}).to_string()),
                         });
@@ -138,7 +142,7 @@ pub enum RunStop {
 /// Everything the workers share.
 struct Shared {
     prepared: Arc<Vec<Prepared>>,
-    /// Groups of identical planned episodes still to run, in plan order; the
+    /// Groups of identical planned episodes still to run, in run order; the
     /// position in this list is what "before the failed one" means.
     jobs: Vec<Vec<Planned>>,
     queue: Mutex<VecDeque<usize>>,
@@ -289,6 +293,10 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
         }
     }
 
+    if crate::prepare::order(&prepared) == RunOrder::Rounds {
+        // Stable: within a round, the plan's order.
+        jobs.sort_by_key(|members| members.iter().map(|p| p.round).min());
+    }
     let workers = crate::prepare::workers(&prepared).min(jobs.len().max(1));
     let shared = Arc::new(Shared {
         prepared: prepared.clone(),
@@ -396,7 +404,7 @@ fn work(shared: &Shared, id: usize, watch: &Arc<CallWatch>) {
         }
         let Some(job) = shared.queue.lock().unwrap_or_else(|e| e.into_inner()).pop_front() else { break };
         if job > shared.stop_at.load(Ordering::SeqCst) {
-            break; // the queue is in plan order: every later job is after the failure too
+            break; // the queue is in run order: every later job is after the failure too
         }
         {
             let mut sink = shared.sink();

@@ -65,10 +65,24 @@ pub const DEFAULT_PLUGIN_TIMEOUT: Duration = Duration::from_secs(600);
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum OnEpisodeError {
-    /// Stop: episodes after the failed one (in plan order) are not kept.
+    /// Stop: episodes after the failed one (in run order) are not kept.
     Stop,
     /// Record the episode with its error and go on.
     Continue,
+}
+
+/// The order a run plays its episodes in (`experiment.order`). It changes no
+/// result, only which episodes a run stopped early already holds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunOrder {
+    /// Variant by variant, then mode, task, initial state and seed.
+    #[default]
+    Variants,
+    /// In rounds, one per initial state and seed: every variant, mode and
+    /// task at the first before any at the second, so that a long run
+    /// stopped at any point has the same initial states in every cell.
+    Rounds,
 }
 
 /// Which executed episodes `experiment.videos` films.
@@ -114,6 +128,7 @@ pub struct ExperimentConfig {
     pub tasks: Option<Vec<String>>,
     pub init_states: InitStates,
     pub workers: usize,
+    pub order: RunOrder,
     pub out: Option<PathBuf>,
     /// Write each episode's executed actions to `<out>/actions/` (for building libraries).
     pub save_actions: bool,

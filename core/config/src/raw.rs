@@ -33,6 +33,7 @@ pub struct RawExperiment {
     pub tasks: Option<Vec<String>>,
     pub init_states: Option<RawInitStates>,
     pub workers: Option<usize>,
+    pub order: Option<String>,
     pub out: Option<String>,
     pub save_actions: Option<bool>,
     pub videos: Option<String>,

@@ -94,7 +94,7 @@ fn semantic_errors_are_all_reported() {
     let path = dir.file(
         "exp.toml",
         &format!(
-            "{MINIMAL}[search]\nepsilon = 1.5\ncandidates = 0\nproposal = \"greedy\"\n[experiment]\nmodes = [\"fast\"]\n\
+            "{MINIMAL}[search]\nepsilon = 1.5\ncandidates = 0\nproposal = \"greedy\"\n[experiment]\nmodes = [\"fast\"]\norder = \"random\"\n\
              [episode]\nmax_sim_steps = 0\n"
         ),
     );
@@ -105,6 +105,7 @@ fn semantic_errors_are_all_reported() {
         "search.epsilon must be in [0, 1], found 1.5",
         "search.candidates must be at least 1",
         "episode.max_sim_steps must be at least 1",
+        "experiment.order must be one of \"variants\", \"rounds\", found \"random\"",
         "\"greedy\"",
         "\"fast\"",
     ] {

@@ -12,7 +12,7 @@ use vlaps_search::{
 use crate::layers::{parent_dir, Layered};
 use crate::raw::{RawConfig, RawInitStates, RawPlugin};
 use crate::{
-    ConfigError, ErrorKind, ExperimentConfig, InitStates, LibrarySpec, OnEpisodeError, PluginSpec, Videos,
+    ConfigError, ErrorKind, ExperimentConfig, InitStates, LibrarySpec, OnEpisodeError, PluginSpec, RunOrder, Videos,
     DEFAULT_PLUGIN_TIMEOUT,
 };
 
@@ -135,6 +135,13 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
         tasks: experiment.tasks,
         init_states,
         workers,
+        order: choice(
+            "experiment.order",
+            experiment.order,
+            RunOrder::Variants,
+            &[("variants", RunOrder::Variants), ("rounds", RunOrder::Rounds)],
+            problems,
+        ),
         out: experiment.out.map(PathBuf::from),
         save_actions: experiment.save_actions.unwrap_or(false),
         videos: choice(

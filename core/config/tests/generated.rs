@@ -16,6 +16,7 @@ const SECTIONS: &[(&str, &[&str])] = &[
             "tasks",
             "init_states",
             "workers",
+            "order",
             "out",
             "save_actions",
             "videos",
