@@ -67,6 +67,17 @@ fn sweep_dir(name: &str, checkpoints: &[(u32, &[Episode], &[Episode])]) -> std::
 }
 
 #[test]
+fn a_checkpoint_still_running_is_read_on_the_episodes_both_modes_finished() {
+    // The policy alone solved initial state 0 only; VLAPS has finished 2 and 3 so far.
+    let vlaps: Vec<Episode> = four(4, 500).into_iter().filter(|e| e.1 >= 2).collect();
+    let run = sweep_dir("table1-running", &[(100, &four(1, 0), &vlaps), (200, &four(3, 0), &four(4, 300))]);
+    let text = table1(&[&run]);
+    assert!(text.contains("| step 100 | 0% (0/2) | 100% (2/2) | +100 | 2 / 0 of 2 (p = 0.500) |"), "{text}");
+    assert!(text.contains("| step 200 | 75% (3/4) | 100% (4/4) |"), "{text}");
+    assert!(text.contains("Still running: step 100 read on the episodes both modes have finished."), "{text}");
+}
+
+#[test]
 fn the_table_states_each_finding_as_held_or_not() {
     let (weak_alone, weak_vlaps, strong_alone, strong_vlaps) = (four(1, 0), four(3, 900), four(3, 0), four(4, 300));
     let run = sweep_dir("table1-findings", &[(200, &strong_alone, &strong_vlaps), (100, &weak_alone, &weak_vlaps)]);
@@ -76,6 +87,7 @@ fn the_table_states_each_finding_as_held_or_not() {
     let weak = text.find("| step 100 | 25% (1/4) | 75% (3/4) | +50 | 2 / 0 of 4 (p = 0.500) |").expect(&text);
     let strong = text.find("| step 200 | 75% (3/4) | 100% (4/4) | +25 | 1 / 0 of 4 (p = 1.000) |").expect(&text);
     assert!(weak < strong, "{text}");
+    assert!(!text.contains("Still running"), "every cell has the same episodes: {text}");
     assert!(
         text.contains("Search improves every checkpoint: held (gains +50, +25 points; 0 of 2 at p < 0.05"),
         "{text}"

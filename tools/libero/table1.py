@@ -20,7 +20,10 @@ the VLAPS episodes the search world judged successful, how many were in the
 real world. With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
 also paired with that ablation run's base (configs/table1-object-progress.toml
 against configs/table1-object-ablations.toml: the same episodes and seeds).
-Read from episodes.jsonl, so a run still going shows its finished episodes."""
+Read from episodes.jsonl, so a run still going shows its finished episodes:
+a checkpoint whose two cells have not finished the same episodes is read on
+those both have (the same tasks, initial states and seeds on each side), and
+the table says so."""
 
 import json
 import math
@@ -93,6 +96,14 @@ def paired(vlaps, base):
     base_success = {episode_id(e): e["success"] for e in base}
     pairs = [(e["success"], base_success[episode_id(e)]) for e in vlaps if episode_id(e) in base_success]
     return sum(v and not b for v, b in pairs), sum(b and not v for v, b in pairs), len(pairs)
+
+
+def on_common_episodes(alone, vlaps):
+    """Both cells cut to the episodes both finished, when both have some."""
+    if not alone or not vlaps:
+        return alone, vlaps
+    both = {episode_id(e) for e in alone} & {episode_id(e) for e in vlaps}
+    return [e for e in alone if episode_id(e) in both], [e for e in vlaps if episode_id(e) in both]
 
 
 def sign_test(gained, lost):
@@ -231,8 +242,12 @@ def main(runs, ablations=None):
               + (" VLAPS transfer (model successes that held) |" if real else ""))
         print("|---|---|---|---|---|---|---|---|" + ("---|" if real else ""))
         rows = []
+        cut = []
         for v in variants:
-            alone, vlaps = cells.get((v, "vla_only"), []), cells.get((v, "vlaps"), [])
+            finished = cells.get((v, "vla_only"), []), cells.get((v, "vlaps"), [])
+            alone, vlaps = on_common_episodes(*finished)
+            if (len(alone), len(vlaps)) != tuple(map(len, finished)):
+                cut.append(f"step {step_of(v)}" if step_of(v) >= 0 else (v or "-"))
             a, s = sum(e["success"] for e in alone), sum(e["success"] for e in vlaps)
             ra = a / len(alone) if alone else None
             rs = s / len(vlaps) if vlaps else None
@@ -247,6 +262,8 @@ def main(runs, ablations=None):
                   f"| {changes(gained, lost, pairs) if pairs else '-'} {cost_cells(cost)}{transfer}")
         done = [r for r in rows if r[3] is not None]
         print()
+        if cut:
+            print(f"Still running: {', '.join(cut)} read on the episodes both modes have finished.\n")
         over_seeds(cells, base, ablations)
         if len(done) < 2:
             print("Findings: fewer than two checkpoints with both modes so far.\n")
