@@ -212,6 +212,11 @@ fn check_on_a_run_directory_says_what_a_resume_would_run_and_changes_nothing() {
         assert!(row(mode).starts_with(&expected.map(String::from)), "{mode}: {}", result.stdout);
     }
     assert_eq!(std::fs::read_to_string(&path).unwrap(), text, "check changed episodes.jsonl");
+    assert!(!result.stdout.contains("In rounds"), "{}", result.stdout);
+    // Played in rounds, the first two initial states are complete in every cell.
+    let sets = [&sets[..], &["--set", "experiment.order=\"rounds\""]].concat();
+    let result = host(&[&["check", "--config", &toy_config(), "--out", out_arg][..], &sets].concat());
+    assert!(result.stdout.contains("In rounds: 2 of 3 complete"), "{}", result.stdout);
 
     // Nothing run yet: no progress to report.
     let empty = scratch("check-no-progress");

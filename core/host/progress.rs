@@ -10,6 +10,7 @@ use anyhow::Result;
 use crate::prepare::Prepared;
 use crate::records::{render, seconds, EpisodeRecord};
 use crate::run::{parse_finished, Planned};
+use vlaps_config::RunOrder;
 
 #[derive(Default)]
 struct Cell {
@@ -98,6 +99,16 @@ pub fn progress(prepared: &[Prepared], planned: &[Planned], out_dir: &Path) -> R
         );
         if unestimated > 0 {
             text += &format!(", not counting {unestimated} episodes of a mode with none finished yet");
+        }
+        if crate::prepare::order(prepared) == RunOrder::Rounds {
+            let rounds = planned.iter().map(|p| p.round + 1).max().unwrap_or(0);
+            let complete = (0..rounds)
+                .take_while(|&r| planned.iter().filter(|p| p.round == r).all(|p| finished.contains_key(p.key.as_str())))
+                .count();
+            text += &format!(
+                ".
+In rounds: {complete} of {rounds} complete, every cell holding their episodes"
+            );
         }
     }
     Ok(Some(format!("{text}.\n{}", render(&rows))))
