@@ -6,11 +6,11 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::Result;
+use vlaps_config::RunOrder;
 
 use crate::prepare::Prepared;
 use crate::records::{render, seconds, EpisodeRecord};
 use crate::run::{parse_finished, Planned};
-use vlaps_config::RunOrder;
 
 #[derive(Default)]
 struct Cell {
@@ -105,10 +105,7 @@ pub fn progress(prepared: &[Prepared], planned: &[Planned], out_dir: &Path) -> R
             let complete = (0..rounds)
                 .take_while(|&r| planned.iter().filter(|p| p.round == r).all(|p| finished.contains_key(p.key.as_str())))
                 .count();
-            text += &format!(
-                ".
-In rounds: {complete} of {rounds} complete, every cell holding their episodes"
-            );
+            text += &format!(".\nIn rounds: {complete} of {rounds} complete, every cell holding their episodes");
         }
     }
     Ok(Some(format!("{text}.\n{}", render(&rows))))

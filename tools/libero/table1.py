@@ -244,10 +244,11 @@ def main(runs, ablations=None):
         rows = []
         cut = []
         for v in variants:
+            name = f"step {step_of(v)}" if step_of(v) >= 0 else (v or "-")
             finished = cells.get((v, "vla_only"), []), cells.get((v, "vlaps"), [])
             alone, vlaps = on_common_episodes(*finished)
             if (len(alone), len(vlaps)) != tuple(map(len, finished)):
-                cut.append(f"step {step_of(v)}" if step_of(v) >= 0 else (v or "-"))
+                cut.append(name)
             a, s = sum(e["success"] for e in alone), sum(e["success"] for e in vlaps)
             ra = a / len(alone) if alone else None
             rs = s / len(vlaps) if vlaps else None
@@ -255,7 +256,6 @@ def main(runs, ablations=None):
             gained, lost, pairs = paired(vlaps, alone)
             cost = vlaps_cost(vlaps)
             rows.append((v, ra, rs, gain, *cost[:2], sign_test(gained, lost)))
-            name = f"step {step_of(v)}" if step_of(v) >= 0 else (v or "-")
             believed = [e for e in vlaps if e.get("model_success")]
             transfer = f" {rate(sum(e['success'] for e in believed), len(believed))} |" if real else ""
             print(f"| {name} | {rate(a, len(alone))} | {rate(s, len(vlaps))} | {'-' if gain is None else f'{gain:+.0f}'} "
