@@ -161,28 +161,34 @@ fn a_simulated_step_budget_cuts_the_same_episodes_at_the_same_point_on_any_threa
     let free = without_fingerprints(run("budget-free", &toy, &sets));
     let mut spent: Vec<u64> = free.iter().map(|r| r["sim_steps"].as_u64().unwrap()).collect();
     spent.sort();
-    let budget = spent[spent.len() / 2];
-    let with_budget = |name: &str, threads: u32| {
+    let with_budget = |name: &str, budget: u64, threads: u32| {
         let extra = [format!("episode.max_sim_steps={budget}"), format!("search.threads={threads}")];
         run(name, &toy, &[&sets[..], &extra.iter().map(String::as_str).collect::<Vec<_>>()].concat())
     };
-    let one = with_budget("budget-1", 1);
-    assert_eq!(one, with_budget("budget-2", 2), "the budget is counted where no thread can reorder it");
+    let median = spent[spent.len() / 2];
+    let one = with_budget("budget-1", median, 1);
+    assert_eq!(one, with_budget("budget-2", median, 2), "the budget is counted where no thread can reorder it");
 
-    let one = without_fingerprints(one);
-    let mut cut = 0;
-    for (capped, free) in one.iter().zip(&free) {
-        let steps = capped["sim_steps"].as_u64().unwrap();
-        if free["sim_steps"].as_u64().unwrap() < budget {
-            assert_eq!(capped, free, "an episode that never reaches the budget is unchanged");
-        } else if capped["success"] == true {
-            assert!(steps <= budget, "a success counts only within the budget: {capped}");
-        } else if capped["failure"] == "simulated-step budget spent" {
-            // The search stops within the round that spent it: at most one
-            // chunk (4 actions) for each of the batch's 4 leaves past the budget.
-            assert!((budget..budget + 16).contains(&steps), "{steps} against {budget}: {capped}");
-            cut += 1;
+    for (quartile, budget) in [1, 2, 3].map(|q| (q, spent[q * spent.len() / 4])) {
+        let capped = without_fingerprints(match quartile {
+            2 => one.clone(),
+            _ => with_budget(&format!("budget-q{quartile}"), budget, 1),
+        });
+        let mut cut = 0;
+        for (capped, free) in capped.iter().zip(&free) {
+            let (steps, free_steps) = (capped["sim_steps"].as_u64().unwrap(), free["sim_steps"].as_u64().unwrap());
+            // What lets a table read any budget's success off one run made without it.
+            let within = free_steps <= budget;
+            assert_eq!(capped["success"], free["success"].as_bool().unwrap() && within, "{capped}\n{free}");
+            if free_steps < budget {
+                assert_eq!(capped, free, "an episode that never reaches the budget is unchanged");
+            } else if capped["failure"] == "simulated-step budget spent" {
+                // The search stops within the round that spent it: at most one
+                // chunk (4 actions) for each of the batch's 4 leaves past the budget.
+                assert!((budget..budget + 16).contains(&steps), "{steps} against {budget}: {capped}");
+                cut += 1;
+            }
         }
+        assert!(cut > 0, "a quarter of the episodes or more simulated over {budget} steps without it: {capped:?}");
     }
-    assert!(cut > 0, "half the episodes simulated more than {budget} steps without it: {one:?}");
 }

@@ -78,6 +78,16 @@ fn a_checkpoint_still_running_is_read_on_the_episodes_both_modes_finished() {
 }
 
 #[test]
+fn success_under_a_budget_counts_the_successes_that_simulated_no_more() {
+    let vlaps: Vec<Episode> =
+        vec![(0, 0, true, 5_000), (0, 1, true, 20_000), (0, 2, true, 200_000), (0, 3, false, 400_000)];
+    let run = sweep_dir("table1-budgets", &[(100, &four(1, 0), &vlaps)]);
+    let text = table1(&[&run]);
+    assert!(text.contains("| checkpoint | 10,000 | 30,000 | 100,000 | 300,000 | no budget |"), "{text}");
+    assert!(text.contains("| step 100 | 25% (1/4) | 50% (2/4) | 50% (2/4) | 75% (3/4) | 75% (3/4) |"), "{text}");
+}
+
+#[test]
 fn the_table_states_each_finding_as_held_or_not() {
     let (weak_alone, weak_vlaps, strong_alone, strong_vlaps) = (four(1, 0), four(3, 900), four(3, 0), four(4, 300));
     let run = sweep_dir("table1-findings", &[(200, &strong_alone, &strong_vlaps), (100, &weak_alone, &weak_vlaps)]);

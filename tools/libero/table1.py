@@ -17,7 +17,13 @@ ablations disagree on, solved or not per ablation. A run with several seeds
 also lists, per episode, the seeds that solved it. A run
 with a [real_world] (configs/table1-object-libero.toml) adds the transfer: of
 the VLAPS episodes the search world judged successful, how many were in the
-real world. With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
+real world. Below the table, VLAPS's success under per-episode budgets of
+simulated actions (`episode.max_sim_steps`), read off the same episodes:
+under a budget B an episode whose search simulated at most B actions is
+unchanged, and any other fails (tests/parallel.rs checks this against runs
+made with the budget), so one run without a budget gives the curve of
+success against search effort that the paper's 600 s per task samples at
+one machine-dependent point. With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
 also paired with that ablation run's base (configs/table1-object-progress.toml
 against configs/table1-object-ablations.toml: the same episodes and seeds).
 Read from episodes.jsonl, so a run still going shows its finished episodes:
@@ -104,6 +110,24 @@ def on_common_episodes(alone, vlaps):
         return alone, vlaps
     both = {episode_id(e) for e in alone} & {episode_id(e) for e in vlaps}
     return [e for e in alone if episode_id(e) in both], [e for e in vlaps if episode_id(e) in both]
+
+
+BUDGETS = (10_000, 30_000, 100_000, 300_000)
+
+
+def under_budgets(rows):
+    """VLAPS success per checkpoint under each of BUDGETS and without one."""
+    rows = [(name, vlaps) for name, vlaps in rows if vlaps]
+    if not rows:
+        return
+    print("VLAPS under a budget of simulated actions per episode (`episode.max_sim_steps`):\n")
+    print("| checkpoint | " + " | ".join(f"{b:,}" for b in BUDGETS) + " | no budget |")
+    print("|---|" + "---|" * (len(BUDGETS) + 1))
+    for name, vlaps in rows:
+        within = [sum(e["success"] and e["sim_steps"] <= b for e in vlaps) for b in BUDGETS]
+        cells = [rate(w, len(vlaps)) for w in within] + [rate(sum(e["success"] for e in vlaps), len(vlaps))]
+        print(f"| {name} | " + " | ".join(cells) + " |")
+    print()
 
 
 def sign_test(gained, lost):
@@ -243,6 +267,7 @@ def main(runs, ablations=None):
         print("|---|---|---|---|---|---|---|---|" + ("---|" if real else ""))
         rows = []
         cut = []
+        budgeted = []
         for v in variants:
             name = f"step {step_of(v)}" if step_of(v) >= 0 else (v or "-")
             finished = cells.get((v, "vla_only"), []), cells.get((v, "vlaps"), [])
@@ -256,6 +281,7 @@ def main(runs, ablations=None):
             gained, lost, pairs = paired(vlaps, alone)
             cost = vlaps_cost(vlaps)
             rows.append((v, ra, rs, gain, *cost[:2], sign_test(gained, lost)))
+            budgeted.append((name, vlaps))
             believed = [e for e in vlaps if e.get("model_success")]
             transfer = f" {rate(sum(e['success'] for e in believed), len(believed))} |" if real else ""
             print(f"| {name} | {rate(a, len(alone))} | {rate(s, len(vlaps))} | {'-' if gain is None else f'{gain:+.0f}'} "
@@ -264,6 +290,7 @@ def main(runs, ablations=None):
         print()
         if cut:
             print(f"Still running: {', '.join(cut)} read on the episodes both modes have finished.\n")
+        under_budgets(budgeted)
         over_seeds(cells, base, ablations)
         if len(done) < 2:
             print("Findings: fewer than two checkpoints with both modes so far.\n")
