@@ -49,7 +49,7 @@ fn a_report_of_one_run_shows_its_summary_and_figures() {
     let run = toy_run("report-one", &[]);
     let out = run.parent().unwrap().join("report");
     let page = report(&[&run], &out);
-    for figure in ["success", "runtime", "work"] {
+    for figure in ["success", "runtime", "work", "effort"] {
         let svg = std::fs::read_to_string(out.join(format!("{figure}.svg"))).unwrap();
         assert!(svg.contains("<svg") && svg.contains("</svg>"), "{figure}.svg");
         assert!(page.contains(&format!("<figure id=\"{figure}\">")), "{figure} is not on the page");
@@ -59,6 +59,9 @@ fn a_report_of_one_run_shows_its_summary_and_figures() {
     assert!(labels.contains(&"vla_only".to_string()) && labels.contains(&"vlaps".to_string()), "{labels:?}");
     // One run: nothing to sweep over.
     assert!(!out.join("sweep.svg").exists());
+    let labels = svg_texts(&out.join("effort.svg"));
+    assert!(labels.contains(&"vla_only".to_string()) && labels.contains(&"vlaps".to_string()), "{labels:?}");
+    assert!(labels.contains(&"episode.max_sim_steps (log scale)".to_string()), "{labels:?}");
     let summary = summary(&run);
     for mode in ["vla_only", "vlaps"] {
         for cell in expected_cells(&summary["modes"][mode]) {
@@ -200,4 +203,16 @@ fn dumped_trees_are_what_the_run_executed_and_the_page_embeds_them() {
     expected.sort_by_key(|r| (r["success"] == true, r["task"].to_string(), r["init_state"].as_u64()));
     let expected: Vec<&serde_json::Value> = expected.iter().take(12).map(|r| &r["key"]).collect();
     assert_eq!(embedded.iter().map(|d| &d["episode"]).collect::<Vec<_>>(), expected);
+}
+
+#[test]
+fn a_run_without_search_has_no_effort_figure() {
+    let run = toy_run("report-alone", &["experiment.modes=[\"vla_only\"]"]);
+    let out = run.parent().unwrap().join("report");
+    // One left by an earlier report in the same place.
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("effort.svg"), "<svg></svg>").unwrap();
+    let page = report(&[&run], &out);
+    assert!(!out.join("effort.svg").exists());
+    assert!(!page.contains("effort.svg"));
 }

@@ -370,3 +370,111 @@ pub fn sweep(groups: &[Group<'_>]) -> Result<Option<String>> {
     })?;
     Ok(Some(text))
 }
+
+/// The share of `episodes` (success, simulated actions) that succeeded having
+/// simulated at most x actions, as a step at each success: their success
+/// under `episode.max_sim_steps = x`, since a budget changes no episode that
+/// stays within it and fails any other.
+pub fn success_within(episodes: &[(bool, f64)]) -> Vec<(f64, f64)> {
+    let mut spent: Vec<f64> = episodes.iter().filter(|e| e.0).map(|e| e.1).collect();
+    spent.sort_by(f64::total_cmp);
+    let n = episodes.len() as f64;
+    spent.iter().enumerate().map(|(i, &s)| (s, (i + 1) as f64 / n)).collect()
+}
+
+/// Success against a per-episode budget of simulated actions (log scale),
+/// one step curve per group that searched and a dashed level per group that
+/// did not (the policy alone simulates nothing); `None` without a search.
+pub fn effort(groups: &[Group<'_>]) -> Result<Option<String>> {
+    let layout = Layout::of(groups);
+    let episodes: Vec<Vec<(bool, f64)>> = groups
+        .iter()
+        .map(|g| g.episodes().map(|e| (e["success"] == true, e["sim_steps"].as_f64().unwrap_or(0.0))).collect())
+        .collect();
+    let most = episodes.iter().flatten().map(|e| e.1).fold(0.0, f64::max);
+    if most <= 0.0 {
+        return Ok(None);
+    }
+    let (low, high) = (EFFORT_FROM.log10(), most.log10().ceil().max(EFFORT_FROM.log10() + 1.0));
+    let text = svg(width_for(&layout).max(640), 400, |root| {
+        let caption = "Success under a budget of simulated actions per episode";
+        let mut chart = chart_on(root, caption, 16, 50, (low..high, 0f64..1.0))?;
+        let ticks = (high - low) as usize + 1;
+        chart
+            .configure_mesh()
+            .x_labels(ticks)
+            .x_label_formatter(&|x| actions(10f64.powf(*x)))
+            .x_desc("episode.max_sim_steps (log scale)")
+            .y_desc("success rate")
+            .label_style(FONT)
+            .draw()
+            .map_err(failed)?;
+        for (i, (group, episodes)) in groups.iter().zip(&episodes).enumerate() {
+            let (slot, mode) = layout.places[i];
+            let line = match layout.slots.len() {
+                1 => colour(group.mode, mode),
+                _ => {
+                    let (r, g, b) = Palette99::pick(slot).rgb();
+                    RGBColor(r, g, b)
+                }
+            };
+            let n = episodes.len().max(1) as f64;
+            let label = match layout.slots.len() {
+                1 => group.mode.to_string(),
+                _ => format!("{} {}", layout.slots[slot], group.mode),
+            };
+            let series = if episodes.iter().all(|e| e.1 <= 0.0) {
+                let level = episodes.iter().filter(|e| e.0).count() as f64 / n;
+                chart.draw_series(DashedLineSeries::new([(low, level), (high, level)], 6, 4, line.stroke_width(2)))
+            } else {
+                let start = episodes.iter().filter(|e| e.0 && e.1 <= EFFORT_FROM).count() as f64 / n;
+                let mut path = vec![(low, start)];
+                for (spent, rate) in success_within(episodes).into_iter().filter(|p| p.0 > EFFORT_FROM) {
+                    let previous = path.last().expect("the path starts at the axis").1;
+                    path.extend([(spent.log10(), previous), (spent.log10(), rate)]);
+                }
+                let end = path.last().expect("the path starts at the axis").1;
+                path.push((high, end));
+                chart.draw_series(LineSeries::new(path, line.stroke_width(2)))
+            };
+            series
+                .map_err(failed)?
+                .label(label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 14, y)], line.stroke_width(2)));
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .border_style(BLACK)
+            .background_style(WHITE)
+            .label_font(FONT)
+            .draw()
+            .map_err(failed)
+    })?;
+    Ok(Some(text))
+}
+
+/// Where the effort axis starts: a thousand simulated actions.
+const EFFORT_FROM: f64 = 1e3;
+
+/// 1000 as "1k", 1000000 as "1M".
+fn actions(x: f64) -> String {
+    match x {
+        x if x >= 1e6 => format!("{:.0}M", x / 1e6),
+        x if x >= 1e3 => format!("{:.0}k", x / 1e3),
+        x => format!("{x:.0}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn success_within_a_budget_steps_up_at_each_success() {
+        let episodes = [(true, 20_000.0), (false, 400_000.0), (true, 5_000.0), (true, 200_000.0)];
+        assert_eq!(success_within(&episodes), vec![(5_000.0, 0.25), (20_000.0, 0.5), (200_000.0, 0.75)]);
+        assert_eq!(actions(30_000.0), "30k");
+        assert_eq!(actions(1e6), "1M");
+    }
+}

@@ -37,15 +37,21 @@ pub fn write(runs: &[Run], out: &Path) -> Result<Written> {
         ("runtime", "Runtime per success", figures::runtimes(&groups)?),
         ("work", "VLA and simulator work", figures::work(&groups)?),
     ];
-    match figures::sweep(&groups)? {
-        Some(sweep) => figures.push(("sweep", "Against the runs or variants", sweep)),
-        // A report written here before may have had one.
-        None => match std::fs::remove_file(out.join("sweep.svg")) {
-            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
-                return Err(e).with_context(|| format!("{}: cannot remove the old sweep figure", out.display()))
-            }
-            _ => {}
-        },
+    let optional = [
+        ("effort", "Success against search effort", figures::effort(&groups)?),
+        ("sweep", "Against the runs or variants", figures::sweep(&groups)?),
+    ];
+    for (name, title, figure) in optional {
+        match figure {
+            Some(svg) => figures.push((name, title, svg)),
+            // A report written here before may have had one.
+            None => match std::fs::remove_file(out.join(format!("{name}.svg"))) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(e).with_context(|| format!("{}: cannot remove the old {name} figure", out.display()))
+                }
+                _ => {}
+            },
+        }
     }
     let mut files = Vec::new();
     for (name, _, svg) in &figures {
