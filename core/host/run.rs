@@ -478,8 +478,9 @@ fn run_planned(
     watch: &Arc<CallWatch>,
 ) -> Result<EpisodeOutcome> {
     let variant = &prepared[p.variant];
-    // Episodes come in variant order, and a variant's plugins can hold a lot
-    // (a world with ten LIBERO scenes: 3.5 GB): keep one variant's at a time.
+    // Episodes come in variant order (in rounds, in variant order within each
+    // round), and a variant's plugins can hold a lot (a world with ten LIBERO
+    // scenes: 3.5 GB): keep one variant's at a time.
     cache.retain(|v, _| *v == p.variant);
     let instances = match cache.entry(p.variant) {
         std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
