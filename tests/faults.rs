@@ -51,6 +51,8 @@ fn a_panic_in_a_world_stops_the_run_the_same_way_every_time() {
                 "plugin vlaps-plugin-toy-world",
                 "method `step`",
                 "panicked: injected panic at step 2",
+                // Initial state 3 of the six planned, none finished before.
+                "the run stopped at episode 4 of the 6 it had left to run (vla_only corridor#3 seed 0)",
                 "the same command resumes it",
             ],
         );

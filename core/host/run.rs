@@ -329,8 +329,10 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
         let first = &shared.jobs[stop_at][0];
         let error = sink.failures.remove(&stop_at).expect("a failure is recorded for the job that stopped the run");
         return Err(failed(anyhow!(
-            "{error:#}\nthe run stopped at episode {} of the plan ({} {}#{} seed {}); {}, and the same command resumes it",
+            "{error:#}\nthe run stopped at episode {} of the {} it had left to run ({} {}#{} seed {}); {}, and the same \
+             command resumes it",
             stop_at + 1,
+            shared.jobs.len(),
             first.mode.name(),
             first.task,
             first.init_state,
