@@ -192,3 +192,65 @@ fn a_simulated_step_budget_cuts_the_same_episodes_at_the_same_point_on_any_threa
         assert!(cut > 0, "a quarter of the episodes or more simulated over {budget} steps without it: {capped:?}");
     }
 }
+
+#[test]
+fn with_follow_policy_a_spent_budget_hands_the_episode_to_the_policy_where_it_would_have_failed() {
+    let toy = toy_config();
+    let sets = ["experiment.modes=[\"vlaps\"]", "search.parallel_leaves=4", "experiment.init_states=\"0..8\""];
+    let free = without_fingerprints(run("handover-free", &toy, &sets));
+    let mut spent: Vec<u64> = free.iter().map(|r| r["sim_steps"].as_u64().unwrap()).collect();
+    spent.sort();
+    let budget = spent[spent.len() / 4];
+    let with = |name: &str, on_spent: &str| {
+        let extra = [format!("episode.max_sim_steps={budget}"), format!("episode.on_budget_spent=\"{on_spent}\"")];
+        without_fingerprints(run(
+            name,
+            &toy,
+            &[&sets[..], &extra.iter().map(String::as_str).collect::<Vec<_>>()].concat(),
+        ))
+    };
+    let (failing, following) = (with("handover-fail", "fail"), with("handover-follow", "follow_policy"));
+    let mut handed_over = 0;
+    for ((fail, follow), free) in failing.iter().zip(&following).zip(&free) {
+        if fail["failure"] != "simulated-step budget spent" {
+            // The budget cut nothing: the two settings ran the same episode.
+            assert_eq!(fail, follow);
+            assert!(follow.get("policy_from_step").is_none(), "{follow}");
+            continue;
+        }
+        // The same search up to the step where one failed, then no more of it.
+        for searched in ["sim_steps", "nodes", "iterations", "solved_decisions"] {
+            assert_eq!(follow[searched], fail[searched], "{searched}: {follow}\n{fail}");
+        }
+        assert_ne!(follow["failure"], "simulated-step budget spent");
+        assert!(free["sim_steps"].as_u64().unwrap() >= budget);
+        match follow.get("policy_from_step") {
+            // Its plan reached the goal by simulating past the budget, a
+            // success that only "fail" refuses.
+            None => assert!(follow["success"] == true && follow["steps"] == fail["steps"], "{follow}\n{fail}"),
+            // It went on with the policy alone from where the other failed.
+            Some(step) => {
+                assert_eq!(step, &fail["steps"], "{follow}\n{fail}");
+                assert!(follow["steps"].as_u64() > fail["steps"].as_u64(), "{follow}");
+                handed_over += 1;
+            }
+        }
+    }
+    assert!(handed_over > 0, "no episode went on with the policy after {budget} simulated steps");
+
+    // The policy alone has no search to stop: a spent time limit fails its
+    // episodes, or leaves them as they run without one.
+    let alone = ["experiment.modes=[\"vla_only\"]", "experiment.init_states=\"0..4\""];
+    let unlimited =
+        without_fingerprints(run("alone-free", &toy, &[&alone[..], &["episode.time_limit_s=inf"]].concat()));
+    let timed = |name: &str, on_spent: &str| {
+        let extra = format!("episode.on_budget_spent=\"{on_spent}\"");
+        without_fingerprints(run(name, &toy, &[&alone[..], &["episode.time_limit_s=1e-9", &extra]].concat()))
+    };
+    assert!(timed("alone-fail", "fail").iter().all(|r| r["failure"] == "episode time limit reached"));
+    let followed = timed("alone-follow", "follow_policy");
+    let outcomes = |records: &[serde_json::Value]| -> Vec<_> {
+        records.iter().map(|r| (r["success"].clone(), r["steps"].clone(), r["failure"].clone())).collect()
+    };
+    assert_eq!(outcomes(&followed), outcomes(&unlimited));
+}

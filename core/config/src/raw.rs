@@ -119,5 +119,6 @@ pub struct RawEpisode {
     pub replan_steps: Option<u32>,
     pub time_limit_s: Option<f64>,
     pub max_sim_steps: Option<u64>,
+    pub on_budget_spent: Option<String>,
     pub vla_cache: Option<bool>,
 }

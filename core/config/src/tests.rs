@@ -95,7 +95,7 @@ fn semantic_errors_are_all_reported() {
         "exp.toml",
         &format!(
             "{MINIMAL}[search]\nepsilon = 1.5\ncandidates = 0\nproposal = \"greedy\"\n[experiment]\nmodes = [\"fast\"]\norder = \"random\"\n\
-             [episode]\nmax_sim_steps = 0\n"
+             [episode]\nmax_sim_steps = 0\non_budget_spent = \"continue\"\n"
         ),
     );
     let err = load(&path, &[]).unwrap_err();
@@ -105,6 +105,7 @@ fn semantic_errors_are_all_reported() {
         "search.epsilon must be in [0, 1], found 1.5",
         "search.candidates must be at least 1",
         "episode.max_sim_steps must be at least 1",
+        "episode.on_budget_spent must be one of \"fail\", \"follow_policy\", found \"continue\"",
         "experiment.order must be one of \"variants\", \"rounds\", found \"random\"",
         "\"greedy\"",
         "\"fast\"",

@@ -6,7 +6,8 @@ use std::time::Duration;
 
 use vlaps_plugin_api::Perturbation;
 use vlaps_search::{
-    EpisodeSettings, Mode, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchSettings, TreeDumps, VerifySettings,
+    BudgetSpent, EpisodeSettings, Mode, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchSettings, TreeDumps,
+    VerifySettings,
 };
 
 use crate::layers::{parent_dir, Layered};
@@ -334,6 +335,13 @@ fn episode_settings(raw: crate::raw::RawEpisode, dump_trees: TreeDumps, problems
         replan_steps: raw.replan_steps.or(d.replan_steps),
         time_limit: seconds("episode.time_limit_s", raw.time_limit_s, d.time_limit, problems),
         max_sim_steps: raw.max_sim_steps.or(d.max_sim_steps),
+        on_budget_spent: choice(
+            "episode.on_budget_spent",
+            raw.on_budget_spent,
+            d.on_budget_spent,
+            &[("fail", BudgetSpent::Fail), ("follow_policy", BudgetSpent::FollowPolicy)],
+            problems,
+        ),
         vla_cache: raw.vla_cache.unwrap_or(d.vla_cache),
         dump_trees,
         // The host names the camera once it knows the world's (experiment.videos).

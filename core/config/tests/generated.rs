@@ -60,7 +60,16 @@ const SECTIONS: &[(&str, &[&str])] = &[
     ),
     (
         "episode",
-        &["max_steps", "wait_steps", "wait_action", "replan_steps", "time_limit_s", "max_sim_steps", "max_step"],
+        &[
+            "max_steps",
+            "wait_steps",
+            "wait_action",
+            "replan_steps",
+            "time_limit_s",
+            "max_sim_steps",
+            "on_budget_spent",
+            "max_step",
+        ],
     ),
     ("sweep", &["\"search.iterations\"", "\"episode.max_steps\"", "\"experiment.seeds\""]),
     ("serach", &["iterations"]),

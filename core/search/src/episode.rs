@@ -49,6 +49,10 @@ pub struct EpisodeSettings {
     /// unset, so the episodes of configs without it keep their fingerprints.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_sim_steps: Option<u64>,
+    /// What a `vlaps` episode does once the time limit or the simulated-step
+    /// budget is spent. Left out at its default, for the fingerprints.
+    #[serde(default, skip_serializing_if = "BudgetSpent::is_fail")]
+    pub on_budget_spent: BudgetSpent,
     /// Answer repeated observations of a deterministic VLA from a cache kept
     /// for the episode. Left out of what is recorded while on, as it changes
     /// no action, only the count of forward passes.
@@ -63,6 +67,24 @@ pub struct EpisodeSettings {
     /// then steps one action at a time, which changes no outcome.
     #[serde(skip)]
     pub video_camera: Option<String>,
+}
+
+/// `episode.on_budget_spent`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BudgetSpent {
+    /// The episode fails, as the paper's 600 s end an attempt.
+    #[default]
+    Fail,
+    /// The search stops and the VLA alone acts for the rest of the episode,
+    /// as a deployed robot would: the budget bounds the search, not the task.
+    FollowPolicy,
+}
+
+impl BudgetSpent {
+    fn is_fail(&self) -> bool {
+        *self == BudgetSpent::Fail
+    }
 }
 
 /// `search.dump_trees`: which decisions of an episode keep their tree.
@@ -117,6 +139,7 @@ impl Default for EpisodeSettings {
             replan_steps: None,
             time_limit: Some(Duration::from_secs(600)),
             max_sim_steps: None,
+            on_budget_spent: BudgetSpent::Fail,
             vla_cache: true,
             dump_trees: TreeDumps::None,
             video_camera: None,
@@ -215,6 +238,10 @@ pub struct EpisodeOutcome {
     pub plans_refused: u32,
     #[serde(default, skip_serializing_if = "is_zero")]
     pub verify_steps: u64,
+    /// With `on_budget_spent = "follow_policy"`: the control step from which
+    /// the VLA alone acted, the search's budget spent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_from_step: Option<u32>,
     /// Why the episode ended without success: "step limit", "episode time limit
     /// reached", or what the world reported.
     pub failure: Option<String>,
@@ -342,61 +369,61 @@ pub fn run_episode(
     }
 
     let mut carried: Option<CarriedTree> = None;
+    let budget = Budget { deadline, max_sim_steps: settings.max_sim_steps };
+    let follow_policy = settings.on_budget_spent == BudgetSpent::FollowPolicy;
+    // The policy alone has no search to stop: with follow_policy no budget binds it.
+    let mut searching = mode == Mode::Vlaps;
+    let mut budget_binds = searching || !follow_policy;
     while result.steps < limits.max_steps {
-        if deadline.is_some_and(|d| Instant::now() >= d) {
-            result.failure = Some(TIME_LIMIT.into());
-            break;
-        }
-        if settings.max_sim_steps.is_some_and(|m| simulated(&worlds) >= m) {
-            result.failure = Some(SIM_STEP_BUDGET.into());
-            break;
-        }
-        let mut plan = match mode {
-            Mode::VlaOnly => {
-                let observation = real.observe(&policy.images)?;
-                let chunk = policy.chunks(&[observation], &instruction, rng.next_u64())?.remove(0);
-                chunk[..(search_settings.chunk_steps as usize * a).min(chunk.len())].to_vec()
+        if let Some(spent) = budget.spent(&worlds, false).filter(|_| budget_binds) {
+            if !follow_policy {
+                result.failure = Some(spent.into());
+                break;
             }
-            Mode::Vlaps => {
-                let (Some(distance), Some(selection), Some(library), Some(worlds)) =
-                    (parts.distance, parts.selection, parts.library, worlds.as_mut())
-                else {
-                    return Err(SearchError::Setup(
-                        "mode vlaps needs a distance, a selection rule and a library".into(),
-                    ));
-                };
-                let root = match model.as_mut() {
-                    Some(model) => {
-                        let root = sync(&mut real, model)?;
-                        if let Some(tree) = carried.as_mut() {
-                            tree.reanchor(root.clone());
-                        }
-                        root
+            searching = false;
+            budget_binds = false;
+            result.policy_from_step = Some(result.steps);
+        }
+        let mut plan = if !searching {
+            let observation = real.observe(&policy.images)?;
+            let chunk = policy.chunks(&[observation], &instruction, rng.next_u64())?.remove(0);
+            chunk[..(search_settings.chunk_steps as usize * a).min(chunk.len())].to_vec()
+        } else {
+            let (Some(distance), Some(selection), Some(library), Some(worlds)) =
+                (parts.distance, parts.selection, parts.library, worlds.as_mut())
+            else {
+                return Err(SearchError::Setup("mode vlaps needs a distance, a selection rule and a library".into()));
+            };
+            let root = match model.as_mut() {
+                Some(model) => {
+                    let root = sync(&mut real, model)?;
+                    if let Some(tree) = carried.as_mut() {
+                        tree.reanchor(root.clone());
                     }
-                    None => real.save()?,
-                };
-                let sim_steps_left = settings.max_sim_steps.map(|m| m.saturating_sub(worlds.steps()));
-                let parts = SearchParts { worlds, policy: &mut policy, distance, selection, library };
-                let dump = settings.dump_trees.wants(result.decisions);
-                let budget =
-                    DecisionBudget { deadline, steps_left: Some(limits.max_steps - result.steps), sim_steps_left };
-                let decision = search(parts, search_settings, root, carried.take(), &mut rng, budget, dump)?;
-                carried = decision.carry;
-                if let Some(tree) = decision.tree {
-                    result.trees.push(DecisionTree { decision: result.decisions, step: result.steps, tree });
+                    root
                 }
-                result.search_time_s += decision.stats.elapsed_s;
-                result.reused_visits += decision.stats.reused_visits as u64;
-                result.reuse_rejected += decision.stats.reuse_rejected as u32;
-                result.solved_decisions += decision.solved as u32;
-                result.nodes += decision.stats.nodes as u64;
-                result.iterations += decision.stats.iterations as u64;
-                result.max_depth = result.max_depth.max(decision.stats.max_depth);
-                result.plans_verified += decision.stats.plans_verified;
-                result.plans_refused += decision.stats.plans_refused;
-                result.verify_steps += decision.stats.verify_steps;
-                decision.actions
+                None => real.save()?,
+            };
+            let sim_steps_left = settings.max_sim_steps.map(|m| m.saturating_sub(worlds.steps()));
+            let parts = SearchParts { worlds, policy: &mut policy, distance, selection, library };
+            let dump = settings.dump_trees.wants(result.decisions);
+            let budget = DecisionBudget { deadline, steps_left: Some(limits.max_steps - result.steps), sim_steps_left };
+            let decision = search(parts, search_settings, root, carried.take(), &mut rng, budget, dump)?;
+            carried = decision.carry;
+            if let Some(tree) = decision.tree {
+                result.trees.push(DecisionTree { decision: result.decisions, step: result.steps, tree });
             }
+            result.search_time_s += decision.stats.elapsed_s;
+            result.reused_visits += decision.stats.reused_visits as u64;
+            result.reuse_rejected += decision.stats.reuse_rejected as u32;
+            result.solved_decisions += decision.solved as u32;
+            result.nodes += decision.stats.nodes as u64;
+            result.iterations += decision.stats.iterations as u64;
+            result.max_depth = result.max_depth.max(decision.stats.max_depth);
+            result.plans_verified += decision.stats.plans_verified;
+            result.plans_refused += decision.stats.plans_refused;
+            result.verify_steps += decision.stats.verify_steps;
+            decision.actions
         };
         result.decisions += 1;
         let mut limit = (limits.max_steps - result.steps) as usize;
@@ -406,7 +433,7 @@ pub fn run_episode(
         plan.truncate(limit * a);
         let predicted = match model.as_mut() {
             Some(model) => {
-                if mode == Mode::VlaOnly {
+                if !searching {
                     sync(&mut real, model)?;
                 }
                 Some(model.step(&plan)?)
@@ -427,13 +454,10 @@ pub fn run_episode(
         result.steps += outcome.steps_executed;
         if outcome.success {
             // A success after the deadline, or found by simulating past the
-            // budget, is not one: the budget ran out first.
-            if deadline.is_some_and(|d| Instant::now() >= d) {
-                result.failure = Some(TIME_LIMIT.into());
-            } else if settings.max_sim_steps.is_some_and(|m| simulated(&worlds) > m) {
-                result.failure = Some(SIM_STEP_BUDGET.into());
-            } else {
-                result.success = true;
+            // budget, is not one when the budget ends the episode: it ran out first.
+            match budget.spent(&worlds, true).filter(|_| !follow_policy) {
+                Some(spent) => result.failure = Some(spent.into()),
+                None => result.success = true,
             }
             break;
         }
@@ -613,6 +637,28 @@ fn step_filmed(
 /// Actions the search worlds have simulated in the episode.
 fn simulated(worlds: &Option<Worlds>) -> u64 {
     worlds.as_ref().map_or(0, Worlds::steps)
+}
+
+/// An episode's search budget: `time_limit` and `max_sim_steps`.
+struct Budget {
+    deadline: Option<Instant>,
+    max_sim_steps: Option<u64>,
+}
+
+impl Budget {
+    /// Why the budget is spent, if it is: before a decision, when nothing is
+    /// left; after a success, when reaching it took more than the budget (the
+    /// search checks it between rounds of simulation, so a plan may overrun).
+    fn spent(&self, worlds: &Option<Worlds>, after_success: bool) -> Option<&'static str> {
+        let simulated = simulated(worlds);
+        if self.deadline.is_some_and(|d| Instant::now() >= d) {
+            Some(TIME_LIMIT)
+        } else if self.max_sim_steps.is_some_and(|m| simulated > m || (simulated == m && !after_success)) {
+            Some(SIM_STEP_BUDGET)
+        } else {
+            None
+        }
+    }
 }
 
 fn settle(real: &mut Sim<'_>, limits: &EpisodeLimits) -> Result<Option<StepOutcome>, SearchError> {

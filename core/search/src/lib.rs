@@ -16,8 +16,9 @@ mod worlds;
 
 pub use components::{Policy, SearchError, Sim};
 pub use episode::{
-    record_episode, run_episode, DecisionTree, EpisodeLimits, EpisodeOutcome, EpisodeParts, EpisodeSettings,
-    ExecutionNoise, Mode, ModelWorld, RecordSettings, Recording, TimeProfile, TreeDumps, DEFAULT_MAX_STEPS,
+    record_episode, run_episode, BudgetSpent, DecisionTree, EpisodeLimits, EpisodeOutcome, EpisodeParts,
+    EpisodeSettings, ExecutionNoise, Mode, ModelWorld, RecordSettings, Recording, TimeProfile, TreeDumps,
+    DEFAULT_MAX_STEPS,
 };
 pub use library::{ChunkLibrary, Normalization};
 pub use search::{
