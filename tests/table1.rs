@@ -204,3 +204,34 @@ fn a_run_over_seeds_lists_the_seeds_that_solved_each_episode() {
     let single = table1(&[&sweep_dir("table1-one-seed", &[(100, &four(1, 0), &four(3, 9))])]);
     assert!(!single.contains("Over seeds"), "{single}");
 }
+
+#[test]
+fn a_run_whose_spent_budgets_hand_over_to_the_policy_counts_the_handovers() {
+    let variant = "vla.config.model=step_100/policy.pt";
+    let mut records: Vec<serde_json::Value> =
+        (0..4).map(|i| record(variant, "vla_only", (0, i, 0), i == 0, 0)).collect();
+    // Initial state 0 solved by the search; 1-3 handed over at steps 8, 12, 16, the policy finishing 2.
+    for (i, handover) in [(0, None), (1, Some(8)), (2, Some(12)), (3, Some(16))] {
+        let mut r = record(variant, "vlaps", (0, i, 0), i != 3, 10_000);
+        if let Some(step) = handover {
+            r["policy_from_step"] = step.into();
+        }
+        records.push(r);
+    }
+    let run = write_run("table1-handover", records);
+    let budgeted = |on_spent: &str| {
+        let episode = serde_json::json!({ "max_sim_steps": 20_000, "on_budget_spent": on_spent });
+        let info = serde_json::json!({ "variants": [{ "name": variant, "config": { "episode": episode } }] });
+        std::fs::write(run.join("run.json"), info.to_string()).unwrap();
+        table1(&[&run])
+    };
+    let text = budgeted("follow_policy");
+    assert!(text.contains("searched at most 20,000 simulated actions"), "{text}");
+    assert!(text.contains("| step 100 | 75% (3/4) | 12.0 | 67% (2/3) |"), "{text}");
+    assert!(!text.contains("no budget |"), "no smaller budget can be read off such a run: {text}");
+
+    // A budget that fails the episode: only smaller ones are read off.
+    let text = budgeted("fail");
+    assert!(text.contains("| checkpoint | 10,000 | 20,000 (the run's) |"), "{text}");
+    assert!(text.contains("| step 100 | 75% (3/4) | 75% (3/4) |"), "{text}");
+}

@@ -23,7 +23,10 @@ under a budget B an episode whose search simulated at most B actions is
 unchanged, and any other fails (tests/parallel.rs checks this against runs
 made with the budget), so one run without a budget gives the curve of
 success against search effort that the paper's 600 s per task samples at
-one machine-dependent point. With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
+one machine-dependent point (below the run's own budget if it has one; for
+a run whose spent budget hands the episode to the policy,
+configs/table1-object-budget.toml, how many it handed over and how many of
+those the policy finished instead). With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
 also paired with that ablation run's base (configs/table1-object-progress.toml
 against configs/table1-object-ablations.toml: the same episodes and seeds).
 Read from episodes.jsonl, so a run still going shows its finished episodes:
@@ -115,18 +118,49 @@ def on_common_episodes(alone, vlaps):
 BUDGETS = (10_000, 30_000, 100_000, 300_000)
 
 
-def under_budgets(rows):
-    """VLAPS success per checkpoint under each of BUDGETS and without one."""
+def own_budget(run):
+    """The run's `episode.max_sim_steps` and `on_budget_spent`, as run.json
+    records each variant's config: (None, "fail") without a budget."""
+    budgets = {(e.get("max_sim_steps"), e.get("on_budget_spent", "fail"))
+               for e in (v.get("config", {}).get("episode", {})
+                         for v in json.loads((Path(run) / "run.json").read_text())["variants"])}
+    if len(budgets) > 1:
+        sys.exit(f"{run}: its variants run under different budgets {sorted(budgets, key=str)}; read them one by one")
+    return budgets.pop() if budgets else (None, "fail")
+
+
+def under_budgets(rows, budget):
+    """VLAPS success per checkpoint under each of BUDGETS below the run's own
+    `budget`, and under that."""
     rows = [(name, vlaps) for name, vlaps in rows if vlaps]
     if not rows:
         return
+    budgets = [b for b in BUDGETS if budget is None or b < budget]
     print("VLAPS under a budget of simulated actions per episode (`episode.max_sim_steps`):\n")
-    print("| checkpoint | " + " | ".join(f"{b:,}" for b in BUDGETS) + " | no budget |")
-    print("|---|" + "---|" * (len(BUDGETS) + 1))
+    print("| checkpoint | " + " | ".join(f"{b:,}" for b in budgets)
+          + (" | no budget |" if budget is None else f" | {budget:,} (the run's) |"))
+    print("|---|" + "---|" * (len(budgets) + 1))
     for name, vlaps in rows:
-        within = [sum(e["success"] and e["sim_steps"] <= b for e in vlaps) for b in BUDGETS]
+        within = [sum(e["success"] and e["sim_steps"] <= b for e in vlaps) for b in budgets]
         cells = [rate(w, len(vlaps)) for w in within] + [rate(sum(e["success"] for e in vlaps), len(vlaps))]
         print(f"| {name} | " + " | ".join(cells) + " |")
+    print()
+
+
+def handovers(rows, budget):
+    """With `on_budget_spent = "follow_policy"`: per checkpoint, the VLAPS
+    episodes whose budget ran out and that the VLA alone finished."""
+    rows = [(name, vlaps) for name, vlaps in rows if vlaps]
+    if not rows:
+        return
+    print(f"Every VLAPS episode searched at most {budget:,} simulated actions (`episode.max_sim_steps`), "
+          "then the policy alone acted (`on_budget_spent = \"follow_policy\"`):\n")
+    print("| checkpoint | handed to the policy | at control step (mean) | of those, successes |")
+    print("|---|---|---|---|")
+    for name, vlaps in rows:
+        handed = [e for e in vlaps if e.get("policy_from_step") is not None]
+        at = number(mean([e["policy_from_step"] for e in handed]), 1)
+        print(f"| {name} | {rate(len(handed), len(vlaps))} | {at} | {rate(sum(e['success'] for e in handed), len(handed))} |")
     print()
 
 
@@ -290,7 +324,12 @@ def main(runs, ablations=None):
         print()
         if cut:
             print(f"Still running: {', '.join(cut)} read on the episodes both modes have finished.\n")
-        under_budgets(budgeted)
+        budget, when_spent = own_budget(run)
+        if when_spent == "follow_policy":
+            # Under a budget the VLA finishes, no smaller one can be read off.
+            handovers(budgeted, budget)
+        else:
+            under_budgets(budgeted, budget)
         over_seeds(cells, base, ablations)
         if len(done) < 2:
             print("Findings: fewer than two checkpoints with both modes so far.\n")
