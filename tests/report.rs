@@ -216,3 +216,18 @@ fn a_run_without_search_has_no_effort_figure() {
     assert!(!out.join("effort.svg").exists());
     assert!(!page.contains("effort.svg"));
 }
+
+#[test]
+fn a_run_whose_policy_finished_spent_budgets_has_no_effort_figure() {
+    let budget = |on_spent: &str| {
+        let set = format!("episode.on_budget_spent=\"{on_spent}\"");
+        let run = toy_run(&format!("report-budget-{on_spent}"), &["episode.max_sim_steps=60", &set]);
+        let out = run.parent().unwrap().join("report");
+        report(&[&run], &out);
+        out.join("effort.svg").exists()
+    };
+    // Whatever those searches simulated, the policy may have finished the episode.
+    assert!(!budget("follow_policy"));
+    // A budget that fails the episode leaves the success under smaller ones as it was.
+    assert!(budget("fail"));
+}

@@ -385,11 +385,18 @@ pub fn success_within(episodes: &[(bool, f64)]) -> Vec<(f64, f64)> {
 /// Success against a per-episode budget of simulated actions (log scale),
 /// one step curve per group that searched and a dashed level per group that
 /// did not (the policy alone simulates nothing); `None` without a search.
+/// Groups whose policy finished their spent budgets are left out: whatever
+/// they simulated, the policy may have finished the episode.
 pub fn effort(groups: &[Group<'_>]) -> Result<Option<String>> {
     let layout = Layout::of(groups);
+    let readable: Vec<bool> = groups.iter().map(|g| !g.policy_finished_spent_budgets()).collect();
     let episodes: Vec<Vec<(bool, f64)>> = groups
         .iter()
-        .map(|g| g.episodes().map(|e| (e["success"] == true, e["sim_steps"].as_f64().unwrap_or(0.0))).collect())
+        .zip(&readable)
+        .map(|(g, &readable)| match readable {
+            true => g.episodes().map(|e| (e["success"] == true, e["sim_steps"].as_f64().unwrap_or(0.0))).collect(),
+            false => Vec::new(),
+        })
         .collect();
     let most = episodes.iter().flatten().map(|e| e.1).fold(0.0, f64::max);
     if most <= 0.0 {
@@ -410,6 +417,9 @@ pub fn effort(groups: &[Group<'_>]) -> Result<Option<String>> {
             .draw()
             .map_err(failed)?;
         for (i, (group, episodes)) in groups.iter().zip(&episodes).enumerate() {
+            if !readable[i] {
+                continue;
+            }
             let (slot, mode) = layout.places[i];
             let line = match layout.slots.len() {
                 1 => colour(group.mode, mode),

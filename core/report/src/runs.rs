@@ -60,6 +60,16 @@ impl Group<'_> {
             .filter(move |e| e["mode"] == self.mode && self.variant.is_none_or(|v| e["variant"].as_str() == Some(v)))
     }
 
+    /// Whether the policy went on alone once the budget was spent
+    /// (`episode.on_budget_spent = "follow_policy"`), as run.json records the
+    /// variant's config: no smaller budget's success can be read off such episodes.
+    pub fn policy_finished_spent_budgets(&self) -> bool {
+        let variants = self.run.info["variants"].as_array().into_iter().flatten();
+        variants
+            .filter(|v| self.variant.is_none_or(|name| v["name"] == name))
+            .any(|v| v["config"]["episode"]["on_budget_spent"] == "follow_policy")
+    }
+
     /// Wall times of the successful episodes (the runtime per success).
     pub fn success_runtimes(&self) -> Vec<f64> {
         self.episodes().filter(|e| e["success"] == true).filter_map(|e| e["wall_time_s"].as_f64()).collect()
