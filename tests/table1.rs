@@ -226,8 +226,9 @@ fn a_run_whose_spent_budgets_hand_over_to_the_policy_counts_the_handovers() {
         table1(&[&run])
     };
     let text = budgeted("follow_policy");
-    assert!(text.contains("searched at most 20,000 simulated actions"), "{text}");
-    assert!(text.contains("| step 100 | 75% (3/4) | 12.0 | 67% (2/3) |"), "{text}");
+    assert!(text.contains("under a budget of 20,000 simulated actions"), "{text}");
+    // Ending the episodes at the budget: initial state 0 alone.
+    assert!(text.contains("| step 100 | 25% (1/4) | 75% (3/4) | 75% (3/4) | 12.0 | 67% (2/3) |"), "{text}");
     assert!(!text.contains("no budget |"), "no smaller budget can be read off such a run: {text}");
 
     // A budget that fails the episode: only smaller ones are read off.

@@ -25,8 +25,8 @@ made with the budget), so one run without a budget gives the curve of
 success against search effort that the paper's 600 s per task samples at
 one machine-dependent point (below the run's own budget if it has one; for
 a run whose spent budget hands the episode to the policy,
-configs/table1-object-budget.toml, how many it handed over and how many of
-those the policy finished instead). With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
+configs/table1-object-budget.toml, its success with the policy finishing
+and, read off the same episodes, with the budget ending them). With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
 also paired with that ablation run's base (configs/table1-object-progress.toml
 against configs/table1-object-ablations.toml: the same episodes and seeds).
 Read from episodes.jsonl, so a run still going shows its finished episodes:
@@ -148,19 +148,24 @@ def under_budgets(rows, budget):
 
 
 def handovers(rows, budget):
-    """With `on_budget_spent = "follow_policy"`: per checkpoint, the VLAPS
-    episodes whose budget ran out and that the VLA alone finished."""
+    """With `on_budget_spent = "follow_policy"`: per checkpoint, VLAPS's
+    success with the policy finishing and, from the same episodes, with the
+    budget ending them (tests/parallel.rs: the two run the same search up to
+    the handover, and "fail" refuses a success that overran the budget)."""
     rows = [(name, vlaps) for name, vlaps in rows if vlaps]
     if not rows:
         return
-    print(f"Every VLAPS episode searched at most {budget:,} simulated actions (`episode.max_sim_steps`), "
-          "then the policy alone acted (`on_budget_spent = \"follow_policy\"`):\n")
-    print("| checkpoint | handed to the policy | at control step (mean) | of those, successes |")
-    print("|---|---|---|---|")
+    print(f"VLAPS under a budget of {budget:,} simulated actions per episode (`episode.max_sim_steps`), "
+          "when it is spent (`episode.on_budget_spent`):\n")
+    print("| checkpoint | the episode fails (\"fail\") | the policy finishes it (\"follow_policy\") "
+          "| handed to the policy | at control step (mean) | of those, successes |")
+    print("|---|---|---|---|---|---|")
     for name, vlaps in rows:
         handed = [e for e in vlaps if e.get("policy_from_step") is not None]
+        failing = sum(e["success"] and e.get("policy_from_step") is None and e["sim_steps"] <= budget for e in vlaps)
         at = number(mean([e["policy_from_step"] for e in handed]), 1)
-        print(f"| {name} | {rate(len(handed), len(vlaps))} | {at} | {rate(sum(e['success'] for e in handed), len(handed))} |")
+        print(f"| {name} | {rate(failing, len(vlaps))} | {rate(sum(e['success'] for e in vlaps), len(vlaps))} "
+              f"| {rate(len(handed), len(vlaps))} | {at} | {rate(sum(e['success'] for e in handed), len(handed))} |")
     print()
 
 
