@@ -232,9 +232,9 @@ fn resuming_with_a_changed_vla_model_is_refused() {
     );
 }
 
-/// Runs the toy experiment with `sets`, sends `signal` once `episodes` have
-/// been written, and returns what the host did then.
-fn signalled_after(config: &str, out: &Path, sets: &[&str], episodes: usize, signal: &str) -> std::process::Output {
+/// Starts the experiment `config` with `sets` and returns once `episodes`
+/// of it have been written.
+fn started(config: &str, out: &Path, sets: &[&str], episodes: usize) -> std::process::Child {
     let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_vlaps-host"));
     command.args(["--config", config, "--out", out.to_str().unwrap(), "--quiet"]);
     for set in sets {
@@ -247,8 +247,37 @@ fn signalled_after(config: &str, out: &Path, sets: &[&str], episodes: usize, sig
         assert!(start.elapsed().as_secs() < 60, "{episodes} episodes did not finish within 60 s");
         std::thread::sleep(std::time::Duration::from_millis(5));
     }
+    child
+}
+
+/// Runs the toy experiment with `sets`, sends `signal` once `episodes` have
+/// been written, and returns what the host did then.
+fn signalled_after(config: &str, out: &Path, sets: &[&str], episodes: usize, signal: &str) -> std::process::Output {
+    let child = started(config, out, sets, episodes);
     assert!(std::process::Command::new("kill").args([signal, &child.id().to_string()]).status().unwrap().success());
     child.wait_with_output().unwrap()
+}
+
+#[test]
+fn episodes_finished_after_their_file_was_replaced_land_in_the_new_file() {
+    // What `git stash` or `git checkout` of committed results does to a
+    // running experiment's episodes.jsonl: the same lines, in a new file.
+    let out = scratch("faults-replaced");
+    let sets = [
+        "experiment.workers=1",
+        "experiment.modes=[\"vla_only\"]",
+        "experiment.init_states=\"0..10\"",
+        "vla.config.latency={ per_call_ms = 15.0 }",
+    ];
+    let child = started(&toy_config(), &out, &sets, 2);
+    let (path, copy) = (out.join("episodes.jsonl"), out.join("episodes.jsonl.copy"));
+    std::fs::copy(&path, &copy).unwrap();
+    std::fs::rename(&copy, &path).unwrap();
+    let output = child.wait_with_output().unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let lines = std::fs::read_to_string(&path).unwrap().lines().count();
+    let planned = common::summary(&out)["modes"]["vla_only"]["episodes"].as_u64().unwrap() as usize;
+    assert_eq!(lines, planned, "episodes written after the file was replaced were lost");
 }
 
 #[test]

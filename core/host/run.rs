@@ -155,7 +155,6 @@ struct Shared {
 
 /// Where finished episodes go; one lock guards the file and the bookkeeping.
 struct Sink {
-    file: File,
     records: Vec<EpisodeRecord>,
     progress: Progress,
     /// Jobs finished in this run, with their keys (dropped again on a stop).
@@ -208,7 +207,7 @@ impl Shared {
             let action_dim = self.prepared[p.variant].chunk_shape.action_dim as usize;
             let written = save_actions(&self.out_dir, &record, action_dim)
                 .and_then(|()| save_trees(&self.out_dir, &record))
-                .and_then(|()| append(&mut sink.file, &record, &self.episodes_path));
+                .and_then(|()| append(&self.episodes_path, &record));
             if let Err(e) = written {
                 self.stop_at.fetch_min(job, Ordering::SeqCst);
                 sink.failures.entry(job).or_insert(e);
@@ -259,12 +258,8 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
         });
         groups[g].push(p.clone());
     }
-    let mut file = OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&episodes_path)
-        .with_context(|| format!("opening {}", episodes_path.display()))
-        .map_err(failed)?;
+    // Opened here to fail before any episode runs; each record opens it again.
+    open_for_append(&episodes_path).map_err(failed)?;
     let mut progress = Progress::new(planned.len(), records.len(), options.quiet);
     if !records.is_empty() {
         progress.note(&format!(
@@ -284,7 +279,7 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
             Some(outcome) => {
                 for p in &members {
                     let record = to_record(&prepared, p, outcome.clone(), true);
-                    append(&mut file, &record, &episodes_path).map_err(failed)?;
+                    append(&episodes_path, &record).map_err(failed)?;
                     progress.finished(&record);
                     records.push(record);
                 }
@@ -304,7 +299,6 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
         jobs,
         stop_at: AtomicUsize::new(usize::MAX),
         sink: Mutex::new(Sink {
-            file,
             records,
             progress,
             written: Vec::new(),
@@ -597,11 +591,17 @@ fn save_trees(out_dir: &Path, record: &EpisodeRecord) -> Result<()> {
     Ok(())
 }
 
-fn append(file: &mut File, record: &EpisodeRecord, path: &Path) -> Result<()> {
+fn open_for_append(path: &Path) -> Result<File> {
+    OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("opening {}", path.display()))
+}
+
+/// Appends through a fresh handle each time, so that a record still lands in
+/// the file if something replaced it during the run (a `git checkout` or
+/// `git stash` of committed results does): a handle kept open would go on
+/// writing to the replaced file, which nothing can read any more.
+fn append(path: &Path, record: &EpisodeRecord) -> Result<()> {
     let line = serde_json::to_string(record)? + "\n";
-    file.write_all(line.as_bytes())
-        .and_then(|_| file.flush())
-        .with_context(|| format!("appending to {}", path.display()))
+    open_for_append(path)?.write_all(line.as_bytes()).with_context(|| format!("appending to {}", path.display()))
 }
 
 /// Finished episodes from an earlier, interrupted run, the last line of each
