@@ -384,11 +384,7 @@ pub fn run_episode(
             budget_binds = false;
             result.policy_from_step = Some(result.steps);
         }
-        let mut plan = if !searching {
-            let observation = real.observe(&policy.images)?;
-            let chunk = policy.chunks(&[observation], &instruction, rng.next_u64())?.remove(0);
-            chunk[..(search_settings.chunk_steps as usize * a).min(chunk.len())].to_vec()
-        } else {
+        let mut plan = if searching {
             let (Some(distance), Some(selection), Some(library), Some(worlds)) =
                 (parts.distance, parts.selection, parts.library, worlds.as_mut())
             else {
@@ -424,6 +420,10 @@ pub fn run_episode(
             result.plans_refused += decision.stats.plans_refused;
             result.verify_steps += decision.stats.verify_steps;
             decision.actions
+        } else {
+            let observation = real.observe(&policy.images)?;
+            let chunk = policy.chunks(&[observation], &instruction, rng.next_u64())?.remove(0);
+            chunk[..(search_settings.chunk_steps as usize * a).min(chunk.len())].to_vec()
         };
         result.decisions += 1;
         let mut limit = (limits.max_steps - result.steps) as usize;
