@@ -154,16 +154,26 @@ fn a_reused_tree_carries_its_visits_and_a_mismatched_one_is_rebuilt() {
     assert!(short.iter().all(|r| r.get("reused_visits").is_none()));
 }
 
-#[test]
-fn a_simulated_step_budget_cuts_the_same_episodes_at_the_same_point_on_any_thread_count() {
-    let toy = toy_config();
+/// The toy's VLAPS episodes that the budget tests run, with `extra` settings.
+fn budgeted(name: &str, extra: &[String]) -> Vec<serde_json::Value> {
     let sets = ["experiment.modes=[\"vlaps\"]", "search.parallel_leaves=4", "experiment.init_states=\"0..8\""];
-    let free = without_fingerprints(run("budget-free", &toy, &sets));
+    let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
+    run(name, &toy_config(), &[&sets[..], &extra].concat())
+}
+
+/// Those episodes without a budget, and the simulated steps of each, sorted.
+fn unbudgeted(name: &str) -> (Vec<serde_json::Value>, Vec<u64>) {
+    let free = without_fingerprints(budgeted(name, &[]));
     let mut spent: Vec<u64> = free.iter().map(|r| r["sim_steps"].as_u64().unwrap()).collect();
     spent.sort();
+    (free, spent)
+}
+
+#[test]
+fn a_simulated_step_budget_cuts_the_same_episodes_at_the_same_point_on_any_thread_count() {
+    let (free, spent) = unbudgeted("budget-free");
     let with_budget = |name: &str, budget: u64, threads: u32| {
-        let extra = [format!("episode.max_sim_steps={budget}"), format!("search.threads={threads}")];
-        run(name, &toy, &[&sets[..], &extra.iter().map(String::as_str).collect::<Vec<_>>()].concat())
+        budgeted(name, &[format!("episode.max_sim_steps={budget}"), format!("search.threads={threads}")])
     };
     let median = spent[spent.len() / 2];
     let one = with_budget("budget-1", median, 1);
@@ -195,19 +205,11 @@ fn a_simulated_step_budget_cuts_the_same_episodes_at_the_same_point_on_any_threa
 
 #[test]
 fn with_follow_policy_a_spent_budget_hands_the_episode_to_the_policy_where_it_would_have_failed() {
-    let toy = toy_config();
-    let sets = ["experiment.modes=[\"vlaps\"]", "search.parallel_leaves=4", "experiment.init_states=\"0..8\""];
-    let free = without_fingerprints(run("handover-free", &toy, &sets));
-    let mut spent: Vec<u64> = free.iter().map(|r| r["sim_steps"].as_u64().unwrap()).collect();
-    spent.sort();
+    let (free, spent) = unbudgeted("handover-free");
     let budget = spent[spent.len() / 4];
     let with = |name: &str, on_spent: &str| {
         let extra = [format!("episode.max_sim_steps={budget}"), format!("episode.on_budget_spent=\"{on_spent}\"")];
-        without_fingerprints(run(
-            name,
-            &toy,
-            &[&sets[..], &extra.iter().map(String::as_str).collect::<Vec<_>>()].concat(),
-        ))
+        without_fingerprints(budgeted(name, &extra))
     };
     let (failing, following) = (with("handover-fail", "fail"), with("handover-follow", "follow_policy"));
     let mut handed_over = 0;
@@ -240,7 +242,7 @@ fn with_follow_policy_a_spent_budget_hands_the_episode_to_the_policy_where_it_wo
 
     // The policy alone has no search to stop: a spent time limit fails its
     // episodes, or leaves them as they run without one.
-    let alone = ["experiment.modes=[\"vla_only\"]", "experiment.init_states=\"0..4\""];
+    let (toy, alone) = (toy_config(), ["experiment.modes=[\"vla_only\"]", "experiment.init_states=\"0..4\""]);
     let unlimited =
         without_fingerprints(run("alone-free", &toy, &[&alone[..], &["episode.time_limit_s=inf"]].concat()));
     let timed = |name: &str, on_spent: &str| {
