@@ -389,16 +389,16 @@ pub fn success_within(episodes: &[(bool, f64)]) -> Vec<(f64, f64)> {
 /// they simulated, the policy may have finished the episode.
 pub fn effort(groups: &[Group<'_>]) -> Result<Option<String>> {
     let layout = Layout::of(groups);
-    let readable: Vec<bool> = groups.iter().map(|g| !g.policy_finished_spent_budgets()).collect();
-    let episodes: Vec<Vec<(bool, f64)>> = groups
+    // Per group, (success, simulated actions) of its episodes; `None` for one left out.
+    let episodes: Vec<Option<Vec<(bool, f64)>>> = groups
         .iter()
-        .zip(&readable)
-        .map(|(g, &readable)| match readable {
-            true => g.episodes().map(|e| (e["success"] == true, e["sim_steps"].as_f64().unwrap_or(0.0))).collect(),
-            false => Vec::new(),
+        .map(|g| {
+            let readable = !g.policy_finished_spent_budgets();
+            readable
+                .then(|| g.episodes().map(|e| (e["success"] == true, e["sim_steps"].as_f64().unwrap_or(0.0))).collect())
         })
         .collect();
-    let most = episodes.iter().flatten().map(|e| e.1).fold(0.0, f64::max);
+    let most = episodes.iter().flatten().flatten().map(|e| e.1).fold(0.0, f64::max);
     if most <= 0.0 {
         return Ok(None);
     }
@@ -417,9 +417,7 @@ pub fn effort(groups: &[Group<'_>]) -> Result<Option<String>> {
             .draw()
             .map_err(failed)?;
         for (i, (group, episodes)) in groups.iter().zip(&episodes).enumerate() {
-            if !readable[i] {
-                continue;
-            }
+            let Some(episodes) = episodes else { continue };
             let (slot, mode) = layout.places[i];
             let line = match layout.slots.len() {
                 1 => colour(group.mode, mode),

@@ -371,17 +371,15 @@ pub fn run_episode(
     let mut carried: Option<CarriedTree> = None;
     let budget = Budget { deadline, max_sim_steps: settings.max_sim_steps };
     let follow_policy = settings.on_budget_spent == BudgetSpent::FollowPolicy;
-    // The policy alone has no search to stop: with follow_policy no budget binds it.
     let mut searching = mode == Mode::Vlaps;
-    let mut budget_binds = searching || !follow_policy;
     while result.steps < limits.max_steps {
-        if let Some(spent) = budget.spent(&worlds, false).filter(|_| budget_binds) {
+        // With follow_policy a budget binds only a search: the policy alone has none to stop.
+        if let Some(spent) = budget.spent(&worlds, false).filter(|_| searching || !follow_policy) {
             if !follow_policy {
                 result.failure = Some(spent.into());
                 break;
             }
             searching = false;
-            budget_binds = false;
             result.policy_from_step = Some(result.steps);
         }
         let mut plan = if searching {
