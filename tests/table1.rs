@@ -231,6 +231,13 @@ fn a_run_whose_spent_budgets_hand_over_to_the_policy_counts_the_handovers() {
     assert!(text.contains("| step 100 | 25% (1/4) | 75% (3/4) | 75% (3/4) | 12.0 | 67% (2/3) |"), "{text}");
     assert!(!text.contains("no budget |"), "no smaller budget can be read off such a run: {text}");
 
+    // A time limit alone: the handovers all the same.
+    let info = serde_json::json!({ "variants": [{ "name": variant, "config": { "episode": { "on_budget_spent": "follow_policy" } } }] });
+    std::fs::write(run.join("run.json"), info.to_string()).unwrap();
+    let text = table1(&[&run]);
+    assert!(text.contains("VLAPS under its time limit alone"), "{text}");
+    assert!(text.contains("| step 100 | 25% (1/4) | 75% (3/4) | 75% (3/4) | 12.0 | 67% (2/3) |"), "{text}");
+
     // A budget that fails the episode: only smaller ones are read off.
     let text = budgeted("fail");
     assert!(text.contains("| checkpoint | 10,000 | 20,000 (the run's) |"), "{text}");

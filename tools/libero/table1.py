@@ -155,14 +155,17 @@ def handovers(rows, budget):
     rows = [(name, vlaps) for name, vlaps in rows if vlaps]
     if not rows:
         return
-    print(f"VLAPS under a budget of {budget:,} simulated actions per episode (`episode.max_sim_steps`), "
-          "when it is spent (`episode.on_budget_spent`):\n")
+    # A time limit alone: a success past it cannot be told from the records.
+    spent = (f"a budget of {budget:,} simulated actions per episode (`episode.max_sim_steps`)" if budget
+             else "its time limit alone (`episode.time_limit_s`; \"fail\" read as if every success came within it)")
+    print(f"VLAPS under {spent}, when it is spent (`episode.on_budget_spent`):\n")
     print("| checkpoint | the episode fails (\"fail\") | the policy finishes it (\"follow_policy\") "
           "| handed to the policy | at control step (mean) | of those, successes |")
     print("|---|---|---|---|---|---|")
     for name, vlaps in rows:
         handed = [e for e in vlaps if e.get("policy_from_step") is not None]
-        failing = sum(e["success"] and e.get("policy_from_step") is None and e["sim_steps"] <= budget for e in vlaps)
+        failing = sum(e["success"] and e.get("policy_from_step") is None and e["sim_steps"] <= (budget or math.inf)
+                      for e in vlaps)
         at = number(mean([e["policy_from_step"] for e in handed]), 1)
         print(f"| {name} | {rate(failing, len(vlaps))} | {rate(sum(e['success'] for e in vlaps), len(vlaps))} "
               f"| {rate(len(handed), len(vlaps))} | {at} | {rate(sum(e['success'] for e in handed), len(handed))} |")
