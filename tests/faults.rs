@@ -281,6 +281,36 @@ fn episodes_finished_after_their_file_was_replaced_land_in_the_new_file() {
 }
 
 #[test]
+fn a_second_host_on_a_running_output_directory_is_refused() {
+    let out = scratch("faults-second-host");
+    let sets = [
+        "experiment.workers=1",
+        "experiment.modes=[\"vla_only\"]",
+        "experiment.init_states=\"0..10\"",
+        "vla.config.latency={ per_call_ms = 15.0 }",
+    ];
+    let first = started(&toy_config(), &out, &sets, 1);
+    let holder = format!("pid {}", first.id());
+    let second = common::run(&toy_config(), &out, &["--quiet"], &sets);
+    assert_eq!(second.code, 2, "{}", second.stderr);
+    assert_names(&second, &[out.to_str().unwrap(), "is in use by another vlaps-host", &holder]);
+    let (config, out_arg) = (toy_config(), out.display().to_string());
+    let mut check_args = vec!["check", "--config", &config, "--out", &out_arg];
+    sets.iter().for_each(|set| check_args.extend(["--set", set]));
+    let check = common::host(&check_args);
+    assert!(check.stdout.contains(&format!("a host is running on it now ({holder}")), "{}", check.stdout);
+
+    let output = first.wait_with_output().unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let lines = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap().lines().count();
+    let planned = common::summary(&out)["modes"]["vla_only"]["episodes"].as_u64().unwrap() as usize;
+    assert_eq!(lines, planned, "the refused host wrote episodes");
+    // The lock goes with its process: the directory is free again.
+    let again = common::run(&toy_config(), &out, &["--quiet"], &sets);
+    assert_eq!(again.code, 0, "{}", again.stderr);
+}
+
+#[test]
 fn an_interrupted_run_of_native_plugins_exits_130_while_a_worker_is_inside_them() {
     // libtorch and MuJoCo: a normal exit would run their C++ static
     // destructors while the other worker is still stepping or predicting.

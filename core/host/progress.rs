@@ -91,10 +91,13 @@ pub fn progress(prepared: &[Prepared], planned: &[Planned], out_dir: &Path) -> R
     let workers = crate::prepare::workers(prepared).max(1);
     let mut text = format!("{}: {done} of {total} planned episodes finished", path.display());
     if done < total {
+        text += &match crate::run::running_host(out_dir) {
+            Some(holder) => format!("; a host is running on it now ({holder}), with {} to go", total - done),
+            None => format!("; the same run command resumes with the other {}", total - done),
+        };
         text += &format!(
-            "; the same run command resumes with the other {}.\nAt the finished episodes' mean wall time per cell \
+            ".\nAt the finished episodes' mean wall time per cell \
              (this machine's; a cell with none finished at its mode's mean), about {} left with {workers} worker(s)",
-            total - done,
             hours(left_s / workers as f64)
         );
         if unestimated > 0 {

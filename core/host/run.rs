@@ -238,6 +238,8 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
     fs::create_dir_all(&options.out_dir)
         .with_context(|| format!("creating {}", options.out_dir.display()))
         .map_err(failed)?;
+    // Held until the run returns; the OS lets go of it however the process ends.
+    let _claim = claim(&options.out_dir)?;
     write_run_info(&prepared, options, &experiment_fingerprint, shard)?;
 
     let episodes_path = options.out_dir.join("episodes.jsonl");
@@ -589,6 +591,58 @@ fn save_trees(out_dir: &Path, record: &EpisodeRecord) -> Result<()> {
             .with_context(|| format!("{}: cannot write it", path.display()))?;
     }
     Ok(())
+}
+
+/// The lock file a running host holds in its output directory.
+pub const LOCK_FILE: &str = ".vlaps-host.lock";
+
+/// Locks `out_dir` for this process: a second host on the same directory would
+/// run the same remaining episodes and append them twice. The file is left in
+/// place (deleting it would let a third host lock a fresh one beside a holder).
+fn claim(out_dir: &Path) -> Result<Option<File>, RunStop> {
+    let path = out_dir.join(LOCK_FILE);
+    let mut file = OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .read(true)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("opening {}", path.display()))
+        .map_err(RunStop::Failed)?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(fs::TryLockError::WouldBlock) => {
+            let holder = fs::read_to_string(&path).unwrap_or_default();
+            return Err(RunStop::Refused(anyhow!(
+                "{} is in use by another vlaps-host ({}); wait for it to end, or stop it and run this command again                  to resume",
+                out_dir.display(),
+                holder.trim()
+            )));
+        }
+        Err(fs::TryLockError::Error(e)) => {
+            // Some network file systems have no locks: run unguarded rather than not at all.
+            eprintln!("warning: cannot lock {} ({e}); nothing stops a second host on this directory", path.display());
+            return Ok(None);
+        }
+    }
+    let holder = format!("pid {} on {}", std::process::id(), hostname());
+    let written = file.set_len(0).and_then(|()| file.write_all(holder.as_bytes()));
+    written.with_context(|| format!("writing {}", path.display())).map_err(RunStop::Failed)?;
+    Ok(Some(file))
+}
+
+/// Who holds `out_dir`'s lock, if a host is running on it now.
+pub fn running_host(out_dir: &Path) -> Option<String> {
+    let path = out_dir.join(LOCK_FILE);
+    let file = File::open(&path).ok()?;
+    match file.try_lock_shared() {
+        Err(fs::TryLockError::WouldBlock) => Some(fs::read_to_string(&path).unwrap_or_default().trim().to_string()),
+        _ => None,
+    }
+}
+
+fn hostname() -> String {
+    fs::read_to_string("/proc/sys/kernel/hostname").map_or_else(|_| "this machine".into(), |h| h.trim().to_string())
 }
 
 fn open_for_append(path: &Path) -> Result<File> {

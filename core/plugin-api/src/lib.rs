@@ -57,7 +57,7 @@ pub const API_VERSION: &str = env!("CARGO_PKG_VERSION");
 /// `action_dim` floats, all finite. The error says which rule was broken.
 pub fn check_actions(actions: &[f32], action_dim: usize) -> Result<()> {
     ensure!(
-        actions.len() % action_dim == 0,
+        actions.len().is_multiple_of(action_dim),
         "{} values is not a whole number of {action_dim}-D actions",
         actions.len()
     );

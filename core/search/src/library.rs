@@ -98,7 +98,7 @@ impl ChunkLibrary {
         source: PathBuf,
     ) -> Result<Self, String> {
         let len = shape.len();
-        if len == 0 || normalized.is_empty() || normalized.len() % len != 0 {
+        if len == 0 || normalized.is_empty() || !normalized.len().is_multiple_of(len) {
             return Err(format!(
                 "{}: a library needs at least one chunk of {} x {} values, found {} values",
                 source.display(),

@@ -317,7 +317,7 @@ impl WorldModel for ToyWorld {
     }
 
     fn step(&mut self, actions: &[f32]) -> Result<StepOutcome> {
-        ensure!(actions.len() % 2 == 0, "{} values is not a whole number of 2-D actions", actions.len());
+        ensure!(actions.len().is_multiple_of(2), "{} values is not a whole number of 2-D actions", actions.len());
         let mut executed = 0;
         for action in actions.chunks_exact(2) {
             self.inject_faults();
