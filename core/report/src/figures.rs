@@ -5,6 +5,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use anyhow::{anyhow, Result};
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
+use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 
 use crate::runs::Group;
@@ -431,9 +432,15 @@ pub fn effort(groups: &[Group<'_>]) -> Result<Option<String>> {
                 1 => group.mode.to_string(),
                 _ => format!("{} {}", layout.slots[slot], group.mode),
             };
-            let series = if episodes.iter().all(|e| e.1 <= 0.0) {
+            if episodes.iter().all(|e| e.1 <= 0.0) {
                 let level = episodes.iter().filter(|e| e.0).count() as f64 / n;
-                chart.draw_series(DashedLineSeries::new([(low, level), (high, level)], 6, 4, line.stroke_width(2)))
+                chart
+                    .draw_series(DashedLineSeries::new([(low, level), (high, level)], 6, 4, line.stroke_width(2)))
+                    .map_err(failed)?
+                    .label(label)
+                    .legend(move |(x, y)| {
+                        DashedPathElement::new(vec![(x, y), (x + 14, y)], 4, 2, line.stroke_width(2))
+                    });
             } else {
                 let start = episodes.iter().filter(|e| e.0 && e.1 <= EFFORT_FROM).count() as f64 / n;
                 let mut path = vec![(low, start)];
@@ -443,12 +450,12 @@ pub fn effort(groups: &[Group<'_>]) -> Result<Option<String>> {
                 }
                 let end = path.last().expect("the path starts at the axis").1;
                 path.push((high, end));
-                chart.draw_series(LineSeries::new(path, line.stroke_width(2)))
-            };
-            series
-                .map_err(failed)?
-                .label(label)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 14, y)], line.stroke_width(2)));
+                chart
+                    .draw_series(LineSeries::new(path, line.stroke_width(2)))
+                    .map_err(failed)?
+                    .label(label)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 14, y)], line.stroke_width(2)));
+            }
         }
         chart
             .configure_series_labels()
