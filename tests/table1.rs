@@ -243,3 +243,18 @@ fn a_run_whose_spent_budgets_hand_over_to_the_policy_counts_the_handovers() {
     assert!(text.contains("| checkpoint | 10,000 | 20,000 (the run's) |"), "{text}");
     assert!(text.contains("| step 100 | 75% (3/4) | 75% (3/4) |"), "{text}");
 }
+
+#[test]
+fn a_directory_that_is_not_a_run_is_named_in_a_usage_error() {
+    let run = sweep_dir("table1-not-a-run-ok", &[(250, &four(1, 10), &four(2, 10))]);
+    let missing = scratch("table1-not-a-run");
+    let output = Command::new("python3")
+        .arg(repo().join("tools/libero/table1.py"))
+        .args([&run, &missing])
+        .output()
+        .expect("python3 runs");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains(&format!("{}: no episodes.jsonl there", missing.display())), "{stderr}");
+    assert!(!stderr.contains("Traceback"), "{stderr}");
+}

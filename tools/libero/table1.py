@@ -34,6 +34,7 @@ a checkpoint whose two cells have not finished the same episodes is read on
 those both have (the same tasks, initial states and seeds on each side), and
 the table says so."""
 
+import argparse
 import json
 import math
 import re
@@ -357,14 +358,11 @@ def main(runs, ablations=None):
 
 
 if __name__ == "__main__":
-    args = sys.argv[1:]
-    ablations = None
-    if "--against" in args:
-        at = args.index("--against")
-        if at + 1 >= len(args):
-            sys.exit("--against needs an ablation run's directory")
-        ablations = args[at + 1]
-        del args[at:at + 2]
-    if not args:
-        sys.exit(__doc__)
-    main(args, ablations)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", metavar="RUN_DIR", help="a vlaps-host output directory")
+    parser.add_argument("--against", metavar="ABLATIONS_RUN", help="pair every run's VLAPS episodes with this run's base")
+    args = parser.parse_args()
+    for run in args.runs + ([args.against] if args.against else []):
+        if not (Path(run) / "episodes.jsonl").is_file():
+            parser.error(f"{run}: no episodes.jsonl there (expected a vlaps-host --out directory)")
+    main(args.runs, args.against)
