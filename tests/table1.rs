@@ -258,3 +258,15 @@ fn a_directory_that_is_not_a_run_is_named_in_a_usage_error() {
     assert!(stderr.contains(&format!("{}: no episodes.jsonl there", missing.display())), "{stderr}");
     assert!(!stderr.contains("Traceback"), "{stderr}");
 }
+
+#[test]
+fn successes_are_counted_per_task_in_task_order() {
+    // Task 10 after task 2; task 10's VLAPS cell has finished one of its two.
+    let alone: Vec<Episode> = vec![(2, 0, true, 0), (2, 1, false, 0), (10, 0, false, 0), (10, 1, false, 0)];
+    let vlaps: Vec<Episode> = vec![(2, 0, true, 90), (2, 1, true, 90), (10, 0, true, 90)];
+    let run = sweep_dir("table1-per-task", &[(100, &alone, &vlaps)]);
+    let text = table1(&[&run]);
+    assert!(text.contains("| checkpoint | mode | 2 | 10 |"), "{text}");
+    assert!(text.contains("| step 100 | alone | 1/2 | 0/1 |"), "{text}");
+    assert!(text.contains("| step 100 | VLAPS | 2/2 | 1/1 |"), "{text}");
+}

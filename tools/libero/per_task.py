@@ -44,6 +44,8 @@ def main(run):
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
+    if len(sys.argv) != 2 or sys.argv[1] in ("-h", "--help"):
         sys.exit(__doc__)
+    if not (Path(sys.argv[1]) / "episodes.jsonl").is_file():
+        sys.exit(f"{sys.argv[1]}: no episodes.jsonl there (expected a vlaps-host --out directory)")
     main(sys.argv[1])

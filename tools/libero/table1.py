@@ -7,8 +7,9 @@ rate with N, the gain, the episodes VLAPS solved that the policy alone did
 not and the reverse (with the exact sign test's p: how often a split at
 least this uneven comes by chance if neither is better), and VLAPS's cost
 per success (wall time, and the machine-independent work: simulated steps
-and VLA chunks). Then the paper's three findings, each stated as held or not
-on these numbers. A run of configs/table1-object-ablations.toml (variants
+and VLA chunks), and the successes per task of each checkpoint and mode.
+Then the paper's three findings, each stated as held or not on these
+numbers. A run of configs/table1-object-ablations.toml (variants
 named `ablation=...`) gives the ablation table instead: VLAPS per ablation
 against the base config, with the episodes each ablation solved that base
 did not and the reverse (every variant runs the same episodes) and its
@@ -289,6 +290,21 @@ def over_seeds(cells, base=None, ablations=None):
         print()
 
 
+def per_task(named_cells):
+    """Successes per task and (checkpoint, mode), of the initial states each finished."""
+    tasks = sorted({e["task"] for _, _, es in named_cells for e in es}, key=lambda t: in_task_order((t,)))
+    counts = [(name, mode, [[e["success"] for e in es if e["task"] == t] for t in tasks]) for name, mode, es in named_cells]
+    sizes = {len(c) for _, _, row in counts for c in row}
+    of = f" of {sizes.pop()}" if len(sizes) == 1 else ""
+    print(f"Successes per task{of} (tasks by number):\n")
+    print("| checkpoint | mode | " + " | ".join(t.rpartition("/")[2] for t in tasks) + " |")
+    print("|---|---|" + "---|" * len(tasks))
+    for name, mode, row in counts:
+        cells = [f"{sum(c)}" if of else f"{sum(c)}/{len(c)}" for c in row]
+        print(f"| {name} | {'alone' if mode == 'vla_only' else 'VLAPS'} | " + " | ".join(cells) + " |")
+    print()
+
+
 def main(runs, ablations=None):
     base = base_of(ablations, read_cells(ablations)[0]) if ablations else None
     for run in runs:
@@ -311,6 +327,7 @@ def main(runs, ablations=None):
         rows = []
         cut = []
         budgeted = []
+        by_task = []
         for v in variants:
             name = f"step {step_of(v)}" if step_of(v) >= 0 else (v or "-")
             finished = cells.get((v, "vla_only"), []), cells.get((v, "vlaps"), [])
@@ -325,6 +342,7 @@ def main(runs, ablations=None):
             cost = vlaps_cost(vlaps)
             rows.append((v, ra, rs, gain, *cost[:2], sign_test(gained, lost)))
             budgeted.append((name, vlaps))
+            by_task += [(name, "vla_only", alone), (name, "vlaps", vlaps)]
             believed = [e for e in vlaps if e.get("model_success")]
             transfer = f" {rate(sum(e['success'] for e in believed), len(believed))} |" if real else ""
             print(f"| {name} | {rate(a, len(alone))} | {rate(s, len(vlaps))} | {'-' if gain is None else f'{gain:+.0f}'} "
@@ -339,6 +357,7 @@ def main(runs, ablations=None):
             handovers(budgeted, budget)
         else:
             under_budgets(budgeted, budget)
+        per_task(by_task)
         over_seeds(cells, base, ablations)
         if len(done) < 2:
             print("Findings: fewer than two checkpoints with both modes so far.\n")
