@@ -250,6 +250,14 @@ fn started(config: &str, out: &Path, sets: &[&str], episodes: usize) -> std::pro
     child
 }
 
+/// Twenty VLA-only episodes one at a time, each long enough to act on mid-run.
+const SLOW_VLA_ONLY: [&str; 4] = [
+    "experiment.workers=1",
+    "experiment.modes=[\"vla_only\"]",
+    "experiment.init_states=\"0..10\"",
+    "vla.config.latency={ per_call_ms = 15.0 }",
+];
+
 /// Runs the toy experiment with `sets`, sends `signal` once `episodes` have
 /// been written, and returns what the host did then.
 fn signalled_after(config: &str, out: &Path, sets: &[&str], episodes: usize, signal: &str) -> std::process::Output {
@@ -263,12 +271,7 @@ fn episodes_finished_after_their_file_was_replaced_land_in_the_new_file() {
     // What `git stash` or `git checkout` of committed results does to a
     // running experiment's episodes.jsonl: the same lines, in a new file.
     let out = scratch("faults-replaced");
-    let sets = [
-        "experiment.workers=1",
-        "experiment.modes=[\"vla_only\"]",
-        "experiment.init_states=\"0..10\"",
-        "vla.config.latency={ per_call_ms = 15.0 }",
-    ];
+    let sets = SLOW_VLA_ONLY;
     let child = started(&toy_config(), &out, &sets, 2);
     let (path, copy) = (out.join("episodes.jsonl"), out.join("episodes.jsonl.copy"));
     std::fs::copy(&path, &copy).unwrap();
@@ -283,12 +286,7 @@ fn episodes_finished_after_their_file_was_replaced_land_in_the_new_file() {
 #[test]
 fn a_second_host_on_a_running_output_directory_is_refused() {
     let out = scratch("faults-second-host");
-    let sets = [
-        "experiment.workers=1",
-        "experiment.modes=[\"vla_only\"]",
-        "experiment.init_states=\"0..10\"",
-        "vla.config.latency={ per_call_ms = 15.0 }",
-    ];
+    let sets = SLOW_VLA_ONLY;
     let first = started(&toy_config(), &out, &sets, 1);
     let holder = format!("pid {}", first.id());
     let second = common::run(&toy_config(), &out, &["--quiet"], &sets);
