@@ -291,7 +291,8 @@ fn a_second_host_on_a_running_output_directory_is_refused() {
     let holder = format!("pid {}", first.id());
     let second = common::run(&toy_config(), &out, &["--quiet"], &sets);
     assert_eq!(second.code, 2, "{}", second.stderr);
-    assert_names(&second, &[out.to_str().unwrap(), "is in use by another vlaps-host", &holder]);
+    let refusal = format!("{} is in use by another vlaps-host ({holder} on ", out.display());
+    assert_names(&second, &[&refusal, "); wait for it to end, or stop it and run this command again to resume"]);
     let (config, out_arg) = (toy_config(), out.display().to_string());
     let mut check_args = vec!["check", "--config", &config, "--out", &out_arg];
     sets.iter().for_each(|set| check_args.extend(["--set", set]));

@@ -614,7 +614,8 @@ fn claim(out_dir: &Path) -> Result<Option<File>, RunStop> {
         Err(fs::TryLockError::WouldBlock) => {
             let holder = fs::read_to_string(&path).unwrap_or_default();
             return Err(RunStop::Refused(anyhow!(
-                "{} is in use by another vlaps-host ({}); wait for it to end, or stop it and run this command again                  to resume",
+                "{} is in use by another vlaps-host ({}); wait for it to end, or stop it and run this command again \
+                 to resume",
                 out_dir.display(),
                 holder.trim()
             )));
