@@ -270,3 +270,17 @@ fn successes_are_counted_per_task_in_task_order() {
     assert!(text.contains("| step 100 | alone | 1/2 | 0/1 |"), "{text}");
     assert!(text.contains("| step 100 | VLAPS | 2/2 | 1/1 |"), "{text}");
 }
+
+#[test]
+fn compare_pairs_every_cell_with_the_same_cell_of_another_run() {
+    // Here VLAPS solved initial states 0-2 and the other run 1-3; the other
+    // run's policy alone has not reached initial state 3 yet.
+    let here = sweep_dir("table1-compare-here", &[(100, &four(1, 0), &four(3, 50))]);
+    let there_vlaps: Vec<Episode> = four(4, 50).into_iter().map(|(t, i, _, s)| (t, i, i >= 1, s)).collect();
+    let there_alone: Vec<Episode> = four(1, 0).into_iter().filter(|e| e.1 < 3).collect();
+    let there = sweep_dir("table1-compare-there", &[(100, &there_alone, &there_vlaps)]);
+    let text = table1(&[&here, Path::new("--compare"), &there]);
+    assert!(text.contains(&format!("Against {}, per cell", there.display())), "{text}");
+    assert!(text.contains("| step 100 | alone | 3 | 33% (1/3) | 33% (1/3) | 1 | 0 | 0 |"), "{text}");
+    assert!(text.contains("| step 100 | VLAPS | 4 | 75% (3/4) | 75% (3/4) | 2 | 1 | 1 |"), "{text}");
+}

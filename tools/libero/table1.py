@@ -27,7 +27,9 @@ success against search effort that the paper's 600 s per task samples at
 one machine-dependent point (below the run's own budget if it has one; for
 a run whose spent budget hands the episode to the policy,
 configs/table1-object-budget.toml, its success with the policy finishing
-and, read off the same episodes, with the budget ending them). With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
+and, read off the same episodes, with the budget ending them). With `--compare RUN`, every cell is paired with the same checkpoint and
+mode of RUN on the episodes both finished (the LIBERO-executed Object table
+against the model-only one: which successes held when executed there). With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
 also paired with that ablation run's base (configs/table1-object-progress.toml
 against configs/table1-object-ablations.toml: the same episodes and seeds).
 Read from episodes.jsonl, so a run still going shows its finished episodes:
@@ -264,6 +266,32 @@ def against_base(cells, ablations, base):
           f"{number(mean([e['sim_steps'] for e in theirs]), 0)} there.\n")
 
 
+def compared(run, cells, other):
+    """Each cell paired with the same variant and mode of the run `other`, on
+    the episodes both finished: a run executed in LIBERO's env against the
+    model-only run it extends, say."""
+    theirs = read_cells(other)[0]
+    rows = []
+    for (variant, mode), mine in sorted(cells.items(), key=lambda c: (step_of(c[0][0]), c[0][1])):
+        there = {episode_id(e): e["success"] for e in theirs.get((variant, mode), [])}
+        pairs = [(e["success"], there[episode_id(e)]) for e in mine if episode_id(e) in there]
+        if pairs:
+            rows.append((variant, mode, pairs))
+    if not rows:
+        print(f"No cell shares an episode (checkpoint, mode, task, initial state, seed) with {other}.\n")
+        return
+    print(f"Against {other}, per cell on the episodes both finished:\n")
+    print(f"| checkpoint | mode | episodes | here | there | solved in both | here only | there only |")
+    print("|---|---|---|---|---|---|---|---|")
+    for variant, mode, pairs in rows:
+        name = f"step {step_of(variant)}" if step_of(variant) >= 0 else (variant or "-")
+        here, there = sum(h for h, _ in pairs), sum(t for _, t in pairs)
+        print(f"| {name} | {'alone' if mode == 'vla_only' else 'VLAPS'} | {len(pairs)} | {rate(here, len(pairs))} "
+              f"| {rate(there, len(pairs))} | {sum(h and t for h, t in pairs)} | {sum(h and not t for h, t in pairs)} "
+              f"| {sum(t and not h for h, t in pairs)} |")
+    print()
+
+
 def over_seeds(cells, base=None, ablations=None):
     """With several seeds: per cell and episode, the seeds that solved it, so
     that the search's own spread on one task and initial state shows. With
@@ -305,7 +333,7 @@ def per_task(named_cells):
     print()
 
 
-def main(runs, ablations=None):
+def main(runs, ablations=None, other=None):
     base = base_of(ablations, read_cells(ablations)[0]) if ablations else None
     for run in runs:
         cells, episodes = read_cells(run)
@@ -358,6 +386,8 @@ def main(runs, ablations=None):
         else:
             under_budgets(budgeted, budget)
         per_task(by_task)
+        if other:
+            compared(run, cells, other)
         over_seeds(cells, base, ablations)
         if len(done) < 2:
             print("Findings: fewer than two checkpoints with both modes so far.\n")
@@ -380,8 +410,10 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", metavar="RUN_DIR", help="a vlaps-host output directory")
     parser.add_argument("--against", metavar="ABLATIONS_RUN", help="pair every run's VLAPS episodes with this run's base")
+    parser.add_argument("--compare", metavar="RUN",
+                        help="pair every cell with the same checkpoint and mode of RUN (a LIBERO-executed run against its model-only one)")
     args = parser.parse_args()
-    for run in args.runs + ([args.against] if args.against else []):
+    for run in args.runs + [r for r in (args.against, args.compare) if r]:
         if not (Path(run) / "episodes.jsonl").is_file():
             parser.error(f"{run}: no episodes.jsonl there (expected a vlaps-host --out directory)")
-    main(args.runs, args.against)
+    main(args.runs, args.against, args.compare)
