@@ -266,7 +266,7 @@ def against_base(cells, ablations, base):
           f"{number(mean([e['sim_steps'] for e in theirs]), 0)} there.\n")
 
 
-def compared(run, cells, other):
+def compared(cells, other):
     """Each cell paired with the same variant and mode of the run `other`, on
     the episodes both finished: a run executed in LIBERO's env against the
     model-only run it extends, say."""
@@ -281,7 +281,7 @@ def compared(run, cells, other):
         print(f"No cell shares an episode (checkpoint, mode, task, initial state, seed) with {other}.\n")
         return
     print(f"Against {other}, per cell on the episodes both finished:\n")
-    print(f"| checkpoint | mode | episodes | here | there | solved in both | here only | there only |")
+    print("| checkpoint | mode | episodes | here | there | solved in both | here only | there only |")
     print("|---|---|---|---|---|---|---|---|")
     for variant, mode, pairs in rows:
         name = f"step {step_of(variant)}" if step_of(variant) >= 0 else (variant or "-")
@@ -387,7 +387,7 @@ def main(runs, ablations=None, other=None):
             under_budgets(budgeted, budget)
         per_task(by_task)
         if other:
-            compared(run, cells, other)
+            compared(cells, other)
         over_seeds(cells, base, ablations)
         if len(done) < 2:
             print("Findings: fewer than two checkpoints with both modes so far.\n")
