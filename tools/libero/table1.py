@@ -51,6 +51,15 @@ def step_of(variant):
     return int(found.group(1)) if found else -1
 
 
+def checkpoint_name(variant):
+    """"step 250" for a checkpoint sweep's variant, else the variant's own name."""
+    return f"step {step_of(variant)}" if step_of(variant) >= 0 else (variant or "-")
+
+
+def mode_name(mode):
+    return "alone" if mode == "vla_only" else "VLAPS"
+
+
 def rate(wins, n):
     return f"{100 * wins / n:.0f}% ({wins}/{n})" if n else "-"
 
@@ -284,9 +293,9 @@ def compared(cells, other):
     print("| checkpoint | mode | episodes | here | there | solved in both | here only | there only |")
     print("|---|---|---|---|---|---|---|---|")
     for variant, mode, pairs in rows:
-        name = f"step {step_of(variant)}" if step_of(variant) >= 0 else (variant or "-")
+        name = checkpoint_name(variant)
         here, there = sum(h for h, _ in pairs), sum(t for _, t in pairs)
-        print(f"| {name} | {'alone' if mode == 'vla_only' else 'VLAPS'} | {len(pairs)} | {rate(here, len(pairs))} "
+        print(f"| {name} | {mode_name(mode)} | {len(pairs)} | {rate(here, len(pairs))} "
               f"| {rate(there, len(pairs))} | {sum(h and t for h, t in pairs)} | {sum(h and not t for h, t in pairs)} "
               f"| {sum(t and not h for h, t in pairs)} |")
     print()
@@ -329,7 +338,7 @@ def per_task(named_cells):
     print("|---|---|" + "---|" * len(tasks))
     for name, mode, row in counts:
         cells = [f"{sum(c)}" if of else f"{sum(c)}/{len(c)}" for c in row]
-        print(f"| {name} | {'alone' if mode == 'vla_only' else 'VLAPS'} | " + " | ".join(cells) + " |")
+        print(f"| {name} | {mode_name(mode)} | " + " | ".join(cells) + " |")
     print()
 
 
@@ -357,7 +366,7 @@ def main(runs, ablations=None, other=None):
         budgeted = []
         by_task = []
         for v in variants:
-            name = f"step {step_of(v)}" if step_of(v) >= 0 else (v or "-")
+            name = checkpoint_name(v)
             finished = cells.get((v, "vla_only"), []), cells.get((v, "vlaps"), [])
             alone, vlaps = on_common_episodes(*finished)
             if (len(alone), len(vlaps)) != tuple(map(len, finished)):
