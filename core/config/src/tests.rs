@@ -331,3 +331,21 @@ fn swept_paths_are_named_by_what_tells_them_apart() {
     assert_eq!(layers::display_names(&values), ["lib.npy", "other.npy"]);
     assert_eq!(layers::display_names(&[toml::Value::Integer(5), toml::Value::Integer(10)]), ["5", "10"]);
 }
+
+/// The experiments the README and docs tell users to run: a renamed or
+/// removed key would otherwise surface only when someone runs them.
+#[test]
+fn every_shipped_config_validates() {
+    let configs = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(&configs)
+        .unwrap()
+        .map(|entry| entry.unwrap().path())
+        .filter(|path| path.extension().is_some_and(|ext| ext == "toml"))
+        .collect();
+    paths.sort();
+    assert!(paths.len() >= 20, "found only {} configs in {}", paths.len(), configs.display());
+    for path in &paths {
+        let experiment = load(path, &[]).unwrap_or_else(|e| panic!("{e}"));
+        assert!(!experiment.variants.is_empty(), "{}: no variants", path.display());
+    }
+}
