@@ -30,8 +30,8 @@ configs/table1-object-budget.toml, its success with the policy finishing
 and, read off the same episodes, with the budget ending them). With `--compare RUN`, every cell is paired with the same checkpoint and
 mode of RUN on the episodes both finished (the LIBERO-executed Object table
 against the model-only one: which successes held when executed there). With `--against ABLATIONS_RUN`, every run's VLAPS episodes are
-also paired with that ablation run's base (configs/table1-object-progress.toml
-against configs/table1-object-ablations.toml: the same episodes and seeds).
+also paired with that ablation run's base (configs/table1-object-seeds.toml,
+base's other seeds, against configs/table1-object-ablations.toml).
 Read from episodes.jsonl, so a run still going shows its finished episodes:
 a checkpoint whose two cells have not finished the same episodes is read on
 those both have (the same tasks, initial states and seeds on each side), and
