@@ -113,10 +113,16 @@ def base_of(run, cells):
     return cells.get((variant_order(run)[0], "vlaps"), [])
 
 
+def success_pairs(episodes, others):
+    """(success here, success there) for every episode of `episodes` that
+    `others` also finished (the same task, initial state and seed)."""
+    there = {episode_id(e): e["success"] for e in others}
+    return [(e["success"], there[episode_id(e)]) for e in episodes if episode_id(e) in there]
+
+
 def paired(vlaps, base):
     """Episodes solved here and not in `base`, the reverse, and how many pair up."""
-    base_success = {episode_id(e): e["success"] for e in base}
-    pairs = [(e["success"], base_success[episode_id(e)]) for e in vlaps if episode_id(e) in base_success]
+    pairs = success_pairs(vlaps, base)
     return sum(v and not b for v, b in pairs), sum(b and not v for v, b in pairs), len(pairs)
 
 
@@ -282,8 +288,7 @@ def compared(cells, other):
     theirs = read_cells(other)[0]
     rows = []
     for (variant, mode), mine in sorted(cells.items(), key=lambda c: (step_of(c[0][0]), c[0][1])):
-        there = {episode_id(e): e["success"] for e in theirs.get((variant, mode), [])}
-        pairs = [(e["success"], there[episode_id(e)]) for e in mine if episode_id(e) in there]
+        pairs = success_pairs(mine, theirs.get((variant, mode), []))
         if pairs:
             rows.append((variant, mode, pairs))
     if not rows:
