@@ -14,8 +14,8 @@ Layout of the output:
     <suite>/<index>/init_states.npy   LIBERO's 50 initial states, rows [time, qpos, qvel]
     <suite>/<index>/task.toml  a `[[world.config.tasks]]` entry: instruction, goal, limits
 
-A task that is already exported (its task.toml written last) is skipped unless
---force, so the command is idempotent and resumes after an interruption.
+A task that is already exported in this format (its task.toml written last)
+is skipped unless --force, so the command is idempotent and resumes after an interruption.
 """
 
 import argparse
@@ -36,7 +36,8 @@ import numpy as np
 
 import libero_env
 
-FORMAT = "vlaps-libero-v1"
+# v2: task.toml may hold `preconditions`; v1 bundles are exported again.
+FORMAT = "vlaps-libero-v2"
 
 
 def fmt(values):
@@ -137,6 +138,22 @@ def threshold(test, what):
 def goal_spec(env):
     """LIBERO's BDDL goal as the world model's predicates."""
     return [predicate_spec(env, predicate.lower(), args) for predicate, *args in env.env.parsed_problem["goal_state"]]
+
+
+def preconditions_spec(env, goal):
+    """What the goal's placements need first and success does not ask for: a
+    region inside an articulated fixture (a drawer, a microwave) open."""
+    inner = env.env
+    needed = []
+    for predicate, *args in inner.parsed_problem["goal_state"]:
+        if predicate.lower() not in ("in", "on") or args[1] not in inner.object_sites_dict:
+            continue
+        if not inner.object_sites_dict[args[1]].joints:
+            continue
+        spec = predicate_spec(env, "open", [args[1]])
+        if spec not in goal and spec not in needed:
+            needed.append(spec)
+    return needed
 
 
 def predicate_spec(env, predicate, args):
@@ -259,7 +276,9 @@ def export_task(suite, index, out, force):
     folder = out / suite / str(index)
     task_toml = folder / "task.toml"
     if task_toml.exists() and not force:
-        return json.loads((folder / "summary.json").read_text()), True
+        summary = json.loads((folder / "summary.json").read_text())
+        if summary.get("format") == FORMAT:
+            return summary, True
     folder.mkdir(parents=True, exist_ok=True)
     env, task, init_states = libero_env.make(suite, index, cameras=False, seed=0)
     try:
@@ -271,12 +290,14 @@ def export_task(suite, index, out, force):
         for camera in libero_env.CAMERAS:
             env.env.sim.model.camera_name2id(camera)
         goal = goal_spec(env)
+        preconditions = preconditions_spec(env, goal)
         if not (out / "world.toml").exists():
             write_world_toml(env, out / "world.toml")
     finally:
         env.close()
     assets = sorted({e.get("file") for e in ET.parse(folder / "scene.xml").iter() if "file" in e.attrib})
     summary = {
+        "format": FORMAT,
         "task": f"{suite}/{index}",
         "libero_name": task.name,
         "bddl_file": f"{task.problem_folder}/{task.bddl_file}",
@@ -304,6 +325,13 @@ def export_task(suite, index, out, force):
         *(f"    {toml_value(p)}," for p in goal),
         "]",
     ]
+    if preconditions:
+        lines += [
+            "# Observed as subgoals before the placements they serve, never judged",
+            "preconditions = [",
+            *(f"    {toml_value(p)}," for p in preconditions),
+            "]",
+        ]
     task_toml.write_text("\n".join(lines) + "\n")  # last: marks the task as exported
     return summary, False
 

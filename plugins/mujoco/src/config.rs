@@ -86,6 +86,10 @@ pub struct TaskConfig {
     pub instruction: String,
     /// All of these must hold for success.
     pub goal: Vec<PredicateConfig>,
+    /// What the goal's placements need first but success does not ask for (a
+    /// drawer open before putting into it): observed as subgoals, never judged.
+    #[serde(default)]
+    pub preconditions: Vec<PredicateConfig>,
     /// The benchmark's episode conventions, used where `[episode]` does not set them.
     pub max_steps: Option<u32>,
     pub wait_steps: Option<u32>,
@@ -282,9 +286,9 @@ pub struct ObservationConfig {
     /// (privileged state, for scripted policies and analysis).
     #[serde(default)]
     pub objects: Vec<String>,
-    /// Observe the goal's object and target as `goal/object_pos`, `goal/object_quat`,
-    /// `goal/object_box`, `goal/target_pos`, ... (see placement.rs): the same
-    /// vectors for every pick-and-place task, for experts and multi-task policies.
+    /// Observe the goal's current subgoal as `goal/subgoal`, `goal/object_pos`,
+    /// `goal/handle_pos`, `goal/joint_pos`, ... (see goal.rs): the same vectors
+    /// for every task, for experts and multi-task policies.
     #[serde(default)]
     pub goal: bool,
     /// Also observe `qpos` and `qvel` (for replays and fidelity checks).

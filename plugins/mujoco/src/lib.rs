@@ -6,8 +6,10 @@
 //! restoring a state and replaying a chunk reproduces qpos bit for bit. Copies
 //! (`fork`) share the compiled `MjModel`.
 
+mod articulation;
 mod config;
 mod control;
+mod goal;
 mod libero;
 mod linalg;
 mod placement;
@@ -339,7 +341,7 @@ impl MujocoWorld {
         }
     }
 
-    /// With the `progress` reward: what is left to do (`Placement::remaining`).
+    /// With the `progress` reward: what is left to do (`GoalObservation::remaining`).
     fn remaining(&mut self) -> Option<f64> {
         if self.shared.config.reward != Reward::Progress {
             return None;
@@ -347,7 +349,7 @@ impl MujocoWorld {
         self.ensure_derived();
         let a = &self.active;
         let hand = a.controller.site().map(|site| a.data.site_xpos()[site]);
-        a.scene.placement.as_ref().map(|placement| placement.remaining(&a.data, hand))
+        a.scene.goal_observation.as_ref().map(|goal| goal.remaining(&a.scene.goal, &a.data, hand))
     }
 
     fn observation(&mut self, images: &[String]) -> Result<Observation, String> {
@@ -381,8 +383,8 @@ impl MujocoWorld {
             vectors.push(vector(&format!("object_pos/{name}"), a.data.xpos()[*body].to_vec()));
             vectors.push(vector(&format!("object_quat/{name}"), wxyz_to_xyzw(a.data.xquat()[*body]).to_vec()));
         }
-        if let Some(placement) = a.scene.placement.as_ref().filter(|_| self.shared.config.observation.goal) {
-            vectors.extend(placement.vectors(&a.data).into_iter().map(|(name, values)| vector(name, values)));
+        if let Some(goal) = a.scene.goal_observation.as_ref().filter(|_| self.shared.config.observation.goal) {
+            vectors.extend(goal.vectors(&a.scene.goal, &a.data).into_iter().map(|(name, values)| vector(name, values)));
         }
         let mut rendered = Vec::new();
         for name in images {
@@ -485,6 +487,10 @@ fn task_digest(task: &config::TaskConfig, base_dir: &std::path::Path) -> Result<
         )
         .as_bytes(),
     );
+    // Only when there are any, so that the tasks without keep their digests.
+    if !task.preconditions.is_empty() {
+        feed(format!("{:?}", task.preconditions).as_bytes());
+    }
     Ok(format!("fnv1a64:{hash:016x}"))
 }
 

@@ -1,6 +1,5 @@
-//! The goal's placement as privileged observation (`observation.goal = true`):
-//! a fixed set of vectors defined for every task whose goal puts an object on
-//! or in something, so that one expert or one multi-task policy reads any task.
+//! A placement subgoal as privileged observation (see goal.rs): the object a
+//! predicate puts on or in something, and where.
 //!
 //! - `goal/object_pos`, `goal/object_quat` (xyzw): the object's root body;
 //! - `goal/object_box`: centre and half-extents of its collision geoms, in its
@@ -22,7 +21,7 @@
 use mujoco_rs::mujoco_c::{mj_rayMesh, mju_rayGeom};
 use mujoco_rs::prelude::*;
 
-use crate::predicates::{is_below, Goal, PlacementTarget};
+use crate::predicates::{is_below, PlacementTarget};
 use crate::{mat_to_quat, wxyz_to_xyzw as xyzw};
 
 type Data = mujoco_rs::prelude::MjData<std::sync::Arc<MjModel>>;
@@ -39,6 +38,18 @@ pub struct Placement {
 }
 
 pub const CLEARANCE_DIRECTIONS: usize = 16;
+/// The names and sizes of `vectors`, zero-filled when the current subgoal moves a joint.
+pub const VECTORS: [(&str, usize); 9] = [
+    ("goal/object_pos", 3),
+    ("goal/object_quat", 4),
+    ("goal/object_box", 6),
+    ("goal/target_pos", 3),
+    ("goal/target_quat", 4),
+    ("goal/target_box", 6),
+    ("goal/target_inside", 1),
+    ("goal/object_clearance", CLEARANCE_DIRECTIONS),
+    ("goal/object_support", 1),
+];
 pub const CLEARANCE_CAP: f64 = 0.3;
 /// How far below the object `goal/object_support` looks.
 const SUPPORT_DEPTH: f64 = 0.5;
@@ -50,12 +61,8 @@ enum Frame {
 }
 
 impl Placement {
-    /// From the first predicate that places an object; an error for goals
-    /// without one (a drawer to open, a stove to turn on).
-    pub fn new(model: &std::sync::Arc<MjModel>, goal: &Goal) -> Result<Self, String> {
-        let (object, target) = goal.placement().ok_or(
-            "observation.goal and reward = \"progress\" need a goal that puts an object on or in something (an `on` or `in` predicate)",
-        )?;
+    /// For a predicate that puts `object` on or in `target`.
+    pub fn new(model: &std::sync::Arc<MjModel>, object: usize, target: PlacementTarget) -> Result<Self, String> {
         let mut data = MjData::new(model.clone());
         data.forward();
         let object_box = body_box(model, &data, object)?;

@@ -58,9 +58,16 @@ enum Predicate {
     OnObject { object: Subtree, target: Subtree },
     OnRegion { object: Subtree, site: Region, support: Option<Subtree> },
     In { object: Subtree, site: Region },
-    AnyJoint { qpos: Vec<usize>, threshold: Threshold },
-    AllJoints { qpos: Vec<usize>, threshold: Threshold },
+    AnyJoint { joints: Vec<Joint>, threshold: Threshold },
+    AllJoints { joints: Vec<Joint>, threshold: Threshold },
     Up { object: usize, height: f64 },
+}
+
+/// A joint of an articulated fixture and its qpos address.
+#[derive(Debug, Clone, Copy)]
+pub struct Joint {
+    pub id: usize,
+    pub qpos: usize,
 }
 
 /// A region site and its half-extents (LIBERO keeps its own copy of the size).
@@ -77,9 +84,38 @@ pub enum PlacementTarget {
     Region { site: usize, size: [f64; 3], inside: bool },
 }
 
-/// The goal of a task: all predicates hold.
+/// What a predicate asks for, as the goal observation names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    On,
+    In,
+    Open,
+    Close,
+    TurnOn,
+    TurnOff,
+    Up,
+}
+
+/// What a predicate moves: an object to a place, or joints past a value.
 #[derive(Debug, Clone)]
-pub struct Goal(Vec<Predicate>);
+pub enum Role {
+    Place {
+        object: usize,
+        target: PlacementTarget,
+    },
+    Move {
+        joints: Vec<Joint>,
+        goal: f64,
+        rising: bool,
+    },
+    /// Not observed (`up`: no suite's goal observation needs it).
+    Lift,
+}
+
+/// A conjunction of predicates: a task's goal (success: all hold), or the
+/// conditions its placements need first (a drawer open before putting into it).
+#[derive(Debug, Clone)]
+pub struct Goal(Vec<(Kind, Predicate)>);
 
 fn threshold(above: Option<f64>, below: Option<f64>, what: &str) -> Result<Threshold, String> {
     match (above, below) {
@@ -90,13 +126,25 @@ fn threshold(above: Option<f64>, below: Option<f64>, what: &str) -> Result<Thres
 }
 
 impl Goal {
+    /// A task's goal: at least one predicate.
     pub fn compile(model: &MjModel, specs: &[PredicateConfig]) -> Result<Self, String> {
+        if specs.is_empty() {
+            return Err("a task's goal needs at least one predicate".into());
+        }
+        Self::compile_conditions(model, specs)
+    }
+
+    /// Any number of predicates (none: nothing to hold first).
+    pub fn compile_conditions(model: &MjModel, specs: &[PredicateConfig]) -> Result<Self, String> {
         let body = |name: &str| find(model, MjtObjBase::mjOBJ_BODY, name, "body");
         let subtree = |name: &str| body(name).map(|b| Subtree::new(model, b));
         let joints = |names: &[String]| {
             names
                 .iter()
-                .map(|j| find(model, MjtObjBase::mjOBJ_JOINT, j, "joint").map(|id| model.jnt_qposadr()[id] as usize))
+                .map(|j| {
+                    find(model, MjtObjBase::mjOBJ_JOINT, j, "joint")
+                        .map(|id| Joint { id, qpos: model.jnt_qposadr()[id] as usize })
+                })
                 .collect::<Result<Vec<_>, _>>()
         };
         let region = |name: &str, size: &Option<[f64; 3]>| {
@@ -109,7 +157,7 @@ impl Goal {
                 Ok(match spec {
                     PredicateConfig::On { object, target, size, support } => {
                         let object = subtree(object)?;
-                        match model.name_to_id(MjtObjBase::mjOBJ_BODY, target) {
+                        let on = match model.name_to_id(MjtObjBase::mjOBJ_BODY, target) {
                             Some(b) if size.is_none() && support.is_none() => {
                                 Predicate::OnObject { object, target: Subtree::new(model, b) }
                             }
@@ -126,50 +174,73 @@ impl Goal {
                                 site: region(target, size)?,
                                 support: support.as_deref().map(subtree).transpose()?,
                             },
-                        }
+                        };
+                        (Kind::On, on)
                     }
                     PredicateConfig::In { object, region: site, size } => {
-                        Predicate::In { object: subtree(object)?, site: region(site, size)? }
+                        (Kind::In, Predicate::In { object: subtree(object)?, site: region(site, size)? })
                     }
-                    PredicateConfig::Open { joints: j, above, below } => {
-                        Predicate::AnyJoint { qpos: joints(j)?, threshold: threshold(*above, *below, "open")? }
+                    PredicateConfig::Open { joints: j, above, below } => (
+                        Kind::Open,
+                        Predicate::AnyJoint { joints: joints(j)?, threshold: threshold(*above, *below, "open")? },
+                    ),
+                    PredicateConfig::Close { joints: j, above, below } => (
+                        Kind::Close,
+                        Predicate::AllJoints { joints: joints(j)?, threshold: threshold(*above, *below, "close")? },
+                    ),
+                    PredicateConfig::TurnOn { joints: j, threshold } => (
+                        Kind::TurnOn,
+                        Predicate::AnyJoint { joints: joints(j)?, threshold: Threshold::AtLeast(*threshold) },
+                    ),
+                    PredicateConfig::TurnOff { joints: j, threshold } => (
+                        Kind::TurnOff,
+                        Predicate::AllJoints { joints: joints(j)?, threshold: Threshold::Below(*threshold) },
+                    ),
+                    PredicateConfig::Up { object, height } => {
+                        (Kind::Up, Predicate::Up { object: body(object)?, height: *height })
                     }
-                    PredicateConfig::Close { joints: j, above, below } => {
-                        Predicate::AllJoints { qpos: joints(j)?, threshold: threshold(*above, *below, "close")? }
-                    }
-                    PredicateConfig::TurnOn { joints: j, threshold } => {
-                        Predicate::AnyJoint { qpos: joints(j)?, threshold: Threshold::AtLeast(*threshold) }
-                    }
-                    PredicateConfig::TurnOff { joints: j, threshold } => {
-                        Predicate::AllJoints { qpos: joints(j)?, threshold: Threshold::Below(*threshold) }
-                    }
-                    PredicateConfig::Up { object, height } => Predicate::Up { object: body(object)?, height: *height },
                 })
             })
             .collect::<Result<Vec<_>, String>>()?;
-        if predicates.is_empty() {
-            return Err("a task's goal needs at least one predicate".into());
-        }
         Ok(Goal(predicates))
     }
 
-    /// The object the goal places and where: from its first `on` or `in` predicate.
-    pub fn placement(&self) -> Option<(usize, PlacementTarget)> {
-        self.0.iter().find_map(|p| match p {
-            Predicate::OnObject { object, target } => Some((object.body, PlacementTarget::Body(target.body))),
-            Predicate::OnRegion { object, site, .. } => {
-                Some((object.body, PlacementTarget::Region { site: site.site, size: site.size, inside: false }))
-            }
-            Predicate::In { object, site } => {
-                Some((object.body, PlacementTarget::Region { site: site.site, size: site.size, inside: true }))
-            }
-            _ => None,
+    /// Each predicate's kind and what it moves, in the goal's order.
+    pub fn parts(&self) -> impl Iterator<Item = (Kind, Role)> + '_ {
+        self.0.iter().map(|(kind, p)| {
+            let role = match p {
+                Predicate::OnObject { object, target } => {
+                    Role::Place { object: object.body, target: PlacementTarget::Body(target.body) }
+                }
+                Predicate::OnRegion { object, site, .. } => Role::Place {
+                    object: object.body,
+                    target: PlacementTarget::Region { site: site.site, size: site.size, inside: false },
+                },
+                Predicate::In { object, site } => Role::Place {
+                    object: object.body,
+                    target: PlacementTarget::Region { site: site.site, size: site.size, inside: true },
+                },
+                Predicate::AnyJoint { joints, threshold } | Predicate::AllJoints { joints, threshold } => {
+                    let (goal, rising) = match *threshold {
+                        Threshold::Above(t) | Threshold::AtLeast(t) => (t, true),
+                        Threshold::Below(t) => (t, false),
+                    };
+                    Role::Move { joints: joints.clone(), goal, rising }
+                }
+                Predicate::Up { .. } => Role::Lift,
+            };
+            (*kind, role)
         })
     }
 
     /// Whether every predicate holds in `data` (positions and contacts as last computed).
     pub fn holds(&self, data: &Data) -> bool {
-        self.0.iter().all(|p| p.holds(data))
+        self.0.iter().all(|(_, p)| p.holds(data))
+    }
+
+    /// Whether each predicate holds, in the goal's order.
+    pub fn each_holds(&self, data: &Data) -> Vec<bool> {
+        self.0.iter().map(|(_, p)| p.holds(data)).collect()
     }
 }
 
@@ -215,8 +286,8 @@ impl Predicate {
                     low < p[k] && p[k] < s[k] + extent[k]
                 })
             }
-            Predicate::AnyJoint { qpos, threshold } => qpos.iter().any(|&a| threshold.holds(data.qpos()[a])),
-            Predicate::AllJoints { qpos, threshold } => qpos.iter().all(|&a| threshold.holds(data.qpos()[a])),
+            Predicate::AnyJoint { joints, threshold } => joints.iter().any(|j| threshold.holds(data.qpos()[j.qpos])),
+            Predicate::AllJoints { joints, threshold } => joints.iter().all(|j| threshold.holds(data.qpos()[j.qpos])),
             Predicate::Up { object, height } => data.xpos()[*object][2] >= *height,
         }
     }

@@ -7,7 +7,7 @@ use mujoco_rs::prelude::*;
 
 use crate::config::{Config, PhysicsScale, Reward, TaskConfig};
 use crate::control::find;
-use crate::placement::Placement;
+use crate::goal::GoalObservation;
 use crate::portable::{scale_physics, Quantity};
 use crate::predicates::Goal;
 
@@ -30,7 +30,7 @@ pub struct Scene {
     /// What LIBERO's env observes under robosuite's names.
     pub libero: LiberoBodies,
     /// With `observation.goal` or the `progress` reward.
-    pub placement: Option<Placement>,
+    pub goal_observation: Option<GoalObservation>,
     pub hidden_geom_groups: Vec<usize>,
     pub substeps: u32,
 }
@@ -148,11 +148,15 @@ impl Scene {
         }
         let libero = LiberoBodies::find(&model);
         let model = Arc::new(model);
-        let placement = match config.observation.goal || config.reward == Reward::Progress {
-            true => Some(Placement::new(&model, &goal).map_err(|e| format!("task '{}': {e}", task.name))?),
+        let preconditions = Goal::compile_conditions(&model, &task.preconditions)
+            .map_err(|e| format!("task '{}' preconditions: {e}", task.name))?;
+        let goal_observation = match config.observation.goal || config.reward == Reward::Progress {
+            true => Some(
+                GoalObservation::new(&model, &goal, preconditions).map_err(|e| format!("task '{}': {e}", task.name))?,
+            ),
             false => None,
         };
-        Ok(Scene { model, init_states, goal, cameras, objects, libero, placement, hidden_geom_groups, substeps })
+        Ok(Scene { model, init_states, goal, cameras, objects, libero, goal_observation, hidden_geom_groups, substeps })
     }
 }
 

@@ -661,7 +661,7 @@ fn the_progress_reward_is_the_distance_a_step_covers() {
 }
 
 #[test]
-fn a_goal_observation_needs_a_goal_that_places_something() {
+fn a_goal_observation_needs_a_goal_it_can_observe() {
     let text = r#"
 [[tasks]]
 name = "lift"
@@ -675,7 +675,7 @@ goal = true
     let config: Config = parse_plugin_config(text).unwrap();
     let Err(err) = MujocoWorld::new(config, repo()) else { panic!("a lift goal has nothing to observe as goal/*") };
     let err = err.to_string();
-    assert!(err.contains("task 'lift'") && err.contains("observation.goal") && err.contains("`on` or `in`"), "{err}");
+    assert!(err.contains("task 'lift'") && err.contains("observation.goal") && err.contains("only `up`"), "{err}");
 }
 
 #[test]
@@ -695,4 +695,176 @@ fn the_goal_observation_measures_the_room_around_the_object_and_what_it_stands_o
     assert!((clearance[12] as f64 - placement::CLEARANCE_CAP).abs() < 1e-6, "{clearance:?}");
     // The cube stands on the table: its top is the support, 2 cm below the cube's centre.
     assert!((support - (cube[2] as f64 - 0.02)).abs() < 2e-3, "support {support}, cube at {}", cube[2]);
+}
+
+const ARTICULATED_SCENE: &str = r#"
+<mujoco>
+  <worldbody>
+    <geom name="floor" type="plane" size="2 2 0.1"/>
+    <body name="cabinet" pos="0.5 0 0">
+      <geom type="box" size="0.1 0.1 0.1" pos="0 0 0.1"/>
+      <body name="drawer" pos="0 0 0.1">
+        <joint name="drawer_slide" type="slide" axis="0 1 0" range="-0.2 0.01"/>
+        <geom name="drawer_box" type="box" size="0.08 0.08 0.04"/>
+        <geom name="drawer_handle" type="box" size="0.03 0.005 0.005" pos="0 -0.1 0"/>
+        <site name="drawer_region" pos="0 0 0" size="0.05 0.05 0.05" type="box"/>
+      </body>
+    </body>
+    <body name="stove" pos="-0.5 0 0">
+      <geom type="box" size="0.1 0.1 0.01" pos="0 0 0.01"/>
+      <body name="knob" pos="0 0 0.02">
+        <joint name="knob_hinge" type="hinge" axis="0 0 1" range="-0.01 2"/>
+        <geom name="knob_disc" type="cylinder" size="0.03 0.005"/>
+        <geom name="knob_ridge" type="box" size="0.03 0.006 0.015" pos="0 0 0.01"/>
+      </body>
+    </body>
+    <body name="block" pos="0 0.5 0.02">
+      <freejoint name="block_joint"/>
+      <geom type="box" size="0.02 0.02 0.02"/>
+    </body>
+  </worldbody>
+</mujoco>
+"#;
+
+/// The goal observation of a drawer to open first, a knob to turn on, a
+/// block to put in the drawer and the drawer to close after.
+struct Articulated {
+    data: Data,
+    goal: predicates::Goal,
+    observation: goal::GoalObservation,
+}
+
+impl Articulated {
+    fn new() -> Self {
+        let dir = std::env::temp_dir().join(format!("vlaps-articulated-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("articulated.xml"), ARTICULATED_SCENE).unwrap();
+        let model = Arc::new(MjModel::from_xml(dir.join("articulated.xml")).unwrap());
+        #[derive(serde::Deserialize)]
+        struct Specs {
+            goal: Vec<config::PredicateConfig>,
+            preconditions: Vec<config::PredicateConfig>,
+        }
+        let specs: Specs = parse_plugin_config(
+            r#"
+            goal = [
+                { predicate = "close", joints = ["drawer_slide"], above = -0.005 },
+                { predicate = "in", object = "block", region = "drawer_region" },
+                { predicate = "turn_on", joints = ["knob_hinge"], threshold = 0.5 },
+            ]
+            preconditions = [{ predicate = "open", joints = ["drawer_slide"], below = -0.1 }]
+            "#,
+        )
+        .unwrap();
+        let goal = predicates::Goal::compile(&model, &specs.goal).unwrap();
+        let before = predicates::Goal::compile_conditions(&model, &specs.preconditions).unwrap();
+        let observation = goal::GoalObservation::new(&model, &goal, before).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+        Articulated { data: MjData::new(model), goal, observation }
+    }
+
+    fn set(&mut self, joint: &str, q: f64) {
+        let model: &MjModel = self.data.model();
+        let at = model.jnt_qposadr()[model.name_to_id(MjtObjBase::mjOBJ_JOINT, joint).unwrap()] as usize;
+        self.data.qpos_mut()[at] = q;
+    }
+
+    fn put_block(&mut self, p: [f64; 3]) {
+        let model: &MjModel = self.data.model();
+        let at = model.jnt_qposadr()[model.name_to_id(MjtObjBase::mjOBJ_JOINT, "block_joint").unwrap()] as usize;
+        self.data.qpos_mut()[at..at + 7].copy_from_slice(&[p[0], p[1], p[2], 1.0, 0.0, 0.0, 0.0]);
+    }
+
+    fn vectors(&mut self) -> std::collections::BTreeMap<&'static str, Vec<f64>> {
+        self.data.forward();
+        self.observation.vectors(&self.goal, &self.data).into_iter().collect()
+    }
+
+    /// The current subgoal's kind (`goal/subgoal`'s hot index) and how many are left.
+    fn current(&mut self) -> (usize, f64) {
+        let v = self.vectors();
+        let hot: Vec<usize> = (0..6).filter(|&i| v["goal/subgoal"][i] == 1.0).collect();
+        assert_eq!(hot.len(), 1, "one-hot: {:?}", v["goal/subgoal"]);
+        (hot[0], v["goal/subgoals_left"][0])
+    }
+}
+
+const ON: usize = 0;
+const IN: usize = 1;
+const OPEN: usize = 2;
+const CLOSE: usize = 3;
+const TURN_ON: usize = 4;
+
+#[test]
+fn the_goal_observation_keeps_one_layout_for_every_subgoal() {
+    let mut w = Articulated::new();
+    let layout = |v: &std::collections::BTreeMap<&'static str, Vec<f64>>| {
+        v.iter().map(|(k, x)| (k.to_string(), x.len())).collect::<Vec<_>>()
+    };
+    let joint_subgoal = w.vectors();
+    w.set("drawer_slide", -0.15);
+    w.set("knob_hinge", 1.0);
+    let placement_subgoal = w.vectors();
+    assert_eq!(layout(&joint_subgoal), layout(&placement_subgoal));
+    assert_eq!(joint_subgoal.len(), 2 + placement::VECTORS.len() + articulation::VECTORS.len());
+    // The other kind's vectors are zeros.
+    assert!(joint_subgoal["goal/object_pos"].iter().all(|&x| x == 0.0));
+    assert!(placement_subgoal["goal/handle_pos"].iter().all(|&x| x == 0.0));
+    assert!(placement_subgoal["goal/object_pos"].iter().any(|&x| x != 0.0));
+}
+
+#[test]
+fn subgoals_come_in_a_persons_order_open_then_place_then_close() {
+    let mut w = Articulated::new();
+    // The drawer is shut (so `close` holds), the knob off, the block outside.
+    assert_eq!(w.current(), (OPEN, 3.0), "the drawer opens first: the placement needs it");
+    w.set("drawer_slide", -0.15);
+    assert_eq!(w.current(), (TURN_ON, 3.0), "open: then what switches; close no longer holds");
+    w.set("knob_hinge", 0.6);
+    assert_eq!(w.current(), (IN, 2.0), "then the placement");
+    // In the drawer's region (the drawer at y = -0.15).
+    w.put_block([0.5, -0.15, 0.1]);
+    assert_eq!(w.current(), (CLOSE, 1.0), "then the drawer closes");
+    // A precondition stops counting once what it serves holds: the drawer half
+    // shut with the block inside asks to close it, not to open it.
+    w.set("drawer_slide", -0.05);
+    w.put_block([0.5, -0.05, 0.1]);
+    assert_eq!(w.current(), (CLOSE, 1.0));
+    w.set("drawer_slide", 0.0);
+    w.put_block([0.5, 0.0, 0.1]);
+    assert_eq!(w.current(), (CLOSE, 0.0), "all hold: the last subgoal, none left");
+    assert_ne!(ON, CLOSE);
+}
+
+#[test]
+fn the_articulated_fields_follow_the_joint() {
+    let mut w = Articulated::new();
+    let shut = w.vectors();
+    assert_eq!(shut["goal/joint_hinge"], [0.0]);
+    assert_eq!(shut["goal/joint_goal"], [-0.1], "the precondition's threshold");
+    assert_eq!(shut["goal/joint_sense"], [-1.0], "open: q must fall");
+    assert_eq!(shut["goal/joint_axis"], [0.0, 1.0, 0.0]);
+    // The handle is the geom farthest out in the opening direction (-y).
+    assert!((shut["goal/handle_pos"][1] + 0.1).abs() < 1e-9, "{:?}", shut["goal/handle_pos"]);
+    assert_eq!(shut["goal/handle_box"][3..], [0.03, 0.005, 0.005]);
+    w.set("drawer_slide", -0.07);
+    let out = w.vectors();
+    assert_eq!(out["goal/joint_pos"], [-0.07]);
+    assert!((out["goal/handle_pos"][1] - (shut["goal/handle_pos"][1] - 0.07)).abs() < 1e-9, "the handle moves with q");
+
+    w.set("drawer_slide", -0.15);
+    let knob = w.vectors();
+    assert_eq!(knob["goal/joint_hinge"], [1.0]);
+    assert_eq!(knob["goal/joint_sense"], [1.0]);
+    assert_eq!(knob["goal/joint_goal"], [0.5]);
+    // A knob's handle is its highest geom: the ridge.
+    assert_eq!(knob["goal/handle_box"][3..], [0.03, 0.006, 0.015]);
+    assert!((knob["goal/joint_anchor"][0] + 0.5).abs() < 1e-9);
+    // Turned, short of on (which would make the placement current).
+    w.set("knob_hinge", 0.3);
+    let turned = w.vectors();
+    assert_eq!(turned["goal/joint_pos"], [0.3]);
+    let yaw = |q: &[f64]| 2.0 * q[2].atan2(q[3]);
+    let turn = yaw(&turned["goal/handle_quat"]) - yaw(&knob["goal/handle_quat"]);
+    assert!((turn - 0.3).abs() < 1e-9, "the ridge turns with q: {turn}");
 }

@@ -16,11 +16,13 @@
 //! demonstrator.
 
 mod geometry;
+mod skills;
 
 use std::f64::consts::FRAC_PI_2;
 
 use geometry::{hand_frame, nearest_equivalent, plan_grasp, rotation_between, xy_distance, yaw_of, Hand, Solid, View};
 use serde::Deserialize;
+use skills::{back_away, push_object, work_joint, Command, HandView, JointView};
 use vlaps_plugin_api::{
     anyhow, ensure, export_plugin, parse_plugin_config, Observation, PluginContext, Result, Vla, VlaSpec,
 };
@@ -141,13 +143,19 @@ pub struct ScriptedPickPlace {
     hand: Hand,
 }
 
-/// A step's command: where the grip site should go, how it should be turned,
-/// and the gripper (+1 close, -1 open).
-struct Command {
-    goal: [f64; 3],
-    rotation: [f64; 3],
-    grip: f64,
+/// How far from pointing down the hand may be before it backs away from
+/// whatever it held sideways (a drawer's handle).
+const TILT_TOLERANCE: f64 = 0.5;
+
+/// The current subgoal (`goal/subgoal`): a placement, or a joint to move.
+enum Subgoal {
+    Place { view: View, inside: bool },
+    Joint { hand: HandView, joint: JointView },
 }
+
+/// `goal/subgoal`'s one-hot order.
+const OPEN: usize = 2;
+const TURN_ON: usize = 4;
 
 impl ScriptedPickPlace {
     pub fn new(config: Config) -> Result<Self> {
@@ -169,7 +177,7 @@ impl ScriptedPickPlace {
         Ok(ScriptedPickPlace { config, hand })
     }
 
-    fn view(&self, observation: &Observation) -> Result<(View, bool), String> {
+    fn view(&self, observation: &Observation) -> Result<Subgoal, String> {
         let vector = |name: &str, len: usize| {
             observation.vector(name).filter(|v| v.len() == len).ok_or_else(|| {
                 format!("scripted-pick-place needs the {len}-D observation vector '{name}' (the mujoco world gives the goal's with observation.goal = true)")
@@ -177,6 +185,27 @@ impl ScriptedPickPlace {
         };
         let point = |v: &[f32]| [v[0] as f64, v[1] as f64, v[2] as f64];
         let gripper = vector("gripper_qpos", 2)?;
+        let kind = vector("goal/subgoal", 6)?.iter().position(|&x| x > 0.5).ok_or("goal/subgoal is not one-hot")?;
+        if kind >= OPEN {
+            let eef_quat = vector("eef_quat", 4)?;
+            let frame = geometry::quat_to_mat([eef_quat[3], eef_quat[0], eef_quat[1], eef_quat[2]].map(|x| x as f64));
+            let hand = HandView { eef: point(vector("eef_pos", 3)?), frame, opening: (gripper[0] - gripper[1]) as f64 };
+            let joint = JointView {
+                handle: Solid::from_observation(
+                    vector("goal/handle_pos", 3)?,
+                    vector("goal/handle_quat", 4)?,
+                    vector("goal/handle_box", 6)?,
+                ),
+                anchor: point(vector("goal/joint_anchor", 3)?),
+                axis: point(vector("goal/joint_axis", 3)?),
+                hinge: vector("goal/joint_hinge", 1)?[0] > 0.5,
+                q: vector("goal/joint_pos", 1)?[0] as f64,
+                goal: vector("goal/joint_goal", 1)?[0] as f64,
+                sense: vector("goal/joint_sense", 1)?[0] as f64,
+                opens: kind == OPEN || kind == TURN_ON,
+            };
+            return Ok(Subgoal::Joint { hand, joint });
+        }
         let object = Solid::from_observation(
             vector("goal/object_pos", 3)?,
             vector("goal/object_quat", 4)?,
@@ -221,10 +250,41 @@ impl ScriptedPickPlace {
             clearance,
             support,
         };
-        Ok((view, inside))
+        Ok(Subgoal::Place { view, inside })
     }
 
-    fn decide(&self, v: &View, inside: bool) -> Command {
+    fn decide(&self, subgoal: &Subgoal) -> Command {
+        let c = &self.config;
+        match subgoal {
+            Subgoal::Joint { hand, joint } => {
+                // Knobs and doors are worked pointing down; drawers level.
+                if joint.hinge && !hand.points_down(TILT_TOLERANCE) {
+                    return back_away(hand);
+                }
+                work_joint(hand, joint, c.held_margin)
+            }
+            Subgoal::Place { view, inside } => {
+                let hand = HandView { eef: view.eef, frame: view.eef_frame, opening: view.opening };
+                if !hand.points_down(TILT_TOLERANCE) {
+                    return back_away(&hand);
+                }
+                if self.pushes(view, *inside) {
+                    return push_object(&hand, view, view.target.world_center());
+                }
+                self.pick_and_place(view, *inside)
+            }
+        }
+    }
+
+    /// Whether the object is to be pushed: too wide to take across and too
+    /// low to take by a rim, and put on (not in) its target.
+    fn pushes(&self, v: &View, inside: bool) -> bool {
+        let (bottom, top) = v.object.z_range();
+        let narrowest = 2.0 * v.object.half[0].min(v.object.half[1]);
+        !inside && narrowest > self.config.max_width && top - bottom < self.config.rim_depth + 0.012
+    }
+
+    fn pick_and_place(&self, v: &View, inside: bool) -> Command {
         let c = &self.config;
         let eef = v.eef;
         let current_yaw = yaw_of(&v.eef_frame);
@@ -287,13 +347,17 @@ impl ScriptedPickPlace {
     /// held for the chunk (plus noise per step).
     fn chunk(&self, observation: &Observation, rng: &mut Rng, out: &mut Vec<f32>) -> Result<(), String> {
         let c = &self.config;
-        let (view, inside) = self.view(observation)?;
-        let command = self.decide(&view, inside);
+        let subgoal = self.view(observation)?;
+        let command = self.decide(&subgoal);
+        let eef = match &subgoal {
+            Subgoal::Place { view, .. } => view.eef,
+            Subgoal::Joint { hand, .. } => hand.eef,
+        };
         let drop = command.grip > 0.0 && c.drop_probability > 0.0 && rng.next_f64() < c.drop_probability;
         for _ in 0..c.chunk_len {
-            for k in 0..3 {
+            for (goal, at) in command.goal.iter().zip(eef) {
                 let noise = if c.noise > 0.0 { rng.normal() * c.noise } else { 0.0 };
-                out.push((c.gain * (command.goal[k] - view.eef[k]) + noise).clamp(-1.0, 1.0) as f32);
+                out.push((c.gain * (goal - at) + noise).clamp(-1.0, 1.0) as f32);
             }
             out.extend(command.rotation.map(|r| (c.rotation_gain * r).clamp(-1.0, 1.0) as f32));
             out.push(if drop { -1.0 } else { command.grip as f32 });
@@ -379,6 +443,7 @@ mod tests {
                 v("goal/target_inside", &[0.0]),
                 v("goal/object_clearance", &self.clearance),
                 v("goal/object_support", &[self.object[2] - self.half[2]]),
+                v("goal/subgoal", &[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
             ];
             for (i, n) in self.neighbours.iter().enumerate() {
                 vectors.push(v(&format!("thing_{i}_pos"), n));
@@ -395,7 +460,9 @@ mod tests {
 
         fn grasp(&self) -> geometry::Grasp {
             let expert = ScriptedPickPlace::new(parse_plugin_config("").unwrap()).unwrap();
-            let (view, _) = expert.view(&self.observation()).unwrap();
+            let Subgoal::Place { view, .. } = expert.view(&self.observation()).unwrap() else {
+                panic!("a placement subgoal")
+            };
             plan_grasp(&view, &expert.hand, REST_YAW)
         }
     }
