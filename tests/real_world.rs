@@ -199,10 +199,12 @@ fn libero_and_the_exported_scene_agree_after_a_sync_either_way() {
 }
 
 #[test]
-#[ignore = "needs LIBERO and its export: tools/libero/setup libero_object/0 libero_spatial/0"]
-fn libero_observes_the_goal_poses_as_the_exported_scene_does() {
-    // A region inside a basket (Object) and a plate's body (Spatial).
-    for (task, inside) in [("libero_object/0", 1.0), ("libero_spatial/0", 0.0)] {
+#[ignore = "needs LIBERO and its export: tools/libero/setup libero_object/0 libero_spatial/0 libero_goal/0 libero_10/0"]
+fn libero_observes_the_goal_as_the_exported_scene_does() {
+    // A region inside a basket (Object), a plate's body (Spatial), a drawer to
+    // open (Goal: the handle and joint fields) and two placements (LIBERO-10).
+    for (task, inside) in [("libero_object/0", 1.0), ("libero_spatial/0", 0.0), ("libero_goal/0", 0.0), ("libero_10/0", 1.0)]
+    {
         let mut libero = Loaded::new("libero_env", &format!("libero = \"{task}\"\ngoal = true"));
         let mut model = Loaded::new("mujoco", &format!("libero = \"{task}\"\n[observation]\ngoal = true"));
         libero.reset(0, 2);
@@ -214,8 +216,25 @@ fn libero_observes_the_goal_poses_as_the_exported_scene_does() {
         let actions = random_actions(5, 10);
         assert_eq!(libero.step(&actions), model.step(&actions));
         let (seen, modelled) = (libero.observe(), model.observe());
-        for name in ["goal/object_pos", "goal/object_quat", "goal/target_pos", "goal/target_quat", "goal/target_inside"]
-        {
+        let names = [
+            "goal/object_pos",
+            "goal/object_quat",
+            "goal/target_pos",
+            "goal/target_quat",
+            "goal/target_inside",
+            "goal/subgoal",
+            "goal/subgoals_left",
+            "goal/handle_pos",
+            "goal/handle_quat",
+            "goal/handle_box",
+            "goal/joint_anchor",
+            "goal/joint_axis",
+            "goal/joint_hinge",
+            "goal/joint_pos",
+            "goal/joint_goal",
+            "goal/joint_sense",
+        ];
+        for name in names {
             let (a, b) =
                 (seen.vector(name).unwrap_or_else(|| panic!("{task}: no {name}")), modelled.vector(name).unwrap());
             let gap = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);

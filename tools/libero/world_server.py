@@ -26,7 +26,7 @@ PROTOCOL_OUT = os.fdopen(os.dup(1), "wb")
 os.dup2(2, 1)
 
 import libero_env  # noqa: E402
-from export import predicate_spec  # noqa: E402
+from export import goal_spec, preconditions_spec  # noqa: E402
 from openpi_client import msgpack_numpy  # noqa: E402
 
 SAMPLED_OBSERVABLE = "robot0_joint_pos"
@@ -69,13 +69,193 @@ def axis_angle(wxyz):
     return np.asarray(wxyz[1:]) * (2.0 * np.arccos(w) / den)
 
 
+# The one-hot order of goal/subgoal (plugins/mujoco/src/goal.rs).
+KINDS = ["on", "in", "open", "close", "turn_on", "turn_off"]
+# goal.rs's ranks: what opens or switches, then placements, then what closes.
+RANKS = {"open": 0, "turn_on": 0, "turn_off": 0, "on": 1, "in": 1, "close": 2}
+# articulation.rs: a moving part within this of its hinge is a knob.
+KNOB_REACH = 0.1
+
+
+class Subgoals:
+    """The mujoco world's `observation.goal` (plugins/mujoco/src/goal.rs), from
+    LIBERO's env: the current subgoal, how many are left, its placement's
+    poses and its joint's handle and state. Whether a goal predicate holds is
+    LIBERO's own verdict; a precondition's is its joint threshold."""
+
+    def __init__(self, env):
+        import mujoco
+
+        self.inner = env.env
+        try:
+            goal = goal_spec(env)
+            preconditions = preconditions_spec(env, goal)
+        except SystemExit as error:
+            raise ValueError(f"goal: {error}") from None
+        model = self.inner.sim.model._model
+        self.goal_states = self.inner.parsed_problem["goal_state"]
+        entries = []
+        for index, spec in enumerate(preconditions):
+            moved = [model.jnt_bodyid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j)] for j in spec["joints"]]
+            serves = [i for i, g in enumerate(goal) if self._target_body(model, g) is not None
+                      and any(self._below(model, self._target_body(model, g), m) for m in moved)]
+            # A precondition comes first: it opens what a placement goes into.
+            entries.append((0, len(entries), spec, ("pre", index, serves or list(range(len(goal))))))
+        for index, spec in enumerate(goal):
+            if spec["predicate"] != "up":
+                entries.append((RANKS[spec["predicate"]], len(entries), spec, ("goal", index, None)))
+        if not entries:
+            raise ValueError("goal: the goal has no predicate to observe (only `up`)")
+        self.subgoals = [(spec, source) for _, _, spec, source in sorted(entries, key=lambda e: (e[0], e[1]))]
+        self.handles = {}
+
+    @staticmethod
+    def _below(model, body, top):
+        while True:
+            if body == top:
+                return True
+            if body == 0:
+                return False
+            body = model.body_parentid[body]
+
+    @staticmethod
+    def _target_body(model, spec):
+        import mujoco
+
+        target = spec.get("region", spec.get("target"))
+        if target is None:
+            return None
+        if "size" in spec:
+            return model.site_bodyid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, target)]
+        return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, target)
+
+    @staticmethod
+    def _passed(spec, q):
+        if "threshold" in spec:
+            return q >= spec["threshold"] if spec["predicate"] == "turn_on" else q < spec["threshold"]
+        return q > spec["above"] if "above" in spec else q < spec["below"]
+
+    def _holds(self, model, data, spec, source):
+        import mujoco
+
+        kind, index, _ = source
+        if kind == "goal":
+            return bool(self.inner._eval_predicate(self.goal_states[index]))
+        qs = [data.qpos[model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j)]] for j in spec["joints"]]
+        return any(self._passed(spec, q) for q in qs)
+
+    def current(self, model, data):
+        holds = [self._holds(model, data, spec, source) for spec, source in self.subgoals]
+        goal_holds = {s[1]: h for (_, s), h in zip(self.subgoals, holds) if s[0] == "goal"}
+        pending = []
+        for n, ((spec, (kind, index, serves)), held) in enumerate(zip(self.subgoals, holds)):
+            if held:
+                continue
+            if kind == "pre" and all(goal_holds.get(i, False) for i in serves):
+                continue
+            pending.append(n)
+        return (pending[0] if pending else len(self.subgoals) - 1), len(pending)
+
+    def vectors(self, model, data):
+        import mujoco
+
+        current, left = self.current(model, data)
+        spec, _ = self.subgoals[current]
+        vectors = {name: np.zeros(size) for name, size in PLACEMENT_VECTORS + ARTICULATION_VECTORS}
+        if spec["predicate"] in ("on", "in"):
+            body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, spec["object"])
+            vectors["goal/object_pos"], vectors["goal/object_quat"] = data.xpos[body].copy(), xyzw(data.xquat[body])
+            target = spec.get("region", spec.get("target"))
+            if "size" in spec:
+                vectors["goal/target_pos"], quat = site_pose(model, data, target)
+                vectors["goal/target_quat"] = xyzw(quat)
+            else:
+                body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, target)
+                vectors["goal/target_pos"], vectors["goal/target_quat"] = data.xpos[body].copy(), xyzw(data.xquat[body])
+            vectors["goal/target_inside"] = np.array([1.0 if spec["predicate"] == "in" else 0.0])
+        else:
+            vectors.update(self._joint_vectors(model, data, spec))
+        vectors["goal/subgoal"] = np.array([1.0 if k == spec["predicate"] else 0.0 for k in KINDS])
+        vectors["goal/subgoals_left"] = np.array([float(left)])
+        # The world model's boxes, clearance and support are that world's only.
+        for name in ("goal/object_box", "goal/target_box", "goal/object_clearance", "goal/object_support"):
+            del vectors[name]
+        return vectors
+
+    def _joint_vectors(self, model, data, spec):
+        import mujoco
+
+        joints = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in spec["joints"]]
+        rising = spec["predicate"] == "turn_on" or "above" in spec
+        goal = spec.get("threshold", spec.get("above", spec.get("below")))
+        joint = joints[0]
+        if spec["predicate"] in ("close", "turn_off"):
+            joint = next((j for j in joints if not self._passed(spec, data.qpos[model.jnt_qposadr[j]])), joints[0])
+        if joint not in self.handles:
+            opening = (not rising) if spec["predicate"] in ("close", "turn_off") else rising
+            self.handles[joint] = handle_geom(model, joint, opening)
+        geom = self.handles[joint]
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, data.geom_xmat[geom])
+        return {
+            "goal/handle_pos": geom_center(model, data, geom),
+            "goal/handle_quat": xyzw(quat),
+            "goal/handle_box": np.concatenate([np.zeros(3), model.geom_aabb[geom][3:6]]),
+            "goal/joint_anchor": data.xanchor[joint].copy(),
+            "goal/joint_axis": data.xaxis[joint].copy(),
+            "goal/joint_hinge": np.array([1.0 if model.jnt_type[joint] == mujoco.mjtJoint.mjJNT_HINGE else 0.0]),
+            "goal/joint_pos": np.array([data.qpos[model.jnt_qposadr[joint]]]),
+            "goal/joint_goal": np.array([goal]),
+            "goal/joint_sense": np.array([1.0 if rising else -1.0]),
+        }
+
+
+PLACEMENT_VECTORS = [("goal/object_pos", 3), ("goal/object_quat", 4), ("goal/object_box", 6), ("goal/target_pos", 3),
+                     ("goal/target_quat", 4), ("goal/target_box", 6), ("goal/target_inside", 1),
+                     ("goal/object_clearance", 16), ("goal/object_support", 1)]
+ARTICULATION_VECTORS = [("goal/handle_pos", 3), ("goal/handle_quat", 4), ("goal/handle_box", 6),
+                        ("goal/joint_anchor", 3), ("goal/joint_axis", 3), ("goal/joint_hinge", 1),
+                        ("goal/joint_pos", 1), ("goal/joint_goal", 1), ("goal/joint_sense", 1)]
+
+
+def geom_center(model, data, geom):
+    """The centre of a geom's bounding box, in the world."""
+    return data.geom_xpos[geom] + data.geom_xmat[geom].reshape(3, 3) @ model.geom_aabb[geom][:3]
+
+
+def handle_geom(model, joint, opening):
+    """articulation.rs's `handle`: from the model at qpos0 (as the world model compiles it)."""
+    import mujoco
+
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    part = model.jnt_bodyid[joint]
+    geoms = [g for g in range(model.ngeom) if (model.geom_contype[g] or model.geom_conaffinity[g])
+             and Subgoals._below(model, model.geom_bodyid[g], part)]
+    axis, anchor = data.xaxis[joint], data.xanchor[joint]
+
+    def from_axis(g):
+        d = geom_center(model, data, g) - anchor
+        return np.linalg.norm(d - np.dot(d, axis) * axis)
+
+    if model.jnt_type[joint] != mujoco.mjtJoint.mjJNT_HINGE:
+        score = lambda g: np.dot(geom_center(model, data, g), axis) * (1.0 if opening else -1.0)  # noqa: E731
+    elif all(from_axis(g) < KNOB_REACH for g in geoms):
+        score = lambda g: geom_center(model, data, g)[2] + np.abs(data.geom_xmat[g].reshape(3, 3)[2]) @ model.geom_aabb[g][3:6]  # noqa: E731
+    else:
+        score = from_axis
+    if not geoms:
+        raise ValueError(f"goal: joint {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, joint)} moves no collision geom")
+    return max(reversed(geoms), key=score)  # of equals the last, as Rust's max_by
+
+
 class World:
     def __init__(self, config):
         self.patterns = config["libero"] if isinstance(config["libero"], list) else [config["libero"]]
         self.objects = list(config.get("objects", []))
         self.goal = bool(config.get("goal", False))
-        # The task's placement as the exported bundle's goal names it (see `goal`).
-        self.placement = None
+        # The task's subgoals as the exported bundle's goal names them (see `goal`).
+        self.subgoals = None
         self.image_size = int(config.get("image_size", 0))
         self.seed = int(config.get("seed", 0))
         self.tasks = libero_env.select(self.patterns)
@@ -119,21 +299,8 @@ class World:
             self.env, _, self.init_states = libero_env.make(suite_name, index, cameras=bool(self.image_size),
                                                             size=self.image_size or 128, seed=self.seed)
             self.env_task = task
-            self.placement = self._placement() if self.goal else None
+            self.subgoals = Subgoals(self.env) if self.goal else None
         self._hook()
-
-    def _placement(self):
-        """The first `on` or `in` of the goal, as the mujoco world's `observation.goal` takes it."""
-        for predicate, *args in self._inner.parsed_problem["goal_state"]:
-            if predicate.lower() in ("on", "in"):
-                try:
-                    spec = predicate_spec(self.env, predicate.lower(), args)
-                except SystemExit as error:
-                    raise ValueError(f"goal: {error}") from None
-                target = spec.get("region", spec.get("target"))
-                # A target with a size is a region (a site); without, an object's body.
-                return spec["object"], target, "size" in spec, spec["predicate"] == "in"
-        raise ValueError("goal = true needs a goal that puts an object on or in something (an `on` or `in` predicate)")
 
     def _hook(self):
         """Reinstalled after every reset, which builds a new sim and new observables."""
@@ -210,8 +377,8 @@ class World:
                 raise ValueError(f"objects: no body '{name}' in this task")
             vectors[f"object_pos/{name}"] = data.xpos[body].copy()
             vectors[f"object_quat/{name}"] = xyzw(data.xquat[body])
-        if self.placement:
-            vectors.update(self._goal_vectors(model, data))
+        if self.subgoals:
+            vectors.update(self.subgoals.vectors(model, data))
         vectors.update(self._sampled_vectors())
         rendered = {}
         for name in images:
@@ -222,23 +389,6 @@ class World:
                 raise ValueError("images after import_state or restore_state come with the next step")
             rendered[name] = np.ascontiguousarray(self.obs[name], np.uint8)
         return {"vectors": vectors, "images": rendered}
-
-    def _goal_vectors(self, model, data):
-        """The mujoco world's goal/* poses (xyzw) and goal/target_inside; the
-        boxes, clearance and support are that world's only."""
-        import mujoco
-
-        obj, target, is_site, inside = self.placement
-        body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, obj)
-        vectors = {"goal/object_pos": data.xpos[body].copy(), "goal/object_quat": xyzw(data.xquat[body])}
-        if is_site:
-            position, quat = site_pose(model, data, target)
-            vectors["goal/target_pos"], vectors["goal/target_quat"] = position, xyzw(quat)
-        else:
-            body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, target)
-            vectors["goal/target_pos"], vectors["goal/target_quat"] = data.xpos[body].copy(), xyzw(data.xquat[body])
-        vectors["goal/target_inside"] = np.array([1.0 if inside else 0.0])
-        return vectors
 
     def _sampled_vectors(self):
         """The float vectors of the observation robosuite's clock last took."""
