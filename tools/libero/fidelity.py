@@ -12,6 +12,9 @@ Action sequences (each starts with LIBERO's 10 wait steps):
     random     smooth random actions (seeded), the gripper toggling now and then
     scripted   a closed-loop pick-and-place on the goal's first object, computed
                in LIBERO's env from its privileged state and replayed open loop
+    expert     the goal-reading expert's executed actions in the Rust world
+               (configs/libero-expert.toml: drawers, knobs, two-part goals),
+               replayed in both (--sequences expert; as long as its episode)
 Exit status 1 if any task misses the targets: identical flags, and eef within
 EEF_TARGET_M of LIBERO's (0.01 mm for random actions, which touch nothing and
 agree to 1e-4 mm; 3 mm for the scripted pick, which pushes through contact,
@@ -22,6 +25,8 @@ EPYC, docs/libero.md).
 
 import argparse
 import json
+import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -32,7 +37,9 @@ import numpy as np
 import libero_env
 import rust_world
 
-EEF_TARGET_M = {"random": 1e-5, "scripted": 3e-3}
+# The expert's episodes run through contact for up to 520 steps, where the two
+# simulators drift apart (docs/libero.md): for it, the flags are the target.
+EEF_TARGET_M = {"random": 1e-5, "scripted": 3e-3, "expert": float("inf")}
 
 
 def random_actions(steps, seed):
@@ -94,12 +101,29 @@ class ScriptedPick:
         return action
 
 
-def oracle(suite, index, init_state, steps, sequence, seed):
-    """Runs a sequence in LIBERO's env; returns the actions, eef positions, qpos and flags."""
+def expert_actions(host, task, init_state, workdir):
+    """The goal-reading expert's executed actions in the Rust world, after LIBERO's wait steps."""
+    out = workdir / "expert"
+    subprocess.run([
+        str(host), "--config", str(rust_world.ROOT / "configs/libero-expert.toml"), "--out", str(out), "--quiet",
+        "--set", f'world.config.libero="{task}"', "--set", f"experiment.init_states=[{init_state}]",
+        "--set", "experiment.save_actions=true",
+    ], check=True, stdout=subprocess.DEVNULL)
+    record = json.loads((out / "episodes.jsonl").read_text().splitlines()[0])
+    actions = np.load(out / record["actions_file"])
+    shutil.rmtree(out)
+    wait = np.tile(np.asarray(libero_env.WAIT_ACTION, np.float64), (libero_env.WAIT_STEPS, 1))
+    return np.concatenate([wait, actions])
+
+
+def oracle(suite, index, init_state, steps, sequence, seed, planned=None):
+    """Runs a sequence in LIBERO's env (`planned` actions, if given); returns the
+    actions, eef positions, qpos and flags."""
     env, _, init_states = libero_env.make(suite, index, cameras=False, seed=seed)
     env.set_init_state(init_states[init_state])
     data = env.env.sim.data
-    planned = random_actions(steps, seed) if sequence == "random" else None
+    if sequence == "random":
+        planned = random_actions(steps, seed)
     policy = ScriptedPick(env) if sequence == "scripted" else None
     actions, eef, qpos, success = [], [data.get_site_xpos("gripper0_grip_site").copy()], [data.qpos.copy()], [False]
     seconds = 0.0
@@ -143,19 +167,25 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--host", type=Path, default=rust_world.HOST)
     parser.add_argument("--json", type=Path, help="also write the rows here")
+    parser.add_argument("--sequences", default="random,scripted", help="comma-separated: random, scripted, expert")
     args = parser.parse_args()
     rows = []
     header = f"{'task':<18} {'actions':<9} {'eef max (mm)':>12} {'qpos max':>10} {'flags agree':>12} {'successes L/R':>14} {'step ms L/R':>14}"
     print(header)
     with tempfile.TemporaryDirectory() as tmp:
         for suite, index in libero_env.select(args.tasks):
-            for sequence in ("random", "scripted"):
-                actions, eef, qpos, success, oracle_s = oracle(suite, index, args.init_state, args.steps, sequence, args.seed)
+            for sequence in args.sequences.split(","):
+                planned = None
+                if sequence == "expert":
+                    planned = expert_actions(args.host, f"{suite}/{index}", args.init_state, Path(tmp))
+                steps = args.steps if planned is None else len(planned)
+                actions, eef, qpos, success, oracle_s = oracle(
+                    suite, index, args.init_state, steps, sequence, args.seed, planned)
                 r_eef, r_qpos, r_success, rust_s = rust(suite, index, args.init_state, actions, args.host, Path(tmp))
                 row = {
                     "task": f"{suite}/{index}",
                     "actions": sequence,
-                    "steps": args.steps,
+                    "steps": steps,
                     "eef_max_mm": 1e3 * float(np.max(np.abs(eef - r_eef))),
                     "qpos_max": float(np.max(np.abs(qpos - r_qpos))),
                     "flags_agree": int(np.sum(success == r_success)),

@@ -325,3 +325,74 @@ pub fn push_object(hand: &HandView, view: &View, aim: Vec3) -> Command {
     let Command { goal, rotation, .. } = reach_down(hand, start, top + 0.06, rotation);
     Command { goal, rotation, grip: 1.0 }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A box-shaped handle at `pos`, axis-aligned, with half-extents `half`.
+    fn handle(pos: Vec3, half: Vec3) -> Solid {
+        Solid { pos, frame: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], center: [0.0; 3], half }
+    }
+
+    /// A drawer opening towards +y: its slide's q falls as it opens.
+    fn drawer(q: f64) -> JointView {
+        JointView {
+            handle: handle([0.0, 0.1, 1.0], [0.04, 0.008, 0.008]),
+            anchor: [0.0, 0.0, 1.0],
+            axis: [0.0, -1.0, 0.0],
+            hinge: false,
+            q,
+            goal: -0.14,
+            sense: -1.0,
+            opens: true,
+        }
+    }
+
+    #[test]
+    fn a_drawer_is_taken_level_and_pulled_along_its_slide() {
+        let joint = drawer(-0.05);
+        let out = horizontal(motion(&joint));
+        assert!((out[1] - 1.0).abs() < 1e-12, "opening is +y: {out:?}");
+        // Closed on the handle, level and pointing at the drawer: pull towards +y.
+        let frame = pointing_frame(
+            &HandView { eef: [0.0; 3], frame: hand_frame(0.0), opening: 0.08 },
+            [0.0, -1.0, 0.0],
+            [0.0, 0.0, 1.0],
+        );
+        let holding = HandView { eef: joint.handle.world_center(), frame, opening: 0.015 };
+        let c = work_joint(&holding, &joint, 0.008);
+        assert!(c.grip > 0.0 && c.goal[1] - holding.eef[1] > 0.04 && c.goal[0].abs() < 1e-9, "pull: {:?}", c.goal);
+        // Far away and pointing down: open, and over the top to in front of the handle.
+        let away = HandView { eef: [-0.3, 0.3, 1.05], frame: hand_frame(0.0), opening: 0.08 };
+        let c = work_joint(&away, &drawer(0.0), 0.008);
+        assert!(c.grip < 0.0 && c.goal[2] > 1.1, "over the top, open: {:?}", c.goal);
+    }
+
+    #[test]
+    fn a_knob_is_pushed_round_its_axis_at_the_far_end_of_its_ridge() {
+        // A ridge along x, off the axis towards +x: its far end is at x = 0.045.
+        let knob = JointView {
+            handle: handle([0.01, 0.0, 0.93], [0.035, 0.012, 0.025]),
+            anchor: [0.0, 0.0, 0.905],
+            axis: [0.0, 0.0, 1.0],
+            hinge: true,
+            q: 0.0,
+            goal: 0.5,
+            sense: 1.0,
+            opens: true,
+        };
+        let long = super::knob(&knob).expect("a small part on a vertical hinge is a knob");
+        assert!(long[0].abs() > 0.99, "{long:?}");
+        // Beside the ridge's end on the side it turns from: push towards +y (q rises about +z).
+        let (bottom, top) = knob.handle.z_range();
+        let at = [0.045 - 0.008, -0.015, bottom + 0.6 * (top - bottom)];
+        let c = work_joint(&HandView { eef: at, frame: hand_frame(0.0), opening: 0.0 }, &knob, 0.008);
+        assert!(c.grip > 0.0 && c.goal[1] > at[1] + 0.02 && (c.goal[0] - at[0]).abs() < 0.01, "{:?}", c.goal);
+        // Turned off, the same place pushes the other way.
+        let off = JointView { sense: -1.0, goal: 0.0, q: 0.6, opens: false, ..knob };
+        let at = [0.045 - 0.008, 0.015, at[2]];
+        let c = work_joint(&HandView { eef: at, frame: hand_frame(0.0), opening: 0.0 }, &off, 0.008);
+        assert!(c.goal[1] < at[1] - 0.02, "{:?}", c.goal);
+    }
+}
