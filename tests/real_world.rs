@@ -203,7 +203,8 @@ fn libero_and_the_exported_scene_agree_after_a_sync_either_way() {
 fn libero_observes_the_goal_as_the_exported_scene_does() {
     // A region inside a basket (Object), a plate's body (Spatial), a drawer to
     // open (Goal: the handle and joint fields) and two placements (LIBERO-10).
-    for (task, inside) in [("libero_object/0", 1.0), ("libero_spatial/0", 0.0), ("libero_goal/0", 0.0), ("libero_10/0", 1.0)]
+    for (task, inside) in
+        [("libero_object/0", 1.0), ("libero_spatial/0", 0.0), ("libero_goal/0", 0.0), ("libero_10/0", 1.0)]
     {
         let mut libero = Loaded::new("libero_env", &format!("libero = \"{task}\"\ngoal = true"));
         let mut model = Loaded::new("mujoco", &format!("libero = \"{task}\"\n[observation]\ngoal = true"));

@@ -446,12 +446,16 @@ impl MujocoWorld {
         if word(0) != Some(STATE_MAGIC) {
             return Err("not a state saved by the mujoco world model".into());
         }
-        let (task, physics_len) = (word(1).unwrap_or(0) as usize, word(2).unwrap_or(0) as usize);
+        let (Some(task), Some(physics_len)) = (word(1), word(2)) else {
+            return Err(format!("a saved state of {} bytes is shorter than its 12-byte header", bytes.len()));
+        };
+        let (task, physics_len) = (task as usize, physics_len as usize);
         self.switch_to(task)?;
         let a = &mut self.active;
         let expected = a.scene.model.state_size(STATE_SPEC) + a.controller.state_len() + a.sample_len();
-        let values: Vec<f64> = bytes[12..].chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap())).collect();
-        if physics_len != a.scene.model.state_size(STATE_SPEC) || values.len() != expected {
+        let body = &bytes[12..];
+        let values: Vec<f64> = body.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap())).collect();
+        if physics_len != a.scene.model.state_size(STATE_SPEC) || values.len() != expected || body.len() % 8 != 0 {
             return Err(format!(
                 "a saved state of {} values does not fit this scene ({expected} expected)",
                 values.len()

@@ -164,6 +164,12 @@ fn bad_states_and_actions_are_errors() {
     let mut wrong = world.save();
     wrong.truncate(wrong.len() - 8);
     assert!(world.restore(&wrong).unwrap_err().contains("does not fit"));
+    // The magic and nothing else: an error, not a slice past the end.
+    let header = world.save();
+    assert!(world.restore(&header[..6]).unwrap_err().contains("shorter than its 12-byte header"));
+    let mut ragged = world.save();
+    ragged.push(0);
+    assert!(world.restore(&ragged).unwrap_err().contains("does not fit"));
     let err = world.step(&[0.0; 5]).unwrap_err().to_string();
     assert!(err.contains("5 values") && err.contains("7-D"), "{err}");
     let err = world.step(&[f32::NAN, 0., 0., 0., 0., 0., 0.]).unwrap_err().to_string();

@@ -165,6 +165,11 @@ fn build(args: &[String]) -> Result<()> {
         bail!("unexpected argument `{extra}`\n\n{USAGE}");
     }
     let out = PathBuf::from(flags.get("--out").context("--out LIB.npy is required")?);
+    // Before the clustering, so that a folder that cannot be made costs nothing.
+    if let Some(folder) = out.parent().filter(|f| !f.as_os_str().is_empty()) {
+        std::fs::create_dir_all(folder)
+            .with_context(|| format!("--out {}: cannot create its folder", out.display()))?;
+    }
     let steps: usize = flags.number("--chunk-len", 0)?;
     if steps == 0 {
         bail!("--chunk-len H is required (the VLA's chunk length)");

@@ -89,7 +89,8 @@ fn reads_chunks_another_tool_wrote_and_inspects_them() {
     let dir = scratch("external");
     let chunks: Vec<f64> = (0..40).flat_map(|i| [(i % 4) as f64, (i / 4) as f64 * 0.1, 0.5].repeat(3)).collect();
     vlaps_npy::write(&dir.join("chunks.npy"), &[40, 3, 3], &chunks, vlaps_npy::Dtype::F64).unwrap();
-    let lib = dir.join("lib.npy");
+    // Into a folder that does not exist yet: build makes it.
+    let lib = dir.join("new/folder/lib.npy");
     let (code, _, stderr) = run(&[
         "build",
         "--actions",
@@ -110,6 +111,7 @@ fn reads_chunks_another_tool_wrote_and_inspects_them() {
         lib.to_str().unwrap(),
     ]);
     assert_eq!(code, 0, "{stderr}");
+    assert!(lib.is_file());
     let png = dir.join("lib.png");
     let (code, stdout, stderr) = run(&[
         "inspect",
