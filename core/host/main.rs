@@ -3,6 +3,7 @@
 mod boundary;
 mod plugins;
 mod prepare;
+mod probe;
 mod progress;
 mod record;
 mod records;
@@ -22,7 +23,7 @@ vlaps-host: test-time search for VLA policies with a world model (VLAPS)
 
 USAGE:
     vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet] [--allow-changed-plugins] [--shard I/N]
-    vlaps-host check --config FILE [--out DIR] [--set KEY=VALUE]...
+    vlaps-host check --config FILE [--out DIR] [--probe] [--set KEY=VALUE]...
     vlaps-host record --config FILE --out DEMOS.hdf5 [--cameras A,B] [--all] [--execution-noise SIGMA [--noise-dims A..B]]
                       [--set KEY=VALUE]...
     vlaps-host replay --config FILE --actions A.npy --out TRACE.jsonl [--task NAME] [--init-state N] [--video OUT.mp4]
@@ -36,7 +37,10 @@ COMMANDS:
     run      run every episode of the experiment (the default)
     check    validate the config, load every plugin and the library, run nothing;
              if the run's output directory holds results, say per variant and
-             mode how many episodes are finished and about how long the rest take
+             mode how many episodes are finished and about how long the rest take;
+             --probe also tests the plugins' contract: 200 random steps, each
+             replayed from its restored state and compared byte for byte, forks,
+             observations after restores, the VLA's chunks (exit 1 if broken)
     record   run the VLA alone (e.g. a scripted expert) and write its successful
              episodes as robomimic-style HDF5 demonstrations
     replay   step the world model (no VLA needed) through the actions of a .npy file
@@ -130,6 +134,7 @@ struct Args {
     cpus: Option<usize>,
     mem: Option<String>,
     submit: bool,
+    probe: bool,
 }
 
 enum Parsed {
@@ -163,6 +168,7 @@ fn parse_args(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             "--time" => args.time = Some(value("--time")?),
             "--mem" => args.mem = Some(value("--mem")?),
             "--submit" => args.submit = true,
+            "--probe" => args.probe = true,
             "--actions" => args.actions = Some(PathBuf::from(value("--actions")?)),
             "--images" => args.images = Some(PathBuf::from(value("--images")?)),
             "--video" => args.video = Some(PathBuf::from(value("--video")?)),
@@ -377,6 +383,11 @@ fn execute(args: Args) -> Result<(), Failure> {
         );
         if let Some(text) = progress::progress(&prepared, &plan, &out_dir).map_err(bad_input)? {
             print!("{text}");
+        }
+        if args.probe {
+            for variant in &prepared {
+                print!("{}", probe::probe(variant).map_err(|error| Failure { code: 1, error })?);
+            }
         }
         return Ok(());
     }

@@ -455,7 +455,10 @@ impl MujocoWorld {
         let expected = a.scene.model.state_size(STATE_SPEC) + a.controller.state_len() + a.sample_len();
         let body = &bytes[12..];
         let values: Vec<f64> = body.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap())).collect();
-        if physics_len != a.scene.model.state_size(STATE_SPEC) || values.len() != expected || body.len() % 8 != 0 {
+        if physics_len != a.scene.model.state_size(STATE_SPEC)
+            || values.len() != expected
+            || !body.len().is_multiple_of(8)
+        {
             return Err(format!(
                 "a saved state of {} values does not fit this scene ({expected} expected)",
                 values.len()

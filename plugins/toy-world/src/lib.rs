@@ -100,6 +100,10 @@ pub struct Config {
     pub panic_at_step: Option<Fault>,
     pub abort_at_step: Option<Fault>,
     pub hang_at_step: Option<Fault>,
+    /// Fault injection for tests: `restore_state` keeps the position only to
+    /// float32 precision, as a world that saves its state lossily would.
+    #[serde(default)]
+    pub lossy_restore: bool,
 }
 
 /// The observation vector that names the episode, `episode:<task>` = `[init_state]`,
@@ -308,7 +312,10 @@ impl WorldModel for ToyWorld {
 
     fn restore_state(&mut self, state: &[u8]) -> Result<()> {
         match State::from_bytes(state) {
-            Some(s) if (s.task as usize) < self.layouts.len() => {
+            Some(mut s) if (s.task as usize) < self.layouts.len() => {
+                if self.config.lossy_restore {
+                    s.position = s.position.map(|p| p as f32 as f64);
+                }
                 self.state = s;
                 Ok(())
             }
