@@ -87,7 +87,7 @@ fn plugin_errors_name_the_file_and_what_was_expected() {
     expect_error(
         &["--config", &config, "--set", &format!("vla.plugin={libm}")],
         2,
-        &["is not a vlaps plugin", "libm.so.6"],
+        &["[vla] plugin = ", "is not a vlaps plugin", "libm.so.6"],
     );
     expect_error(
         &["--config", &config, "--set", "world.plugin=puct-prior"],

@@ -242,7 +242,7 @@ pub fn sha256_of(path: &Path) -> Result<String> {
 /// Locates and loads the plugin of `[section]`, which must be of `kind`.
 pub fn load(section: &str, spec: &PluginSpec, kind: PluginKind) -> Result<LoadedPlugin> {
     let path = locate(&spec.plugin, section)?;
-    let module = load_module(&path)?;
+    let module = load_module(&path).with_context(|| format!("[{section}] plugin = \"{}\"", spec.plugin))?;
     let found = module.kind();
     if found != kind {
         bail!(

@@ -73,7 +73,8 @@ pub fn check_actions(actions: &[f32], action_dim: usize) -> Result<()> {
 /// without knowing what a world is. Every method may fail; an error or a panic
 /// ends the episode (see `experiment.on_episode_error`).
 pub trait WorldModel: Send {
-    /// Action dimension, tasks and cameras.
+    /// Action dimension, tasks and cameras. Called before any `reset`: the
+    /// host plans the episodes from it.
     fn info(&self) -> Result<WorldInfo>;
 
     /// Resets to initial state `init_state` of task `task` (indices into `info().tasks`).
@@ -137,7 +138,7 @@ pub trait Vla: Send {
     }
 
     /// One chunk per observation, row-major `[batch, chunk_len, action_dim]`.
-    /// `seed` makes a stochastic policy reproducible.
+    /// `seed` makes a stochastic policy reproducible; a batch shares one seed.
     fn predict(&mut self, observations: &[Observation], instruction: &str, seed: u64) -> Result<Vec<f32>>;
 }
 
@@ -150,7 +151,8 @@ pub trait ChunkDistance: Send + Sync {
 
 /// The tree policy: which expanded child to descend into.
 pub trait SelectionRule: Send + Sync {
-    /// The index into `children` to follow. `parent_visits` counts visits of the parent.
+    /// The index into `children` to follow. `parent_visits` counts visits of
+    /// the parent, its virtual visits (leaves pending in a batch) included.
     fn select(&self, children: &[ChildStats], parent_visits: u32) -> Result<usize>;
 }
 

@@ -37,7 +37,9 @@ pub struct PluginContext {
     /// The plugin's own table (`[world.config]`, ...) as TOML text; parse it
     /// with [`crate::parse_plugin_config`].
     pub config_toml: String,
-    /// The experiment config's directory: resolve relative paths of the table against it.
+    /// The directory of the config file that set this plugin's section (under
+    /// `extends`, the file the section comes from): resolve relative paths of
+    /// the table against it.
     pub base_dir: PathBuf,
 }
 
@@ -213,9 +215,12 @@ impl ChunkShape {
 pub struct ChildStats {
     /// The prior psi of the child's candidate chunk.
     pub prior: f64,
-    /// Times a simulation passed through the child.
+    /// Times a simulation passed through the child, counting the virtual
+    /// visits of leaves still pending in a batch (`search.virtual_loss`).
     pub visits: u32,
-    /// Sum of returns backed up through this child, measured from the parent.
+    /// Sum of the returns backed up through this child, each measured from
+    /// the parent: the child's edge reward plus the discounted rest of the
+    /// path and its leaf's rollout value. Virtual visits add 0.
     pub value_sum: f64,
 }
 
