@@ -109,11 +109,10 @@ pub fn back_away(hand: &HandView) -> Command {
     }
 }
 
-/// Go to `to` with the hand turned to `frame`: from far away over the top
-/// (at `altitude`), then level with it.
-fn reach(hand: &HandView, to: Vec3, altitude: f64, frame: &Mat3, grip: f64) -> Command {
-    let rotation = rotation_between(&hand.frame, frame);
-    let goal = if xy_distance(hand.eef, to) > 0.03 {
+/// Go to `to`: from farther than `near` away (in the table plane), up to
+/// `altitude` first and across at that height, then straight to it.
+fn over_the_top(hand: &HandView, to: Vec3, altitude: f64, near: f64, rotation: Vec3, grip: f64) -> Command {
+    let goal = if xy_distance(hand.eef, to) > near {
         if hand.eef[2] < altitude - 0.03 {
             [hand.eef[0], hand.eef[1], altitude]
         } else {
@@ -172,7 +171,7 @@ fn pull_drawer(hand: &HandView, joint: &JointView, held_margin: f64) -> Command 
         let grip = if at_grasp { 1.0 } else { -1.0 };
         return Command { goal: grasp, rotation: rotation_between(&hand.frame, &frame), grip };
     }
-    reach(hand, approach, handle[2] + 0.15, &frame, -1.0)
+    over_the_top(hand, approach, handle[2] + 0.15, 0.03, rotation_between(&hand.frame, &frame), -1.0)
 }
 
 /// Push a drawer shut: the hand level, pointing at it, fingers closed,
@@ -199,7 +198,7 @@ fn push_drawer(hand: &HandView, joint: &JointView) -> Command {
     if turned && off_line < 0.015 && ahead < APPROACH + 0.01 {
         return Command { goal: hand.eef, rotation: rotation_between(&hand.frame, &frame), grip: 1.0 };
     }
-    reach(hand, approach, handle[2] + 0.15, &frame, 1.0)
+    over_the_top(hand, approach, handle[2] + 0.15, 0.03, rotation_between(&hand.frame, &frame), 1.0)
 }
 
 /// For a knob (a hinge whose handle is small and about a vertical axis): the
@@ -242,22 +241,7 @@ fn turn_knob(hand: &HandView, joint: &JointView, long: Vec3) -> Command {
     if beside < 0.02 && (-0.005..0.035).contains(&behind) && (hand.eef[2] - z).abs() < 0.015 {
         return Command { goal: add(on_ridge, scale(push, 0.03)), rotation, grip: 1.0 };
     }
-    let Command { goal, rotation, .. } = reach_down(hand, start, top + 0.05, rotation);
-    Command { goal, rotation, grip: 1.0 }
-}
-
-/// Travel to above `to` at `altitude` with the hand pointing down, gripper open.
-fn reach_down(hand: &HandView, to: Vec3, altitude: f64, rotation: Vec3) -> Command {
-    let goal = if xy_distance(hand.eef, to) > 0.02 {
-        if hand.eef[2] < altitude - 0.03 {
-            [hand.eef[0], hand.eef[1], altitude]
-        } else {
-            [to[0], to[1], altitude]
-        }
-    } else {
-        to
-    };
-    Command { goal, rotation, grip: -1.0 }
+    over_the_top(hand, start, top + 0.05, 0.02, rotation, 1.0)
 }
 
 /// Push a door shut: the hand pointing down, fingers closed, against the
@@ -274,8 +258,7 @@ fn push_door(hand: &HandView, joint: &JointView) -> Command {
     if off_line < 0.02 && behind > -0.03 && (hand.eef[2] - contact[2]).abs() < 0.03 {
         return Command { goal: add(contact, scale(push, 0.05)), rotation, grip: 1.0 };
     }
-    let Command { goal, rotation, .. } = reach_down(hand, contact, top + 0.05, rotation);
-    Command { goal, rotation, grip: 1.0 }
+    over_the_top(hand, contact, top + 0.05, 0.02, rotation, 1.0)
 }
 
 /// Push a flat object too wide to take (a plate) towards `aim`: fingers
@@ -322,8 +305,7 @@ pub fn push_object(hand: &HandView, view: &View, aim: Vec3) -> Command {
     if low && xy_distance(hand.eef, start) > 0.02 {
         return Command { goal: [hand.eef[0], hand.eef[1], top + 0.06], rotation, grip: 1.0 };
     }
-    let Command { goal, rotation, .. } = reach_down(hand, start, top + 0.06, rotation);
-    Command { goal, rotation, grip: 1.0 }
+    over_the_top(hand, start, top + 0.06, 0.02, rotation, 1.0)
 }
 
 #[cfg(test)]
