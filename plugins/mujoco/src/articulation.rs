@@ -4,6 +4,7 @@
 
 use mujoco_rs::prelude::*;
 
+use crate::placement::world_box;
 use crate::predicates::{is_below, Joint, Kind};
 use crate::{mat_to_quat, wxyz_to_xyzw as xyzw};
 
@@ -117,11 +118,13 @@ pub const VECTORS: [(&str, usize); 9] = [
     ("goal/joint_sense", 1),
 ];
 
-/// The centre of a geom's bounding box, in the world.
+/// A geom's bounding box in the world, axis-aligned: centre and half-extents.
+fn geom_box(data: &Data, geom: usize) -> ([f64; 3], [f64; 3]) {
+    world_box(data.geom_xpos()[geom], &data.geom_xmat()[geom], &data.model().geom_aabb()[geom])
+}
+
 fn handle_center(data: &Data, geom: usize) -> [f64; 3] {
-    let (pos, mat) = (data.geom_xpos()[geom], data.geom_xmat()[geom]);
-    let c = &data.model().geom_aabb()[geom][0..3];
-    [0, 1, 2].map(|i| pos[i] + mat[3 * i] * c[0] + mat[3 * i + 1] * c[1] + mat[3 * i + 2] * c[2])
+    geom_box(data, geom).0
 }
 
 /// The collision geom of the part `joint` moves to take hold of: for a slide,
@@ -135,19 +138,16 @@ fn handle(model: &MjModel, data: &Data, joint: usize, hinge: bool, opening: bool
         .collect();
     let (axis, anchor) = (data.xaxis()[joint], data.xanchor()[joint]);
     let from_axis = |g: usize| {
-        let d: Vec<f64> = (0..3).map(|k| handle_center(data, g)[k] - anchor[k]).collect();
+        let center = handle_center(data, g);
+        let d: Vec<f64> = (0..3).map(|k| center[k] - anchor[k]).collect();
         let along: f64 = (0..3).map(|k| d[k] * axis[k]).sum();
         (0..3).map(|k| (d[k] - along * axis[k]).powi(2)).sum::<f64>().sqrt()
     };
     let score = |g: usize| -> f64 {
-        let c = handle_center(data, g);
+        let (c, half) = geom_box(data, g);
         match hinge {
             false => (0..3).map(|k| c[k] * axis[k]).sum::<f64>() * if opening { 1.0 } else { -1.0 },
-            true if geoms.iter().all(|&g| from_axis(g) < KNOB_REACH) => {
-                let frame = data.geom_xmat()[g];
-                let half = &model.geom_aabb()[g][3..6];
-                c[2] + (0..3).map(|j| frame[6 + j].abs() * half[j]).sum::<f64>()
-            }
+            true if geoms.iter().all(|&g| from_axis(g) < KNOB_REACH) => c[2] + half[2],
             true => from_axis(g),
         }
     };

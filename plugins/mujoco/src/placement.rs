@@ -173,7 +173,7 @@ impl Placement {
 }
 
 /// The world-axis-aligned box around a box given in a frame (centre, half-extents).
-fn world_box(pos: [f64; 3], frame: &[f64; 9], local: &[f64; 6]) -> ([f64; 3], [f64; 3]) {
+pub(crate) fn world_box(pos: [f64; 3], frame: &[f64; 9], local: &[f64; 6]) -> ([f64; 3], [f64; 3]) {
     let center = [0, 1, 2].map(|i| pos[i] + (0..3).map(|j| frame[3 * i + j] * local[j]).sum::<f64>());
     let half = [0, 1, 2].map(|i| (0..3).map(|j| frame[3 * i + j].abs() * local[3 + j]).sum::<f64>());
     (center, half)
