@@ -90,6 +90,7 @@ pub fn progress(prepared: &[Prepared], planned: &[Planned], out_dir: &Path) -> R
     let done: usize = cells.values().map(|c| c.finished).sum();
     let workers = crate::prepare::workers(prepared).max(1);
     let mut text = format!("{}: {done} of {total} planned episodes finished", path.display());
+    text += &same_experiment(planned, out_dir, &records);
     if done < total {
         text += &match crate::run::running_host(out_dir) {
             Some(holder) => format!("; a host is running on it now ({holder}), with {} to go", total - done),
@@ -112,6 +113,32 @@ pub fn progress(prepared: &[Prepared], planned: &[Planned], out_dir: &Path) -> R
         }
     }
     Ok(Some(format!("{text}.\n{}", render(&rows))))
+}
+
+/// Whether the directory holds this experiment as a resume would judge it: its
+/// run.json's experiment fingerprint, and each record's against the plan's.
+fn same_experiment(planned: &[Planned], out_dir: &Path, records: &[EpisodeRecord]) -> String {
+    let run_json = out_dir.join("run.json");
+    let recorded = std::fs::read_to_string(&run_json)
+        .ok()
+        .and_then(|text| serde_json::from_str::<serde_json::Value>(&text).ok())
+        .and_then(|info| info["experiment_fingerprint"].as_str().map(String::from));
+    let planned_fingerprints: HashMap<&str, &str> =
+        planned.iter().map(|p| (p.key.as_str(), p.fingerprint.as_str())).collect();
+    let differing = records
+        .iter()
+        .filter(|r| planned_fingerprints.get(r.key.as_str()).is_some_and(|f| *f != r.fingerprint))
+        .count();
+    let experiment = crate::run::experiment_fingerprint(planned);
+    let mut text = match recorded {
+        Some(f) if f == experiment => format!(" (experiment fingerprint {f}, as in run.json)"),
+        Some(f) => format!(" (experiment fingerprint {experiment}, run.json has {f}: a resume refuses the directory)"),
+        None => format!(" (experiment fingerprint {experiment}; no readable run.json)"),
+    };
+    if differing > 0 {
+        text += &format!(" ({differing} records have another fingerprint than the plan's)");
+    }
+    text
 }
 
 /// Hours, or minutes below one.

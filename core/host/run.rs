@@ -102,6 +102,12 @@ pub fn plan(prepared: &[Prepared]) -> Vec<Planned> {
     planned
 }
 
+/// The whole experiment's fingerprint, shard or not: merge checks that shards
+/// share it, and a resume that the directory's run.json holds it.
+pub fn experiment_fingerprint(planned: &[Planned]) -> String {
+    fingerprint(&planned.iter().map(|p| p.fingerprint.as_str()).collect::<Vec<_>>().join(","))
+}
+
 /// Metadata written once per output directory: what the results depend on.
 #[derive(Serialize)]
 struct RunInfo<'a> {
@@ -224,9 +230,7 @@ impl Shared {
 pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary, RunStop> {
     let failed = RunStop::Failed;
     let planned = plan(&prepared);
-    // Of the whole experiment, shard or not: merge checks that shards share it.
-    let experiment_fingerprint =
-        fingerprint(&planned.iter().map(|p| p.fingerprint.as_str()).collect::<Vec<_>>().join(","));
+    let experiment_fingerprint = experiment_fingerprint(&planned);
     let (planned, shard) = match options.shard {
         Some(shard) => {
             let mine = shard.select(&planned);
