@@ -1,6 +1,7 @@
 //! `vlaps-host`: runs VLAPS experiments described by a TOML config.
 
 mod boundary;
+mod identity;
 mod plugins;
 mod prepare;
 mod probe;
@@ -341,7 +342,7 @@ fn execute(args: Args) -> Result<(), Failure> {
         .map(prepare::prepare)
         .collect::<Result<Vec<_>>>()
         .map_err(|e| bad_input(e.context(config_path.display().to_string())))?;
-    let plan = run::plan(&prepared);
+    let plan = identity::plan(&prepared);
     let planned = plan.len();
     let first = &prepared[0].config;
     let out_dir =

@@ -8,9 +8,10 @@ use std::path::Path;
 use anyhow::Result;
 use vlaps_config::RunOrder;
 
+use crate::identity::Planned;
 use crate::prepare::Prepared;
 use crate::records::{render, seconds, EpisodeRecord};
-use crate::run::{parse_finished, Planned};
+use crate::run::parse_finished;
 
 #[derive(Default)]
 struct Cell {
@@ -129,7 +130,7 @@ fn same_experiment(planned: &[Planned], out_dir: &Path, records: &[EpisodeRecord
         .iter()
         .filter(|r| planned_fingerprints.get(r.key.as_str()).is_some_and(|f| *f != r.fingerprint))
         .count();
-    let experiment = crate::run::experiment_fingerprint(planned);
+    let experiment = crate::identity::experiment_fingerprint(planned);
     let mut text = match recorded {
         Some(f) if f == experiment => format!(" (experiment fingerprint {f}, as in run.json)"),
         Some(f) => format!(" (experiment fingerprint {experiment}, run.json has {f}: a resume refuses the directory)"),

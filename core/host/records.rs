@@ -313,17 +313,6 @@ pub fn render(rows: &[Vec<String>]) -> String {
     out
 }
 
-/// A stable 64-bit FNV-1a hash as hex, for fingerprints that must not change
-/// between builds (std's hasher may).
-pub fn fingerprint(text: &str) -> String {
-    let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
-    for byte in text.bytes() {
-        hash ^= byte as u64;
-        hash = hash.wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    format!("{hash:016x}")
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -409,11 +398,5 @@ mod tests {
         assert_eq!(summary.variants.len(), 2);
         assert_eq!(summary.variants["a=1"].modes["vlaps"].successes, 1);
         assert_eq!(summary.modes["vlaps"].episodes, 2);
-    }
-
-    #[test]
-    fn fingerprint_is_stable() {
-        assert_eq!(fingerprint(""), "cbf29ce484222325");
-        assert_eq!(fingerprint("a"), "af63dc4c8601ec8c");
     }
 }

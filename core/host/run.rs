@@ -22,12 +22,13 @@ use serde::Serialize;
 use serde_json::json;
 use vlaps_config::{OnEpisodeError, RunOrder};
 use vlaps_search::rng::Rng;
-use vlaps_search::{run_episode, EpisodeOutcome, EpisodeParts, Mode, ModelWorld, SearchError, SearchSettings};
+use vlaps_search::{run_episode, EpisodeOutcome, EpisodeParts, Mode, ModelWorld, SearchError};
 
 use crate::boundary::CallWatch;
+use crate::identity::{experiment_fingerprint, plan, Planned};
 use crate::plugins::PluginRecord;
 use crate::prepare::{Instances, Prepared};
-use crate::records::{fingerprint, summarize, table, EpisodeRecord, Summary};
+use crate::records::{summarize, table, EpisodeRecord, Summary};
 use crate::shard::{Shard, ShardInfo};
 use crate::video;
 
@@ -36,78 +37,6 @@ pub static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
 /// How often the watchdog looks at the workers' open calls.
 const WATCH_PERIOD: Duration = Duration::from_millis(50);
-/// One episode to run: which variant, mode, task, initial state and seed.
-#[derive(Debug, Clone)]
-pub struct Planned {
-    pub variant: usize,
-    pub mode: Mode,
-    pub task_index: u32,
-    pub task: String,
-    pub init_state: u32,
-    pub seed: u64,
-    /// The position of its initial state and seed in its task's rounds
-    /// (`experiment.order = "rounds"`).
-    pub round: usize,
-    pub key: String,
-    pub fingerprint: String,
-}
-
-/// The episodes of all variants, in a fixed order.
-pub fn plan(prepared: &[Prepared]) -> Vec<Planned> {
-    let mut planned = Vec::new();
-    for (v, p) in prepared.iter().enumerate() {
-        let c = &p.config;
-        for &mode in &c.modes {
-            // Only what the outcome depends on: a VLA-only episode ignores the search
-            // settings, so sweep variants that differ only there share it.
-            let mut shared = json!({
-                "world": &c.world, "vla": &c.vla, "episode": &c.episode, "chunk_steps": c.search.chunk_steps,
-                "versions": [&p.world.record.version, &p.vla.record.version],
-            });
-            if let (Some(spec), Some(real)) = (&c.real_world, &p.real_world) {
-                shared["real_world"] = json!({"spec": spec, "version": &real.record.version});
-            }
-            let depends_on = match mode {
-                Mode::VlaOnly => shared,
-                Mode::Vlaps => json!({
-                    // The thread count changes how fast, never what, the search finds.
-                    "shared": shared, "search": SearchSettings { threads: 1, ..c.search.clone() }, "library": &c.library,
-                    "distance": &c.distance, "selection": &c.selection,
-                    "versions": p.plugin_records().iter().map(|r| r.version.clone()).collect::<Vec<_>>(),
-                }),
-            };
-            for (task_index, task) in &p.tasks {
-                for (i, init_state) in p.init_states(task).into_iter().enumerate() {
-                    for (j, &seed) in c.seeds.iter().enumerate() {
-                        let identity = json!({
-                            "mode": mode.name(), "task": task.name.as_str(), "task_digest": task.digest.as_str(),
-                            "init": init_state, "seed": seed,
-                        });
-                        planned.push(Planned {
-                            variant: v,
-                            mode,
-                            task_index: *task_index,
-                            task: task.name.to_string(),
-                            init_state,
-                            seed,
-                            round: i * c.seeds.len() + j,
-                            key: format!("{}|{}|{}|{init_state}|{seed}", p.name, mode.name(), task.name),
-                            fingerprint: fingerprint(&json!({"identity": identity, "config": depends_on}).to_string()),
-                        });
-                    }
-                }
-            }
-        }
-    }
-    planned
-}
-
-/// The whole experiment's fingerprint, shard or not: merge checks that shards
-/// share it, and a resume that the directory's run.json holds it.
-pub fn experiment_fingerprint(planned: &[Planned]) -> String {
-    fingerprint(&planned.iter().map(|p| p.fingerprint.as_str()).collect::<Vec<_>>().join(","))
-}
-
 /// Metadata written once per output directory: what the results depend on.
 #[derive(Serialize)]
 struct RunInfo<'a> {
@@ -119,6 +48,8 @@ struct RunInfo<'a> {
     started_unix_s: u64,
     /// Hash of every planned episode's fingerprint; a resume must match it.
     experiment_fingerprint: String,
+    /// The layout of the episodes' identities that the fingerprints hash.
+    identity_version: u32,
     variants: Vec<serde_json::Value>,
     /// A shard's place in the experiment (`--shard`); `merge` reads it.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -771,6 +702,7 @@ fn write_run_info(
         command_line: std::env::args().collect(),
         started_unix_s: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()),
         experiment_fingerprint: experiment_fingerprint.to_string(),
+        identity_version: crate::identity::IDENTITY_VERSION,
         variants,
         shard,
     };

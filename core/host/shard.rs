@@ -9,8 +9,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
+use crate::identity::Planned;
 use crate::records::{summarize, table, EpisodeRecord};
-use crate::run::{read_finished, Planned};
+use crate::run::read_finished;
 
 /// Shard `index` (from 0) of `count`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

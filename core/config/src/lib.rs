@@ -12,7 +12,6 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use serde::Serialize;
 use vlaps_search::{EpisodeSettings, Mode, SearchSettings};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -43,7 +42,7 @@ impl fmt::Display for ConfigError {
 impl std::error::Error for ConfigError {}
 
 /// A plugin reference and the table handed to it.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct PluginSpec {
     /// A built-in name (`euclidean`) or an absolute path to a plugin library.
     pub plugin: String,
@@ -52,8 +51,7 @@ pub struct PluginSpec {
     /// relative paths in its table against it.
     pub base_dir: PathBuf,
     /// How long one call may take (`timeout_s`, default [`DEFAULT_PLUGIN_TIMEOUT`]);
-    /// it does not change results, so it is not part of what results depend on.
-    #[serde(skip)]
+    /// it does not change results.
     pub timeout: Option<Duration>,
 }
 
@@ -62,8 +60,7 @@ pub struct PluginSpec {
 pub const DEFAULT_PLUGIN_TIMEOUT: Duration = Duration::from_secs(600);
 
 /// What a run does when an episode fails with a plugin error.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum OnEpisodeError {
     /// Stop: episodes after the failed one (in run order) are not kept.
     Stop,
@@ -73,8 +70,7 @@ pub enum OnEpisodeError {
 
 /// The order a run plays its episodes in (`experiment.order`). It changes no
 /// result, only which episodes a run stopped early already holds.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum RunOrder {
     /// Variant by variant, then mode, task, initial state and seed.
     #[default]
@@ -86,8 +82,7 @@ pub enum RunOrder {
 }
 
 /// Which executed episodes `experiment.videos` films.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Videos {
     None,
     Failures,
@@ -104,14 +99,13 @@ impl Videos {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct LibrarySpec {
     pub path: PathBuf,
     pub stats: Option<PathBuf>,
 }
 
-#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub enum InitStates {
     /// Every initial state each task offers.
     All,
@@ -119,7 +113,7 @@ pub enum InitStates {
 }
 
 /// A validated experiment: everything one run of one variant needs.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct ExperimentConfig {
     pub name: String,
     pub modes: Vec<Mode>,
@@ -137,13 +131,11 @@ pub struct ExperimentConfig {
     /// The camera filmed; `None`: the real world's first camera.
     pub video_camera: Option<String>,
     pub video_fps: u32,
-    #[serde(skip)]
     pub on_episode_error: OnEpisodeError,
     /// The search world; also the world episodes execute in unless `real_world` is given.
     pub world: PluginSpec,
     /// The world episodes execute in (LIBERO's own env, a robot): at every
     /// decision its state is handed to `world`, where the search runs.
-    #[serde(skip_serializing_if = "Option::is_none")]
     pub real_world: Option<PluginSpec>,
     /// Needed to run episodes; `vlaps-host replay` uses the world alone.
     pub vla: Option<PluginSpec>,
@@ -155,7 +147,6 @@ pub struct ExperimentConfig {
     pub episode: EpisodeSettings,
     /// Dotted keys given with `--set`, so that an error about a path can say
     /// where the path came from and what it was relative to.
-    #[serde(skip)]
     pub set_on_command_line: Vec<String>,
 }
 

@@ -31,7 +31,7 @@ impl Mode {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeSettings {
     /// Control steps after the wait steps. `None`, like the two below: the task's
     /// own default (LIBERO's per-suite limits), else `DEFAULT_MAX_STEPS`.
@@ -45,27 +45,19 @@ pub struct EpisodeSettings {
     /// Wall-clock limit per episode (the paper: 600 s per task).
     pub time_limit: Option<Duration>,
     /// Actions the search worlds may simulate per episode: a budget like the
-    /// time limit that is the same on every machine. Not serialized when
-    /// unset, so the episodes of configs without it keep their fingerprints.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// time limit that is the same on every machine.
     pub max_sim_steps: Option<u64>,
     /// What a `vlaps` episode does once the time limit or the simulated-step
-    /// budget is spent. Left out at its default, for the fingerprints.
-    #[serde(default, skip_serializing_if = "BudgetSpent::is_fail")]
+    /// budget is spent.
     pub on_budget_spent: BudgetSpent,
     /// Answer repeated observations of a deterministic VLA from a cache kept
-    /// for the episode. Left out of what is recorded while on, as it changes
-    /// no action, only the count of forward passes.
-    #[serde(default = "yes", skip_serializing_if = "is_true")]
+    /// for the episode: it changes no action, only the count of forward passes.
     pub vla_cache: bool,
-    /// Which decisions' trees the outcome keeps. It changes no result, so it is
-    /// not part of what is recorded (nor of the episodes' fingerprints).
-    #[serde(skip)]
+    /// Which decisions' trees the outcome keeps; it changes no result.
     pub dump_trees: TreeDumps,
     /// The camera whose frames the outcome keeps, one after the settling and
     /// one after every executed action (`experiment.videos`). The real world
     /// then steps one action at a time, which changes no outcome.
-    #[serde(skip)]
     pub video_camera: Option<String>,
 }
 
@@ -79,12 +71,6 @@ pub enum BudgetSpent {
     /// The search stops and the VLA alone acts for the rest of the episode,
     /// as a deployed robot would: the budget bounds the search, not the task.
     FollowPolicy,
-}
-
-impl BudgetSpent {
-    fn is_fail(&self) -> bool {
-        *self == BudgetSpent::Fail
-    }
 }
 
 /// `search.dump_trees`: which decisions of an episode keep their tree.
@@ -115,14 +101,6 @@ pub struct DecisionTree {
     /// Control steps executed before it.
     pub step: u32,
     pub tree: TreeDump,
-}
-
-fn yes() -> bool {
-    true
-}
-
-fn is_true(value: &bool) -> bool {
-    *value
 }
 
 pub const DEFAULT_MAX_STEPS: u32 = 300;

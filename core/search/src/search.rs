@@ -35,12 +35,6 @@ pub enum ProposalSampling {
     Reference,
 }
 
-impl ProposalSampling {
-    fn is_mixture(&self) -> bool {
-        *self == ProposalSampling::Mixture
-    }
-}
-
 /// The selection prior over a node's candidates (psi).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -61,7 +55,7 @@ pub enum RolloutPolicy {
     None,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct SearchSettings {
     /// MCTS iterations per decision.
     pub iterations: u32,
@@ -80,9 +74,6 @@ pub struct SearchSettings {
     pub prior_epsilon: f64,
     pub include_vla_chunk: bool,
     pub proposal: Proposal,
-    /// Left out of the serialized settings at its default, so that
-    /// fingerprints of runs from before it existed still match.
-    #[serde(default, skip_serializing_if = "ProposalSampling::is_mixture")]
     pub proposal_sampling: ProposalSampling,
     pub prior: Prior,
     pub rollout: RolloutPolicy,
@@ -108,7 +99,6 @@ pub struct SearchSettings {
     pub reuse_tree: bool,
     /// Accept a simulated success only if its actions also succeed from
     /// perturbed copies of the root state (`[search.verify]`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub verify: Option<VerifySettings>,
 }
 
