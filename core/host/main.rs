@@ -1,17 +1,18 @@
 //! `vlaps-host`: runs VLAPS experiments described by a TOML config.
 
 mod boundary;
+mod demonstrations;
 mod identity;
 mod plugins;
 mod prepare;
 mod probe;
 mod progress;
-mod record;
-mod records;
 mod replay;
+mod results;
 mod run;
 mod shard;
 mod slurm;
+mod status;
 mod video;
 
 use std::path::PathBuf;
@@ -234,11 +235,11 @@ fn report(dirs: &[PathBuf], out: Option<PathBuf>) -> Result<(), Failure> {
         let records = episodes
             .iter()
             .map(|e| {
-                serde_json::from_value::<records::EpisodeRecord>(e.clone())
+                serde_json::from_value::<results::EpisodeRecord>(e.clone())
                     .context("an episode record this host cannot read")
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(serde_json::to_value(records::summarize(&records, swept))?)
+        Ok(serde_json::to_value(results::summarize(&records, swept))?)
     };
     let runs = vlaps_report::Run::load_all(dirs, &summarize).map_err(bad_input)?;
     let out = out.unwrap_or_else(|| if let [one] = dirs { one.join("report") } else { PathBuf::from("report") });
@@ -297,7 +298,7 @@ fn merge(dirs: &[PathBuf]) -> Result<(), Failure> {
         )));
     };
     let merged = shard::merge(out, shards).map_err(bad_input)?;
-    print!("{}", records::table(&merged.summary));
+    print!("{}", results::table(&merged.summary));
     println!("merged {} episodes of {} shards: {}", merged.episodes, shards.len(), out.display());
     Ok(())
 }
@@ -363,8 +364,9 @@ fn execute(args: Args) -> Result<(), Failure> {
             (Some(sigma), dims) => Some(vlaps_search::ExecutionNoise { sigma, dims: dims.unwrap_or(0..action_dim) }),
         };
         let settings = vlaps_search::RecordSettings { cameras: args.cameras, execution_noise };
-        let options = record::RecordOptions { out: &out, settings, all: args.all, quiet: args.quiet };
-        let (kept, tried) = record::record(&prepared[0], &options).map_err(|error| Failure { code: 1, error })?;
+        let options = demonstrations::RecordOptions { out: &out, settings, all: args.all, quiet: args.quiet };
+        let (kept, tried) =
+            demonstrations::record(&prepared[0], &options).map_err(|error| Failure { code: 1, error })?;
         println!("{}: {kept} demonstrations of {tried} episodes", out.display());
         return Ok(());
     }
@@ -382,7 +384,7 @@ fn execute(args: Args) -> Result<(), Failure> {
             prepared.len(),
             names.join(", ")
         );
-        if let Some(text) = progress::progress(&prepared, &plan, &out_dir).map_err(bad_input)? {
+        if let Some(text) = status::status(&prepared, &plan, &out_dir).map_err(bad_input)? {
             print!("{text}");
         }
         if args.probe {
@@ -449,7 +451,7 @@ fn execute(args: Args) -> Result<(), Failure> {
         run::RunStop::Failed(error) => Failure { code: 1, error },
         run::RunStop::Interrupted(error) => Failure { code: 130, error },
     })?;
-    print!("{}", records::table(&summary));
+    print!("{}", results::table(&summary));
     println!("results: {}", out_dir.display());
     let errors: usize = summary.modes.values().map(|m| m.errors).sum();
     if errors > 0 {

@@ -10,25 +10,21 @@
 //! which is the main thread.
 
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
-use std::fs::{self, File, OpenOptions};
-use std::io::{BufRead, BufReader, IsTerminal, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, bail, Context, Result};
-use serde::Serialize;
-use serde_json::json;
+use anyhow::{anyhow, Result};
 use vlaps_config::{OnEpisodeError, RunOrder};
 use vlaps_search::rng::Rng;
 use vlaps_search::{run_episode, EpisodeOutcome, EpisodeParts, Mode, ModelWorld, SearchError};
 
 use crate::boundary::CallWatch;
 use crate::identity::{experiment_fingerprint, plan, Planned};
-use crate::plugins::PluginRecord;
 use crate::prepare::{Instances, Prepared};
-use crate::records::{summarize, table, EpisodeRecord, Summary};
+use crate::progress::Progress;
+use crate::results::{check_resumable, describe_run, summarize, Claim, EpisodeRecord, OutputDir, Summary};
 use crate::shard::{Shard, ShardInfo};
 use crate::video;
 
@@ -37,25 +33,6 @@ pub static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
 /// How often the watchdog looks at the workers' open calls.
 const WATCH_PERIOD: Duration = Duration::from_millis(50);
-/// Metadata written once per output directory: what the results depend on.
-#[derive(Serialize)]
-struct RunInfo<'a> {
-    vlaps_host_version: &'static str,
-    plugin_api_version: &'static str,
-    git_revision: &'static str,
-    config_path: &'a Path,
-    command_line: Vec<String>,
-    started_unix_s: u64,
-    /// Hash of every planned episode's fingerprint; a resume must match it.
-    experiment_fingerprint: String,
-    /// The layout of the episodes' identities that the fingerprints hash.
-    identity_version: u32,
-    variants: Vec<serde_json::Value>,
-    /// A shard's place in the experiment (`--shard`); `merge` reads it.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    shard: Option<ShardInfo>,
-}
-
 pub struct RunOptions<'a> {
     pub config_path: &'a Path,
     pub out_dir: PathBuf,
@@ -86,8 +63,7 @@ struct Shared {
     /// The smallest job that failed under `on_episode_error = "stop"`.
     stop_at: AtomicUsize,
     sink: Mutex<Sink>,
-    out_dir: PathBuf,
-    episodes_path: PathBuf,
+    out: OutputDir,
 }
 
 /// Where finished episodes go; one lock guards the file and the bookkeeping.
@@ -142,9 +118,11 @@ impl Shared {
             let mut record = to_record(&self.prepared, p, outcome.clone(), i > 0);
             record.error = error.clone();
             let action_dim = self.prepared[p.variant].chunk_shape.action_dim as usize;
-            let written = save_actions(&self.out_dir, &record, action_dim)
-                .and_then(|()| save_trees(&self.out_dir, &record))
-                .and_then(|()| append(&self.episodes_path, &record));
+            let written = self
+                .out
+                .save_actions(&record, action_dim)
+                .and_then(|()| self.out.save_trees(&record))
+                .and_then(|()| self.out.append(&record));
             if let Err(e) = written {
                 self.stop_at.fetch_min(job, Ordering::SeqCst);
                 sink.failures.entry(job).or_insert(e);
@@ -170,15 +148,31 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
         }
         None => (planned, None),
     };
-    fs::create_dir_all(&options.out_dir)
-        .with_context(|| format!("creating {}", options.out_dir.display()))
-        .map_err(failed)?;
+    let out = OutputDir::new(&options.out_dir);
+    out.create().map_err(failed)?;
     // Held until the run returns; the OS lets go of it however the process ends.
-    let _claim = claim(&options.out_dir)?;
-    write_run_info(&prepared, options, &experiment_fingerprint, shard)?;
+    let _claim = match out.claim().map_err(failed)? {
+        Claim::Busy(holder) => {
+            return Err(RunStop::Refused(anyhow!(
+                "{} is in use by another vlaps-host ({holder}); wait for it to end, or stop it and run this command \
+                 again to resume",
+                out.path().display()
+            )))
+        }
+        claim => claim,
+    };
+    match out.run_info().map_err(RunStop::Refused)? {
+        Some(earlier) => {
+            check_resumable(&prepared, &earlier, &experiment_fingerprint, out.path(), options.allow_changed_plugins)
+                .map_err(RunStop::Refused)?
+        }
+        None => out
+            .write_run_info(&describe_run(&prepared, options.config_path, &experiment_fingerprint, shard))
+            .map_err(failed)?,
+    }
 
-    let episodes_path = options.out_dir.join("episodes.jsonl");
-    let mut records = read_finished(&episodes_path).map_err(failed)?;
+    let episodes_path = out.episodes_path();
+    let mut records = out.read_finished().map_err(failed)?;
     let planned_keys: HashSet<&str> = planned.iter().map(|p| p.key.as_str()).collect();
     records.retain(|r| planned_keys.contains(r.key.as_str()));
     // An episode that ended with an error has no result yet: it is run again.
@@ -195,8 +189,7 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
         });
         groups[g].push(p.clone());
     }
-    // Opened here to fail before any episode runs; each record opens it again.
-    open_for_append(&episodes_path).map_err(failed)?;
+    out.check_appendable().map_err(failed)?;
     let mut progress = Progress::new(planned.len(), records.len(), options.quiet);
     if !records.is_empty() {
         progress.note(&format!(
@@ -216,7 +209,7 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
             Some(outcome) => {
                 for p in &members {
                     let record = to_record(&prepared, p, outcome.clone(), true);
-                    append(&episodes_path, &record).map_err(failed)?;
+                    out.append(&record).map_err(failed)?;
                     progress.finished(&record);
                     records.push(record);
                 }
@@ -242,8 +235,7 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
             failures: BTreeMap::new(),
             workers: HashMap::new(),
         }),
-        out_dir: options.out_dir.clone(),
-        episodes_path: episodes_path.clone(),
+        out,
     });
     let interrupted = supervise(&shared, workers);
 
@@ -256,7 +248,7 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
     }
     let stop_at = shared.stop_at.load(Ordering::SeqCst);
     if stop_at != usize::MAX {
-        drop_after(&mut sink, stop_at, &episodes_path).map_err(failed)?;
+        drop_after(&shared.out, &mut sink, stop_at).map_err(failed)?;
         let first = &shared.jobs[stop_at][0];
         let error = sink.failures.remove(&stop_at).expect("a failure is recorded for the job that stopped the run");
         return Err(failed(anyhow!(
@@ -276,14 +268,7 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
     let mut records = std::mem::take(&mut sink.records);
     records.sort_by_key(|r| order.get(r.key.as_str()).copied().unwrap_or(usize::MAX));
     let summary = summarize(&records, prepared.len() > 1 || !prepared[0].name.is_empty());
-    let summary_path = options.out_dir.join("summary.json");
-    let written = serde_json::to_string_pretty(&summary)
-        .map_err(anyhow::Error::from)
-        .and_then(|text| {
-            fs::write(&summary_path, text + "\n").with_context(|| format!("writing {}", summary_path.display()))
-        })
-        .and_then(|()| fs::write(options.out_dir.join("table.txt"), table(&summary)).context("writing table.txt"));
-    written.map_err(failed)?;
+    shared.out.write_summary(&summary).map_err(failed)?;
     Ok(summary)
 }
 
@@ -381,25 +366,13 @@ fn describe(shared: &Shared, job: usize) -> String {
 
 /// After a stop at `stop_at`, removes the episodes of later jobs that finished
 /// first, so that what a stopped run keeps does not depend on timing.
-fn drop_after(sink: &mut Sink, stop_at: usize, path: &Path) -> Result<()> {
+fn drop_after(out: &OutputDir, sink: &mut Sink, stop_at: usize) -> Result<()> {
     let late: HashSet<String> =
         sink.written.iter().filter(|(job, _)| *job > stop_at).flat_map(|(_, keys)| keys.clone()).collect();
     if late.is_empty() {
         return Ok(());
     }
-    let mut text = String::new();
-    for line in fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?.lines() {
-        let keep =
-            serde_json::from_str::<EpisodeRecord>(line).map_or(true, |r| !late.contains(&r.key) || r.error.is_some());
-        if keep {
-            text.push_str(line);
-            text.push('\n');
-        }
-    }
-    let partial = path.with_extension("jsonl.partial");
-    fs::write(&partial, text)
-        .and_then(|()| fs::rename(&partial, path))
-        .with_context(|| format!("rewriting {}", path.display()))?;
+    out.drop_records(&late)?;
     sink.records.retain(|r| !late.contains(&r.key));
     Ok(())
 }
@@ -482,19 +455,6 @@ fn to_record(prepared: &[Prepared], p: &Planned, outcome: EpisodeOutcome, reused
     }
 }
 
-/// Writes an episode's executed actions where its record says.
-fn save_actions(out_dir: &Path, record: &EpisodeRecord, action_dim: usize) -> Result<()> {
-    let Some(file) = &record.actions_file else { return Ok(()) };
-    let path = out_dir.join(file);
-    if path.exists() {
-        return Ok(());
-    }
-    fs::create_dir_all(path.parent().expect("actions/ has a parent"))?;
-    let values: Vec<f64> = record.outcome.actions.iter().map(|&x| x as f64).collect();
-    vlaps_npy::write(&path, &[values.len() / action_dim, action_dim], &values, vlaps_npy::Dtype::F32)?;
-    Ok(())
-}
-
 /// Where an episode's video goes, if `experiment.videos` films it.
 fn video_file(variant: &Prepared, p: &Planned, outcome: &EpisodeOutcome) -> Option<String> {
     let config = &variant.config;
@@ -508,339 +468,7 @@ fn film(shared: &Shared, p: &Planned, mut outcome: EpisodeOutcome) -> Result<Epi
     let frames = std::mem::take(&mut outcome.frames);
     let variant = &shared.prepared[p.variant];
     if let Some(file) = video_file(variant, p, &outcome) {
-        video::write_mp4(&shared.out_dir.join(file), &frames, variant.config.video_fps)?;
+        video::write_mp4(&shared.out.file(&file), &frames, variant.config.video_fps)?;
     }
     Ok(outcome)
-}
-
-/// Writes an episode's dumped trees where its record says.
-fn save_trees(out_dir: &Path, record: &EpisodeRecord) -> Result<()> {
-    for (file, tree) in record.tree_files.iter().zip(&record.outcome.trees) {
-        let path = out_dir.join(file);
-        if path.exists() {
-            continue;
-        }
-        fs::create_dir_all(path.parent().expect("trees/ has a parent"))?;
-        let dump = json!({"episode": &record.key, "fingerprint": &record.fingerprint, "decision": tree.decision, "step": tree.step, "tree": &tree.tree});
-        fs::write(&path, serde_json::to_string(&dump)?)
-            .with_context(|| format!("{}: cannot write it", path.display()))?;
-    }
-    Ok(())
-}
-
-/// The lock file a running host holds in its output directory.
-pub const LOCK_FILE: &str = ".vlaps-host.lock";
-
-/// Locks `out_dir` for this process: a second host on the same directory would
-/// run the same remaining episodes and append them twice. The file is left in
-/// place (deleting it would let a third host lock a fresh one beside a holder).
-fn claim(out_dir: &Path) -> Result<Option<File>, RunStop> {
-    let path = out_dir.join(LOCK_FILE);
-    let mut file = OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .read(true)
-        .write(true)
-        .open(&path)
-        .with_context(|| format!("opening {}", path.display()))
-        .map_err(RunStop::Failed)?;
-    match file.try_lock() {
-        Ok(()) => {}
-        Err(fs::TryLockError::WouldBlock) => {
-            let holder = fs::read_to_string(&path).unwrap_or_default();
-            return Err(RunStop::Refused(anyhow!(
-                "{} is in use by another vlaps-host ({}); wait for it to end, or stop it and run this command again \
-                 to resume",
-                out_dir.display(),
-                holder.trim()
-            )));
-        }
-        Err(fs::TryLockError::Error(e)) => {
-            // Some network file systems have no locks: run unguarded rather than not at all.
-            eprintln!("warning: cannot lock {} ({e}); nothing stops a second host on this directory", path.display());
-            return Ok(None);
-        }
-    }
-    let holder = format!("pid {} on {}", std::process::id(), hostname());
-    let written = file.set_len(0).and_then(|()| file.write_all(holder.as_bytes()));
-    written.with_context(|| format!("writing {}", path.display())).map_err(RunStop::Failed)?;
-    Ok(Some(file))
-}
-
-/// Who holds `out_dir`'s lock, if a host is running on it now.
-pub fn running_host(out_dir: &Path) -> Option<String> {
-    let path = out_dir.join(LOCK_FILE);
-    let file = File::open(&path).ok()?;
-    match file.try_lock_shared() {
-        Err(fs::TryLockError::WouldBlock) => Some(fs::read_to_string(&path).unwrap_or_default().trim().to_string()),
-        _ => None,
-    }
-}
-
-fn hostname() -> String {
-    fs::read_to_string("/proc/sys/kernel/hostname").map_or_else(|_| "this machine".into(), |h| h.trim().to_string())
-}
-
-fn open_for_append(path: &Path) -> Result<File> {
-    OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("opening {}", path.display()))
-}
-
-/// Appends through a fresh handle each time, so that a record still lands in
-/// the file if something replaced it during the run (a `git checkout` or
-/// `git stash` of committed results does): a handle kept open would go on
-/// writing to the replaced file, which nothing can read any more.
-fn append(path: &Path, record: &EpisodeRecord) -> Result<()> {
-    let line = serde_json::to_string(record)? + "\n";
-    open_for_append(path)?.write_all(line.as_bytes()).with_context(|| format!("appending to {}", path.display()))
-}
-
-/// Finished episodes from an earlier, interrupted run, the last line of each
-/// key winning (a retried episode is appended again). A torn last line (the
-/// process died mid-write) is cut off so appending continues cleanly.
-pub fn read_finished(path: &Path) -> Result<Vec<EpisodeRecord>> {
-    let finished = parse_finished(path)?;
-    if let Some((good_bytes, error)) = finished.torn {
-        eprintln!("warning: {}: dropping an incomplete last line ({error})", path.display());
-        OpenOptions::new().write(true).open(path)?.set_len(good_bytes)?;
-    }
-    Ok(finished.records)
-}
-
-/// What an episodes.jsonl holds, read without changing it.
-pub struct Finished {
-    /// The last record of each key.
-    pub records: Vec<EpisodeRecord>,
-    /// An unreadable last line (being written, or torn): the bytes before it and why.
-    pub torn: Option<(u64, String)>,
-}
-
-pub fn parse_finished(path: &Path) -> Result<Finished> {
-    let Ok(file) = File::open(path) else { return Ok(Finished { records: Vec::new(), torn: None }) };
-    let mut records = Vec::new();
-    let mut good_bytes = 0u64;
-    let mut torn = None;
-    for (i, line) in BufReader::new(file).lines().enumerate() {
-        let line = line.with_context(|| format!("reading {}", path.display()))?;
-        if line.trim().is_empty() {
-            good_bytes += line.len() as u64 + 1;
-            continue;
-        }
-        match serde_json::from_str::<EpisodeRecord>(&line) {
-            Ok(record) => {
-                records.push(record);
-                good_bytes += line.len() as u64 + 1;
-            }
-            Err(e) => {
-                let total = fs::metadata(path)?.len();
-                if good_bytes + line.len() as u64 >= total {
-                    torn = Some((good_bytes, e.to_string()));
-                    break;
-                }
-                bail!("{}: line {} is not an episode record: {e}", path.display(), i + 1);
-            }
-        }
-    }
-    let mut last: HashMap<String, usize> = HashMap::new();
-    for (i, r) in records.iter().enumerate() {
-        last.insert(r.key.clone(), i);
-    }
-    let records = records.into_iter().enumerate().filter(|(i, r)| last[&r.key] == *i).map(|(_, r)| r).collect();
-    Ok(Finished { records, torn })
-}
-
-fn write_run_info(
-    prepared: &[Prepared],
-    options: &RunOptions,
-    experiment_fingerprint: &str,
-    shard: Option<ShardInfo>,
-) -> Result<(), RunStop> {
-    let path = options.out_dir.join("run.json");
-    if let Ok(text) = fs::read_to_string(&path) {
-        let earlier: serde_json::Value = serde_json::from_str(&text)
-            .with_context(|| format!("{} is not valid JSON", path.display()))
-            .map_err(RunStop::Refused)?;
-        if earlier["experiment_fingerprint"] != experiment_fingerprint {
-            return Err(RunStop::Refused(anyhow!(
-                "{} holds results of a different experiment (config, seeds or plugin versions changed); \
-                 use another --out directory or remove it",
-                options.out_dir.display()
-            )));
-        }
-        return check_plugins_unchanged(prepared, &earlier, options)
-            .and_then(|()| check_inputs_unchanged(prepared, &earlier, options))
-            .map_err(RunStop::Refused);
-    }
-    let variants = prepared
-        .iter()
-        .map(|p| {
-            json!({
-                "name": p.name,
-                "config": p.resolved,
-                "plugins": p.plugin_records(),
-                "vla_digest": p.vla_digest,
-                "library": p.library.as_ref().map(|l| json!({
-                    "path": l.source, "sha256": p.library_sha256, "chunks": l.len(), "steps": l.shape.steps, "action_dim": l.shape.action_dim,
-                    "normalization": l.normalization,
-                })),
-                "seeds": p.config.seeds,
-                "tasks": p.tasks.iter().map(|(_, t)| json!({
-                    "name": t.name.as_str(), "init_states": t.num_init_states, "digest": t.digest.as_str(),
-                    "defaults": {
-                        "max_steps": t.defaults.max_steps,
-                        "wait_steps": t.defaults.wait_steps,
-                        "wait_action": t.defaults.wait_action,
-                    },
-                })).collect::<Vec<_>>(),
-            })
-        })
-        .collect();
-    let info = RunInfo {
-        vlaps_host_version: env!("CARGO_PKG_VERSION"),
-        plugin_api_version: vlaps_plugin_api::API_VERSION,
-        git_revision: env!("VLAPS_GIT_REVISION"),
-        config_path: options.config_path,
-        command_line: std::env::args().collect(),
-        started_unix_s: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()),
-        experiment_fingerprint: experiment_fingerprint.to_string(),
-        identity_version: crate::identity::IDENTITY_VERSION,
-        variants,
-        shard,
-    };
-    let text = serde_json::to_string_pretty(&info).map_err(|e| RunStop::Failed(e.into()))? + "\n";
-    fs::write(&path, text).with_context(|| format!("writing {}", path.display())).map_err(RunStop::Failed)
-}
-
-/// Refuses to resume with a plugin library whose content changed since the run
-/// started: results of the old and the new build would be mixed.
-fn check_plugins_unchanged(prepared: &[Prepared], earlier: &serde_json::Value, options: &RunOptions) -> Result<()> {
-    let recorded: Vec<PluginRecord> = earlier["variants"]
-        .as_array()
-        .into_iter()
-        .flatten()
-        .flat_map(|v| v["plugins"].as_array().cloned().unwrap_or_default())
-        .filter_map(|p| serde_json::from_value(p).ok())
-        .collect();
-    // Variants usually share their plugins: each library is checked and warned about once.
-    let mut checked = HashSet::new();
-    for now in prepared.iter().flat_map(Prepared::plugin_records) {
-        if !checked.insert((now.section.clone(), now.path.clone())) {
-            continue;
-        }
-        let before = recorded.iter().find(|r| r.section == now.section && r.name == now.name);
-        let Some(before) = before.filter(|r| r.sha256 != now.sha256) else { continue };
-        if options.allow_changed_plugins {
-            eprintln!("warning: resuming with a changed {} (--allow-changed-plugins)", now.describe());
-            continue;
-        }
-        bail!(
-            "{}: {} changed since this run started (SHA-256 {} now, {} in run.json), so old and new results would be mixed; \
-             use another --out directory, or pass --allow-changed-plugins to resume anyway",
-            options.out_dir.display(),
-            now.describe(),
-            short(&now.sha256),
-            short(&before.sha256)
-        );
-    }
-    Ok(())
-}
-
-/// Refuses to resume with another VLA model or chunk library under the same
-/// names: unlike a rebuilt plugin, changed weights or prototypes change results,
-/// so no flag overrides it. A run.json that predates these records has nothing
-/// to compare.
-fn check_inputs_unchanged(prepared: &[Prepared], earlier: &serde_json::Value, options: &RunOptions) -> Result<()> {
-    let earlier_variants = earlier["variants"].as_array().map_or(&[][..], Vec::as_slice);
-    for p in prepared {
-        let Some(before) = earlier_variants.iter().find(|v| v["name"].as_str() == Some(p.name.as_str())) else {
-            continue;
-        };
-        let library = p.library.as_ref().map(|l| format!("the chunk library {}", l.source.display()));
-        let inputs = [
-            (format!("the model of [vla] ({})", p.vla.record.name), Some(p.vla_digest.as_str()), &before["vla_digest"]),
-            (library.unwrap_or_default(), p.library_sha256.as_deref(), &before["library"]["sha256"]),
-        ];
-        for (what, now, recorded) in inputs {
-            let (Some(now), Some(recorded)) = (now, recorded.as_str()) else { continue };
-            if !recorded.is_empty() && now != recorded {
-                bail!(
-                    "{}: {what} changed since this run started (digest {} now, {} in run.json), so old and new results \
-                     would be mixed; use another --out directory",
-                    options.out_dir.display(),
-                    short(now),
-                    short(recorded)
-                );
-            }
-        }
-    }
-    Ok(())
-}
-
-fn short(hash: &str) -> &str {
-    &hash[..hash.len().min(12)]
-}
-
-/// Progress on stderr: a redrawn bar on a terminal, a line per episode otherwise.
-struct Progress {
-    total: usize,
-    finished: usize,
-    successes: HashMap<String, (usize, usize)>,
-    terminal: bool,
-    quiet: bool,
-}
-
-impl Progress {
-    fn new(total: usize, finished: usize, quiet: bool) -> Self {
-        Progress { total, finished, successes: HashMap::new(), terminal: std::io::stderr().is_terminal(), quiet }
-    }
-
-    fn note(&self, message: &str) {
-        if !self.quiet {
-            eprintln!("{message}");
-        }
-    }
-
-    fn finished(&mut self, record: &EpisodeRecord) {
-        self.finished += 1;
-        let entry = self.successes.entry(record.mode.clone()).or_default();
-        entry.0 += record.outcome.success as usize;
-        entry.1 += 1;
-        if self.quiet {
-            return;
-        }
-        if self.terminal {
-            let width = 30;
-            let filled = width * self.finished / self.total.max(1);
-            let mut modes: Vec<String> = self.successes.iter().map(|(m, (s, n))| format!("{m} {s}/{n}")).collect();
-            modes.sort();
-            eprint!(
-                "\r[{}{}] {}/{} episodes  {}   ",
-                "#".repeat(filled),
-                "-".repeat(width - filled),
-                self.finished,
-                self.total,
-                modes.join("  ")
-            );
-        } else {
-            let variant = if record.variant.is_empty() { String::new() } else { format!(" [{}]", record.variant) };
-            eprintln!(
-                "[{}/{}]{variant} {} {}#{} seed {}: {} in {} steps ({:.2} s){}",
-                self.finished,
-                self.total,
-                record.mode,
-                record.task,
-                record.init_state,
-                record.seed,
-                if record.outcome.success { "success" } else { "failure" },
-                record.outcome.steps,
-                record.outcome.wall_time_s,
-                record.outcome.failure.as_ref().map_or(String::new(), |f| format!(", {f}")),
-            );
-        }
-    }
-
-    fn done(&self) {
-        if self.terminal && !self.quiet {
-            eprintln!();
-        }
-    }
 }

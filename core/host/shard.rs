@@ -3,15 +3,13 @@
 //! them.
 
 use std::collections::{BTreeMap, HashMap};
-use std::fs;
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::identity::Planned;
-use crate::records::{summarize, table, EpisodeRecord};
-use crate::run::read_finished;
+use crate::results::{summarize, EpisodeRecord, OutputDir, Summary};
 
 /// Shard `index` (from 0) of `count`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -76,33 +74,33 @@ pub struct ShardInfo {
 }
 
 struct ShardRun {
-    dir: PathBuf,
+    dir: OutputDir,
     info: serde_json::Value,
     shard: ShardInfo,
     records: Vec<EpisodeRecord>,
 }
 
 fn read_shard(dir: &Path) -> Result<ShardRun> {
-    let path = dir.join("run.json");
-    let text = fs::read_to_string(&path)
-        .with_context(|| format!("{}: cannot read it (not a shard's output directory?)", path.display()))?;
-    let info: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))?;
+    let dir = OutputDir::new(dir);
+    let path = dir.file("run.json");
+    let info = dir
+        .run_info()?
+        .with_context(|| format!("{}: no such file (not a shard's output directory?)", path.display()))?;
     let shard: ShardInfo = serde_json::from_value(info["shard"].clone()).map_err(|_| {
         anyhow!(
             "{}: no shard in it: {} is a whole run, not a shard (run with --shard I/N)",
             path.display(),
-            dir.display()
+            dir.path().display()
         )
     })?;
-    let records = read_finished(&dir.join("episodes.jsonl"))?;
-    Ok(ShardRun { dir: dir.to_path_buf(), info, shard, records })
+    let records = dir.read_finished()?;
+    Ok(ShardRun { dir, info, shard, records })
 }
 
 /// What `merge` wrote.
 pub struct Merged {
     pub episodes: usize,
-    pub summary: crate::records::Summary,
+    pub summary: Summary,
 }
 
 /// Merges `dirs`, every shard of one experiment, into `out`: `episodes.jsonl`
@@ -119,8 +117,8 @@ pub fn merge(out: &Path, dirs: &[PathBuf]) -> Result<Merged> {
             bail!(
                 "{} and {} are shards of different experiments (experiment fingerprints {} and {}): \
                  the config, seeds or plugin versions differ",
-                first.dir.display(),
-                s.dir.display(),
+                first.dir.path().display(),
+                s.dir.path().display(),
                 first.info["experiment_fingerprint"],
                 s.info["experiment_fingerprint"]
             );
@@ -128,18 +126,23 @@ pub fn merge(out: &Path, dirs: &[PathBuf]) -> Result<Merged> {
         if s.shard.shard.count != first.shard.shard.count {
             bail!(
                 "{} is one of {} shards, {} one of {}",
-                first.dir.display(),
+                first.dir.path().display(),
                 first.shard.shard.count,
-                s.dir.display(),
+                s.dir.path().display(),
                 s.shard.shard.count
             );
         }
     }
     let count = first.shard.shard.count;
-    let mut seen: BTreeMap<usize, &Path> = BTreeMap::new();
+    let mut seen: BTreeMap<usize, &OutputDir> = BTreeMap::new();
     for s in &shards {
         if let Some(other) = seen.insert(s.shard.shard.index, &s.dir) {
-            bail!("{} and {} are both shard {} of {count}", other.display(), s.dir.display(), s.shard.shard.index);
+            bail!(
+                "{} and {} are both shard {} of {count}",
+                other.path().display(),
+                s.dir.path().display(),
+                s.shard.shard.index
+            );
         }
     }
     let missing_shards: Vec<String> = (0..count).filter(|i| !seen.contains_key(i)).map(|i| i.to_string()).collect();
@@ -149,11 +152,15 @@ pub fn merge(out: &Path, dirs: &[PathBuf]) -> Result<Merged> {
 
     // Every planned episode once, with a result.
     let mut position: HashMap<&str, usize> = HashMap::new();
-    let mut owner: HashMap<&str, &Path> = HashMap::new();
+    let mut owner: HashMap<&str, &OutputDir> = HashMap::new();
     for s in &shards {
         for (at, key) in &s.shard.planned {
             if let Some(other) = owner.insert(key, &s.dir) {
-                bail!("episode {key} is planned in two shards, {} and {}", other.display(), s.dir.display());
+                bail!(
+                    "episode {key} is planned in two shards, {} and {}",
+                    other.path().display(),
+                    s.dir.path().display()
+                );
             }
             position.insert(key, *at);
         }
@@ -164,12 +171,12 @@ pub fn merge(out: &Path, dirs: &[PathBuf]) -> Result<Merged> {
         let finished: HashMap<&str, &EpisodeRecord> =
             s.records.iter().filter(|r| r.error.is_none()).map(|r| (r.key.as_str(), r)).collect();
         if let Some(stray) = s.records.iter().find(|r| !s.shard.planned.iter().any(|(_, k)| *k == r.key)) {
-            bail!("{}: episode {} is not one of this shard's", s.dir.display(), stray.key);
+            bail!("{}: episode {} is not one of this shard's", s.dir.path().display(), stray.key);
         }
         for (_, key) in &s.shard.planned {
             match finished.get(key.as_str()) {
                 Some(r) => records.push((s, r)),
-                None => missing.push(format!("{key} ({})", s.dir.display())),
+                None => missing.push(format!("{key} ({})", s.dir.path().display())),
             }
         }
     }
@@ -184,36 +191,28 @@ pub fn merge(out: &Path, dirs: &[PathBuf]) -> Result<Merged> {
     }
     records.sort_by_key(|(_, r)| position[r.key.as_str()]);
 
-    fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    if out.join("episodes.jsonl").exists() {
-        bail!("{} already holds a run: merge into a new directory", out.display());
+    let out = OutputDir::new(out);
+    out.create()?;
+    if out.episodes_path().exists() {
+        bail!("{} already holds a run: merge into a new directory", out.path().display());
     }
-    let mut lines = String::new();
     for (s, r) in &records {
-        lines += &(serde_json::to_string(r)? + "\n");
-        let files = r.actions_file.iter().chain(&r.tree_files).chain(&r.video_file);
-        for file in files {
-            let (from, to) = (s.dir.join(file), out.join(file));
-            fs::create_dir_all(to.parent().expect("a result file has a parent"))?;
-            fs::copy(&from, &to).with_context(|| format!("copying {} to {}", from.display(), to.display()))?;
-        }
+        out.copy_files_of(r, &s.dir)?;
     }
-    fs::write(out.join("episodes.jsonl"), lines)
-        .with_context(|| format!("writing {}", out.join("episodes.jsonl").display()))?;
+    out.write_episodes(records.iter().map(|(_, r)| *r))?;
     let mut info = first.info.clone();
     let map = info.as_object_mut().expect("run.json is an object");
     map.remove("shard");
     map.insert(
         "merged_from".into(),
-        serde_json::json!(shards.iter().map(|s| s.dir.display().to_string()).collect::<Vec<_>>()),
+        serde_json::json!(shards.iter().map(|s| s.dir.path().display().to_string()).collect::<Vec<_>>()),
     );
-    fs::write(out.join("run.json"), serde_json::to_string_pretty(&info)? + "\n")?;
+    out.write_run_info(&info)?;
     let variants = first.info["variants"].as_array().map_or(0, Vec::len);
     let swept = variants > 1 || first.info["variants"][0]["name"].as_str().is_some_and(|n| !n.is_empty());
     let merged: Vec<EpisodeRecord> = records.iter().map(|(_, r)| (*r).clone()).collect();
     let summary = summarize(&merged, swept);
-    fs::write(out.join("summary.json"), serde_json::to_string_pretty(&summary)? + "\n")?;
-    fs::write(out.join("table.txt"), table(&summary))?;
+    out.write_summary(&summary)?;
     Ok(Merged { episodes: merged.len(), summary })
 }
 
