@@ -97,8 +97,8 @@ impl Shared {
         self.prepared[self.jobs[job][0].variant].config.on_episode_error
     }
 
-    /// Records what became of `job`; the caller holds the sink.
-    fn settle(&self, sink: &mut Sink, job: usize, result: Result<EpisodeOutcome>) {
+    /// Records what became of `job`: its records, or the failure; the caller holds the sink.
+    fn conclude(&self, sink: &mut Sink, job: usize, result: Result<EpisodeOutcome>) {
         if job > self.stop_at.load(Ordering::SeqCst) {
             return;
         }
@@ -306,7 +306,7 @@ fn supervise(shared: &Arc<Shared>, workers: usize) -> bool {
             let Some(&Worker::Busy(job)) = sink.workers.get(id) else { continue };
             sink.workers.insert(*id, Worker::Abandoned);
             replacements += (shared.on_error(job) == OnEpisodeError::Continue) as usize;
-            shared.settle(&mut sink, job, Err(anyhow!("{}: {}", describe(shared, job), call.describe_timeout())));
+            shared.conclude(&mut sink, job, Err(anyhow!("{}: {}", describe(shared, job), call.describe_timeout())));
         }
         for _ in 0..replacements {
             spawn(&mut watches);
@@ -348,7 +348,7 @@ fn work(shared: &Shared, id: usize, watch: &Arc<CallWatch>) {
             return; // abandoned by the watchdog, or the run was interrupted
         }
         sink.workers.insert(id, Worker::Idle);
-        shared.settle(&mut sink, job, result);
+        shared.conclude(&mut sink, job, result);
     }
     let mut sink = shared.sink();
     if sink.workers.get(&id) == Some(&Worker::Idle) {

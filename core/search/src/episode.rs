@@ -297,10 +297,6 @@ pub fn run_episode(
     seed: u64,
 ) -> Result<EpisodeOutcome, SearchError> {
     let start = Instant::now();
-    let deadline = settings.time_limit.map(|t| start + t);
-    let mut rng = Rng::new(seed);
-    let mut result = EpisodeOutcome::default();
-
     parts.real.reset(task, init_state).map_err(world_error)?;
     let mut model = match parts.model {
         Some(m) => {
@@ -316,109 +312,227 @@ pub fn run_episode(
         None => parts.real.fork().map_err(world_error),
     };
     let mut forks = (0..copies).map(fork).collect::<Result<Vec<_>, _>>()?;
-    let mut real = Sim::new(parts.real)?;
-    if model.is_some() {
-        result.model_success = Some(false);
-    }
-    let mut policy = Policy::new(parts.vla, settings.vla_cache)?;
-    let mut worlds = match copies {
+    let real = Sim::new(parts.real)?;
+    let policy = Policy::new(parts.vla, settings.vla_cache)?;
+    let worlds = match copies {
         0 => None,
         _ => Some(Worlds::new(
             forks.iter_mut().map(|f| f.as_mut() as &mut dyn WorldModel).collect(),
             policy.images.clone(),
         )?),
     };
-    let counters_before = policy.counters()?;
-    let a = real.action_dim;
-    let instruction = real.instruction()?;
-
-    let limits = settings.limits(&real.task_defaults(task)?, a);
-    result.limits = limits.clone();
-    let settled = settle(&mut real, &limits)?;
-    if let Some(camera) = &settings.video_camera {
-        result.frames.push(frame(&mut real, camera)?);
-    }
-    if let Some(outcome) = settled {
-        result.failure = outcome.failure;
-        result.success = outcome.success;
-        result.wall_time_s = start.elapsed().as_secs_f64();
-        result.profile = TimeProfile::of(result.wall_time_s, &[&real], worlds.as_ref(), &policy);
-        return Ok(result);
-    }
-
-    let mut carried: Option<CarriedTree> = None;
-    let budget = Budget { deadline, max_sim_steps: settings.max_sim_steps };
-    let follow_policy = settings.on_budget_spent == BudgetSpent::FollowPolicy;
-    let mut searching = mode == Mode::Vlaps;
-    while result.steps < limits.max_steps {
-        // With follow_policy a budget binds only a search: the policy alone has none to stop.
-        if let Some(spent) = budget.spent(&worlds, false).filter(|_| searching || !follow_policy) {
-            if !follow_policy {
-                result.failure = Some(spent.into());
-                break;
-            }
-            searching = false;
-            result.policy_from_step = Some(result.steps);
+    let search = match mode {
+        Mode::Vlaps => {
+            Some(SearchTools { distance: parts.distance, selection: parts.selection, library: parts.library })
         }
-        let mut plan = if searching {
-            let (Some(distance), Some(selection), Some(library), Some(worlds)) =
-                (parts.distance, parts.selection, parts.library, worlds.as_mut())
-            else {
-                return Err(SearchError::Setup("mode vlaps needs a distance, a selection rule and a library".into()));
-            };
-            let root = match model.as_mut() {
-                Some(model) => {
-                    let root = sync(&mut real, model)?;
-                    if let Some(tree) = carried.as_mut() {
-                        tree.reanchor(root.clone());
-                    }
-                    root
-                }
-                None => real.save()?,
-            };
-            let sim_steps_left = settings.max_sim_steps.map(|m| m.saturating_sub(worlds.steps()));
-            let parts = SearchParts { worlds, policy: &mut policy, distance, selection, library };
-            let dump = settings.dump_trees.wants(result.decisions);
-            let budget = DecisionBudget { deadline, steps_left: Some(limits.max_steps - result.steps), sim_steps_left };
-            let decision = search(parts, search_settings, root, carried.take(), &mut rng, budget, dump)?;
-            carried = decision.carry;
-            if let Some(tree) = decision.tree {
-                result.trees.push(DecisionTree { decision: result.decisions, step: result.steps, tree });
-            }
-            result.search_time_s += decision.stats.elapsed_s;
-            result.reused_visits += decision.stats.reused_visits as u64;
-            result.reuse_rejected += decision.stats.reuse_rejected as u32;
-            result.solved_decisions += decision.solved as u32;
-            result.nodes += decision.stats.nodes as u64;
-            result.iterations += decision.stats.iterations as u64;
-            result.max_depth = result.max_depth.max(decision.stats.max_depth);
-            result.plans_verified += decision.stats.plans_verified;
-            result.plans_refused += decision.stats.plans_refused;
-            result.verify_steps += decision.stats.verify_steps;
-            decision.actions
-        } else {
-            let observation = real.observe(&policy.images)?;
-            let chunk = policy.chunks(&[observation], &instruction, rng.next_u64())?.remove(0);
-            chunk[..(search_settings.chunk_steps as usize * a).min(chunk.len())].to_vec()
+        Mode::VlaOnly => None,
+    };
+    let mut episode = Episode::new(start, real, model.take(), policy, worlds, search, search_settings, settings, seed)?;
+    episode.wait(task)?;
+    if episode.ended() {
+        return Ok(episode.finish_during_wait());
+    }
+    while episode.result.steps < episode.result.limits.max_steps {
+        if episode.budget_ends_it() {
+            break;
+        }
+        let plan = episode.decide()?;
+        if episode.execute(plan)? {
+            break;
+        }
+    }
+    episode.finish()
+}
+
+/// What a `vlaps` episode searches with.
+struct SearchTools<'a> {
+    distance: Option<&'a dyn ChunkDistance>,
+    selection: Option<&'a dyn SelectionRule>,
+    library: Option<&'a ChunkLibrary>,
+}
+
+/// One episode under way: each decision is `decide` then `execute`.
+struct Episode<'a, 's> {
+    start: Instant,
+    real: Sim<'a>,
+    /// The search world, when it is not the real one.
+    model: Option<Sim<'a>>,
+    policy: Policy<'a>,
+    /// The search's world copies (mode `vlaps`).
+    worlds: Option<Worlds<'a>>,
+    /// `None` in mode `vla_only`, and once a spent budget hands the episode to the policy.
+    search: Option<SearchTools<'a>>,
+    search_settings: &'s SearchSettings,
+    settings: &'s EpisodeSettings,
+    rng: Rng,
+    instruction: String,
+    budget: Budget,
+    /// The subtree under the executed chunk, for the next decision (`reuse_tree`).
+    carried: Option<CarriedTree>,
+    counters_before: BTreeMap<String, u64>,
+    result: EpisodeOutcome,
+    /// The wait steps ended the episode.
+    ended_waiting: bool,
+}
+
+impl<'a, 's> Episode<'a, 's> {
+    #[allow(clippy::too_many_arguments)] // the parts, taken apart by run_episode
+    fn new(
+        start: Instant,
+        real: Sim<'a>,
+        model: Option<Sim<'a>>,
+        policy: Policy<'a>,
+        worlds: Option<Worlds<'a>>,
+        search: Option<SearchTools<'a>>,
+        search_settings: &'s SearchSettings,
+        settings: &'s EpisodeSettings,
+        seed: u64,
+    ) -> Result<Self, SearchError> {
+        let mut result = EpisodeOutcome::default();
+        if model.is_some() {
+            result.model_success = Some(false);
+        }
+        let counters_before = policy.counters()?;
+        let instruction = real.instruction()?;
+        let deadline = settings.time_limit.map(|t| start + t);
+        Ok(Episode {
+            start,
+            real,
+            model,
+            policy,
+            worlds,
+            search,
+            search_settings,
+            settings,
+            rng: Rng::new(seed),
+            instruction,
+            budget: Budget { deadline, max_sim_steps: settings.max_sim_steps },
+            carried: None,
+            counters_before,
+            result,
+            ended_waiting: false,
+        })
+    }
+
+    /// The task's wait steps, and the video's first frame after them.
+    fn wait(&mut self, task: u32) -> Result<(), SearchError> {
+        let limits = self.settings.limits(&self.real.task_defaults(task)?, self.real.action_dim);
+        self.result.limits = limits.clone();
+        let waited = wait_steps(&mut self.real, &limits)?;
+        if let Some(camera) = &self.settings.video_camera {
+            self.result.frames.push(frame(&mut self.real, camera)?);
+        }
+        if let Some(outcome) = waited {
+            self.result.failure = outcome.failure;
+            self.result.success = outcome.success;
+            self.ended_waiting = true;
+        }
+        Ok(())
+    }
+
+    fn ended(&self) -> bool {
+        self.ended_waiting
+    }
+
+    /// Whether the time limit or the simulated-step budget ends the episode
+    /// now; with `follow_policy` a spent budget ends only the search.
+    fn budget_ends_it(&mut self) -> bool {
+        let follow_policy = self.settings.on_budget_spent == BudgetSpent::FollowPolicy;
+        // The policy alone has no budget to stop it.
+        let Some(spent) = self.budget.spent(&self.worlds, false).filter(|_| self.search.is_some() || !follow_policy)
+        else {
+            return false;
         };
-        result.decisions += 1;
-        let mut limit = (limits.max_steps - result.steps) as usize;
-        if let Some(replan) = settings.replan_steps {
+        if !follow_policy {
+            self.result.failure = Some(spent.into());
+            return true;
+        }
+        self.search = None;
+        self.result.policy_from_step = Some(self.result.steps);
+        false
+    }
+
+    /// The actions to execute next: the search's plan, or the VLA's chunk.
+    fn decide(&mut self) -> Result<Vec<f32>, SearchError> {
+        let mut plan = match self.search.is_some() {
+            true => self.search()?,
+            false => self.policy_chunk()?,
+        };
+        self.result.decisions += 1;
+        let limits = &self.result.limits;
+        let mut limit = (limits.max_steps - self.result.steps) as usize;
+        if let Some(replan) = self.settings.replan_steps {
             limit = limit.min(replan as usize);
         }
-        plan.truncate(limit * a);
-        let predicted = match model.as_mut() {
+        plan.truncate(limit * self.real.action_dim);
+        Ok(plan)
+    }
+
+    fn policy_chunk(&mut self) -> Result<Vec<f32>, SearchError> {
+        let observation = self.real.observe(&self.policy.images)?;
+        let chunk = self.policy.chunks(&[observation], &self.instruction, self.rng.next_u64())?.remove(0);
+        Ok(chunk[..(self.search_settings.chunk_steps as usize * self.real.action_dim).min(chunk.len())].to_vec())
+    }
+
+    /// One VLAPS decision from the real world's current state.
+    fn search(&mut self) -> Result<Vec<f32>, SearchError> {
+        let tools = self.search.as_ref().expect("searching");
+        let (Some(distance), Some(selection), Some(library), Some(worlds)) =
+            (tools.distance, tools.selection, tools.library, self.worlds.as_mut())
+        else {
+            return Err(SearchError::Setup("mode vlaps needs a distance, a selection rule and a library".into()));
+        };
+        let root = match self.model.as_mut() {
             Some(model) => {
-                if !searching {
-                    sync(&mut real, model)?;
+                let root = sync(&mut self.real, model)?;
+                if let Some(tree) = self.carried.as_mut() {
+                    tree.reanchor(root.clone());
+                }
+                root
+            }
+            None => self.real.save()?,
+        };
+        let result = &mut self.result;
+        let sim_steps_left = self.settings.max_sim_steps.map(|m| m.saturating_sub(worlds.steps()));
+        let parts = SearchParts { worlds, policy: &mut self.policy, distance, selection, library };
+        let dump = self.settings.dump_trees.wants(result.decisions);
+        let steps_left = Some(result.limits.max_steps - result.steps);
+        let budget = DecisionBudget { deadline: self.budget.deadline, steps_left, sim_steps_left };
+        let decision = search(parts, self.search_settings, root, self.carried.take(), &mut self.rng, budget, dump)?;
+        self.carried = decision.carry;
+        if let Some(tree) = decision.tree {
+            result.trees.push(DecisionTree { decision: result.decisions, step: result.steps, tree });
+        }
+        let stats = &decision.stats;
+        result.search_time_s += stats.elapsed_s;
+        result.reused_visits += stats.reused_visits as u64;
+        result.reuse_rejected += stats.reuse_rejected as u32;
+        result.solved_decisions += decision.solved as u32;
+        result.nodes += stats.nodes as u64;
+        result.iterations += stats.iterations as u64;
+        result.max_depth = result.max_depth.max(stats.max_depth);
+        result.plans_verified += stats.plans_verified;
+        result.plans_refused += stats.plans_refused;
+        result.verify_steps += stats.verify_steps;
+        Ok(decision.actions)
+    }
+
+    /// Executes `plan` on the real world (and asks the search world what it
+    /// predicts); whether the episode ended.
+    fn execute(&mut self, plan: Vec<f32>) -> Result<bool, SearchError> {
+        let predicted = match self.model.as_mut() {
+            Some(model) => {
+                if self.search.is_none() {
+                    sync(&mut self.real, model)?;
                 }
                 Some(model.step(&plan)?)
             }
             None => None,
         };
-        let outcome = match &settings.video_camera {
-            Some(camera) => step_filmed(&mut real, &plan, camera, &mut result.frames)?,
-            None => real.step(&plan)?,
+        let result = &mut self.result;
+        let outcome = match &self.settings.video_camera {
+            Some(camera) => step_filmed(&mut self.real, &plan, camera, &mut result.frames)?,
+            None => self.real.step(&plan)?,
         };
         if let Some(predicted) = predicted {
             if predicted.success {
@@ -426,45 +540,60 @@ pub fn run_episode(
             }
             result.model_disagreements += (predicted.success != outcome.success) as u32;
         }
-        result.actions.extend_from_slice(&plan[..outcome.steps_executed as usize * a]);
+        result.actions.extend_from_slice(&plan[..outcome.steps_executed as usize * self.real.action_dim]);
         result.steps += outcome.steps_executed;
         if outcome.success {
             // A success after the deadline, or found by simulating past the
             // budget, is not one when the budget ends the episode: it ran out first.
-            match budget.spent(&worlds, true).filter(|_| !follow_policy) {
+            let follow_policy = self.settings.on_budget_spent == BudgetSpent::FollowPolicy;
+            match self.budget.spent(&self.worlds, true).filter(|_| !follow_policy) {
                 Some(spent) => result.failure = Some(spent.into()),
                 None => result.success = true,
             }
-            break;
+            return Ok(true);
         }
         if outcome.terminal {
             result.failure = outcome.failure;
-            break;
+            return Ok(true);
         }
         if outcome.steps_executed == 0 {
             result.failure = Some("the world executed no action of the plan".into());
-            break;
+            return Ok(true);
         }
+        Ok(false)
     }
-    if !result.success && result.failure.is_none() {
-        result.failure = Some("step limit".into());
+
+    /// The outcome of an episode that the wait steps ended: nothing was asked of the VLA.
+    fn finish_during_wait(mut self) -> EpisodeOutcome {
+        self.result.wall_time_s = self.start.elapsed().as_secs_f64();
+        self.result.profile =
+            TimeProfile::of(self.result.wall_time_s, &[&self.real], self.worlds.as_ref(), &self.policy);
+        self.result
     }
-    result.vla_calls = policy.calls;
-    result.vla_chunks = policy.chunks_requested;
-    result.vla_cache_hits = policy.cache_hits;
-    result.vla_counters = policy
-        .counters()?
-        .into_iter()
-        .map(|(name, value)| {
-            let before = counters_before.get(&name).copied().unwrap_or(0);
-            (name, value.saturating_sub(before))
-        })
-        .collect();
-    result.sim_steps = simulated(&worlds);
-    result.wall_time_s = start.elapsed().as_secs_f64();
-    let executing: Vec<&Sim<'_>> = std::iter::once(&real).chain(model.as_ref()).collect();
-    result.profile = TimeProfile::of(result.wall_time_s, &executing, worlds.as_ref(), &policy);
-    Ok(result)
+
+    fn finish(mut self) -> Result<EpisodeOutcome, SearchError> {
+        let result = &mut self.result;
+        if !result.success && result.failure.is_none() {
+            result.failure = Some("step limit".into());
+        }
+        let policy = &self.policy;
+        result.vla_calls = policy.calls;
+        result.vla_chunks = policy.chunks_requested;
+        result.vla_cache_hits = policy.cache_hits;
+        result.vla_counters = policy
+            .counters()?
+            .into_iter()
+            .map(|(name, value)| {
+                let before = self.counters_before.get(&name).copied().unwrap_or(0);
+                (name, value.saturating_sub(before))
+            })
+            .collect();
+        result.sim_steps = simulated(&self.worlds);
+        result.wall_time_s = self.start.elapsed().as_secs_f64();
+        let executing: Vec<&Sim<'_>> = std::iter::once(&self.real).chain(self.model.as_ref()).collect();
+        result.profile = TimeProfile::of(result.wall_time_s, &executing, self.worlds.as_ref(), policy);
+        Ok(self.result)
+    }
 }
 
 fn is_zero<T: Default + PartialEq>(value: &T) -> bool {
@@ -534,7 +663,7 @@ pub fn record_episode(
         )));
     }
     let limits = settings.limits(&real.task_defaults(task)?, a);
-    if settle(&mut real, &limits)?.is_some() {
+    if wait_steps(&mut real, &limits)?.is_some() {
         return Ok(Recording::default());
     }
     let mut recording = Recording::default();
@@ -574,7 +703,6 @@ fn sync(real: &mut Sim<'_>, model: &mut Sim<'_>) -> Result<Vec<u8>, SearchError>
     model.save()
 }
 
-/// The wait steps; the outcome if the episode ended during them.
 /// One frame of `camera` from the world's current state.
 fn frame(real: &mut Sim<'_>, camera: &str) -> Result<Image, SearchError> {
     let observation = real.observe(&[camera.to_string()])?;
@@ -637,7 +765,8 @@ impl Budget {
     }
 }
 
-fn settle(real: &mut Sim<'_>, limits: &EpisodeLimits) -> Result<Option<StepOutcome>, SearchError> {
+/// The wait steps; the outcome if the episode ended during them.
+fn wait_steps(real: &mut Sim<'_>, limits: &EpisodeLimits) -> Result<Option<StepOutcome>, SearchError> {
     if limits.wait_steps == 0 {
         return Ok(None);
     }

@@ -56,10 +56,6 @@ impl<'a> Worlds<'a> {
         Ok(Worlds { sims, holding, images, wall_time: Duration::ZERO })
     }
 
-    pub fn copies(&self) -> usize {
-        self.sims.len()
-    }
-
     pub fn action_dim(&self) -> usize {
         self.sims[0].action_dim
     }
