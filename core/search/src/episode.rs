@@ -10,7 +10,9 @@ use vlaps_plugin_api::{ChunkDistance, EpisodeDefaults, Image, SelectionRule, Ste
 use crate::components::{world_error, Policy, SearchError, Sim};
 use crate::library::ChunkLibrary;
 use crate::rng::Rng;
-use crate::search::{search, CarriedTree, DecisionBudget, SearchParts, SearchSettings, TreeDump};
+use crate::search::{search, DecisionBudget, SearchParts};
+use crate::settings::SearchSettings;
+use crate::tree::{Tree, TreeDump};
 use crate::worlds::Worlds;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -368,7 +370,7 @@ struct Episode<'a, 's> {
     instruction: String,
     budget: Budget,
     /// The subtree under the executed chunk, for the next decision (`reuse_tree`).
-    carried: Option<CarriedTree>,
+    carried: Option<Tree>,
     counters_before: BTreeMap<String, u64>,
     result: EpisodeOutcome,
     /// The wait steps ended the episode.

@@ -5,13 +5,16 @@
 //! It drives plugins only through the `vlaps-plugin-api` traits and knows
 //! nothing of any particular simulator or network.
 
+mod candidates;
 mod components;
 mod episode;
 mod library;
 pub use vlaps_plugin_api::rng;
 pub mod sampling;
 mod search;
+mod settings;
 pub mod testing;
+mod tree;
 mod worlds;
 
 pub use components::{Policy, SearchError, Sim};
@@ -21,8 +24,7 @@ pub use episode::{
     DEFAULT_MAX_STEPS,
 };
 pub use library::{ChunkLibrary, Normalization};
-pub use search::{
-    search, CarriedTree, Decision, DecisionBudget, DumpedNode, Prior, Proposal, ProposalSampling, RolloutPolicy,
-    SearchParts, SearchSettings, SearchStats, TreeDump, VerifySettings,
-};
+pub use search::{search, Decision, DecisionBudget, SearchParts, SearchStats};
+pub use settings::{Prior, Proposal, ProposalSampling, RolloutPolicy, SearchSettings, VerifySettings};
+pub use tree::{DumpedNode, Tree, TreeDump};
 pub use worlds::{WorldJob, WorldResult, Worlds};

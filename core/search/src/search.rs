@@ -1,151 +1,19 @@
-//! One VLAPS decision: a tree search from the current real state (paper section IV).
+//! One VLAPS decision (paper section IV): a thin loop of selection, expansion,
+//! rollouts and backup over a [`Tree`], run on the plugins and a budget.
 
 use std::time::{Duration, Instant};
 
-use serde::{Deserialize, Serialize};
-use vlaps_plugin_api::{ChildStats, ChunkDistance, Observation, Perturbation, SelectionRule};
+use serde::Serialize;
+use vlaps_plugin_api::{ChildStats, ChunkDistance, Observation, SelectionRule};
 
+use crate::candidates;
 use crate::components::{Policy, SearchError};
 use crate::library::ChunkLibrary;
 use crate::rng::Rng;
 use crate::sampling;
+use crate::settings::{RolloutPolicy, SearchSettings};
+use crate::tree::{stream, Node, Stream, Tree, TreeDump};
 use crate::worlds::{WorldJob, Worlds};
-
-/// How candidates are drawn from the library (beta).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Proposal {
-    /// `(1 - eps) softmax(-alpha_beta * rho(u, u_vla)) + eps / |Phi|`.
-    Softmax,
-    /// Every library chunk equally likely (ablation).
-    Uniform,
-}
-
-/// How the k - 1 library candidates are drawn without replacement from beta.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ProposalSampling {
-    /// Successive sampling from beta itself (Gumbel-top-k): once its few heavy
-    /// chunks are drawn, the rest are nearly uniform over the library.
-    #[default]
-    Mixture,
-    /// The VLAPS reference implementation's: each draw flips an eps coin, then
-    /// draws uniformly (heads) or from the softmax (tails), both renormalized
-    /// over the chunks not yet drawn.
-    Reference,
-}
-
-/// The selection prior over a node's candidates (psi).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Prior {
-    /// `(1 - eps_psi) softmax(-alpha_psi * rho(u, u_vla)) + eps_psi / k`.
-    Softmax,
-    Uniform,
-}
-
-/// What plays out from a new child to estimate its value.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RolloutPolicy {
-    Vla,
-    /// Uniformly drawn library chunks (ablation).
-    Uniform,
-    /// No rollout: the value is the edge reward alone.
-    None,
-}
-
-#[derive(Debug, Clone, PartialEq)]
-pub struct SearchSettings {
-    /// MCTS iterations per decision.
-    pub iterations: u32,
-    /// Candidates per node, k (the VLA's own chunk among them when `include_vla_chunk`).
-    pub candidates: usize,
-    pub max_depth: u32,
-    pub max_rollout_steps: u32,
-    /// Actions of a chunk executed per tree edge (at most the chunk length).
-    pub chunk_steps: u32,
-    pub expansions_per_iteration: u32,
-    pub alpha_beta: f64,
-    pub alpha_psi: f64,
-    /// Uniform share of beta.
-    pub epsilon: f64,
-    /// Uniform share of psi (the paper's implementation uses 0.1; 0 gives a plain softmax).
-    pub prior_epsilon: f64,
-    pub include_vla_chunk: bool,
-    pub proposal: Proposal,
-    pub proposal_sampling: ProposalSampling,
-    pub prior: Prior,
-    pub rollout: RolloutPolicy,
-    /// Discount per action step.
-    pub gamma: f64,
-    /// End the search at the first simulated success and return its plan.
-    pub stop_on_success: bool,
-    /// Temperature of the visit-count choice at the root; 0 takes the most visited.
-    pub temperature: f64,
-    /// Wall-clock limit per decision.
-    pub decision_time: Option<Duration>,
-    /// Leaves selected per batch (B), each under the virtual loss of those
-    /// before it; their children are simulated concurrently and their VLA
-    /// queries sent together. Results depend on it; 1 is the sequential search.
-    pub parallel_leaves: u32,
-    /// Virtual visits (each a return of 0) added on the path of every leaf
-    /// selected but not yet backed up, steering the batch's later selections elsewhere.
-    pub virtual_loss: u32,
-    /// World copies the search runs on, one thread each. Results never depend on it.
-    pub threads: u32,
-    /// Start the next decision from the subtree under the executed chunk (on
-    /// by default: as successful and faster on the quickstart, see docs/benchmarks.md).
-    pub reuse_tree: bool,
-    /// Accept a simulated success only if its actions also succeed from
-    /// perturbed copies of the root state (`[search.verify]`).
-    pub verify: Option<VerifySettings>,
-}
-
-/// `search.verify`: a plan that reaches the goal in simulation is a solution
-/// only if, replayed open loop from `copies` perturbed copies of the root
-/// state, it reaches the goal in at least `min_successes` of them.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct VerifySettings {
-    pub copies: u32,
-    pub min_successes: u32,
-    /// What each copy's `perturb` is given (its keys sit beside `copies`).
-    #[serde(flatten)]
-    pub perturbation: Perturbation,
-}
-
-impl Default for SearchSettings {
-    /// The paper's values (section V-A), and this project's for what the paper
-    /// does not set (batching, threads, tree reuse).
-    fn default() -> Self {
-        SearchSettings {
-            iterations: 300,
-            candidates: 10,
-            max_depth: 100,
-            max_rollout_steps: 300,
-            chunk_steps: 4,
-            expansions_per_iteration: 1,
-            alpha_beta: 10.0,
-            alpha_psi: 5.0,
-            epsilon: 0.1,
-            prior_epsilon: 0.1,
-            include_vla_chunk: true,
-            proposal: Proposal::Softmax,
-            proposal_sampling: ProposalSampling::Mixture,
-            prior: Prior::Softmax,
-            rollout: RolloutPolicy::Vla,
-            gamma: 1.0,
-            stop_on_success: true,
-            temperature: 0.0,
-            decision_time: None,
-            parallel_leaves: 1,
-            virtual_loss: 1,
-            threads: 1,
-            reuse_tree: true,
-            verify: None,
-        }
-    }
-}
 
 /// The plugins one search runs on.
 pub struct SearchParts<'a, 'b> {
@@ -184,136 +52,9 @@ pub struct Decision {
     pub solved: bool,
     pub stats: SearchStats,
     /// With `reuse_tree`, the subtree below the executed chunk, for the next decision.
-    pub carry: Option<CarriedTree>,
+    pub carry: Option<Tree>,
     /// The tree as the search left it, when `search` was asked for it.
     pub tree: Option<TreeDump>,
-}
-
-/// A decision's tree, for people to look at (`search.dump_trees`): every node
-/// made, numbered as the search made them, the root first.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TreeDump {
-    pub nodes: Vec<DumpedNode>,
-    /// Node ids from the root to the node whose edge or rollout reached the
-    /// executed simulated success; `None` when the search found none.
-    pub solution: Option<Vec<usize>>,
-    /// The root and the child whose chunk is executed without a solution.
-    pub executed: Option<Vec<usize>>,
-    /// The VLA's chunk at the root, row-major.
-    pub root_vla_chunk: Vec<f32>,
-    /// The columns of every row-major action list here.
-    pub action_dim: usize,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct DumpedNode {
-    pub id: usize,
-    pub parent: Option<usize>,
-    /// Its index among the parent's candidates.
-    pub candidate: Option<usize>,
-    pub depth: u32,
-    /// The edge's prior psi among the parent's candidates (1 for the root).
-    pub prior: f64,
-    /// The edge chunk's distance rho to the parent's VLA chunk (0 for the root
-    /// and for the VLA's own chunk).
-    pub distance: f64,
-    pub visits: u32,
-    pub value_sum: f64,
-    /// The return of the rollout from here (0 for terminal nodes).
-    pub rollout_value: f64,
-    pub terminal: bool,
-    /// Its edge or its rollout reached a simulated success (accepted or not by `search.verify`).
-    pub success: bool,
-    /// The actions executed on the edge into it, row-major.
-    pub edge_actions: Vec<f32>,
-    /// Its candidates that have no node yet.
-    pub unexpanded: usize,
-}
-
-/// The subtree under the executed root chunk. The next search starts from it
-/// if its root state is exactly the real world's state after the execution.
-#[derive(Debug, Clone)]
-pub struct CarriedTree {
-    nodes: Vec<Node>,
-}
-
-impl CarriedTree {
-    /// Moves the tree's root to `state`, the real world's state as the search
-    /// world took it over, so that the tree is reused although the real world
-    /// never matches the model to the bit. Deeper nodes keep the states the
-    /// model predicted from the old root.
-    pub fn reanchor(&mut self, state: Vec<u8>) {
-        self.nodes[0].state = state;
-    }
-}
-
-/// One of a node's k candidate chunks. Its prior and its child travel together,
-/// so pairing never depends on the order children were added.
-#[derive(Debug, Clone)]
-struct Candidate {
-    /// In the world's action space.
-    actions: Vec<f32>,
-    prior: f64,
-    /// rho to the node's VLA chunk.
-    distance: f64,
-    child: Option<usize>,
-    /// The seed its child's streams derive from (`child_seed`).
-    seed: u64,
-}
-
-#[derive(Debug, Clone)]
-struct Node {
-    state: Vec<u8>,
-    depth: u32,
-    /// What this node's random draws derive from (`stream`): a function of
-    /// its path from the decision's root, not of the order the tree grew in.
-    seed: u64,
-    /// Parent node and the index of the candidate that leads here.
-    parent: Option<(usize, usize)>,
-    edge_reward: f64,
-    /// Actions executed on the edge into this node.
-    edge_steps: u32,
-    terminal: bool,
-    /// Its edge or its rollout reached a simulated success.
-    reached_success: bool,
-    /// Return of the rollout from this node (0 for terminal nodes).
-    leaf_value: f64,
-    visits: u32,
-    /// Visits of leaves below that are selected but not yet backed up, each
-    /// counted as a return of 0 (the virtual loss).
-    virtual_visits: u32,
-    /// Sum of returns through this node, measured from its parent's state.
-    value_sum: f64,
-    /// The VLA's chunk here (empty for terminal nodes).
-    vla_chunk: Vec<f32>,
-    candidates: Vec<Candidate>,
-    /// Candidate indices in descending prior order; `expanded` of them are
-    /// taken (their children exist, or are being made in the current batch).
-    expansion_order: Vec<usize>,
-    expanded: usize,
-}
-
-impl Node {
-    fn new(state: Vec<u8>, depth: u32, parent: Option<(usize, usize)>, seed: u64) -> Self {
-        Node {
-            state,
-            depth,
-            seed,
-            parent,
-            edge_reward: 0.0,
-            edge_steps: 0,
-            terminal: false,
-            reached_success: false,
-            leaf_value: 0.0,
-            visits: 0,
-            virtual_visits: 0,
-            value_sum: 0.0,
-            vla_chunk: Vec::new(),
-            candidates: Vec::new(),
-            expansion_order: Vec::new(),
-            expanded: 0,
-        }
-    }
 }
 
 /// What the episode leaves one decision.
@@ -336,7 +77,7 @@ pub fn search(
     parts: SearchParts<'_, '_>,
     settings: &SearchSettings,
     root_state: Vec<u8>,
-    carried: Option<CarriedTree>,
+    carried: Option<Tree>,
     rng: &mut Rng,
     budget: DecisionBudget,
     dump_tree: bool,
@@ -350,47 +91,48 @@ pub fn search(
     parts.worlds.forget();
     let instruction = parts.worlds.instruction()?;
     let sim_step_cap = budget.sim_steps_left.map(|left| sim_steps_before + left);
-    let mut tree = Tree::new(parts, settings, rng, decision_deadline, sim_step_cap, budget.steps_left);
+    let mut search = Search::new(parts, settings, rng, decision_deadline, sim_step_cap, budget.steps_left);
     let mut stats = SearchStats::default();
     match carried {
         Some(carried) if carried.nodes[0].state == root_state => {
             stats.reused_visits = carried.nodes[0].visits;
-            tree.nodes = carried.nodes;
+            search.tree = carried;
         }
         carried => {
             stats.reuse_rejected = carried.is_some();
-            let seed = tree.rng.next_u64();
-            let observation = tree.parts.worlds.observe_at(&root_state)?;
+            let seed = search.rng.next_u64();
+            let observation = search.parts.worlds.observe_at(&root_state)?;
             let vla_seed = stream(seed, Stream::Vla).next_u64();
-            let vla_chunk = tree.vla_chunks(vec![observation], &instruction, vla_seed)?.remove(0);
-            tree.nodes.push(Node::new(root_state, 0, None, seed));
-            tree.set_candidates(0, vla_chunk)?;
+            let vla_chunk = search.vla_chunks(vec![observation], &instruction, vla_seed)?.remove(0);
+            search.tree.nodes.push(Node::new(root_state, 0, None, seed));
+            search.set_candidates(0, vla_chunk)?;
         }
     }
 
-    while stats.iterations < settings.iterations && !tree.out_of_budget() && !tree.solved() {
+    while stats.iterations < settings.iterations && !search.out_of_budget() && !search.solved() {
         let leaves = settings.parallel_leaves.max(1) as usize;
-        stats.iterations += tree.iterate(leaves, settings.iterations - stats.iterations, &instruction)?;
+        stats.iterations += search.iterate(leaves, settings.iterations - stats.iterations, &instruction)?;
     }
 
-    stats.nodes = tree.nodes.len();
-    stats.max_depth = tree.nodes.iter().map(|n| n.depth).max().unwrap_or(0);
-    stats.vla_calls = tree.parts.policy.calls - vla_calls_before;
-    stats.sim_steps = tree.parts.worlds.steps() - sim_steps_before;
+    stats.nodes = search.tree.nodes.len();
+    stats.max_depth = search.tree.nodes.iter().map(|n| n.depth).max().unwrap_or(0);
+    stats.vla_calls = search.parts.policy.calls - vla_calls_before;
+    stats.sim_steps = search.parts.worlds.steps() - sim_steps_before;
     stats.elapsed_s = start.elapsed().as_secs_f64();
-    stats.plans_verified = tree.verification.plans_verified;
-    stats.plans_refused = tree.verification.plans_refused;
-    stats.verify_steps = tree.verification.verify_steps;
-    let (actions, solved, carry, chosen) = match tree.solution.take() {
+    stats.plans_verified = search.verification.plans_verified;
+    stats.plans_refused = search.verification.plans_refused;
+    stats.verify_steps = search.verification.verify_steps;
+    let a = search.action_dim();
+    let (actions, solved, carry, chosen) = match search.solution.take() {
         Some(plan) => (plan, true, None, None),
         None => {
-            let chosen = tree.root_choice();
-            let actions = tree.root_actions(chosen);
-            let carry = chosen.filter(|_| settings.reuse_tree).and_then(|i| tree.subtree(i));
+            let chosen = search.root_choice();
+            let actions = search.tree.root_actions(chosen, settings.chunk_steps as usize * a);
+            let carry = chosen.filter(|_| settings.reuse_tree).and_then(|i| search.tree.subtree(i));
             (actions, false, carry, chosen)
         }
     };
-    let tree = dump_tree.then(|| tree.dump(chosen));
+    let tree = dump_tree.then(|| search.tree.dump(chosen, search.solution_node, a));
     Ok(Decision { actions, solved, stats, carry, tree })
 }
 
@@ -432,40 +174,12 @@ struct Rollout {
     finished: bool,
 }
 
-/// What a node's random draws are for. Each purpose has its own stream per
-/// node, so that changing one component (the rollouts' length, the selection
-/// rule) leaves the draws of every node both trees share as they were: an
-/// ablation then compares components on common random numbers.
-#[derive(Clone, Copy)]
-enum Stream {
-    /// Its library candidates.
-    Draws,
-    /// The seed of the VLA query at the node.
-    Vla,
-    /// The rollout from it.
-    Rollout,
-    /// The perturbed copies that verify a plan found through it.
-    Verify,
-}
-
-fn stream(seed: u64, purpose: Stream) -> Rng {
-    Rng::derive(seed, purpose as u64)
-}
-
-/// The seed of the child reached by a node's VLA chunk (`None`) or by library
-/// chunk `library_index`: the same edge from the same node gets the same seed
-/// whatever the candidates' order.
-fn child_seed(parent_seed: u64, library_index: Option<usize>) -> u64 {
-    const CHILDREN: u64 = 1 << 32;
-    Rng::derive(parent_seed, CHILDREN + library_index.map_or(0, |i| i as u64 + 1)).next_u64()
-}
-
-struct Tree<'p, 'a, 'b> {
+struct Search<'p, 'a, 'b> {
     parts: SearchParts<'a, 'b>,
     settings: &'p SearchSettings,
     /// The episode's stream: a fresh root's seed and the root choice's draw.
     rng: &'p mut Rng,
-    nodes: Vec<Node>,
+    tree: Tree,
     /// The shortest simulated plan to success found so far.
     solution: Option<Vec<f32>>,
     /// The node whose edge or rollout reached it.
@@ -478,7 +192,7 @@ struct Tree<'p, 'a, 'b> {
     verification: SearchStats,
 }
 
-impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
+impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
     fn new(
         parts: SearchParts<'a, 'b>,
         settings: &'p SearchSettings,
@@ -488,11 +202,11 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
         steps_left: Option<u32>,
     ) -> Self {
         let verification = SearchStats::default();
-        Tree {
+        Search {
             parts,
             settings,
             rng,
-            nodes: Vec::new(),
+            tree: Tree::new(),
             solution: None,
             solution_node: None,
             deadline,
@@ -528,70 +242,12 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
 
     /// Draws node `id`'s candidates around its VLA chunk and sets their prior.
     fn set_candidates(&mut self, id: usize, vla_chunk: Vec<f32>) -> Result<(), SearchError> {
-        let s = self.settings;
-        let library = self.parts.library;
-        let a = library.shape.action_dim as usize;
-        let query = library.normalization.normalize(&vla_chunk, a);
-        let distances = self
-            .parts
-            .distance
-            .distances(&query, library.normalized(), library.shape)
-            .map_err(|e| SearchError::Distance(format!("{e:#}")))?;
-        if distances.len() != library.len() {
-            return Err(SearchError::Distance(format!(
-                "returned {} distances for a library of {} chunks",
-                distances.len(),
-                library.len()
-            )));
-        }
-        if let Some(i) = distances.iter().position(|d| d.is_nan()) {
-            return Err(SearchError::Distance(format!("returned NaN for library chunk {i}")));
-        }
-        let from_library = s.candidates.saturating_sub(s.include_vla_chunk as usize);
-        let node_seed = self.nodes[id].seed;
-        let rng = &mut stream(node_seed, Stream::Draws);
-        let drawn = match (s.proposal, s.proposal_sampling) {
-            (Proposal::Softmax, ProposalSampling::Mixture) => {
-                let log_beta = sampling::log_epsilon_softmax(&distances, s.alpha_beta, s.epsilon);
-                sampling::sample_without_replacement(&log_beta, from_library, rng)
-            }
-            (Proposal::Softmax, ProposalSampling::Reference) => {
-                sampling::sample_coin_then_softmax(&distances, s.alpha_beta, s.epsilon, from_library, rng)
-            }
-            (Proposal::Uniform, _) => {
-                sampling::sample_without_replacement(&vec![0.0; library.len()], from_library, rng)
-            }
-        };
-
-        let mut chunks: Vec<Vec<f32>> = Vec::with_capacity(drawn.len() + 1);
-        let mut candidate_distances = Vec::with_capacity(drawn.len() + 1);
-        let mut seeds = Vec::with_capacity(drawn.len() + 1);
-        if s.include_vla_chunk {
-            chunks.push(vla_chunk.clone());
-            candidate_distances.push(0.0);
-            seeds.push(child_seed(node_seed, None));
-        }
-        for &i in &drawn {
-            chunks.push(library.actions(i).to_vec());
-            candidate_distances.push(distances[i]);
-            seeds.push(child_seed(node_seed, Some(i)));
-        }
-        let prior = match s.prior {
-            Prior::Softmax => sampling::epsilon_softmax(&candidate_distances, s.alpha_psi, s.prior_epsilon),
-            Prior::Uniform => sampling::uniform(chunks.len()),
-        };
-        let mut order: Vec<usize> = (0..chunks.len()).collect();
-        order.sort_by(|&x, &y| prior[y].total_cmp(&prior[x]).then(x.cmp(&y)));
-
-        let node = &mut self.nodes[id];
+        let node_seed = self.tree.nodes[id].seed;
+        let (candidates, order) =
+            candidates::draw(self.settings, self.parts.library, self.parts.distance, node_seed, &vla_chunk)?;
+        let node = &mut self.tree.nodes[id];
         node.vla_chunk = vla_chunk;
-        node.candidates = chunks
-            .into_iter()
-            .zip(prior)
-            .zip(candidate_distances)
-            .zip(seeds)
-            .map(|(((actions, prior), distance), seed)| Candidate { actions, prior, distance, child: None, seed })
-            .collect();
+        node.candidates = candidates;
         node.expansion_order = order;
         node.expanded = 0;
         Ok(())
@@ -609,7 +265,7 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
             match self.select_leaf()? {
                 Selected::BackedUp => {}
                 Selected::Expand { node, candidates } => {
-                    self.add_virtual_loss(node, self.settings.virtual_loss as i64);
+                    self.tree.add_virtual_loss(node, self.settings.virtual_loss as i64);
                     expand.push((node, candidates));
                 }
                 Selected::Collision => break,
@@ -619,7 +275,7 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
         if !expand.is_empty() {
             let result = self.expand(&expand, instruction);
             for &(node, _) in &expand {
-                self.add_virtual_loss(node, -(self.settings.virtual_loss as i64));
+                self.tree.add_virtual_loss(node, -(self.settings.virtual_loss as i64));
             }
             result?;
         }
@@ -629,16 +285,16 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
     fn select_leaf(&mut self) -> Result<Selected, SearchError> {
         let mut id = 0;
         loop {
-            let node = &self.nodes[id];
+            let node = &self.tree.nodes[id];
             if node.terminal || node.depth >= self.settings.max_depth || node.candidates.is_empty() {
-                self.backup(id, node.leaf_value);
+                self.tree.backup(id, node.leaf_value, self.settings.gamma);
                 return Ok(Selected::BackedUp);
             }
             if node.expanded < node.candidates.len() {
                 let end =
                     (node.expanded + self.settings.expansions_per_iteration.max(1) as usize).min(node.candidates.len());
                 let candidates = node.expansion_order[node.expanded..end].to_vec();
-                self.nodes[id].expanded = end;
+                self.tree.nodes[id].expanded = end;
                 return Ok(Selected::Expand { node: id, candidates });
             }
             if node.candidates.iter().any(|c| c.child.is_none()) {
@@ -649,12 +305,12 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
     }
 
     fn select(&self, id: usize) -> Result<usize, SearchError> {
-        let node = &self.nodes[id];
+        let node = &self.tree.nodes[id];
         let stats: Vec<ChildStats> = node
             .candidates
             .iter()
             .map(|c| {
-                let child = &self.nodes[c.child.expect("select runs on fully expanded nodes")];
+                let child = &self.tree.nodes[c.child.expect("select runs on fully expanded nodes")];
                 ChildStats { prior: c.prior, visits: child.visits + child.virtual_visits, value_sum: child.value_sum }
             })
             .collect();
@@ -667,16 +323,6 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
             .ok_or_else(|| SearchError::Selection(format!("chose child {chosen} of {}", stats.len())))
     }
 
-    /// Adds `amount` virtual visits (or removes them, if negative) on the path from the root to `id`.
-    fn add_virtual_loss(&mut self, id: usize, amount: i64) {
-        let mut current = Some(id);
-        while let Some(i) = current {
-            let node = &mut self.nodes[i];
-            node.virtual_visits = (node.virtual_visits as i64 + amount) as u32;
-            current = node.parent.map(|(p, _)| p);
-        }
-    }
-
     /// Makes the children of every selected leaf on the world copies, asks the
     /// VLA for all of them in one query, rolls them out in lockstep, and backs
     /// them up in batch order.
@@ -685,10 +331,10 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
         let mut jobs = Vec::new();
         for (parent, candidates) in leaves {
             for &candidate in candidates {
-                let actions = &self.nodes[*parent].candidates[candidate].actions;
+                let actions = &self.tree.nodes[*parent].candidates[candidate].actions;
                 let job = WorldJob {
-                    line: self.nodes.len() + jobs.len(),
-                    state: self.nodes[*parent].state.clone(),
+                    line: self.tree.nodes.len() + jobs.len(),
+                    state: self.tree.nodes[*parent].state.clone(),
                     actions: actions[..take.min(actions.len())].to_vec(),
                     observe_below: Some(u32::MAX),
                 };
@@ -701,42 +347,42 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
         let mut observations = Vec::new();
         let edges = leaves.iter().flat_map(|(parent, candidates)| candidates.iter().map(move |&c| (*parent, c)));
         for (slot, ((parent, candidate), result)) in edges.zip(made).enumerate() {
-            let id = self.nodes.len();
-            let seed = self.nodes[parent].candidates[candidate].seed;
-            let mut node = Node::new(result.state, self.nodes[parent].depth + 1, Some((parent, candidate)), seed);
+            let id = self.tree.nodes.len();
+            let seed = self.tree.nodes[parent].candidates[candidate].seed;
+            let mut node = Node::new(result.state, self.tree.nodes[parent].depth + 1, Some((parent, candidate)), seed);
             node.edge_reward = result.outcome.reward;
             node.edge_steps = result.outcome.steps_executed;
             node.terminal = result.outcome.terminal || result.outcome.success;
-            self.nodes.push(node);
-            self.nodes[parent].candidates[candidate].child = Some(id);
+            self.tree.nodes.push(node);
+            self.tree.nodes[parent].candidates[candidate].child = Some(id);
             if result.outcome.success {
-                self.offer_solution(id, self.plan_to(id))?;
+                self.offer_solution(id, self.tree.plan_to(id, self.action_dim()))?;
             }
-            observations.extend(result.observation.filter(|_| !self.nodes[id].terminal));
+            observations.extend(result.observation.filter(|_| !self.tree.nodes[id].terminal));
             children.push(NewChild { id, slot, rollout: None });
         }
 
         if !self.solved() {
             // One batched VLA query for every new non-terminal child.
-            let first = children.iter().find(|c| !self.nodes[c.id].terminal);
+            let first = children.iter().find(|c| !self.tree.nodes[c.id].terminal);
             let mut vla_chunks = match first {
                 None => Vec::new(),
                 Some(first) => {
-                    let seed = stream(self.nodes[first.id].seed, Stream::Vla).next_u64();
+                    let seed = stream(self.tree.nodes[first.id].seed, Stream::Vla).next_u64();
                     self.vla_chunks(observations, instruction, seed)?
                 }
             }
             .into_iter();
             for child in children.iter_mut() {
-                if self.nodes[child.id].terminal {
+                if self.tree.nodes[child.id].terminal {
                     continue;
                 }
                 let chunk = vla_chunks.next().expect("one chunk per observation");
                 self.set_candidates(child.id, chunk.clone())?;
                 let limit = self.rollout_limit(child.id);
                 child.rollout = Some(Rollout {
-                    rng: stream(self.nodes[child.id].seed, Stream::Rollout),
-                    state: self.nodes[child.id].state.clone(),
+                    rng: stream(self.tree.nodes[child.id].seed, Stream::Rollout),
+                    state: self.tree.nodes[child.id].state.clone(),
                     chunk: Some(chunk),
                     executed: Vec::new(),
                     value: 0.0,
@@ -751,10 +397,10 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
 
         for child in &children {
             match &child.rollout {
-                None if self.nodes[child.id].terminal => self.backup(child.id, 0.0),
+                None if self.tree.nodes[child.id].terminal => self.tree.backup(child.id, 0.0, self.settings.gamma),
                 Some(rollout) if rollout.finished => {
-                    self.nodes[child.id].leaf_value = rollout.value;
-                    self.backup(child.id, rollout.value);
+                    self.tree.nodes[child.id].leaf_value = rollout.value;
+                    self.tree.backup(child.id, rollout.value, self.settings.gamma);
                 }
                 // Cut short by the budget or by a solution elsewhere in the
                 // batch: its value would be a guess, so it is not backed up.
@@ -813,7 +459,7 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
                     || outcome.steps_executed == 0
                     || rollout.steps >= rollout.limit;
                 if outcome.success {
-                    let mut plan = self.plan_to(id);
+                    let mut plan = self.tree.plan_to(id, self.action_dim());
                     plan.extend_from_slice(&rollout.executed);
                     self.offer_solution(id, plan)?;
                 }
@@ -842,45 +488,12 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
         }
     }
 
-    /// Adds `value` (a return from `id`'s state onward) to `id` and its ancestors.
-    fn backup(&mut self, id: usize, value: f64) {
-        let gamma = self.settings.gamma;
-        let mut value = value;
-        let mut current = Some(id);
-        while let Some(i) = current {
-            let node = &mut self.nodes[i];
-            value = node.edge_reward + gamma.powi(node.edge_steps as i32) * value;
-            node.visits += 1;
-            node.value_sum += value;
-            current = node.parent.map(|(p, _)| p);
-        }
-    }
-
     /// The steps a rollout from `id` may play: `search.max_rollout_steps`,
     /// cut to the steps the episode has left after the edges to `id`, since a
     /// success further away would be refused (`offer_solution`).
     fn rollout_limit(&self, id: usize) -> u32 {
-        let mut to_node = 0u32;
-        let mut current = id;
-        while let Some((parent, _)) = self.nodes[current].parent {
-            to_node += self.nodes[current].edge_steps;
-            current = parent;
-        }
         let max = self.settings.max_rollout_steps;
-        self.steps_left.map_or(max, |left| max.min(left.saturating_sub(to_node)))
-    }
-
-    /// The actions executed on the edges from the root to `id`.
-    fn plan_to(&self, id: usize) -> Vec<f32> {
-        let a = self.action_dim();
-        let mut edges = Vec::new();
-        let mut current = id;
-        while let Some((parent, candidate)) = self.nodes[current].parent {
-            let steps = self.nodes[current].edge_steps as usize;
-            edges.push(&self.nodes[parent].candidates[candidate].actions[..steps * a]);
-            current = parent;
-        }
-        edges.into_iter().rev().flatten().copied().collect()
+        self.steps_left.map_or(max, |left| max.min(left.saturating_sub(self.tree.steps_to(id))))
     }
 
     /// Takes `plan` (from the root, reaching success on `node`'s edge or in its
@@ -888,7 +501,7 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
     /// steps the episode has left and, with `search.verify`, holds on enough
     /// perturbed copies.
     fn offer_solution(&mut self, node: usize, plan: Vec<f32>) -> Result<(), SearchError> {
-        self.nodes[node].reached_success = true;
+        self.tree.nodes[node].reached_success = true;
         if self.solution.as_ref().is_some_and(|best| plan.len() >= best.len()) {
             return Ok(());
         }
@@ -896,10 +509,10 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
             return Ok(());
         }
         if let Some(verify) = self.settings.verify {
-            let mut rng = stream(self.nodes[node].seed, Stream::Verify);
+            let mut rng = stream(self.tree.nodes[node].seed, Stream::Verify);
             let seeds: Vec<u64> = (0..verify.copies).map(|_| rng.next_u64()).collect();
             let checks =
-                self.parts.worlds.replay_perturbed(&self.nodes[0].state, &plan, &verify.perturbation, &seeds)?;
+                self.parts.worlds.replay_perturbed(&self.tree.nodes[0].state, &plan, &verify.perturbation, &seeds)?;
             self.verification.plans_verified += 1;
             self.verification.verify_steps += checks.iter().map(|c| c.steps_executed as u64).sum::<u64>();
             if (checks.iter().filter(|c| c.success).count() as u32) < verify.min_successes {
@@ -912,58 +525,12 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
         Ok(())
     }
 
-    /// The root-to-`id` node ids.
-    fn path_to(&self, id: usize) -> Vec<usize> {
-        let mut path = vec![id];
-        while let Some((parent, _)) = self.nodes[path[path.len() - 1]].parent {
-            path.push(parent);
-        }
-        path.reverse();
-        path
-    }
-
-    /// The tree for `search.dump_trees`; `chosen` is the root candidate executed without a solution.
-    fn dump(&self, chosen: Option<usize>) -> TreeDump {
-        let a = self.action_dim();
-        let nodes = self
-            .nodes
-            .iter()
-            .enumerate()
-            .map(|(id, node)| {
-                let edge = node.parent.map(|(p, c)| &self.nodes[p].candidates[c]);
-                DumpedNode {
-                    id,
-                    parent: node.parent.map(|(p, _)| p),
-                    candidate: node.parent.map(|(_, c)| c),
-                    depth: node.depth,
-                    prior: edge.map_or(1.0, |e| e.prior),
-                    distance: edge.map_or(0.0, |e| e.distance),
-                    visits: node.visits,
-                    value_sum: node.value_sum,
-                    rollout_value: node.leaf_value,
-                    terminal: node.terminal,
-                    success: node.reached_success,
-                    edge_actions: edge.map_or(Vec::new(), |e| e.actions[..node.edge_steps as usize * a].to_vec()),
-                    unexpanded: node.candidates.iter().filter(|c| c.child.is_none()).count(),
-                }
-            })
-            .collect();
-        let executed = chosen.and_then(|c| self.nodes[0].candidates[c].child).map(|child| vec![0, child]);
-        TreeDump {
-            nodes,
-            solution: self.solution_node.map(|n| self.path_to(n)),
-            executed,
-            root_vla_chunk: self.nodes[0].vla_chunk.clone(),
-            action_dim: a,
-        }
-    }
-
     /// The root candidate to execute without a solution, by visit counts with
     /// temperature; `None` when no child was visited.
     fn root_choice(&mut self) -> Option<usize> {
-        let root = &self.nodes[0];
+        let root = &self.tree.nodes[0];
         let visits: Vec<f64> =
-            root.candidates.iter().map(|c| c.child.map_or(0.0, |child| self.nodes[child].visits as f64)).collect();
+            root.candidates.iter().map(|c| c.child.map_or(0.0, |child| self.tree.nodes[child].visits as f64)).collect();
         if visits.iter().all(|v| *v == 0.0) {
             None
         } else if self.settings.temperature <= 0.0 {
@@ -981,56 +548,6 @@ impl<'p, 'a, 'b> Tree<'p, 'a, 'b> {
             Some(sampling::sample_index(&weights, self.rng))
         }
     }
-
-    /// The first `chunk_steps` actions of root candidate `chosen` (the VLA's chunk if none).
-    fn root_actions(&self, chosen: Option<usize>) -> Vec<f32> {
-        let root = &self.nodes[0];
-        let take = self.settings.chunk_steps as usize * self.action_dim();
-        let chunk = match chosen {
-            Some(i) => &root.candidates[i].actions,
-            None => &root.vla_chunk,
-        };
-        chunk[..take.min(chunk.len())].to_vec()
-    }
-
-    /// The subtree under root candidate `chosen`, renumbered with its root at 0;
-    /// `None` if that child has no candidates to search from.
-    fn subtree(&self, chosen: usize) -> Option<CarriedTree> {
-        let top = self.nodes[0].candidates[chosen].child?;
-        if self.nodes[top].terminal || self.nodes[top].candidates.is_empty() {
-            return None;
-        }
-        // Breadth first, so that every parent is numbered before its children.
-        let mut order = vec![top];
-        let mut renumbered = std::collections::HashMap::from([(top, 0usize)]);
-        let mut next = 0;
-        while next < order.len() {
-            for c in &self.nodes[order[next]].candidates {
-                if let Some(child) = c.child {
-                    renumbered.insert(child, order.len());
-                    order.push(child);
-                }
-            }
-            next += 1;
-        }
-        let nodes = order
-            .iter()
-            .map(|&old| {
-                let mut node = self.nodes[old].clone();
-                node.depth -= 1;
-                node.parent = node.parent.filter(|_| old != top).map(|(p, c)| (renumbered[&p], c));
-                for c in &mut node.candidates {
-                    c.child = c.child.map(|child| renumbered[&child]);
-                }
-                if old == top {
-                    // The new root: its edge is now the past.
-                    (node.edge_reward, node.edge_steps) = (0.0, 0);
-                }
-                node
-            })
-            .collect();
-        Some(CarriedTree { nodes })
-    }
 }
 
 #[cfg(test)]
@@ -1038,6 +555,7 @@ mod tests {
     use super::*;
     use crate::library::Normalization;
     use crate::testing::{ConstantVla, LineWorld, Puct, L2};
+    use crate::tree::DumpedNode;
     use std::collections::HashMap;
     use vlaps_plugin_api::ChunkShape;
     use vlaps_plugin_api::WorldModel;
@@ -1096,17 +614,17 @@ mod tests {
         }
     }
 
-    /// Runs `iterations` of a tree by hand and hands it to `inspect`.
-    fn with_tree(f: &mut Fixture, settings: &SearchSettings, iterations: u32, inspect: impl FnOnce(&mut Tree)) {
+    /// Runs `iterations` of a search by hand and hands it to `inspect`.
+    fn with_search(f: &mut Fixture, settings: &SearchSettings, iterations: u32, inspect: impl FnOnce(&mut Search)) {
         f.with_parts(1, |parts| {
             let mut rng = Rng::new(9);
-            let mut tree = Tree::new(parts, settings, &mut rng, None, None, None);
-            tree.nodes.push(Node::new(0.0f64.to_le_bytes().to_vec(), 0, None, 9));
-            tree.set_candidates(0, vec![0.3, 0.3]).unwrap();
+            let mut search = Search::new(parts, settings, &mut rng, None, None, None);
+            search.tree.nodes.push(Node::new(0.0f64.to_le_bytes().to_vec(), 0, None, 9));
+            search.set_candidates(0, vec![0.3, 0.3]).unwrap();
             for _ in 0..iterations {
-                tree.iterate(1, 1, "go right").unwrap();
+                search.iterate(1, 1, "go right").unwrap();
             }
-            inspect(&mut tree);
+            inspect(&mut search);
         })
     }
 
@@ -1117,7 +635,8 @@ mod tests {
     #[test]
     fn candidates_include_the_vla_chunk_with_the_largest_prior() {
         let mut f = fixture(None);
-        with_tree(&mut f, &settings(), 0, |tree| {
+        with_search(&mut f, &settings(), 0, |search| {
+            let tree = &search.tree;
             let root = &tree.nodes[0];
             assert_eq!(root.candidates.len(), 4);
             assert_eq!(root.candidates[0].actions, vec![0.3, 0.3]);
@@ -1144,7 +663,8 @@ mod tests {
         let mut f = fixture(None);
         let mut s = settings();
         s.expansions_per_iteration = 3;
-        with_tree(&mut f, &s, 30, |tree| {
+        with_search(&mut f, &s, 30, |search| {
+            let tree = &search.tree;
             let mut checked = 0;
             for (id, node) in tree.nodes.iter().enumerate() {
                 for (i, candidate) in node.candidates.iter().enumerate() {
@@ -1169,43 +689,19 @@ mod tests {
     }
 
     #[test]
-    fn backup_discounts_by_steps_per_edge() {
-        let mut f = fixture(None);
-        let mut s = settings();
-        s.gamma = 0.5;
-        with_tree(&mut f, &s, 0, |tree| {
-            // root -> a (reward 0.25, 2 steps) -> b (reward 1, 1 step)
-            for (parent, reward, steps) in [(0usize, 0.25, 2u32), (1, 1.0, 1)] {
-                let mut node = tree.nodes[parent].clone();
-                node.parent = Some((parent, 0));
-                node.edge_reward = reward;
-                node.edge_steps = steps;
-                tree.nodes.push(node);
-            }
-            tree.nodes[0].visits = 0;
-            tree.backup(2, 0.8);
-            // b: 1 + 0.5^1 * 0.8 = 1.4; a: 0.25 + 0.5^2 * 1.4 = 0.6; root: 0 + 1 * 0.6.
-            assert!((tree.nodes[2].value_sum - 1.4).abs() < 1e-12);
-            assert!((tree.nodes[1].value_sum - 0.6).abs() < 1e-12);
-            assert!((tree.nodes[0].value_sum - 0.6).abs() < 1e-12);
-            assert_eq!([tree.nodes[0].visits, tree.nodes[1].visits, tree.nodes[2].visits], [1, 1, 1]);
-        });
-    }
-
-    #[test]
     fn a_tiny_root_temperature_still_takes_the_most_visited_chunk() {
         let mut f = fixture(None);
         let mut s = settings();
         s.temperature = 0.001; // (n)^(1/T) would overflow to inf for every candidate
-        with_tree(&mut f, &s, 40, |tree| {
-            let root = &tree.nodes[0];
+        with_search(&mut f, &s, 40, |search| {
+            let root = &search.tree.nodes[0];
             let visits: Vec<u32> =
-                root.candidates.iter().map(|c| c.child.map_or(0, |id| tree.nodes[id].visits)).collect();
+                root.candidates.iter().map(|c| c.child.map_or(0, |id| search.tree.nodes[id].visits)).collect();
             let most = (0..visits.len()).max_by_key(|&i| (visits[i], std::cmp::Reverse(i))).unwrap();
             let expected = root.candidates[most].actions.clone();
             for _ in 0..20 {
-                let chosen = tree.root_choice();
-                assert_eq!(tree.root_actions(chosen), expected, "visits {visits:?}");
+                let chosen = search.root_choice();
+                assert_eq!(search.tree.root_actions(chosen, 2), expected, "visits {visits:?}");
             }
         });
     }
@@ -1346,26 +842,26 @@ mod tests {
     fn a_batch_selects_distinct_leaves_under_the_virtual_loss() {
         let mut f = fixture(None);
         let s = SearchSettings { max_rollout_steps: 4, ..settings() };
-        with_tree(&mut f, &s, 0, |tree| {
-            assert_eq!(tree.iterate(3, 10, "go right").unwrap(), 3);
-            let root = &tree.nodes[0];
-            assert_eq!((root.expanded, tree.nodes.len()), (3, 4), "three root candidates in one batch");
+        with_search(&mut f, &s, 0, |search| {
+            assert_eq!(search.iterate(3, 10, "go right").unwrap(), 3);
+            let root = &search.tree.nodes[0];
+            assert_eq!((root.expanded, search.tree.nodes.len()), (3, 4), "three root candidates in one batch");
             assert_eq!(root.visits, 3);
-            assert!(tree.nodes.iter().all(|n| n.virtual_visits == 0), "virtual visits are gone after the batch");
+            assert!(search.tree.nodes.iter().all(|n| n.virtual_visits == 0), "virtual visits are gone after the batch");
             // One query for the three children, then one for the three rollouts'
             // second chunk (rollouts of 4 steps, 2 per chunk).
-            assert_eq!(tree.parts.policy.batch_sizes.get(&3), Some(&2), "{:?}", tree.parts.policy.batch_sizes);
+            assert_eq!(search.parts.policy.batch_sizes.get(&3), Some(&2), "{:?}", search.parts.policy.batch_sizes);
         });
     }
 
     #[test]
     fn a_fully_taken_node_ends_the_batch_early() {
         let mut f = fixture(None);
-        with_tree(&mut f, &settings(), 0, |tree| {
+        with_search(&mut f, &settings(), 0, |search| {
             // Four candidates: a batch of six takes all four, then meets their pending children.
-            assert_eq!(tree.iterate(6, 10, "go right").unwrap(), 4);
-            assert_eq!(tree.iterate(6, 10, "go right").unwrap(), 6, "nothing is pending at a batch's start");
-            assert_eq!(tree.iterate(6, 2, "go right").unwrap(), 2, "the iteration budget bounds a batch");
+            assert_eq!(search.iterate(6, 10, "go right").unwrap(), 4);
+            assert_eq!(search.iterate(6, 10, "go right").unwrap(), 6, "nothing is pending at a batch's start");
+            assert_eq!(search.iterate(6, 2, "go right").unwrap(), 2, "the iteration budget bounds a batch");
         });
     }
 
@@ -1374,26 +870,27 @@ mod tests {
         // Every child reaches the goal, so every child is terminal.
         let mut f = fixture(Some(0.15));
         let s = SearchSettings { stop_on_success: false, ..settings() };
-        with_tree(&mut f, &s, 0, |tree| {
-            assert_eq!(tree.iterate(4, 10, "go right").unwrap(), 4, "four root children, one batch");
-            let nodes = tree.nodes.len();
+        with_search(&mut f, &s, 0, |search| {
+            assert_eq!(search.iterate(4, 10, "go right").unwrap(), 4, "four root children, one batch");
+            let nodes = search.tree.nodes.len();
             // Now every selection ends at a terminal child: the batch goes on to the iteration budget.
-            assert_eq!(tree.iterate(4, 10, "go right").unwrap(), 10);
-            assert_eq!(tree.nodes.len(), nodes, "nothing expanded");
-            assert_eq!(tree.nodes[0].visits, 14);
+            assert_eq!(search.iterate(4, 10, "go right").unwrap(), 10);
+            assert_eq!(search.tree.nodes.len(), nodes, "nothing expanded");
+            assert_eq!(search.tree.nodes[0].visits, 14);
         });
     }
 
     /// Every node's candidates, keyed by its path of candidate indices from the root.
     fn candidates_by_path(s: &SearchSettings, leaves: usize) -> HashMap<Vec<usize>, Vec<Vec<f32>>> {
         let mut found = HashMap::new();
-        with_tree(&mut fixture(None), s, 0, |tree| {
+        with_search(&mut fixture(None), s, 0, |search| {
             for _ in 0..30 {
-                tree.iterate(leaves, leaves as u32, "go right").unwrap();
+                search.iterate(leaves, leaves as u32, "go right").unwrap();
             }
-            for id in 0..tree.nodes.len() {
-                let path: Vec<usize> = tree.path_to(id)[1..].iter().map(|&n| tree.nodes[n].parent.unwrap().1).collect();
-                found.insert(path, tree.nodes[id].candidates.iter().map(|c| c.actions.clone()).collect());
+            for id in 0..search.tree.nodes.len() {
+                let path: Vec<usize> =
+                    search.tree.path_to(id)[1..].iter().map(|&n| search.tree.nodes[n].parent.unwrap().1).collect();
+                found.insert(path, search.tree.nodes[id].candidates.iter().map(|c| c.actions.clone()).collect());
             }
         });
         found
@@ -1437,13 +934,13 @@ mod tests {
     fn the_carried_subtree_is_rooted_at_the_executed_child() {
         let mut f = fixture(None);
         let s = SearchSettings { reuse_tree: true, ..settings() };
-        with_tree(&mut f, &s, 30, |tree| {
-            let chosen = tree.root_choice().unwrap();
-            let child = tree.nodes[0].candidates[chosen].child.unwrap();
-            let carried = tree.subtree(chosen).unwrap();
+        with_search(&mut f, &s, 30, |search| {
+            let chosen = search.root_choice().unwrap();
+            let child = search.tree.nodes[0].candidates[chosen].child.unwrap();
+            let carried = search.tree.subtree(chosen).unwrap();
             let root = &carried.nodes[0];
-            assert_eq!((root.parent, root.depth, root.visits), (None, 0, tree.nodes[child].visits));
-            assert_eq!(root.state, tree.nodes[child].state);
+            assert_eq!((root.parent, root.depth, root.visits), (None, 0, search.tree.nodes[child].visits));
+            assert_eq!(root.state, search.tree.nodes[child].state);
             // Every carried child points back at its renumbered parent, one level deeper.
             for (id, node) in carried.nodes.iter().enumerate() {
                 for (i, c) in node.candidates.iter().enumerate() {
