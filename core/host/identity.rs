@@ -95,7 +95,7 @@ fn variant_identity(p: &Prepared, mode: Mode) -> Value {
         "world": plugin(&c.world),
         "vla": c.vla.as_ref().map(plugin),
         "episode": episode(&c.episode),
-        "chunk_steps": c.search.chunk_steps,
+        "chunk_steps": c.search.steps_per_edge,
         "versions": [&p.world.record.version, &p.vla.record.version],
     });
     if let (Some(spec), Some(real)) = (&c.real_world, &p.real_world) {
@@ -120,7 +120,7 @@ fn search(s: &SearchSettings) -> Value {
         candidates,
         max_depth,
         max_rollout_steps,
-        chunk_steps,
+        steps_per_edge,
         expansions_per_iteration,
         alpha_beta,
         alpha_psi,
@@ -143,7 +143,7 @@ fn search(s: &SearchSettings) -> Value {
     } = s;
     let mut identity = json!({
         "iterations": iterations, "candidates": candidates, "max_depth": max_depth,
-        "max_rollout_steps": max_rollout_steps, "chunk_steps": chunk_steps,
+        "max_rollout_steps": max_rollout_steps, "chunk_steps": steps_per_edge,
         "expansions_per_iteration": expansions_per_iteration, "alpha_beta": alpha_beta, "alpha_psi": alpha_psi,
         "epsilon": epsilon, "prior_epsilon": prior_epsilon, "include_vla_chunk": include_vla_chunk,
         "proposal": proposal, "prior": prior, "rollout": rollout, "gamma": gamma,

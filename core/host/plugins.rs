@@ -69,14 +69,18 @@ impl LoadedPlugin {
 
     pub fn distance(&self, watch: &Arc<CallWatch>) -> Result<Box<dyn ChunkDistance>> {
         match self.instantiate()? {
-            PluginInstance::Distance(inner) => Ok(Box::new(HostDistance { inner, boundary: self.boundary(watch) })),
+            PluginInstance::ChunkDistance(inner) => {
+                Ok(Box::new(HostDistance { inner, boundary: self.boundary(watch) }))
+            }
             _ => unreachable!("instantiate checks the kind"),
         }
     }
 
     pub fn selection(&self, watch: &Arc<CallWatch>) -> Result<Box<dyn SelectionRule>> {
         match self.instantiate()? {
-            PluginInstance::Selection(inner) => Ok(Box::new(HostSelection { inner, boundary: self.boundary(watch) })),
+            PluginInstance::SelectionRule(inner) => {
+                Ok(Box::new(HostSelection { inner, boundary: self.boundary(watch) }))
+            }
             _ => unreachable!("instantiate checks the kind"),
         }
     }

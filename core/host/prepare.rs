@@ -98,8 +98,8 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         .as_ref()
         .context("[vla] needs `plugin = \"<built-in name or path>\"` (only `replay` runs without a VLA)")?;
     let vla = load("vla", vla_spec, PluginKind::Vla)?;
-    let distance = config.distance.as_ref().map(|s| load("distance", s, PluginKind::Distance)).transpose()?;
-    let selection = config.selection.as_ref().map(|s| load("selection", s, PluginKind::Selection)).transpose()?;
+    let distance = config.distance.as_ref().map(|s| load("distance", s, PluginKind::ChunkDistance)).transpose()?;
+    let selection = config.selection.as_ref().map(|s| load("selection", s, PluginKind::SelectionRule)).transpose()?;
 
     let mut prepared = Prepared {
         name: variant.name.clone(),
@@ -166,10 +166,10 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         video::check_encoder().context("experiment.videos")?;
         prepared.config.episode.video_camera = Some(camera);
     }
-    if config.search.chunk_steps > spec.chunk_len {
+    if config.search.steps_per_edge > spec.chunk_len {
         bail!(
             "search.chunk_steps = {} is longer than the VLA's chunks ({} steps)",
-            config.search.chunk_steps,
+            config.search.steps_per_edge,
             spec.chunk_len
         );
     }

@@ -212,7 +212,7 @@ fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> Searc
         candidates: raw.candidates.unwrap_or(d.candidates),
         max_depth: raw.max_depth.unwrap_or(d.max_depth),
         max_rollout_steps: raw.max_rollout_steps.unwrap_or(d.max_rollout_steps),
-        chunk_steps: raw.chunk_steps.unwrap_or(d.chunk_steps),
+        steps_per_edge: raw.chunk_steps.unwrap_or(d.steps_per_edge),
         expansions_per_iteration: raw.expansions_per_iteration.unwrap_or(d.expansions_per_iteration),
         alpha_beta: raw.alpha_beta.unwrap_or(d.alpha_beta),
         alpha_psi: raw.alpha_psi.unwrap_or(d.alpha_psi),
@@ -258,7 +258,7 @@ fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> Searc
         verify: raw.verify.map(|v| verify_settings(v, problems)),
     };
     problems.require(s.candidates >= 1, "search.candidates", "at least 1", s.candidates);
-    problems.require(s.chunk_steps >= 1, "search.chunk_steps", "at least 1", s.chunk_steps);
+    problems.require(s.steps_per_edge >= 1, "search.chunk_steps", "at least 1", s.steps_per_edge);
     problems.require(
         s.expansions_per_iteration >= 1,
         "search.expansions_per_iteration",

@@ -391,8 +391,8 @@ pub type AbiSelectionRuleBox = AbiSelectionRule_TO<'static, RBox<()>>;
 pub enum PluginInstance {
     WorldModel(AbiWorldModelBox),
     Vla(AbiVlaBox),
-    Distance(AbiChunkDistanceBox),
-    Selection(AbiSelectionRuleBox),
+    ChunkDistance(AbiChunkDistanceBox),
+    SelectionRule(AbiSelectionRuleBox),
 }
 
 impl PluginInstance {
@@ -400,8 +400,8 @@ impl PluginInstance {
         match self {
             PluginInstance::WorldModel(_) => PluginKind::WorldModel,
             PluginInstance::Vla(_) => PluginKind::Vla,
-            PluginInstance::Distance(_) => PluginKind::Distance,
-            PluginInstance::Selection(_) => PluginKind::Selection,
+            PluginInstance::ChunkDistance(_) => PluginKind::ChunkDistance,
+            PluginInstance::SelectionRule(_) => PluginKind::SelectionRule,
         }
     }
 
@@ -414,11 +414,11 @@ impl PluginInstance {
     }
 
     pub fn distance<T: ChunkDistance + 'static>(distance: T) -> Self {
-        PluginInstance::Distance(AbiChunkDistance_TO::from_value(Guarded(distance), TD_Opaque))
+        PluginInstance::ChunkDistance(AbiChunkDistance_TO::from_value(Guarded(distance), TD_Opaque))
     }
 
     pub fn selection<T: SelectionRule + 'static>(rule: T) -> Self {
-        PluginInstance::Selection(AbiSelectionRule_TO::from_value(Guarded(rule), TD_Opaque))
+        PluginInstance::SelectionRule(AbiSelectionRule_TO::from_value(Guarded(rule), TD_Opaque))
     }
 }
 
@@ -648,14 +648,14 @@ mod tests {
         assert_eq!(err(vla.counters()), "panicked: counters broke");
         assert_eq!(err(vla.predict(RSlice::from_slice(&[]), RStr::from_str(""), 0)), "panicked: predict broke");
 
-        let PluginInstance::Distance(distance) = PluginInstance::distance(Faulty) else { unreachable!() };
+        let PluginInstance::ChunkDistance(distance) = PluginInstance::distance(Faulty) else { unreachable!() };
         let shape = ChunkShape { steps: 1, action_dim: 1 };
         assert_eq!(
             err(distance.distances(RSlice::from_slice(&[]), RSlice::from_slice(&[]), shape)),
             "panicked: distances broke"
         );
 
-        let PluginInstance::Selection(selection) = PluginInstance::selection(Faulty) else { unreachable!() };
+        let PluginInstance::SelectionRule(selection) = PluginInstance::selection(Faulty) else { unreachable!() };
         assert_eq!(err(selection.select(RSlice::from_slice(&[]), 0)), "panicked: select broke");
     }
 

@@ -40,11 +40,13 @@
 #[allow(missing_docs)] // mirrors of the documented plain types
 pub mod abi;
 mod config;
+mod normalization;
 pub mod rng;
 mod types;
 
 pub use anyhow::{anyhow, bail, ensure, Context, Error};
 pub use config::parse_plugin_config;
+pub use normalization::Normalization;
 pub use types::*;
 
 /// What every plugin method returns: anyhow's `Result`, so that `?` converts any error.
@@ -205,10 +207,10 @@ macro_rules! export_plugin {
         $crate::export_plugin!(@root Vla, vla, $create);
     };
     (ChunkDistance, $create:path) => {
-        $crate::export_plugin!(@root Distance, distance, $create);
+        $crate::export_plugin!(@root ChunkDistance, distance, $create);
     };
     (SelectionRule, $create:path) => {
-        $crate::export_plugin!(@root Selection, selection, $create);
+        $crate::export_plugin!(@root SelectionRule, selection, $create);
     };
     (@root $kind:ident, $wrap:ident, $create:path) => {
         /// The plugin's root module (what `#[abi_stable::export_root_module]`

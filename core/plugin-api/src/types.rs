@@ -14,9 +14,9 @@ pub enum PluginKind {
     /// Implements [`crate::Vla`].
     Vla,
     /// Implements [`crate::ChunkDistance`].
-    Distance,
+    ChunkDistance,
     /// Implements [`crate::SelectionRule`].
-    Selection,
+    SelectionRule,
 }
 
 impl PluginKind {
@@ -25,8 +25,8 @@ impl PluginKind {
         match self {
             PluginKind::WorldModel => "world-model",
             PluginKind::Vla => "VLA",
-            PluginKind::Distance => "distance",
-            PluginKind::Selection => "selection-rule",
+            PluginKind::ChunkDistance => "distance",
+            PluginKind::SelectionRule => "selection-rule",
         }
     }
 }

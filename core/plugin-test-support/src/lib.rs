@@ -10,6 +10,8 @@
 //! determinism where the policy declares it. Each failure names the method
 //! and the first step where it went wrong.
 //!
+//! [`Fault`] says where a test fixture plugin fails on purpose.
+//!
 //! ```ignore
 //! #[test]
 //! fn my_world_keeps_the_contract() {
@@ -17,6 +19,10 @@
 //!     vlaps_plugin_test_support::probe_world(&mut world, &Probe::default()).unwrap();
 //! }
 //! ```
+
+mod fault;
+
+pub use fault::Fault;
 
 use vlaps_plugin_api::{Observation, StepOutcome, Vla, WorldInfo, WorldModel};
 

@@ -473,7 +473,7 @@ impl<'a, 's> Episode<'a, 's> {
     fn policy_chunk(&mut self) -> Result<Vec<f32>, SearchError> {
         let observation = self.real.observe(&self.policy.images)?;
         let chunk = self.policy.chunks(&[observation], &self.instruction, self.rng.next_u64())?.remove(0);
-        Ok(chunk[..(self.search_settings.chunk_steps as usize * self.real.action_dim).min(chunk.len())].to_vec())
+        Ok(chunk[..(self.search_settings.steps_per_edge as usize * self.real.action_dim).min(chunk.len())].to_vec())
     }
 
     /// One VLAPS decision from the real world's current state.
@@ -674,7 +674,7 @@ pub fn record_episode(
         let observation = real.observe(&images)?;
         if plan.is_empty() {
             let chunk = policy.chunks(std::slice::from_ref(&observation), &instruction, rng.next_u64())?.remove(0);
-            plan = chunk[..(search_settings.chunk_steps as usize * a).min(chunk.len())].to_vec();
+            plan = chunk[..(search_settings.steps_per_edge as usize * a).min(chunk.len())].to_vec();
         }
         let action: Vec<f32> = plan.drain(..a).collect();
         let mut executed = action.clone();
@@ -825,7 +825,7 @@ mod tests {
         let mut vla = ConstantVla { chunk: vec![0.5, 0.5], shape };
         let parts =
             EpisodeParts { real: world, model: None, vla: &mut vla, distance: None, selection: None, library: None };
-        let search = SearchSettings { chunk_steps: 2, ..SearchSettings::default() };
+        let search = SearchSettings { steps_per_edge: 2, ..SearchSettings::default() };
         run_episode(Mode::VlaOnly, parts, &search, settings, 0, 0, 1).unwrap()
     }
 

@@ -23,8 +23,9 @@ pub use episode::{
     EpisodeSettings, ExecutionNoise, Mode, ModelWorld, RecordSettings, Recording, TimeProfile, TreeDumps,
     DEFAULT_MAX_STEPS,
 };
-pub use library::{ChunkLibrary, Normalization};
+pub use library::ChunkLibrary;
 pub use search::{search, Decision, DecisionBudget, SearchParts, SearchStats};
 pub use settings::{Prior, Proposal, ProposalSampling, RolloutPolicy, SearchSettings, VerifySettings};
 pub use tree::{DumpedNode, Tree, TreeDump};
-pub use worlds::{WorldJob, WorldResult, Worlds};
+pub use vlaps_plugin_api::Normalization;
+pub use worlds::{Observe, WorldJob, WorldResult, Worlds};

@@ -13,7 +13,7 @@ use crate::rng::Rng;
 use crate::sampling;
 use crate::settings::{RolloutPolicy, SearchSettings};
 use crate::tree::{stream, Node, Stream, Tree, TreeDump};
-use crate::worlds::{WorldJob, Worlds};
+use crate::worlds::{Observe, WorldJob, Worlds};
 
 /// The plugins one search runs on.
 pub struct SearchParts<'a, 'b> {
@@ -127,7 +127,7 @@ pub fn search(
         Some(plan) => (plan, true, None, None),
         None => {
             let chosen = search.root_choice();
-            let actions = search.tree.root_actions(chosen, settings.chunk_steps as usize * a);
+            let actions = search.tree.root_actions(chosen, settings.steps_per_edge as usize * a);
             let carry = chosen.filter(|_| settings.reuse_tree).and_then(|i| search.tree.subtree(i));
             (actions, false, carry, chosen)
         }
@@ -327,7 +327,7 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
     /// VLA for all of them in one query, rolls them out in lockstep, and backs
     /// them up in batch order.
     fn expand(&mut self, leaves: &[(usize, Vec<usize>)], instruction: &str) -> Result<(), SearchError> {
-        let take = self.settings.chunk_steps as usize * self.action_dim();
+        let take = self.settings.steps_per_edge as usize * self.action_dim();
         let mut jobs = Vec::new();
         for (parent, candidates) in leaves {
             for &candidate in candidates {
@@ -336,7 +336,7 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
                     line: self.tree.nodes.len() + jobs.len(),
                     state: self.tree.nodes[*parent].state.clone(),
                     actions: actions[..take.min(actions.len())].to_vec(),
-                    observe_below: Some(u32::MAX),
+                    observe: Observe::Always,
                 };
                 jobs.push((jobs.len(), job));
             }
@@ -430,13 +430,16 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
                     RolloutPolicy::Vla => rollout.chunk.take().expect("a playing VLA rollout has its next chunk"),
                     _ => self.parts.library.actions(rollout.rng.below(self.parts.library.len())).to_vec(),
                 };
-                let n = (s.chunk_steps.min(rollout.limit - rollout.steps) as usize * a).min(chunk.len());
-                let observe_below = (s.rollout == RolloutPolicy::Vla).then(|| rollout.limit - rollout.steps);
+                let n = (s.steps_per_edge.min(rollout.limit - rollout.steps) as usize * a).min(chunk.len());
+                let observe = match s.rollout {
+                    RolloutPolicy::Vla => Observe::Below(rollout.limit - rollout.steps),
+                    _ => Observe::Never,
+                };
                 let job = WorldJob {
                     line: child.id,
                     state: std::mem::take(&mut rollout.state),
                     actions: chunk[..n].to_vec(),
-                    observe_below,
+                    observe,
                 };
                 jobs.push((child.slot, job));
                 played.push(chunk);
@@ -553,11 +556,11 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::library::Normalization;
     use crate::testing::{ConstantVla, LineWorld, Puct, L2};
     use crate::tree::DumpedNode;
     use std::collections::HashMap;
     use vlaps_plugin_api::ChunkShape;
+    use vlaps_plugin_api::Normalization;
     use vlaps_plugin_api::WorldModel;
 
     const SHAPE: ChunkShape = ChunkShape { steps: 2, action_dim: 1 };
@@ -574,7 +577,7 @@ mod tests {
             candidates: 4,
             max_depth: 5,
             max_rollout_steps: 0,
-            chunk_steps: 2,
+            steps_per_edge: 2,
             ..SearchSettings::default()
         }
     }

@@ -57,8 +57,9 @@ pub struct SearchSettings {
     pub candidates: usize,
     pub max_depth: u32,
     pub max_rollout_steps: u32,
-    /// Actions of a chunk executed per tree edge (at most the chunk length).
-    pub chunk_steps: u32,
+    /// Actions of a chunk executed per tree edge and per decision without a
+    /// solution (at most the chunk length); the config's `search.chunk_steps`.
+    pub steps_per_edge: u32,
     pub expansions_per_iteration: u32,
     pub alpha_beta: f64,
     pub alpha_psi: f64,
@@ -117,7 +118,7 @@ impl Default for SearchSettings {
             candidates: 10,
             max_depth: 100,
             max_rollout_steps: 300,
-            chunk_steps: 4,
+            steps_per_edge: 4,
             expansions_per_iteration: 1,
             alpha_beta: 10.0,
             alpha_psi: 5.0,

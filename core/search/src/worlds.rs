@@ -17,9 +17,18 @@ pub struct WorldJob {
     pub line: usize,
     pub state: Vec<u8>,
     pub actions: Vec<f32>,
-    /// Observe after stepping if the step ended nothing and executed fewer
-    /// than this many actions (`u32::MAX`: whenever the episode goes on).
-    pub observe_below: Option<u32>,
+    pub observe: Observe,
+}
+
+/// Whether a job observes after stepping; never once the step ended the episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Observe {
+    Never,
+    /// Whenever the episode goes on (a new tree node: the VLA is asked there).
+    Always,
+    /// If the step executed fewer than this many actions: a rollout that has
+    /// steps left after it asks the VLA for its next chunk.
+    Below(u32),
 }
 
 #[derive(Debug, Clone)]
@@ -215,9 +224,11 @@ fn run_job(
     let outcome = sim.step(&job.actions)?;
     let state = sim.save()?;
     let ongoing = !outcome.success && !outcome.terminal;
-    let observation = match job.observe_below {
-        Some(limit) if ongoing && outcome.steps_executed < limit => Some(sim.observe(images)?),
-        _ => None,
+    let wanted = match job.observe {
+        Observe::Never => false,
+        Observe::Always => true,
+        Observe::Below(limit) => outcome.steps_executed < limit,
     };
+    let observation = if ongoing && wanted { Some(sim.observe(images)?) } else { None };
     Ok(WorldResult { outcome, state, observation, finished: Instant::now() })
 }

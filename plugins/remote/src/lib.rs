@@ -22,9 +22,9 @@ use std::time::Duration;
 
 use serde::Deserialize;
 use vlaps_plugin_api::{
-    anyhow, bail, ensure, export_plugin, parse_plugin_config, Counter, Observation, PluginContext, Result, Vla, VlaSpec,
+    anyhow, bail, ensure, export_plugin, parse_plugin_config, Counter, Normalization, Observation, PluginContext,
+    Result, Vla, VlaSpec,
 };
-use vlaps_search::Normalization;
 
 use crate::pool::{Pool, Settings};
 use crate::request::{ImageInput, Layout, StateInput};

@@ -23,10 +23,10 @@ use std::f64::consts::FRAC_PI_2;
 use geometry::{hand_frame, nearest_equivalent, plan_grasp, rotation_between, xy_distance, yaw_of, Hand, Solid, View};
 use serde::Deserialize;
 use skills::{back_away, push_object, work_joint, Command, HandView, JointView};
+use vlaps_plugin_api::rng::Rng;
 use vlaps_plugin_api::{
     anyhow, ensure, export_plugin, parse_plugin_config, Observation, PluginContext, Result, Vla, VlaSpec,
 };
-use vlaps_search::rng::Rng;
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -25,8 +25,9 @@ use std::sync::Mutex;
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use tch::{CModule, IValue, Kind, Tensor};
-use vlaps_plugin_api::{anyhow, export_plugin, parse_plugin_config, Observation, PluginContext, Vla, VlaSpec};
-use vlaps_search::Normalization;
+use vlaps_plugin_api::{
+    anyhow, export_plugin, parse_plugin_config, Normalization, Observation, PluginContext, Vla, VlaSpec,
+};
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -4,11 +4,11 @@
 //! alone: the kind of slip VLAPS is meant to catch.
 
 use serde::Deserialize;
+use vlaps_plugin_api::rng::Rng;
 use vlaps_plugin_api::{
     ensure, export_plugin, parse_plugin_config, Context, Observation, PluginContext, Result, Vla, VlaSpec,
 };
-use vlaps_search::rng::Rng;
-use vlaps_search::testing::Fault;
+use vlaps_plugin_test_support::Fault;
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]

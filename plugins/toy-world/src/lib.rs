@@ -11,12 +11,12 @@
 //! be the real world of another.
 
 use serde::Deserialize;
+use vlaps_plugin_api::rng::Rng;
 use vlaps_plugin_api::{
     bail, ensure, export_plugin, parse_plugin_config, CameraInfo, Context, Image, NamedVector, Observation,
     Perturbation, PluginContext, PortableState, Result, StepOutcome, TaskInfo, WorldInfo, WorldModel,
 };
-use vlaps_search::rng::Rng;
-use vlaps_search::testing::Fault;
+use vlaps_plugin_test_support::Fault;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Rect {
@@ -545,7 +545,7 @@ mod tests {
             candidates: 3,
             max_depth: 10,
             max_rollout_steps: 60,
-            chunk_steps: 2,
+            steps_per_edge: 2,
             verify,
             ..SearchSettings::default()
         };
