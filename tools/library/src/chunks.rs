@@ -47,6 +47,10 @@ pub enum Source {
     Array(PathBuf),
     /// Random-walk chunks around a few hundred centres, for benchmarks.
     Synthetic { count: usize, seed: u64 },
+    /// A first library for a world with no demonstrations yet: `count` chunks
+    /// inside the action box, half of them one action held, half a straight
+    /// line between two actions (what a smooth policy's short chunk looks like).
+    Bounds { low: Vec<f32>, high: Vec<f32>, count: usize, seed: u64 },
 }
 
 /// Reads every source into chunks of `steps` actions, cutting episodes into
@@ -97,6 +101,9 @@ pub fn collect(sources: &[Source], steps: usize, stride: usize, synthetic_dim: u
             }
             Source::Synthetic { count, seed } => {
                 add(&synthetic(*count, steps, synthetic_dim, *seed), synthetic_dim, false, "synthetic")?
+            }
+            Source::Bounds { low, high, count, seed } => {
+                add(&within_bounds(low, high, *count, steps, *seed), low.len(), false, "--bounds")?
             }
         }
     }
@@ -149,9 +156,40 @@ fn synthetic(count: usize, steps: usize, action_dim: usize, seed: u64) -> Vec<f3
     data
 }
 
+fn within_bounds(low: &[f32], high: &[f32], count: usize, steps: usize, seed: u64) -> Vec<f32> {
+    let mut rng = Rng::new(seed);
+    let mut point = || -> Vec<f32> { low.iter().zip(high).map(|(l, h)| l + (h - l) * rng.next_f64() as f32).collect() };
+    let mut data = Vec::with_capacity(count * steps * low.len());
+    for i in 0..count {
+        let start = point();
+        let end = if i % 2 == 0 { start.clone() } else { point() };
+        for t in 0..steps {
+            let along = if steps > 1 { t as f32 / (steps - 1) as f32 } else { 0.0 };
+            data.extend(start.iter().zip(&end).map(|(s, e)| s + (e - s) * along));
+        }
+    }
+    data
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bounds_chunks_stay_inside_the_box_and_include_held_and_moving_ones() {
+        let (low, high) = (vec![-1.0, 0.0], vec![1.0, 0.5]);
+        let source = Source::Bounds { low: low.clone(), high: high.clone(), count: 200, seed: 3 };
+        let chunks = collect(&[source], 4, 1, 7).unwrap();
+        assert_eq!((chunks.len(), chunks.action_dim), (200, 2));
+        for i in 0..chunks.len() {
+            let c = chunks.chunk(i);
+            for (j, x) in c.iter().enumerate() {
+                assert!(low[j % 2] <= *x && *x <= high[j % 2], "chunk {i}: {c:?}");
+            }
+            let held = c[..2] == c[6..];
+            assert_eq!(held, i % 2 == 0, "chunk {i}: {c:?}");
+        }
+    }
 
     #[test]
     fn episodes_are_cut_into_windows() {

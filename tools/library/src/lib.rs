@@ -62,6 +62,14 @@ pub fn build(request: &BuildRequest) -> Result<BuildReport> {
         settings.method,
         settings.metric
     );
+    if settings.k * 10 > chunks.len() {
+        eprintln!(
+            "warning: {} prototypes from {} chunks: with more than a tenth of the chunks as prototypes, the library \
+             is little more than the chunks themselves; record more episodes, or lower --k (docs/libraries.md)",
+            settings.k,
+            chunks.len()
+        );
+    }
     let result = cluster::cluster(&normalized, settings)?;
 
     let prototypes: Vec<f64> =

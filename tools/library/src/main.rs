@@ -29,9 +29,13 @@ SOURCES (repeatable):
                            (successful episodes; add --include-failures for all)
     --actions FILE.npy     (T, A) actions of one episode, or (N, H, A) chunks
     --synthetic N          N random-walk chunks (for benchmarks; --dim sets A, default 7)
+    --bounds LOW:HIGH,...  a first library without demonstrations: --bounds-chunks chunks (default
+                           20000) inside the action box, one LOW:HIGH per action dimension; half
+                           hold one action, half move in a straight line (docs/libraries.md)
 
 BUILD OPTIONS:
-    --k K                  prototypes (default 2000, the paper's)
+    --k K                  prototypes (default 2000, the paper's); at most about a tenth of the
+                           chunks, or the prototypes are little more than the chunks themselves
     --stride S             actions between consecutive windows of an episode (default 1)
     --normalize SCHEME     percentile (1st/99th to [-1, 1], default), z_score or none
     --metric NAME          euclidean (default) or dtw [--band W]
@@ -121,6 +125,10 @@ impl Flags {
                         .map(|count| Source::Synthetic { count, seed })
                         .map_err(|_| anyhow::anyhow!("--synthetic expects a count, found `{value}`")),
                 ),
+                "--bounds" => Some(self.number("--bounds-chunks", 20000usize).and_then(|count| {
+                    let (low, high) = parse_bounds(value)?;
+                    Ok(Source::Bounds { low, high, count, seed })
+                })),
                 _ => None,
             })
             .collect()
@@ -140,7 +148,8 @@ impl Flags {
     }
 }
 
-const SOURCE_FLAGS: [&str; 5] = ["--episodes", "--actions", "--synthetic", "--dim", "--seed"];
+const SOURCE_FLAGS: [&str; 7] =
+    ["--episodes", "--actions", "--synthetic", "--bounds", "--bounds-chunks", "--dim", "--seed"];
 
 fn build(args: &[String]) -> Result<()> {
     let known: Vec<&str> = SOURCE_FLAGS
@@ -368,4 +377,22 @@ fn bench(args: &[String]) -> Result<()> {
     }
     std::fs::remove_dir_all(&dir)?;
     Ok(())
+}
+
+/// `--bounds -1:1,0:0.5`: one `LOW:HIGH` per action dimension.
+fn parse_bounds(text: &str) -> Result<(Vec<f32>, Vec<f32>)> {
+    let mut bounds = (Vec::new(), Vec::new());
+    for (i, pair) in text.split(',').enumerate() {
+        let parsed = pair
+            .split_once(':')
+            .and_then(|(l, h)| Some((l.trim().parse::<f32>().ok()?, h.trim().parse::<f32>().ok()?)));
+        match parsed {
+            Some((low, high)) if low.is_finite() && high.is_finite() && low <= high => {
+                bounds.0.push(low);
+                bounds.1.push(high);
+            }
+            _ => bail!("--bounds: dimension {i} is `{pair}`, expected LOW:HIGH with LOW <= HIGH (as in -1:1,0:0.5)"),
+        }
+    }
+    Ok(bounds)
 }
