@@ -33,7 +33,7 @@ fn load_vla(plugin: &str, config_toml: &str) -> AbiVlaBox {
         abi_stable::library::lib_header_from_path(&library).unwrap_or_else(|e| panic!("{}: {e}", library.display()));
     let module = header.init_root_module::<VlapsPluginRef>().unwrap();
     let context = AbiContext { config_toml: config_toml.into(), base_dir: "/".into() };
-    match module.create()(&context).into_result() {
+    match module.create()(vlaps_plugin_api::PluginKind::Vla, &context).into_result() {
         Ok(PluginInstance::Vla(vla)) => vla,
         Ok(_) => panic!("{plugin} is not a VLA plugin"),
         Err(e) => panic!("{plugin}: {e}"),

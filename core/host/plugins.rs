@@ -43,6 +43,8 @@ impl PluginRecord {
 #[derive(Clone)]
 pub struct LoadedPlugin {
     module: VlapsPluginRef,
+    /// The plugin of the library that the section uses.
+    kind: PluginKind,
     context: AbiContext,
     timeout: Option<Duration>,
     pub record: PluginRecord,
@@ -87,10 +89,10 @@ impl LoadedPlugin {
 
     /// A fresh instance; each worker thread makes its own.
     fn instantiate(&self) -> Result<PluginInstance> {
-        let instance = (self.module.create())(&self.context).into_result().map_err(|e| {
+        let instance = (self.module.create())(self.kind, &self.context).into_result().map_err(|e| {
             anyhow!("[{}] plugin {} ({}): {e}", self.record.section, self.record.name, self.record.path.display())
         })?;
-        let expected = self.module.kind();
+        let expected = self.kind;
         if instance.kind() != expected {
             bail!(
                 "[{}] plugin {} declared kind {} but created a {} instance",
@@ -247,12 +249,13 @@ pub fn sha256_of(path: &Path) -> Result<String> {
 pub fn load(section: &str, spec: &PluginSpec, kind: PluginKind) -> Result<LoadedPlugin> {
     let path = locate(&spec.plugin, section)?;
     let module = load_module(&path).with_context(|| format!("[{section}] plugin = \"{}\"", spec.plugin))?;
-    let found = module.kind();
-    if found != kind {
+    let found = module.kinds();
+    if !found.contains(&kind) {
+        let found: Vec<&str> = found.iter().map(|k| k.describe()).collect();
         bail!(
             "[{section}] {} is a {} plugin ({}), but [{section}] needs a {} plugin",
             path.display(),
-            found.describe(),
+            found.join(" and "),
             module.name(),
             kind.describe()
         );
@@ -261,6 +264,7 @@ pub fn load(section: &str, spec: &PluginSpec, kind: PluginKind) -> Result<Loaded
     let context = PluginContext { config_toml, base_dir: spec.base_dir.clone() };
     Ok(LoadedPlugin {
         module,
+        kind,
         context: AbiContext::from(&context),
         timeout: spec.timeout,
         record: PluginRecord {

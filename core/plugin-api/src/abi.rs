@@ -428,14 +428,15 @@ impl PluginInstance {
 #[sabi(kind(Prefix(prefix_ref = VlapsPluginRef)))]
 #[sabi(missing_field(panic))]
 pub struct VlapsPlugin {
-    /// What the plugin makes; the host checks it before calling `create`.
-    pub kind: PluginKind,
-    /// The plugin's crate name and version, recorded with every result.
+    /// What the library makes, one plugin per kind; the host checks the one a
+    /// config section needs before calling `create`.
+    pub kinds: RSlice<'static, PluginKind>,
+    /// The library's crate name and version, recorded with every result.
     pub name: RStr<'static>,
     pub version: RStr<'static>,
-    /// Builds an instance from the plugin's own config table.
+    /// Builds an instance of a kind from the plugin's own config table.
     #[sabi(last_prefix_field)]
-    pub create: extern "C" fn(&AbiContext) -> RResult<PluginInstance, RString>,
+    pub create: extern "C" fn(PluginKind, &AbiContext) -> RResult<PluginInstance, RString>,
 }
 
 impl RootModule for VlapsPluginRef {
@@ -445,14 +446,48 @@ impl RootModule for VlapsPluginRef {
     const VERSION_STRINGS: VersionStrings = package_version_strings!();
 }
 
-/// The root module of a plugin; what `export_plugin!` returns.
+/// The root module of a plugin library; what `export_plugin!` returns.
 pub fn root_module(
-    kind: PluginKind,
+    kinds: &'static [PluginKind],
     name: &'static str,
     version: &'static str,
-    create: extern "C" fn(&AbiContext) -> RResult<PluginInstance, RString>,
+    create: extern "C" fn(PluginKind, &AbiContext) -> RResult<PluginInstance, RString>,
 ) -> VlapsPluginRef {
-    VlapsPlugin { kind, name: RStr::from_str(name), version: RStr::from_str(version), create }.leak_into_prefix()
+    VlapsPlugin {
+        kinds: RSlice::from_slice(kinds),
+        name: RStr::from_str(name),
+        version: RStr::from_str(version),
+        create,
+    }
+    .leak_into_prefix()
+}
+
+/// `create`'s answer for a kind the library does not make (the host asks
+/// only for kinds the root module lists).
+pub fn not_made_here(kind: PluginKind) -> RResult<PluginInstance, RString> {
+    RResult::RErr(RString::from(format!("this library makes no {} plugin", kind.describe())))
+}
+
+/// `export_plugin!`'s wrappers, one per kind and named after it.
+#[allow(non_snake_case)]
+pub mod wrap {
+    use super::PluginInstance;
+
+    pub fn WorldModel<T: crate::WorldModel + 'static>(world: T) -> PluginInstance {
+        PluginInstance::world_model(world)
+    }
+
+    pub fn Vla<T: crate::Vla + 'static>(vla: T) -> PluginInstance {
+        PluginInstance::vla(vla)
+    }
+
+    pub fn ChunkDistance<T: crate::ChunkDistance + 'static>(distance: T) -> PluginInstance {
+        PluginInstance::distance(distance)
+    }
+
+    pub fn SelectionRule<T: crate::SelectionRule + 'static>(rule: T) -> PluginInstance {
+        PluginInstance::selection(rule)
+    }
 }
 
 /// Runs a plugin's `create`, turning an error or a panic into an error for the host.

@@ -198,31 +198,35 @@ impl<W: WorldModel + ?Sized> WorldModel for Box<W> {
 /// `WorldModel`, `Vla`, `ChunkDistance`, `SelectionRule` and `create` is a
 /// `fn(&PluginContext) -> Result<T>` for a `T` implementing it. The host calls
 /// `create` once per worker thread.
+///
+/// One library may export one plugin of each kind, all in one call:
+/// `export_plugin!(WorldModel => create_world, Vla => create_policy)`. Each
+/// config section that names the library gets the plugin of the kind it needs;
+/// they share the library's table of `[world.config]`-style settings only in
+/// the sense that each section passes its own.
 #[macro_export]
 macro_rules! export_plugin {
-    (WorldModel, $create:path) => {
-        $crate::export_plugin!(@root WorldModel, world_model, $create);
+    ($kind:ident, $create:path) => {
+        $crate::export_plugin!($kind => $create);
     };
-    (Vla, $create:path) => {
-        $crate::export_plugin!(@root Vla, vla, $create);
-    };
-    (ChunkDistance, $create:path) => {
-        $crate::export_plugin!(@root ChunkDistance, distance, $create);
-    };
-    (SelectionRule, $create:path) => {
-        $crate::export_plugin!(@root SelectionRule, selection, $create);
-    };
-    (@root $kind:ident, $wrap:ident, $create:path) => {
+    ($($kind:ident => $create:path),+ $(,)?) => {
         /// The plugin's root module (what `#[abi_stable::export_root_module]`
         /// would generate, spelled with `$crate` paths so that plugin crates
         /// need no abi_stable dependency of their own).
         pub fn vlaps_plugin_root() -> $crate::abi::VlapsPluginRef {
             extern "C" fn create_instance(
+                kind: $crate::PluginKind,
                 context: &$crate::abi::AbiContext,
             ) -> $crate::abi::abi_stable::std_types::RResult<$crate::abi::PluginInstance, $crate::abi::abi_stable::std_types::RString> {
-                $crate::abi::create_guarded(context, |context| $create(context).map($crate::abi::PluginInstance::$wrap))
+                $(
+                    if kind == $crate::PluginKind::$kind {
+                        return $crate::abi::create_guarded(context, |context| $create(context).map($crate::abi::wrap::$kind));
+                    }
+                )+
+                $crate::abi::not_made_here(kind)
             }
-            $crate::abi::root_module($crate::PluginKind::$kind, env!("CARGO_PKG_NAME"), env!("CARGO_PKG_VERSION"), create_instance)
+            const KINDS: &[$crate::PluginKind] = &[$($crate::PluginKind::$kind),+];
+            $crate::abi::root_module(KINDS, env!("CARGO_PKG_NAME"), env!("CARGO_PKG_VERSION"), create_instance)
         }
 
         #[export_name = "_1as_0lib_1header_0root_bmodule_bloader"]
