@@ -129,7 +129,7 @@ impl Loaded {
             config_toml: config_toml.into(),
             base_dir: repo().join("configs").display().to_string().into(),
         };
-        match module.create()(&context).into_result() {
+        match module.create()(vlaps_plugin_api::PluginKind::WorldModel, &context).into_result() {
             Ok(PluginInstance::WorldModel(world)) => Loaded(world),
             Ok(_) => panic!("{plugin} is not a world-model plugin"),
             Err(e) => panic!("{plugin}: {e}"),

@@ -89,6 +89,17 @@ fn an_interrupted_run_resumes_without_losing_or_repeating_episodes() {
     let refused = small(&cut, "41");
     assert_ne!(refused.code, 0);
     assert!(refused.stderr.contains("different experiment"), "{}", refused.stderr);
+    // Also when run.json is gone: the records themselves say whose they are.
+    std::fs::remove_file(cut.join("run.json")).unwrap();
+    let refused = small(&cut, "41");
+    assert_eq!(refused.code, 2, "{}", refused.stderr);
+    // (the 10 VLAPS episodes: the search settings do not enter a VLA-only episode)
+    assert!(refused.stderr.contains("10 of its records belong to another experiment"), "{}", refused.stderr);
+    // And when it cannot be read: an unreadable run.json is not a missing one.
+    std::fs::write(cut.join("run.json"), "{ torn").unwrap();
+    let refused = small(&cut, "40");
+    assert_eq!(refused.code, 2, "{}", refused.stderr);
+    assert!(refused.stderr.contains("run.json is not valid JSON"), "{}", refused.stderr);
 }
 
 #[test]

@@ -173,8 +173,23 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
 
     let episodes_path = out.episodes_path();
     let mut records = out.read_finished().map_err(failed)?;
-    let planned_keys: HashSet<&str> = planned.iter().map(|p| p.key.as_str()).collect();
-    records.retain(|r| planned_keys.contains(r.key.as_str()));
+    let planned_fingerprints: HashMap<&str, &str> =
+        planned.iter().map(|p| (p.key.as_str(), p.fingerprint.as_str())).collect();
+    records.retain(|r| planned_fingerprints.contains_key(r.key.as_str()));
+    // run.json says the same (or was lost): each record must say so too.
+    let foreign: Vec<&EpisodeRecord> =
+        records.iter().filter(|r| planned_fingerprints[r.key.as_str()] != r.fingerprint).collect();
+    if let Some(first) = foreign.first() {
+        return Err(RunStop::Refused(anyhow!(
+            "{}: {} of its records belong to another experiment (episode {} has fingerprint {}, this config plans {}); \
+             use another --out directory",
+            episodes_path.display(),
+            foreign.len(),
+            first.key,
+            first.fingerprint,
+            planned_fingerprints[first.key.as_str()]
+        )));
+    }
     // An episode that ended with an error has no result yet: it is run again.
     let done: HashSet<String> = records.iter().filter(|r| r.error.is_none()).map(|r| r.key.clone()).collect();
     records.retain(|r| r.error.is_none());

@@ -121,6 +121,11 @@ pub fn parse_override(assignment: &str) -> Result<(String, toml::Value), String>
             "--set {assignment}: `{key}` is not a dotted key like search.iterations (quote a part with dots: sweep.\"search.iterations\")"
         ));
     }
+    if key == "extends" {
+        return Err(format!(
+            "--set {assignment}: `extends` is read from the config file before any --set; name the base config in the file"
+        ));
+    }
     let value = value.trim();
     let parsed = format!("v = {value}")
         .parse::<toml::Table>()
@@ -202,6 +207,11 @@ pub fn sweep_grid(table: &mut toml::Table) -> Result<Vec<SweepCombination>, Stri
         };
         if key == "sweep" || key.starts_with("sweep.") || key == "extends" {
             return Err(format!("sweep.\"{key}\": `{key}` cannot be swept"));
+        }
+        if let Some(repeated) = values.iter().enumerate().find_map(|(i, v)| values[..i].contains(v).then_some(v)) {
+            return Err(format!(
+                "sweep.\"{key}\" holds {repeated} twice: each value is one variant, and a repeated one would run its episodes twice"
+            ));
         }
         let names = display_names(&values);
         grid = grid

@@ -349,3 +349,25 @@ fn every_shipped_config_validates() {
         assert!(!experiment.variants.is_empty(), "{}: no variants", path.display());
     }
 }
+
+#[test]
+fn repeated_values_and_names_that_leave_runs_are_refused() {
+    let dir = Dir::new("repeats");
+    let path = dir.file("exp.toml", MINIMAL);
+    let refused = |sets: &[&str], expected: &str| {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        let text = load(&path, &sets).unwrap_err().to_string();
+        assert!(text.contains(expected), "{sets:?}: {text}");
+    };
+    refused(
+        &["experiment.seeds=[0, 1, 0]"],
+        "experiment.seeds must not repeat a value, found 0 twice (at positions 0 and 2)",
+    );
+    refused(&["experiment.init_states=[0, 0, 1]"], "experiment.init_states must not repeat a value, found 0 twice");
+    refused(&["sweep.\"search.iterations\"=[5, 5]"], "sweep.\"search.iterations\" holds 5 twice");
+    for name in ["../../x", "/tmp/x", "..", "a/b"] {
+        refused(&[&format!("experiment.name=\"{name}\"")], "experiment.name must be a plain name");
+    }
+    refused(&["extends=\"other.toml\""], "`extends` is read from the config file before any --set");
+    assert!(load(&path, &["experiment.seeds=[0, 1]".to_string(), "experiment.name=\"ok-name\"".to_string()]).is_ok());
+}

@@ -26,6 +26,15 @@ impl Problems {
             self.0.push(format!("{key} must be {expected}, found {found}"));
         }
     }
+
+    fn require_distinct<T: PartialEq + std::fmt::Display>(&mut self, key: &str, values: &[T]) {
+        if let Some((i, v)) = values.iter().enumerate().find(|(i, v)| values[..*i].contains(v)) {
+            self.0.push(format!(
+                "{key} must not repeat a value, found {v} twice (at positions {} and {i})",
+                values.iter().position(|x| x == v).unwrap_or(0)
+            ));
+        }
+    }
 }
 
 pub fn validate(layered: &Layered, source: &Path) -> Result<ExperimentConfig, ConfigError> {
@@ -68,12 +77,15 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
     problems.require(!modes.is_empty(), "experiment.modes", "a non-empty list", "[]");
     let seeds = experiment.seeds.unwrap_or_else(|| vec![0]);
     problems.require(!seeds.is_empty(), "experiment.seeds", "a non-empty list", "[]");
+    // A repeated value would plan the same episodes twice and count them twice.
+    problems.require_distinct("experiment.seeds", &seeds);
     let workers = experiment.workers.unwrap_or(1);
     problems.require(workers >= 1, "experiment.workers", "at least 1", workers);
     let init_states = match experiment.init_states {
         None => InitStates::All,
         Some(RawInitStates::List(list)) => {
             problems.require(!list.is_empty(), "experiment.init_states", "a non-empty list", "[]");
+            problems.require_distinct("experiment.init_states", &list);
             InitStates::List(list)
         }
         Some(RawInitStates::Text(text)) => parse_init_states(&text).unwrap_or_else(|| {
@@ -128,9 +140,18 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
     );
     let search = search_settings(raw_search, problems);
     let episode = episode_settings(raw.episode.unwrap_or_default(), dump_trees, problems);
+    let name = experiment.name.unwrap_or(default_name);
+    // The default output directory is runs/<name>: a name must not lead out of it.
+    let plain = !name.is_empty() && name != "." && name != ".." && !name.contains(['/', '\\']);
+    problems.require(
+        plain,
+        "experiment.name",
+        "a plain name (no `/`, `\\`, `.` or `..`: runs/<name> holds the results)",
+        format!("\"{name}\""),
+    );
 
     Some(ExperimentConfig {
-        name: experiment.name.unwrap_or(default_name),
+        name,
         modes,
         seeds,
         tasks: experiment.tasks,

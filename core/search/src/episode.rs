@@ -329,7 +329,25 @@ pub fn run_episode(
         }
         Mode::VlaOnly => None,
     };
-    let mut episode = Episode::new(start, real, model.take(), policy, worlds, search, search_settings, settings, seed)?;
+    let counters_before = policy.counters()?;
+    let instruction = real.instruction()?;
+    let mut episode = Episode {
+        start,
+        real,
+        result: EpisodeOutcome { model_success: model.is_some().then_some(false), ..Default::default() },
+        model: model.take(),
+        policy,
+        worlds,
+        search,
+        search_settings,
+        settings,
+        rng: Rng::new(seed),
+        instruction,
+        budget: Budget { deadline: settings.time_limit.map(|t| start + t), max_sim_steps: settings.max_sim_steps },
+        carried: None,
+        counters_before,
+        ended_waiting: false,
+    };
     episode.wait(task)?;
     if episode.ended() {
         return Ok(episode.finish_during_wait());
@@ -378,44 +396,6 @@ struct Episode<'a, 's> {
 }
 
 impl<'a, 's> Episode<'a, 's> {
-    #[allow(clippy::too_many_arguments)] // the parts, taken apart by run_episode
-    fn new(
-        start: Instant,
-        real: Sim<'a>,
-        model: Option<Sim<'a>>,
-        policy: Policy<'a>,
-        worlds: Option<Worlds<'a>>,
-        search: Option<SearchTools<'a>>,
-        search_settings: &'s SearchSettings,
-        settings: &'s EpisodeSettings,
-        seed: u64,
-    ) -> Result<Self, SearchError> {
-        let mut result = EpisodeOutcome::default();
-        if model.is_some() {
-            result.model_success = Some(false);
-        }
-        let counters_before = policy.counters()?;
-        let instruction = real.instruction()?;
-        let deadline = settings.time_limit.map(|t| start + t);
-        Ok(Episode {
-            start,
-            real,
-            model,
-            policy,
-            worlds,
-            search,
-            search_settings,
-            settings,
-            rng: Rng::new(seed),
-            instruction,
-            budget: Budget { deadline, max_sim_steps: settings.max_sim_steps },
-            carried: None,
-            counters_before,
-            result,
-            ended_waiting: false,
-        })
-    }
-
     /// The task's wait steps, and the video's first frame after them.
     fn wait(&mut self, task: u32) -> Result<(), SearchError> {
         let limits = self.settings.limits(&self.real.task_defaults(task)?, self.real.action_dim);
