@@ -151,16 +151,7 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
     let out = OutputDir::new(&options.out_dir);
     out.create().map_err(failed)?;
     // Held until the run returns; the OS lets go of it however the process ends.
-    let _claim = match out.claim().map_err(failed)? {
-        Claim::Busy(holder) => {
-            return Err(RunStop::Refused(anyhow!(
-                "{} is in use by another vlaps-host ({holder}); wait for it to end, or stop it and run this command \
-                 again to resume",
-                out.path().display()
-            )))
-        }
-        claim => claim,
-    };
+    let _claim = claim(&out)?;
     match out.run_info().map_err(RunStop::Refused)? {
         Some(earlier) => {
             check_resumable(&prepared, &earlier, &experiment_fingerprint, out.path(), options.allow_changed_plugins)
@@ -170,40 +161,7 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
             .write_run_info(&describe_run(&prepared, options.config_path, &experiment_fingerprint, shard))
             .map_err(failed)?,
     }
-
-    let episodes_path = out.episodes_path();
-    let mut records = out.read_finished().map_err(failed)?;
-    let planned_fingerprints: HashMap<&str, &str> =
-        planned.iter().map(|p| (p.key.as_str(), p.fingerprint.as_str())).collect();
-    records.retain(|r| planned_fingerprints.contains_key(r.key.as_str()));
-    // run.json says the same (or was lost): each record must say so too.
-    let foreign: Vec<&EpisodeRecord> =
-        records.iter().filter(|r| planned_fingerprints[r.key.as_str()] != r.fingerprint).collect();
-    if let Some(first) = foreign.first() {
-        return Err(RunStop::Refused(anyhow!(
-            "{}: {} of its records belong to another experiment (episode {} has fingerprint {}, this config plans {}); \
-             use another --out directory",
-            episodes_path.display(),
-            foreign.len(),
-            first.key,
-            first.fingerprint,
-            planned_fingerprints[first.key.as_str()]
-        )));
-    }
-    // An episode that ended with an error has no result yet: it is run again.
-    let done: HashSet<String> = records.iter().filter(|r| r.error.is_none()).map(|r| r.key.clone()).collect();
-    records.retain(|r| r.error.is_none());
-
-    // Episodes still to do, grouped by fingerprint: each group is run once.
-    let mut groups: Vec<Vec<Planned>> = Vec::new();
-    let mut group_of: HashMap<String, usize> = HashMap::new();
-    for p in planned.iter().filter(|p| !done.contains(&p.key)) {
-        let g = *group_of.entry(p.fingerprint.clone()).or_insert_with(|| {
-            groups.push(Vec::new());
-            groups.len() - 1
-        });
-        groups[g].push(p.clone());
-    }
+    let mut records = finished_records(&out, &planned)?;
     out.check_appendable().map_err(failed)?;
     let mut progress = Progress::new(planned.len(), records.len(), options.quiet);
     if !records.is_empty() {
@@ -211,32 +169,11 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
             "resuming: {} of {} episodes already in {}",
             records.len(),
             planned.len(),
-            episodes_path.display()
+            out.episodes_path().display()
         ));
     }
+    let jobs = jobs_left(&prepared, &planned, &out, &mut records, &mut progress).map_err(failed)?;
 
-    // Groups whose outcome is already known from a finished identical episode.
-    let finished_by_fingerprint: HashMap<String, EpisodeOutcome> =
-        records.iter().map(|r| (r.fingerprint.clone(), r.outcome.clone())).collect();
-    let mut jobs = Vec::new();
-    for members in groups {
-        match finished_by_fingerprint.get(&members[0].fingerprint) {
-            Some(outcome) => {
-                for p in &members {
-                    let record = to_record(&prepared, p, outcome.clone(), true);
-                    out.append(&record).map_err(failed)?;
-                    progress.finished(&record);
-                    records.push(record);
-                }
-            }
-            None => jobs.push(members),
-        }
-    }
-
-    if crate::prepare::order(&prepared) == RunOrder::Rounds {
-        // Stable: within a round, the plan's order.
-        jobs.sort_by_key(|members| members.iter().map(|p| p.round).min());
-    }
     let workers = crate::prepare::workers(&prepared).min(jobs.len().max(1));
     let shared = Arc::new(Shared {
         prepared: prepared.clone(),
@@ -253,20 +190,106 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
         out,
     });
     let interrupted = supervise(&shared, workers);
+    finish(&shared, &planned, interrupted)
+}
 
+fn claim(out: &OutputDir) -> Result<Claim, RunStop> {
+    match out.claim().map_err(RunStop::Failed)? {
+        Claim::Busy(holder) => Err(RunStop::Refused(anyhow!(
+            "{} is in use by another vlaps-host ({holder}); wait for it to end, or stop it and run this command again \
+             to resume",
+            out.path().display()
+        ))),
+        claim => Ok(claim),
+    }
+}
+
+/// The results a resume keeps: finished records of planned episodes. Records
+/// of another experiment refuse the directory, whatever run.json says (it may
+/// have been lost).
+fn finished_records(out: &OutputDir, planned: &[Planned]) -> Result<Vec<EpisodeRecord>, RunStop> {
+    let mut records = out.read_finished().map_err(RunStop::Failed)?;
+    let planned_fingerprints: HashMap<&str, &str> =
+        planned.iter().map(|p| (p.key.as_str(), p.fingerprint.as_str())).collect();
+    records.retain(|r| planned_fingerprints.contains_key(r.key.as_str()));
+    let foreign: Vec<&EpisodeRecord> =
+        records.iter().filter(|r| planned_fingerprints[r.key.as_str()] != r.fingerprint).collect();
+    if let Some(first) = foreign.first() {
+        return Err(RunStop::Refused(anyhow!(
+            "{}: {} of its records belong to another experiment (episode {} has fingerprint {}, this config plans {}); \
+             use another --out directory",
+            out.episodes_path().display(),
+            foreign.len(),
+            first.key,
+            first.fingerprint,
+            planned_fingerprints[first.key.as_str()]
+        )));
+    }
+    // An episode that ended with an error has no result yet: it is run again.
+    records.retain(|r| r.error.is_none());
+    Ok(records)
+}
+
+/// The episodes still to run, grouped by fingerprint (each group runs once)
+/// and in run order. A group whose outcome a finished identical episode
+/// already gives is recorded at once, without running.
+fn jobs_left(
+    prepared: &[Prepared],
+    planned: &[Planned],
+    out: &OutputDir,
+    records: &mut Vec<EpisodeRecord>,
+    progress: &mut Progress,
+) -> Result<Vec<Vec<Planned>>> {
+    let done: HashSet<&str> = records.iter().map(|r| r.key.as_str()).collect();
+    let mut groups: Vec<Vec<Planned>> = Vec::new();
+    let mut group_of: HashMap<&str, usize> = HashMap::new();
+    for p in planned.iter().filter(|p| !done.contains(p.key.as_str())) {
+        let g = *group_of.entry(&p.fingerprint).or_insert_with(|| {
+            groups.push(Vec::new());
+            groups.len() - 1
+        });
+        groups[g].push(p.clone());
+    }
+    let finished_by_fingerprint: HashMap<String, EpisodeOutcome> =
+        records.iter().map(|r| (r.fingerprint.clone(), r.outcome.clone())).collect();
+    let mut jobs = Vec::new();
+    for members in groups {
+        match finished_by_fingerprint.get(&members[0].fingerprint) {
+            Some(outcome) => {
+                for p in &members {
+                    let record = to_record(prepared, p, outcome.clone(), true);
+                    out.append(&record)?;
+                    progress.finished(&record);
+                    records.push(record);
+                }
+            }
+            None => jobs.push(members),
+        }
+    }
+    if crate::prepare::order(prepared) == RunOrder::Rounds {
+        // Stable: within a round, the plan's order.
+        jobs.sort_by_key(|members| members.iter().map(|p| p.round).min());
+    }
+    Ok(jobs)
+}
+
+/// After the workers: what an interruption or a failure keeps, or the summary
+/// of a complete run.
+fn finish(shared: &Shared, planned: &[Planned], interrupted: bool) -> Result<Summary, RunStop> {
     let mut sink = shared.sink();
     sink.progress.done();
-    let kept =
-        |sink: &Sink| format!("{} finished episodes are kept in {}", sink.records.len(), episodes_path.display());
+    let kept = |sink: &Sink| {
+        format!("{} finished episodes are kept in {}", sink.records.len(), shared.out.episodes_path().display())
+    };
     if interrupted {
         return Err(RunStop::Interrupted(anyhow!("interrupted: {}; the same command resumes the run", kept(&sink))));
     }
     let stop_at = shared.stop_at.load(Ordering::SeqCst);
     if stop_at != usize::MAX {
-        drop_after(&shared.out, &mut sink, stop_at).map_err(failed)?;
+        drop_after(&shared.out, &mut sink, stop_at).map_err(RunStop::Failed)?;
         let first = &shared.jobs[stop_at][0];
         let error = sink.failures.remove(&stop_at).expect("a failure is recorded for the job that stopped the run");
-        return Err(failed(anyhow!(
+        return Err(RunStop::Failed(anyhow!(
             "{error:#}\nthe run stopped at episode {} of the {} it had left to run ({} {}#{} seed {}); {}, and the same \
              command resumes it",
             stop_at + 1,
@@ -278,12 +301,12 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
             kept(&sink)
         )));
     }
-
     let order: HashMap<&str, usize> = planned.iter().enumerate().map(|(i, p)| (p.key.as_str(), i)).collect();
     let mut records = std::mem::take(&mut sink.records);
     records.sort_by_key(|r| order.get(r.key.as_str()).copied().unwrap_or(usize::MAX));
+    let prepared = &shared.prepared;
     let summary = summarize(&records, prepared.len() > 1 || !prepared[0].name.is_empty());
-    shared.out.write_summary(&summary).map_err(failed)?;
+    shared.out.write_summary(&summary).map_err(RunStop::Failed)?;
     Ok(summary)
 }
 
