@@ -111,85 +111,9 @@ pub fn merge(out: &Path, dirs: &[PathBuf]) -> Result<Merged> {
         bail!("merge needs the shards' directories");
     }
     let shards = dirs.iter().map(|d| read_shard(d)).collect::<Result<Vec<_>>>()?;
+    check_complete_set(&shards)?;
+    let records = records_in_plan_order(&shards)?;
     let first = &shards[0];
-    for s in &shards[1..] {
-        if s.info["experiment_fingerprint"] != first.info["experiment_fingerprint"] {
-            bail!(
-                "{} and {} are shards of different experiments (experiment fingerprints {} and {}): \
-                 the config, seeds or plugin versions differ",
-                first.dir.path().display(),
-                s.dir.path().display(),
-                first.info["experiment_fingerprint"],
-                s.info["experiment_fingerprint"]
-            );
-        }
-        if s.shard.shard.count != first.shard.shard.count {
-            bail!(
-                "{} is one of {} shards, {} one of {}",
-                first.dir.path().display(),
-                first.shard.shard.count,
-                s.dir.path().display(),
-                s.shard.shard.count
-            );
-        }
-    }
-    let count = first.shard.shard.count;
-    let mut seen: BTreeMap<usize, &OutputDir> = BTreeMap::new();
-    for s in &shards {
-        if let Some(other) = seen.insert(s.shard.shard.index, &s.dir) {
-            bail!(
-                "{} and {} are both shard {} of {count}",
-                other.path().display(),
-                s.dir.path().display(),
-                s.shard.shard.index
-            );
-        }
-    }
-    let missing_shards: Vec<String> = (0..count).filter(|i| !seen.contains_key(i)).map(|i| i.to_string()).collect();
-    if !missing_shards.is_empty() {
-        bail!("shards {} of {count} are missing: merge needs every shard", missing_shards.join(", "));
-    }
-
-    // Every planned episode once, with a result.
-    let mut position: HashMap<&str, usize> = HashMap::new();
-    let mut owner: HashMap<&str, &OutputDir> = HashMap::new();
-    for s in &shards {
-        for (at, key) in &s.shard.planned {
-            if let Some(other) = owner.insert(key, &s.dir) {
-                bail!(
-                    "episode {key} is planned in two shards, {} and {}",
-                    other.path().display(),
-                    s.dir.path().display()
-                );
-            }
-            position.insert(key, *at);
-        }
-    }
-    let mut records: Vec<(&ShardRun, &EpisodeRecord)> = Vec::new();
-    let mut missing = Vec::new();
-    for s in &shards {
-        let finished: HashMap<&str, &EpisodeRecord> =
-            s.records.iter().filter(|r| r.error.is_none()).map(|r| (r.key.as_str(), r)).collect();
-        if let Some(stray) = s.records.iter().find(|r| !s.shard.planned.iter().any(|(_, k)| *k == r.key)) {
-            bail!("{}: episode {} is not one of this shard's", s.dir.path().display(), stray.key);
-        }
-        for (_, key) in &s.shard.planned {
-            match finished.get(key.as_str()) {
-                Some(r) => records.push((s, r)),
-                None => missing.push(format!("{key} ({})", s.dir.path().display())),
-            }
-        }
-    }
-    if !missing.is_empty() {
-        let shown: Vec<&String> = missing.iter().take(10).collect();
-        bail!(
-            "{} planned episodes have no result yet (rerun their shards, which resume): {}{}",
-            missing.len(),
-            shown.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
-            if missing.len() > shown.len() { ", ..." } else { "" }
-        );
-    }
-    records.sort_by_key(|(_, r)| position[r.key.as_str()]);
 
     let out = OutputDir::new(out);
     out.create()?;
@@ -214,6 +138,95 @@ pub fn merge(out: &Path, dirs: &[PathBuf]) -> Result<Merged> {
     let summary = summarize(&merged, swept);
     out.write_summary(&summary)?;
     Ok(Merged { episodes: merged.len(), summary })
+}
+
+/// Every shard of one experiment, each once.
+fn check_complete_set(shards: &[ShardRun]) -> Result<()> {
+    let first = &shards[0];
+    for s in &shards[1..] {
+        if s.info["experiment_fingerprint"] != first.info["experiment_fingerprint"] {
+            bail!(
+                "{} and {} are shards of different experiments (experiment fingerprints {} and {}): \
+                 the config, seeds or plugin versions differ",
+                first.dir.path().display(),
+                s.dir.path().display(),
+                first.info["experiment_fingerprint"],
+                s.info["experiment_fingerprint"]
+            );
+        }
+        if s.shard.shard.count != first.shard.shard.count {
+            bail!(
+                "{} is one of {} shards, {} one of {}",
+                first.dir.path().display(),
+                first.shard.shard.count,
+                s.dir.path().display(),
+                s.shard.shard.count
+            );
+        }
+    }
+    let count = first.shard.shard.count;
+    let mut seen: BTreeMap<usize, &OutputDir> = BTreeMap::new();
+    for s in shards {
+        if let Some(other) = seen.insert(s.shard.shard.index, &s.dir) {
+            bail!(
+                "{} and {} are both shard {} of {count}",
+                other.path().display(),
+                s.dir.path().display(),
+                s.shard.shard.index
+            );
+        }
+    }
+    let missing_shards: Vec<String> = (0..count).filter(|i| !seen.contains_key(i)).map(|i| i.to_string()).collect();
+    if !missing_shards.is_empty() {
+        bail!("shards {} of {count} are missing: merge needs every shard", missing_shards.join(", "));
+    }
+
+    Ok(())
+}
+
+/// Every planned episode once, with a result, in the plan's order.
+fn records_in_plan_order(shards: &[ShardRun]) -> Result<Vec<(&ShardRun, &EpisodeRecord)>> {
+    // Every planned episode once, with a result.
+    let mut position: HashMap<&str, usize> = HashMap::new();
+    let mut owner: HashMap<&str, &OutputDir> = HashMap::new();
+    for s in shards {
+        for (at, key) in &s.shard.planned {
+            if let Some(other) = owner.insert(key, &s.dir) {
+                bail!(
+                    "episode {key} is planned in two shards, {} and {}",
+                    other.path().display(),
+                    s.dir.path().display()
+                );
+            }
+            position.insert(key, *at);
+        }
+    }
+    let mut records: Vec<(&ShardRun, &EpisodeRecord)> = Vec::new();
+    let mut missing = Vec::new();
+    for s in shards {
+        let finished: HashMap<&str, &EpisodeRecord> =
+            s.records.iter().filter(|r| r.error.is_none()).map(|r| (r.key.as_str(), r)).collect();
+        if let Some(stray) = s.records.iter().find(|r| !s.shard.planned.iter().any(|(_, k)| *k == r.key)) {
+            bail!("{}: episode {} is not one of this shard's", s.dir.path().display(), stray.key);
+        }
+        for (_, key) in &s.shard.planned {
+            match finished.get(key.as_str()) {
+                Some(r) => records.push((s, r)),
+                None => missing.push(format!("{key} ({})", s.dir.path().display())),
+            }
+        }
+    }
+    if !missing.is_empty() {
+        let shown: Vec<&String> = missing.iter().take(10).collect();
+        bail!(
+            "{} planned episodes have no result yet (rerun their shards, which resume): {}{}",
+            missing.len(),
+            shown.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
+            if missing.len() > shown.len() { ", ..." } else { "" }
+        );
+    }
+    records.sort_by_key(|(_, r)| position[r.key.as_str()]);
+    Ok(records)
 }
 
 #[cfg(test)]
