@@ -246,3 +246,21 @@ fn plugins_built_against_another_interface_are_refused_in_a_few_lines() {
         host(&["--verbose", "--config", &toy_config(), "--set", &format!("distance.plugin={}", edited.display())]);
     assert!(verbose.stderr.lines().count() > 10, "--verbose shows the layout report:\n{}", verbose.stderr);
 }
+
+#[test]
+fn a_wait_action_that_is_not_finite_is_refused_before_any_episode() {
+    // Stored as `null` in a record, it left a run that could not be read back.
+    expect_error(
+        &[
+            "check",
+            "--config",
+            &toy_config(),
+            "--set",
+            "episode.wait_steps=2",
+            "--set",
+            "episode.wait_action=[nan, 0.0]",
+        ],
+        2,
+        &["episode.wait_action holds NaN: the wait steps need finite actions"],
+    );
+}

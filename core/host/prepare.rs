@@ -5,7 +5,9 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use vlaps_config::{ExperimentConfig, InitStates, RunOrder, Variant, Videos};
-use vlaps_plugin_api::{ChunkDistance, ChunkShape, PluginKind, SelectionRule, TaskInfo, Vla, WorldInfo, WorldModel};
+use vlaps_plugin_api::{
+    ChunkDistance, ChunkShape, PluginKind, SelectionRule, TaskInfo, Vla, VlaSpec, WorldInfo, WorldModel,
+};
 use vlaps_search::{ChunkLibrary, Mode};
 
 use crate::boundary::CallWatch;
@@ -128,9 +130,38 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
     let spec = instances.vla.spec()?;
     prepared.chunk_shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
     prepared.vla_digest = spec.digest.clone();
-    let worlds = [(&info, executing)]
-        .into_iter()
-        .chain(prepared.real_world.is_some().then_some((&search_info, &prepared.world)));
+    check_fit(&prepared, &spec, &info, executing, &search_info)?;
+    if config.videos != Videos::None {
+        prepared.config.episode.video_camera = Some(video_camera(config, &info, executing)?);
+    }
+    if config.search.steps_per_edge > spec.chunk_len {
+        bail!(
+            "search.chunk_steps = {} is longer than the VLA's chunks ({} steps)",
+            config.search.steps_per_edge,
+            spec.chunk_len
+        );
+    }
+    if config.modes.contains(&Mode::Vlaps) {
+        let (library, sha256) = load_library(config, prepared.chunk_shape)?;
+        (prepared.library, prepared.library_sha256) = (Some(library), Some(sha256));
+    }
+    (prepared.tasks, prepared.search_tasks) =
+        select_tasks(config, &info, prepared.real_world.is_some().then_some(&search_info))?;
+    check_tasks(&prepared, info.action_dim as usize)?;
+    Ok(prepared)
+}
+
+/// The VLA's actions and cameras fit the world episodes execute in, and the
+/// search world when it is another.
+fn check_fit(
+    prepared: &Prepared,
+    spec: &VlaSpec,
+    info: &WorldInfo,
+    executing: &LoadedPlugin,
+    search_info: &WorldInfo,
+) -> Result<()> {
+    let worlds =
+        [(info, executing)].into_iter().chain(prepared.real_world.is_some().then_some((search_info, &prepared.world)));
     for (world_info, world) in worlds {
         if spec.action_dim != world_info.action_dim {
             bail!(
@@ -151,8 +182,12 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
             );
         }
     }
-    if config.videos != Videos::None {
-        let camera = match &config.video_camera {
+    Ok(())
+}
+
+/// The camera `experiment.videos` films.
+fn video_camera(config: &ExperimentConfig, info: &WorldInfo, executing: &LoadedPlugin) -> Result<String> {
+    let camera = match &config.video_camera {
             Some(name) if info.cameras.iter().any(|c| &c.name == name) => name.clone(),
             Some(name) => bail!(
                 "experiment.video_camera = \"{name}\": the world episodes execute in ({}) renders no such camera (it offers: {})",
@@ -163,67 +198,80 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
                 format!("experiment.videos: the world episodes execute in ({}) renders no camera to film", executing.record.name)
             })?,
         };
-        video::check_encoder().context("experiment.videos")?;
-        prepared.config.episode.video_camera = Some(camera);
-    }
-    if config.search.steps_per_edge > spec.chunk_len {
-        bail!(
-            "search.chunk_steps = {} is longer than the VLA's chunks ({} steps)",
-            config.search.steps_per_edge,
-            spec.chunk_len
-        );
-    }
-    if config.modes.contains(&Mode::Vlaps) {
-        let spec = config.library.as_ref().expect("validation requires a library for vlaps");
-        let library = ChunkLibrary::load(&spec.path, spec.stats.as_deref())
-            .map_err(anyhow::Error::msg)
-            .with_context(|| format!("[library]{}{}", config.origin("library.path"), config.origin("library.stats")))?;
-        library.check_matches(prepared.chunk_shape).map_err(anyhow::Error::msg).context("[library]")?;
-        prepared.library = Some(library);
-        prepared.library_sha256 = Some(plugins::sha256_of(&spec.path).context("[library]")?);
-    }
+    video::check_encoder().context("experiment.videos")?;
+    video::check_encoder().context("experiment.videos")?;
+    Ok(camera)
+}
 
-    prepared.tasks = match &config.tasks {
+/// The chunk library and its SHA-256.
+fn load_library(config: &ExperimentConfig, shape: ChunkShape) -> Result<(ChunkLibrary, String)> {
+    let spec = config.library.as_ref().expect("validation requires a library for vlaps");
+    let library = ChunkLibrary::load(&spec.path, spec.stats.as_deref())
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("[library]{}{}", config.origin("library.path"), config.origin("library.stats")))?;
+    library.check_matches(shape).map_err(anyhow::Error::msg).context("[library]")?;
+    let sha256 = plugins::sha256_of(&spec.path).context("[library]")?;
+    Ok((library, sha256))
+}
+
+/// Tasks with their index in a world's task list.
+type IndexedTasks = Vec<(u32, TaskInfo)>;
+
+/// The tasks to run, by index in the world episodes execute in, and with a
+/// separate search world, each one's index there.
+fn select_tasks(
+    config: &ExperimentConfig,
+    info: &WorldInfo,
+    search_info: Option<&WorldInfo>,
+) -> Result<(IndexedTasks, Vec<u32>)> {
+    let tasks: IndexedTasks = match &config.tasks {
         None => info.tasks.iter().cloned().enumerate().map(|(i, t)| (i as u32, t)).collect(),
         Some(names) => names
             .iter()
             .map(|name| {
-                let i = find_task(&info, name).context("experiment.tasks")?;
+                let i = find_task(info, name).context("experiment.tasks")?;
                 Ok((i as u32, info.tasks[i].clone()))
             })
             .collect::<Result<_>>()?,
     };
-    if prepared.tasks.is_empty() {
+    if tasks.is_empty() {
         bail!("the world model offers no tasks to run");
     }
-    if prepared.real_world.is_some() {
-        prepared.search_tasks = prepared
-            .tasks
-            .iter()
-            .map(|(_, task)| {
-                let i = find_task(&search_info, &task.name).context("[real_world]: the search world [world] must have every task it runs")?;
-                let theirs = &search_info.tasks[i];
-                if theirs.num_init_states != task.num_init_states {
-                    bail!(
-                        "task \"{}\" has {} initial states in [real_world] but {} in [world]: they must be the same task",
-                        task.name,
-                        task.num_init_states,
-                        theirs.num_init_states
-                    );
-                }
-                Ok(i as u32)
-            })
-            .collect::<Result<_>>()?;
-    }
+    let Some(search_info) = search_info else { return Ok((tasks, Vec::new())) };
+    let search_tasks = tasks
+        .iter()
+        .map(|(_, task)| {
+            let i = find_task(search_info, &task.name)
+                .context("[real_world]: the search world [world] must have every task it runs")?;
+            let theirs = &search_info.tasks[i];
+            if theirs.num_init_states != task.num_init_states {
+                bail!(
+                    "task \"{}\" has {} initial states in [real_world] but {} in [world]: they must be the same task",
+                    task.name,
+                    task.num_init_states,
+                    theirs.num_init_states
+                );
+            }
+            Ok(i as u32)
+        })
+        .collect::<Result<_>>()?;
+    Ok((tasks, search_tasks))
+}
+
+/// Each task's episode limits and initial states make sense.
+fn check_tasks(prepared: &Prepared, action_dim: usize) -> Result<()> {
+    let config = &prepared.config;
     for (_, task) in &prepared.tasks {
-        let limits = config.episode.limits(&task.defaults, info.action_dim as usize);
-        if limits.wait_action.len() != info.action_dim as usize {
-            let whose = if config.episode.wait_action.is_some() {
-                "episode.wait_action".to_string()
-            } else {
-                format!("task \"{}\"'s wait action", task.name)
-            };
-            bail!("{whose} has {} values but actions have {}", limits.wait_action.len(), info.action_dim);
+        let limits = config.episode.limits(&task.defaults, action_dim);
+        let whose = match config.episode.wait_action {
+            Some(_) => "episode.wait_action".to_string(),
+            None => format!("task \"{}\"'s wait action", task.name),
+        };
+        if limits.wait_action.len() != action_dim {
+            bail!("{whose} has {} values but actions have {}", limits.wait_action.len(), action_dim);
+        }
+        if let Some(bad) = limits.wait_action.iter().find(|x| !x.is_finite()) {
+            bail!("{whose} holds {bad}: the wait steps need finite actions");
         }
         if limits.max_steps == 0 {
             bail!("task \"{}\": max_steps is 0; set episode.max_steps", task.name);
@@ -236,7 +284,7 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
             );
         }
     }
-    Ok(prepared)
+    Ok(())
 }
 
 /// A plugin's refusal of its table, with a note on the keys of that table given with `--set`.
