@@ -59,21 +59,7 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
     let experiment = raw.experiment.unwrap_or_default();
     let default_name = source.file_stem().map_or("experiment".into(), |s| s.to_string_lossy().into_owned());
 
-    let modes: Vec<Mode> = experiment
-        .modes
-        .unwrap_or_else(|| vec!["vlaps".into(), "vla_only".into()])
-        .iter()
-        .filter_map(|m| match m.as_str() {
-            "vlaps" => Some(Mode::Vlaps),
-            "vla_only" => Some(Mode::VlaOnly),
-            other => {
-                problems
-                    .0
-                    .push(format!("experiment.modes: unknown mode \"{other}\" (expected \"vlaps\" or \"vla_only\")"));
-                None
-            }
-        })
-        .collect();
+    let modes = modes(experiment.modes, problems);
     problems.require(!modes.is_empty(), "experiment.modes", "a non-empty list", "[]");
     let seeds = experiment.seeds.unwrap_or_else(|| vec![0]);
     problems.require(!seeds.is_empty(), "experiment.seeds", "a non-empty list", "[]");
@@ -81,54 +67,18 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
     problems.require_distinct("experiment.seeds", &seeds);
     let workers = experiment.workers.unwrap_or(1);
     problems.require(workers >= 1, "experiment.workers", "at least 1", workers);
-    let init_states = match experiment.init_states {
-        None => InitStates::All,
-        Some(RawInitStates::List(list)) => {
-            problems.require(!list.is_empty(), "experiment.init_states", "a non-empty list", "[]");
-            problems.require_distinct("experiment.init_states", &list);
-            InitStates::List(list)
-        }
-        Some(RawInitStates::Text(text)) => parse_init_states(&text).unwrap_or_else(|| {
-            problems.0.push(format!(
-                "experiment.init_states must be a list of indices, \"all\" or a range like \"0..20\", found \"{text}\""
-            ));
-            InitStates::All
-        }),
-    };
+    let init_states = init_states(experiment.init_states, problems);
 
     let vlaps = modes.contains(&Mode::Vlaps);
     let plugin = |name: &str, raw: Option<RawPlugin>, problems: &mut Problems, needed: bool| {
-        let raw = raw.unwrap_or_default();
-        let timeout = seconds(&format!("{name}.timeout_s"), raw.timeout_s, Some(DEFAULT_PLUGIN_TIMEOUT), problems);
-        match raw.plugin {
-            Some(plugin) => Some(PluginSpec {
-                plugin,
-                config: raw.config.unwrap_or_default(),
-                base_dir: layered.section_dirs.get(name).cloned().unwrap_or_else(|| parent_dir(source)),
-                timeout,
-            }),
-            None => {
-                if needed {
-                    problems.0.push(format!("[{name}] needs `plugin = \"<built-in name or path>\"`"));
-                }
-                None
-            }
-        }
+        plugin_spec(name, raw, layered, source, problems, needed)
     };
     let world = plugin("world", raw.world, problems, true);
     let real_world = plugin("real_world", raw.real_world, problems, false);
     let vla = plugin("vla", raw.vla, problems, false);
     let distance = plugin("distance", raw.distance, problems, vlaps);
     let selection = plugin("selection", raw.selection, problems, vlaps);
-    let library = match raw.library.and_then(|l| l.path.map(|path| (path, l.stats))) {
-        Some((path, stats)) => Some(LibrarySpec { path: PathBuf::from(path), stats: stats.map(PathBuf::from) }),
-        None => {
-            if vlaps {
-                problems.0.push("[library] needs `path` to the chunk library (.npy) for mode \"vlaps\"".into());
-            }
-            None
-        }
-    };
+    let library = library(raw.library, vlaps, problems);
 
     let mut raw_search = raw.search.unwrap_or_default();
     let dump_trees = choice(
@@ -140,15 +90,7 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
     );
     let search = search_settings(raw_search, problems);
     let episode = episode_settings(raw.episode.unwrap_or_default(), dump_trees, problems);
-    let name = experiment.name.unwrap_or(default_name);
-    // The default output directory is runs/<name>: a name must not lead out of it.
-    let plain = !name.is_empty() && name != "." && name != ".." && !name.contains(['/', '\\']);
-    problems.require(
-        plain,
-        "experiment.name",
-        "a plain name (no `/`, `\\`, `.` or `..`: runs/<name> holds the results)",
-        format!("\"{name}\""),
-    );
+    let name = experiment_name(experiment.name.unwrap_or(default_name), problems);
 
     Some(ExperimentConfig {
         name,
@@ -192,6 +134,90 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
         episode,
         set_on_command_line: Vec::new(),
     })
+}
+
+fn modes(raw: Option<Vec<String>>, problems: &mut Problems) -> Vec<Mode> {
+    raw.unwrap_or_else(|| vec!["vlaps".into(), "vla_only".into()])
+        .iter()
+        .filter_map(|m| match m.as_str() {
+            "vlaps" => Some(Mode::Vlaps),
+            "vla_only" => Some(Mode::VlaOnly),
+            other => {
+                problems
+                    .0
+                    .push(format!("experiment.modes: unknown mode \"{other}\" (expected \"vlaps\" or \"vla_only\")"));
+                None
+            }
+        })
+        .collect()
+}
+
+fn init_states(raw: Option<RawInitStates>, problems: &mut Problems) -> InitStates {
+    match raw {
+        None => InitStates::All,
+        Some(RawInitStates::List(list)) => {
+            problems.require(!list.is_empty(), "experiment.init_states", "a non-empty list", "[]");
+            problems.require_distinct("experiment.init_states", &list);
+            InitStates::List(list)
+        }
+        Some(RawInitStates::Text(text)) => parse_init_states(&text).unwrap_or_else(|| {
+            problems.0.push(format!(
+                "experiment.init_states must be a list of indices, \"all\" or a range like \"0..20\", found \"{text}\""
+            ));
+            InitStates::All
+        }),
+    }
+}
+
+/// `[name]`'s plugin; `needed`: a missing one is a problem.
+fn plugin_spec(
+    name: &str,
+    raw: Option<RawPlugin>,
+    layered: &Layered,
+    source: &Path,
+    problems: &mut Problems,
+    needed: bool,
+) -> Option<PluginSpec> {
+    let raw = raw.unwrap_or_default();
+    let timeout = seconds(&format!("{name}.timeout_s"), raw.timeout_s, Some(DEFAULT_PLUGIN_TIMEOUT), problems);
+    match raw.plugin {
+        Some(plugin) => Some(PluginSpec {
+            plugin,
+            config: raw.config.unwrap_or_default(),
+            base_dir: layered.section_dirs.get(name).cloned().unwrap_or_else(|| parent_dir(source)),
+            timeout,
+        }),
+        None => {
+            if needed {
+                problems.0.push(format!("[{name}] needs `plugin = \"<built-in name or path>\"`"));
+            }
+            None
+        }
+    }
+}
+
+fn library(raw: Option<crate::raw::RawLibrary>, vlaps: bool, problems: &mut Problems) -> Option<LibrarySpec> {
+    match raw.and_then(|l| l.path.map(|path| (path, l.stats))) {
+        Some((path, stats)) => Some(LibrarySpec { path: PathBuf::from(path), stats: stats.map(PathBuf::from) }),
+        None => {
+            if vlaps {
+                problems.0.push("[library] needs `path` to the chunk library (.npy) for mode \"vlaps\"".into());
+            }
+            None
+        }
+    }
+}
+
+/// The default output directory is runs/<name>: a name must not lead out of it.
+fn experiment_name(name: String, problems: &mut Problems) -> String {
+    let plain = !name.is_empty() && name != "." && name != ".." && !name.contains(['/', '\\']);
+    problems.require(
+        plain,
+        "experiment.name",
+        "a plain name (no `/`, `\\`, `.` or `..`: runs/<name> holds the results)",
+        format!("\"{name}\""),
+    );
+    name
 }
 
 fn parse_init_states(text: &str) -> Option<InitStates> {
