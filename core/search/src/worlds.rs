@@ -125,27 +125,13 @@ impl<'a> Worlds<'a> {
                 .map_err(world_error)
         };
         let copies = self.sims.len().min(seeds.len()).max(1);
-        let mut outcomes: Vec<(usize, Result<StepOutcome, SearchError>)> = Vec::with_capacity(seeds.len());
-        std::thread::scope(|scope| {
-            let mut queues: Vec<Vec<(usize, &mut Box<dyn WorldModel>)>> = (0..copies).map(|_| Vec::new()).collect();
-            for (i, fork) in forks.iter_mut().enumerate() {
-                queues[i % copies].push((i, fork));
-            }
-            let handles: Vec<_> = queues
-                .into_iter()
-                .map(|queue| {
-                    scope.spawn(move || {
-                        queue.into_iter().map(|(i, fork)| (i, check(fork, seeds[i]))).collect::<Vec<_>>()
-                    })
-                })
-                .collect();
-            for handle in handles {
-                outcomes.extend(handle.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)));
-            }
-        });
-        outcomes.sort_by_key(|(i, _)| *i);
+        let mut lanes: Vec<Vec<(usize, &mut Box<dyn WorldModel>)>> = (0..copies).map(|_| Vec::new()).collect();
+        for (i, fork) in forks.iter_mut().enumerate() {
+            lanes[i % copies].push((i, fork));
+        }
+        let outcomes = in_lanes(lanes, |lane| lane.into_iter().map(|(i, fork)| (i, check(fork, seeds[i]))).collect());
         self.wall_time += start.elapsed();
-        outcomes.into_iter().map(|(_, outcome)| outcome).collect()
+        outcomes.into_iter().collect()
     }
 
     /// Runs `jobs` (each with its slot) and returns their results in job order.
@@ -158,37 +144,33 @@ impl<'a> Worlds<'a> {
             queues[slot % copies].push((order, job));
         }
         let images = &self.images;
-        let mut results: Vec<(usize, Result<WorldResult, SearchError>)> = Vec::new();
-        let busy = queues.iter().filter(|q| !q.is_empty()).count();
-        let work = self.sims.iter_mut().zip(self.holding.iter_mut()).zip(queues);
-        if busy <= 1 {
-            for ((sim, holding), queue) in work {
-                results.extend(run_queue(sim, holding, queue, images));
-            }
-        } else {
-            std::thread::scope(|scope| {
-                let mut handles = Vec::new();
-                let mut own = None;
-                for ((sim, holding), queue) in work.filter(|(_, q)| !q.is_empty()) {
-                    if own.is_none() {
-                        own = Some((sim, holding, queue));
-                    } else {
-                        handles.push(scope.spawn(move || run_queue(sim, holding, queue, images)));
-                    }
-                }
-                if let Some((sim, holding, queue)) = own {
-                    results.extend(run_queue(sim, holding, queue, images));
-                }
-                for handle in handles {
-                    // A panic in a world thread is re-raised here, in the episode's own thread.
-                    results.extend(handle.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)));
-                }
-            });
-        }
-        results.sort_by_key(|(order, _)| *order);
+        let lanes = self.sims.iter_mut().zip(self.holding.iter_mut()).zip(queues).filter(|(_, q)| !q.is_empty());
+        let results = in_lanes(lanes.collect(), |((sim, holding), queue)| run_queue(sim, holding, queue, images));
         self.wall_time += start.elapsed();
-        results.into_iter().map(|(_, result)| result).collect()
+        results.into_iter().collect()
     }
+}
+
+/// Runs each lane's items on a thread of its own (the first on the calling
+/// thread; a single lane runs without threads) and returns every item's result
+/// by its order number, so that nothing depends on which thread finished first.
+fn in_lanes<L: Send, R: Send>(lanes: Vec<L>, run: impl Fn(L) -> Vec<(usize, R)> + Sync) -> Vec<R> {
+    let mut results = Vec::new();
+    let run = &run;
+    let mut lanes = lanes.into_iter();
+    let own = lanes.next();
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = lanes.map(|lane| scope.spawn(move || run(lane))).collect();
+        if let Some(lane) = own {
+            results.extend(run(lane));
+        }
+        for handle in handles {
+            // A panic in a world thread is re-raised here, in the episode's own thread.
+            results.extend(handle.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)));
+        }
+    });
+    results.sort_by_key(|(order, _)| *order);
+    results.into_iter().map(|(_, result)| result).collect()
 }
 
 /// One copy's jobs, in order; after an error the rest are skipped.
