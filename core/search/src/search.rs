@@ -901,8 +901,8 @@ mod tests {
 
     #[test]
     fn a_nodes_draws_depend_on_its_path_not_on_the_rest_of_the_search() {
-        // Rollouts (which query the VLA and so used to take seeds from the
-        // draws' stream) and batching change which nodes the tree grows in
+        // Rollouts (which query the VLA: seeds taken from the draws' stream
+        // would shift it) and batching change which nodes the tree grows in
         // which order; the nodes both trees have drew the same candidates.
         let base = candidates_by_path(&settings(), 1);
         let rollouts = candidates_by_path(&SearchSettings { max_rollout_steps: 6, ..settings() }, 1);
