@@ -9,7 +9,7 @@ mod summary;
 
 use std::collections::{HashMap, HashSet};
 use std::fs::{self, File, OpenOptions};
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -33,11 +33,14 @@ pub enum Claim {
 }
 
 /// What an episodes.jsonl holds, read without changing it.
+#[derive(Debug)]
 pub struct Finished {
     /// The last record of each key (a retried episode is appended again).
     pub records: Vec<EpisodeRecord>,
     /// An unreadable last line (being written, or torn): the bytes before it and why.
     pub torn: Option<(u64, String)>,
+    /// The last record is whole but its newline is missing.
+    pub unterminated: bool,
 }
 
 pub struct OutputDir {
@@ -148,42 +151,54 @@ impl OutputDir {
     }
 
     /// Finished episodes of an earlier, interrupted run. A torn last line (the
-    /// process died mid-write) is cut off so appending continues cleanly.
+    /// process died mid-write) is cut off, and a whole last record without
+    /// its newline gets one, so appending continues cleanly.
     pub fn read_finished(&self) -> Result<Vec<EpisodeRecord>> {
         let finished = self.parse_finished()?;
+        let path = self.episodes_path();
         if let Some((good_bytes, error)) = finished.torn {
-            let path = self.episodes_path();
             eprintln!("warning: {}: dropping an incomplete last line ({error})", path.display());
             OpenOptions::new().write(true).open(&path)?.set_len(good_bytes)?;
+        } else if finished.unterminated {
+            open_for_append(&path)?.write_all(b"\n").with_context(|| format!("appending to {}", path.display()))?;
         }
         Ok(finished.records)
     }
 
     pub fn parse_finished(&self) -> Result<Finished> {
         let path = self.episodes_path();
-        let Ok(file) = File::open(&path) else { return Ok(Finished { records: Vec::new(), torn: None }) };
+        let bytes = match fs::read(&path) {
+            Ok(bytes) => bytes,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+            Err(e) => bail!("reading {}: {e}", path.display()),
+        };
         let mut records = Vec::new();
         let mut good_bytes = 0u64;
         let mut torn = None;
-        for (i, line) in BufReader::new(file).lines().enumerate() {
-            let line = line.with_context(|| format!("reading {}", path.display()))?;
-            if line.trim().is_empty() {
+        let mut unterminated = false;
+        let lines: Vec<&[u8]> = bytes.split(|&b| b == b'\n').collect();
+        for (i, line) in lines.iter().enumerate() {
+            let last = i + 1 == lines.len();
+            if last && line.is_empty() {
+                break; // the file ended with its newline
+            }
+            let text = std::str::from_utf8(line).map_err(|e| e.to_string());
+            if text.as_ref().is_ok_and(|t| t.trim().is_empty()) {
                 good_bytes += line.len() as u64 + 1;
                 continue;
             }
-            match serde_json::from_str::<EpisodeRecord>(&line) {
+            match text.and_then(|t| serde_json::from_str::<EpisodeRecord>(t).map_err(|e| e.to_string())) {
                 Ok(record) => {
                     records.push(record);
                     good_bytes += line.len() as u64 + 1;
+                    unterminated = last;
                 }
-                Err(e) => {
-                    let total = fs::metadata(&path)?.len();
-                    if good_bytes + line.len() as u64 >= total {
-                        torn = Some((good_bytes, e.to_string()));
-                        break;
-                    }
-                    bail!("{}: line {} is not an episode record: {e}", path.display(), i + 1);
+                // Only the last line can be one being written, or torn (in a multi-byte character too).
+                Err(e) if last => {
+                    torn = Some((good_bytes, e));
+                    break;
                 }
+                Err(e) => bail!("{}: line {} is not an episode record: {e}", path.display(), i + 1),
             }
         }
         let mut last: HashMap<String, usize> = HashMap::new();
@@ -191,7 +206,7 @@ impl OutputDir {
             last.insert(r.key.clone(), i);
         }
         let records = records.into_iter().enumerate().filter(|(i, r)| last[&r.key] == *i).map(|(_, r)| r).collect();
-        Ok(Finished { records, torn })
+        Ok(Finished { records, torn, unterminated })
     }
 
     /// Removes the finished records of `keys` from episodes.jsonl (errors stay:
@@ -272,4 +287,62 @@ fn open_for_append(path: &Path) -> Result<File> {
 
 fn hostname() -> String {
     fs::read_to_string("/proc/sys/kernel/hostname").map_or_else(|_| "this machine".into(), |h| h.trim().to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(key: &str) -> String {
+        let r = EpisodeRecord {
+            key: key.into(),
+            fingerprint: "f".into(),
+            variant: String::new(),
+            mode: "vla_only".into(),
+            task: "t".into(),
+            init_state: 0,
+            seed: 0,
+            reused: false,
+            actions_file: None,
+            tree_files: Vec::new(),
+            video_file: None,
+            error: None,
+            git_revision: String::new(),
+            outcome: Default::default(),
+        };
+        serde_json::to_string(&r).unwrap()
+    }
+
+    fn dir_with(name: &str, episodes: &[u8]) -> OutputDir {
+        let dir = std::env::temp_dir().join(format!("vlaps-results-{name}-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        fs::write(dir.join("episodes.jsonl"), episodes).unwrap();
+        OutputDir::new(dir)
+    }
+
+    #[test]
+    fn a_last_record_without_its_newline_gets_one_before_the_next_append() {
+        let out = dir_with("unterminated", format!("{}\n{}", record("a"), record("b")).as_bytes());
+        assert_eq!(out.read_finished().unwrap().len(), 2);
+        out.append(&serde_json::from_str(&record("c")).unwrap()).unwrap();
+        let keys: Vec<String> = out.read_finished().unwrap().into_iter().map(|r| r.key).collect();
+        assert_eq!(keys, ["a", "b", "c"]);
+    }
+
+    #[test]
+    fn a_line_torn_inside_a_multibyte_character_is_dropped() {
+        let mut bytes = format!("{}\n", record("a")).into_bytes();
+        let whole = bytes.len() as u64;
+        bytes.extend_from_slice(&"{\"key\":\"é".as_bytes()[..9]); // cut inside the two bytes of é
+        let out = dir_with("torn", &bytes);
+        assert_eq!(out.read_finished().unwrap().len(), 1);
+        assert_eq!(fs::metadata(out.episodes_path()).unwrap().len(), whole);
+    }
+
+    #[test]
+    fn a_bad_line_before_the_last_is_an_error_naming_it() {
+        let out = dir_with("bad", format!("{}\nnot json\n{}\n", record("a"), record("b")).as_bytes());
+        let error = out.parse_finished().unwrap_err().to_string();
+        assert!(error.contains("line 2 is not an episode record"), "{error}");
+    }
 }
