@@ -150,6 +150,7 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
     };
     let out = OutputDir::new(&options.out_dir);
     out.create().map_err(failed)?;
+    out.check_no_links().map_err(RunStop::Refused)?;
     // Held until the run returns; the OS lets go of it however the process ends.
     let _claim = claim(&out)?;
     match out.run_info().map_err(RunStop::Refused)? {

@@ -117,6 +117,7 @@ pub fn merge(out: &Path, dirs: &[PathBuf]) -> Result<Merged> {
 
     let out = OutputDir::new(out);
     out.create()?;
+    out.check_no_links()?;
     if out.episodes_path().exists() {
         bail!("{} already holds a run: merge into a new directory", out.path().display());
     }

@@ -69,6 +69,22 @@ impl OutputDir {
         fs::create_dir_all(&self.dir).with_context(|| format!("creating {}", self.dir.display()))
     }
 
+    /// Refuses a directory whose run files are symbolic links: writing through
+    /// them would truncate or create files elsewhere.
+    pub fn check_no_links(&self) -> Result<()> {
+        for name in [LOCK_FILE, "run.json", "episodes.jsonl", "summary.json", "table.txt"] {
+            let path = self.dir.join(name);
+            if fs::symlink_metadata(&path).is_ok_and(|m| m.file_type().is_symlink()) {
+                bail!(
+                    "{} is a symbolic link: a run writes its files in its own directory only; replace it with the \
+                     file itself, or use another --out directory",
+                    path.display()
+                );
+            }
+        }
+        Ok(())
+    }
+
     /// Locks the directory for this process: a second host on it would run the
     /// same remaining episodes and append them twice. The file is left in place
     /// (deleting it would let a third host lock a fresh one beside a holder).
@@ -337,6 +353,17 @@ mod tests {
         let out = dir_with("torn", &bytes);
         assert_eq!(out.read_finished().unwrap().len(), 1);
         assert_eq!(fs::metadata(out.episodes_path()).unwrap().len(), whole);
+    }
+
+    #[test]
+    fn run_files_that_are_symbolic_links_are_refused() {
+        let out = dir_with("symlinks", b"");
+        let elsewhere = out.path().join("elsewhere.jsonl");
+        fs::remove_file(out.episodes_path()).unwrap();
+        std::os::unix::fs::symlink(&elsewhere, out.episodes_path()).unwrap();
+        let error = out.check_no_links().unwrap_err().to_string();
+        assert!(error.contains("episodes.jsonl is a symbolic link"), "{error}");
+        assert!(!elsewhere.exists(), "nothing was written through the link");
     }
 
     #[test]
