@@ -277,6 +277,11 @@ fn a_misbehaving_server_is_a_clear_error_and_the_finished_episodes_are_kept() {
 }
 
 #[test]
+fn a_frame_header_claiming_2_to_the_62_bytes_is_an_error_not_an_allocation() {
+    misbehaving("huge-frame", 30, "", &["too long"]);
+}
+
+#[test]
 fn a_server_that_is_not_there_is_refused_at_start_up() {
     // A port nothing listens on: bind one, then free it.
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();

@@ -62,6 +62,10 @@ def main():
                     os._exit(0)
                 if misbehave == "hang":
                     await asyncio.sleep(3600)
+                if misbehave == "huge-frame":
+                    # A frame header that claims 2^62 bytes, and nothing after it.
+                    websocket.transport.write(b"\x82\x7f" + (1 << 62).to_bytes(8, "big"))
+                    await asyncio.sleep(3600)
                 if misbehave == "traceback":
                     raise RuntimeError("injected failure in the policy")
                 actions = toy_policy(obs, args.chunk_len)

@@ -65,19 +65,21 @@ pub fn parse(bytes: &[u8]) -> Result<Array, String> {
         return Err("Fortran-order arrays are not supported; save with np.ascontiguousarray".into());
     }
     let shape = parse_shape(header_value(header, "shape")?)?;
-    let count: usize = shape.iter().product();
     let width = match dtype.as_str() {
         "<f4" => 4,
         "<f8" => 8,
         other => return Err(format!("element type {other} is not supported; expected float32 (<f4) or float64 (<f8)")),
     };
     let payload = &bytes[data_start..];
-    if payload.len() != count * width {
-        return Err(format!(
-            "shape {shape:?} needs {} bytes of {dtype} data but the file holds {}",
-            count * width,
-            payload.len()
-        ));
+    // Checked: a shape whose product wraps around must not pass for a small one.
+    let needed = shape.iter().try_fold(width, |n: usize, &d| n.checked_mul(d));
+    if needed != Some(payload.len()) {
+        return Err(match needed {
+            Some(needed) => {
+                format!("shape {shape:?} needs {needed} bytes of {dtype} data but the file holds {}", payload.len())
+            }
+            None => format!("shape {shape:?} is too large to be held (the file holds {} bytes of data)", payload.len()),
+        });
     }
     let data = if width == 4 {
         payload.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap()) as f64).collect()
@@ -160,6 +162,19 @@ mod tests {
             assert_eq!(array.shape, vec![2, 3, 4]);
             assert_eq!(array.data, data);
         }
+    }
+
+    #[test]
+    fn a_shape_whose_product_wraps_around_is_refused() {
+        // (2^62 + 64) x 4 x 2 float32 wraps to 2,048 bytes in 64 bits.
+        let header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({}, 4, 2), }}", (1u64 << 62) + 64);
+        let padded = format!("{header:<127}\n");
+        let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+        bytes.extend_from_slice(&(padded.len() as u16).to_le_bytes());
+        bytes.extend_from_slice(padded.as_bytes());
+        bytes.extend_from_slice(&[0u8; 2048]);
+        let error = parse(&bytes).unwrap_err();
+        assert!(error.contains("too large to be held"), "{error}");
     }
 
     #[test]

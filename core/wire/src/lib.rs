@@ -203,13 +203,15 @@ pub fn decode_array(value: &Value) -> Result<Decoded, String> {
         "|u1" => (1, |b| b[0] as f64),
         other => return Err(format!("unsupported dtype \"{other}\" (expected <f4, <f8, <f2, <i4, <i8 or |u1)")),
     };
-    let count: usize = shape.iter().product();
-    if data.len() != count * size {
-        return Err(format!(
-            "the array of shape {shape:?} and dtype {dtype} holds {} bytes, expected {}",
-            data.len(),
-            count * size
-        ));
+    // Checked: a hostile shape whose product wraps around must not pass for a small one.
+    let bytes = shape.iter().try_fold(size, |n, &d| n.checked_mul(d));
+    if bytes != Some(data.len()) {
+        return Err(match bytes {
+            Some(bytes) => {
+                format!("the array of shape {shape:?} and dtype {dtype} holds {} bytes, expected {bytes}", data.len())
+            }
+            None => format!("the array's shape {shape:?} is too large to be held ({} bytes of data)", data.len()),
+        });
     }
     Ok(Decoded { shape, values: data.chunks_exact(size).map(read).collect() })
 }
@@ -278,6 +280,18 @@ mod tests {
         }
         assert!(decode_array(&short).unwrap_err().contains("holds 8 bytes, expected 12"));
         assert!(decode_array(&Value::from(3)).unwrap_err().contains("expected a numpy array"));
+    }
+
+    #[test]
+    fn a_shape_whose_product_wraps_around_is_refused() {
+        for shape in [vec![4, (1 << 62) + 2], vec![(1 << 62) + 4, 2]] {
+            let mut array = Array::floats(Dtype::F32, vec![2], &[1.0, 2.0]).to_value();
+            if let Value::Map(entries) = &mut array {
+                entries[3].1 = Value::Array(shape.iter().map(|&d: &usize| Value::from(d as u64)).collect());
+            }
+            let error = decode_array(&array).unwrap_err();
+            assert!(error.contains("too large to be held") || error.contains("expected"), "{shape:?}: {error}");
+        }
     }
 
     #[test]

@@ -15,6 +15,9 @@ use vlaps_wire::Value;
 
 use vlaps_wire as wire;
 
+/// The largest frame or message read from a policy server: 64 MiB.
+const MAX_MESSAGE_BYTES: usize = 64 << 20;
+
 /// One request's answer: the URL that answered and the response, or the error.
 type Answer = Result<(String, Value), String>;
 
@@ -82,8 +85,12 @@ impl Connection {
         stream.set_nodelay(true).map_err(io_failure)?;
         stream.set_read_timeout(Some(settings.timeout)).map_err(io_failure)?;
         stream.set_write_timeout(Some(settings.timeout)).map_err(io_failure)?;
-        // openpi's client: no compression (tungstenite has none), no size limits.
-        let config = WebSocketConfig::default().max_message_size(None).max_frame_size(None);
+        // openpi's client sets no size limits; here a server's frame header
+        // must not make the host allocate what it claims. What a server sends
+        // back (chunks, metadata) is far below these.
+        let config = WebSocketConfig::default()
+            .max_message_size(Some(MAX_MESSAGE_BYTES))
+            .max_frame_size(Some(MAX_MESSAGE_BYTES));
         let (socket, _) = tungstenite::client::client_with_config(request, stream, Some(config))
             .map_err(|e| Failure::Transport(format!("websocket handshake failed: {e}")))?;
         self.socket = Some(socket);
