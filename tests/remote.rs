@@ -226,8 +226,9 @@ fn images_are_preprocessed_byte_for_byte_as_openpis_image_tools_do() {
 }
 
 /// Runs the toy experiment's VLA-only episodes against a server that starts
-/// misbehaving after `after` requests, and checks the run's end.
-fn misbehaving(mode: &str, after: u32, extra: &str, needles: &[&str]) {
+/// misbehaving after `after` requests, and checks the run's end; its stderr
+/// and episodes.jsonl.
+fn misbehaving(mode: &str, after: u32, extra: &str, needles: &[&str]) -> (String, String) {
     let dir = scratch(&format!("misbehaving-{mode}"));
     let server =
         Server::start("tests/servers/openpi_minimal.py", &["--mode", mode, "--after", &after.to_string()], &dir);
@@ -264,6 +265,7 @@ fn misbehaving(mode: &str, after: u32, extra: &str, needles: &[&str]) {
         "{mode}: the episodes finished before the failure are kept: {}",
         kept.len()
     );
+    (output.stderr, std::fs::read_to_string(out.join("episodes.jsonl")).unwrap_or_default())
 }
 
 #[test]
@@ -279,6 +281,25 @@ fn a_misbehaving_server_is_a_clear_error_and_the_finished_episodes_are_kept() {
 #[test]
 fn a_frame_header_claiming_2_to_the_62_bytes_is_an_error_not_an_allocation() {
     misbehaving("huge-frame", 30, "", &["too long"]);
+}
+
+#[test]
+fn a_huge_traceback_is_cut_to_its_end_without_escapes_and_metadata_must_be_a_map() {
+    let (stderr, records) = misbehaving("huge-traceback", 30, "", &["bytes cut]", "the end"]);
+    assert!(!stderr.contains('\u{1b}'), "terminal escapes are dropped");
+    assert!(stderr.len() < 64 << 10, "{} bytes of stderr", stderr.len());
+    assert!(records.len() < 1 << 20, "{} bytes of episodes.jsonl", records.len());
+
+    let dir = scratch("misbehaving-list-metadata");
+    let server = Server::start("tests/servers/openpi_minimal.py", &["--mode", "list-metadata"], &dir);
+    let vla = format!(
+        "vla.config={{ url = \"{}\", chunk_len = 4, action_dim = 2, prompt = \"\", retries = 0, \
+         state = [{{ key = \"agent_pos\", vectors = [\"agent_pos\"] }}] }}",
+        server.url()
+    );
+    let out = common::host(&["check", "--config", &toy_config(), "--set", "vla.plugin=\"remote\"", "--set", &vla]);
+    assert_eq!(out.code, 2, "{}", out.stderr);
+    assert!(out.stderr.contains("the server's metadata frame is a list, expected a map"), "{}", out.stderr);
 }
 
 #[test]

@@ -47,7 +47,7 @@ def main():
     async def handler(websocket):
         nonlocal served
         packer = msgpack_numpy.Packer()
-        await websocket.send(packer.pack({}))
+        await websocket.send(packer.pack([1, 2] if args.mode == "list-metadata" else {}))
         while True:
             try:
                 obs = msgpack_numpy.unpackb(await websocket.recv())
@@ -66,6 +66,8 @@ def main():
                     # A frame header that claims 2^62 bytes, and nothing after it.
                     websocket.transport.write(b"\x82\x7f" + (1 << 62).to_bytes(8, "big"))
                     await asyncio.sleep(3600)
+                if misbehave == "huge-traceback":
+                    raise RuntimeError("\x1b[31m" + "x" * (10 << 20) + "\x1b[0m the end")
                 if misbehave == "traceback":
                     raise RuntimeError("injected failure in the policy")
                 actions = toy_policy(obs, args.chunk_len)

@@ -99,6 +99,13 @@ impl Connection {
             Failure::Transport(m) => Failure::Transport(format!("waiting for the server's metadata frame: {m}")),
             other => other,
         })?;
+        if !matches!(metadata, Value::Map(_)) {
+            self.socket = None;
+            return Err(Failure::Server(format!(
+                "the server's metadata frame is {}, expected a map (openpi's server sends a dict)",
+                kind_of(&metadata)
+            )));
+        }
         Ok(metadata)
     }
 
@@ -113,10 +120,7 @@ impl Connection {
                 Ok(Message::Text(text)) => {
                     // openpi's server sends its traceback as text, then closes with 1011.
                     self.socket = None;
-                    return Err(Failure::Server(format!(
-                        "the server reported an error:\n{}",
-                        text.as_str().trim_end()
-                    )));
+                    return Err(Failure::Server(format!("the server reported an error:\n{}", shown(text.as_str()))));
                 }
                 Ok(Message::Close(frame)) => {
                     self.socket = None;
@@ -273,5 +277,37 @@ fn with_retries(
                 reconnections.fetch_add(1, Ordering::Relaxed);
             }
         }
+    }
+}
+
+/// The most of a server's error text kept: its end, where a traceback names the error.
+const MAX_SHOWN_ERROR: usize = 8 << 10;
+
+/// A server's error text as it is shown and recorded: control characters
+/// (terminal escapes among them) dropped, and only its last `MAX_SHOWN_ERROR` bytes.
+fn shown(text: &str) -> String {
+    let clean: String = text.trim_end().chars().filter(|c| !c.is_control() || *c == '\n' || *c == '\t').collect();
+    if clean.len() <= MAX_SHOWN_ERROR {
+        return clean;
+    }
+    let mut start = clean.len() - MAX_SHOWN_ERROR;
+    while !clean.is_char_boundary(start) {
+        start += 1;
+    }
+    format!("[{} bytes cut]...{}", start, &clean[start..])
+}
+
+/// "a list", "an integer", ...: what a frame that should have been a map was.
+fn kind_of(value: &Value) -> &'static str {
+    match value {
+        Value::Nil => "nil",
+        Value::Boolean(_) => "a boolean",
+        Value::Integer(_) => "an integer",
+        Value::F32(_) | Value::F64(_) => "a float",
+        Value::String(_) => "a string",
+        Value::Binary(_) => "bytes",
+        Value::Array(_) => "a list",
+        Value::Map(_) => "a map",
+        Value::Ext(..) => "an extension value",
     }
 }
