@@ -275,6 +275,8 @@ fn a_misbehaving_server_is_a_clear_error_and_the_finished_episodes_are_kept() {
     misbehaving("nan", 30, "", &["\"actions\" holds a non-finite value (NaN) at observation 0, step 0, dimension 0"]);
     misbehaving("no-actions", 30, "", &["the response has no \"actions\" (a map with keys [\"action\"])"]);
     misbehaving("hang", 30, ", timeout_s = 0.5", &["no answer within timeout_s = 0.5 (after 2 attempts)"]);
+    // timeout_s bounds the response, not each read: pings do not hold a call.
+    misbehaving("ping", 30, ", timeout_s = 0.5", &["no answer within timeout_s = 0.5 (after 2 attempts)"]);
     misbehaving("exit", 30, "", &["cannot connect", "(after 2 attempts)"]);
 }
 

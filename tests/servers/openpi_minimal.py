@@ -60,6 +60,11 @@ def main():
                 misbehave = args.mode if served > args.after else "good"
                 if misbehave == "exit":
                     os._exit(0)
+                if misbehave == "ping":
+                    # Alive but never answering: a ping every 0.2 s.
+                    while True:
+                        await websocket.ping()
+                        await asyncio.sleep(0.2)
                 if misbehave == "hang":
                     await asyncio.sleep(3600)
                 if misbehave == "huge-frame":

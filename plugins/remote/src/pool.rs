@@ -3,9 +3,10 @@
 //! call are spread over the pool and run concurrently; a connection that fails
 //! is reopened with bounded retries and exponential backoff.
 
+use std::io::{Read, Write};
 use std::net::{TcpStream, ToSocketAddrs};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use tungstenite::client::IntoClientRequest;
 use tungstenite::http::HeaderValue;
@@ -45,7 +46,7 @@ enum Failure {
 
 struct Connection {
     url: String,
-    socket: Option<WebSocket<TcpStream>>,
+    socket: Option<WebSocket<Deadline>>,
 }
 
 impl Connection {
@@ -91,6 +92,8 @@ impl Connection {
         let config = WebSocketConfig::default()
             .max_message_size(Some(MAX_MESSAGE_BYTES))
             .max_frame_size(Some(MAX_MESSAGE_BYTES));
+        // timeout_s bounds the handshake as a whole too.
+        let stream = Deadline { stream, until: Some(Instant::now() + settings.timeout) };
         let (socket, _) = tungstenite::client::client_with_config(request, stream, Some(config))
             .map_err(|e| Failure::Transport(format!("websocket handshake failed: {e}")))?;
         self.socket = Some(socket);
@@ -111,6 +114,8 @@ impl Connection {
 
     fn receive(&mut self, settings: &Settings) -> Result<Value, Failure> {
         let socket = self.socket.as_mut().ok_or_else(|| Failure::Transport("not connected".into()))?;
+        // The whole response, however the server drips its bytes or pings.
+        socket.get_mut().until = Some(Instant::now() + settings.timeout);
         loop {
             match socket.read() {
                 Ok(Message::Binary(bytes)) => {
@@ -309,5 +314,35 @@ fn kind_of(value: &Value) -> &'static str {
         Value::Array(_) => "a list",
         Value::Map(_) => "a map",
         Value::Ext(..) => "an extension value",
+    }
+}
+
+/// The socket under the websocket: each read gives up at `until`, so that
+/// `timeout_s` bounds a whole response (or handshake), not each read.
+struct Deadline {
+    stream: TcpStream,
+    until: Option<Instant>,
+}
+
+impl Read for Deadline {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        if let Some(until) = self.until {
+            let left = until.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(std::io::Error::new(std::io::ErrorKind::TimedOut, "the response's deadline passed"));
+            }
+            self.stream.set_read_timeout(Some(left))?;
+        }
+        self.stream.read(buf)
+    }
+}
+
+impl Write for Deadline {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.stream.write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.stream.flush()
     }
 }
