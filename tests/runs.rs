@@ -438,3 +438,31 @@ fn replay_steps_the_world_alone_and_reports_every_step() {
     assert_eq!(first.shape, [32, 32, 3]);
     assert!(images.join(format!("{rows}_top.npy")).is_file());
 }
+
+#[test]
+fn a_closed_stderr_does_not_stop_the_run() {
+    // As `vlaps-host ... 2>&1 >/dev/null | head -c1` leaves it: the progress
+    // lines meet a closed pipe (it used to kill the worker and hang the run).
+    let out = scratch("closed-stderr");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_vlaps-host"))
+        .args(["--config", &toy_config(), "--out", out.to_str().unwrap(), "--set", "experiment.init_states=\"0..3\""])
+        .current_dir(repo())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stderr.take());
+    let started = std::time::Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if started.elapsed() > std::time::Duration::from_secs(120) {
+            child.kill().unwrap();
+            panic!("the run hung with a closed stderr");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    };
+    assert!(status.success(), "{status}");
+    assert_eq!(records(&out).len(), 12);
+}

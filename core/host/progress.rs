@@ -1,7 +1,7 @@
 //! A run's progress on stderr.
 
 use std::collections::HashMap;
-use std::io::IsTerminal;
+use std::io::{IsTerminal, Write};
 
 use crate::results::EpisodeRecord;
 
@@ -21,7 +21,7 @@ impl Progress {
 
     pub fn note(&self, message: &str) {
         if !self.quiet {
-            eprintln!("{message}");
+            say(format_args!("{message}\n"));
         }
     }
 
@@ -38,18 +38,18 @@ impl Progress {
             let filled = width * self.finished / self.total.max(1);
             let mut modes: Vec<String> = self.successes.iter().map(|(m, (s, n))| format!("{m} {s}/{n}")).collect();
             modes.sort();
-            eprint!(
+            say(format_args!(
                 "\r[{}{}] {}/{} episodes  {}   ",
                 "#".repeat(filled),
                 "-".repeat(width - filled),
                 self.finished,
                 self.total,
                 modes.join("  ")
-            );
+            ));
         } else {
             let variant = if record.variant.is_empty() { String::new() } else { format!(" [{}]", record.variant) };
-            eprintln!(
-                "[{}/{}]{variant} {} {}#{} seed {}: {} in {} steps ({:.2} s){}",
+            say(format_args!(
+                "[{}/{}]{variant} {} {}#{} seed {}: {} in {} steps ({:.2} s){}\n",
                 self.finished,
                 self.total,
                 record.mode,
@@ -60,13 +60,18 @@ impl Progress {
                 record.outcome.steps,
                 record.outcome.wall_time_s,
                 record.outcome.failure.as_ref().map_or(String::new(), |f| format!(", {f}")),
-            );
+            ));
         }
     }
 
     pub fn done(&self) {
         if self.terminal && !self.quiet {
-            eprintln!();
+            say(format_args!("\n"));
         }
     }
+}
+
+/// Writes to stderr, ignoring a closed one: progress is never worth a worker.
+fn say(text: std::fmt::Arguments) {
+    let _ = std::io::stderr().write_fmt(text);
 }
