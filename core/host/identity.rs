@@ -9,11 +9,14 @@
 //! enters must keep earlier runs' fingerprints: it enters only when its value
 //! is not the one every earlier run had (see `search` and `episode`).
 
+use std::collections::HashMap;
+
 use serde_json::{json, Value};
 use vlaps_config::{ExperimentConfig, LibrarySpec, PluginSpec};
 use vlaps_search::{BudgetSpent, EpisodeSettings, Mode, ProposalSampling, SearchSettings};
 
 use crate::prepare::Prepared;
+use crate::results::EpisodeRecord;
 
 /// The identity's layout. Version 1 is the layout the fingerprints had when
 /// they hashed the settings' serde form; it is not itself hashed, so that every
@@ -67,6 +70,14 @@ pub fn plan(prepared: &[Prepared]) -> Vec<Planned> {
         }
     }
     planned
+}
+
+/// The records of planned episodes whose fingerprint is not the plan's for
+/// their key: results of another experiment. Records of unplanned keys are
+/// left out (another shard's, or a narrowed plan's).
+pub fn foreign<'r>(planned: &[Planned], records: &'r [EpisodeRecord]) -> Vec<&'r EpisodeRecord> {
+    let fingerprints: HashMap<&str, &str> = planned.iter().map(|p| (p.key.as_str(), p.fingerprint.as_str())).collect();
+    records.iter().filter(|r| fingerprints.get(r.key.as_str()).is_some_and(|f| *f != r.fingerprint)).collect()
 }
 
 /// The whole experiment's fingerprint, shard or not: merge checks that shards

@@ -210,20 +210,18 @@ fn claim(out: &OutputDir) -> Result<Claim, RunStop> {
 /// have been lost).
 fn finished_records(out: &OutputDir, planned: &[Planned]) -> Result<Vec<EpisodeRecord>, RunStop> {
     let mut records = out.read_finished().map_err(RunStop::Failed)?;
-    let planned_fingerprints: HashMap<&str, &str> =
-        planned.iter().map(|p| (p.key.as_str(), p.fingerprint.as_str())).collect();
-    records.retain(|r| planned_fingerprints.contains_key(r.key.as_str()));
-    let foreign: Vec<&EpisodeRecord> =
-        records.iter().filter(|r| planned_fingerprints[r.key.as_str()] != r.fingerprint).collect();
+    let planned_keys: HashSet<&str> = planned.iter().map(|p| p.key.as_str()).collect();
+    records.retain(|r| planned_keys.contains(r.key.as_str()));
+    let foreign = crate::identity::foreign(planned, &records);
     if let Some(first) = foreign.first() {
+        let plans = planned.iter().find(|p| p.key == first.key).map_or("", |p| p.fingerprint.as_str());
         return Err(RunStop::Refused(anyhow!(
-            "{}: {} of its records belong to another experiment (episode {} has fingerprint {}, this config plans {}); \
+            "{}: {} of its records belong to another experiment (episode {} has fingerprint {}, this config plans {plans}); \
              use another --out directory",
             out.episodes_path().display(),
             foreign.len(),
             first.key,
             first.fingerprint,
-            planned_fingerprints[first.key.as_str()]
         )));
     }
     // An episode that ended with an error has no result yet: it is run again.

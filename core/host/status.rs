@@ -121,12 +121,7 @@ pub fn status(prepared: &[Prepared], planned: &[Planned], out_dir: &Path) -> Res
 fn same_experiment(planned: &[Planned], out: &OutputDir, records: &[EpisodeRecord]) -> String {
     let recorded =
         out.run_info().ok().flatten().and_then(|info| info["experiment_fingerprint"].as_str().map(String::from));
-    let planned_fingerprints: HashMap<&str, &str> =
-        planned.iter().map(|p| (p.key.as_str(), p.fingerprint.as_str())).collect();
-    let differing = records
-        .iter()
-        .filter(|r| planned_fingerprints.get(r.key.as_str()).is_some_and(|f| *f != r.fingerprint))
-        .count();
+    let differing = crate::identity::foreign(planned, records).len();
     let experiment = crate::identity::experiment_fingerprint(planned);
     let mut text = match recorded {
         Some(f) if f == experiment => format!(" (experiment fingerprint {f}, as in run.json)"),

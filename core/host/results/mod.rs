@@ -310,23 +310,7 @@ mod tests {
     use super::*;
 
     fn record(key: &str) -> String {
-        let r = EpisodeRecord {
-            key: key.into(),
-            fingerprint: "f".into(),
-            variant: String::new(),
-            mode: "vla_only".into(),
-            task: "t".into(),
-            init_state: 0,
-            seed: 0,
-            reused: false,
-            actions_file: None,
-            tree_files: Vec::new(),
-            video_file: None,
-            error: None,
-            git_revision: String::new(),
-            outcome: Default::default(),
-        };
-        serde_json::to_string(&r).unwrap()
+        serde_json::to_string(&EpisodeRecord::for_test(key, "", "vla_only", Default::default())).unwrap()
     }
 
     fn dir_with(name: &str, episodes: &[u8]) -> OutputDir {

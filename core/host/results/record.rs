@@ -39,3 +39,26 @@ pub struct EpisodeRecord {
     #[serde(flatten)]
     pub outcome: EpisodeOutcome,
 }
+
+#[cfg(test)]
+impl EpisodeRecord {
+    /// A record of task "t", initial state 0, seed 0, for tests.
+    pub fn for_test(key: &str, variant: &str, mode: &str, outcome: EpisodeOutcome) -> Self {
+        EpisodeRecord {
+            key: key.into(),
+            fingerprint: String::new(),
+            variant: variant.into(),
+            mode: mode.into(),
+            task: "t".into(),
+            init_state: 0,
+            seed: 0,
+            reused: false,
+            actions_file: None,
+            tree_files: Vec::new(),
+            video_file: None,
+            error: None,
+            git_revision: String::new(),
+            outcome,
+        }
+    }
+}

@@ -285,36 +285,22 @@ mod tests {
     use super::*;
 
     fn record(variant: &str, mode: &str, success: bool, wall: f64) -> EpisodeRecord {
-        EpisodeRecord {
-            key: String::new(),
-            fingerprint: String::new(),
-            variant: variant.into(),
-            mode: mode.into(),
-            task: "t".into(),
-            init_state: 0,
-            seed: 0,
-            reused: false,
-            actions_file: None,
-            tree_files: Vec::new(),
-            video_file: None,
-            error: None,
-            git_revision: String::new(),
-            outcome: EpisodeOutcome {
-                success,
-                wall_time_s: wall,
-                vla_calls: 4,
-                profile: TimeProfile {
-                    world_s: wall / 2.0,
-                    world_step_s: wall / 2.0,
-                    observe_s: 0.0,
-                    vla_s: wall / 4.0,
-                    search_core_s: wall / 4.0,
-                    vla_batch_sizes: vec![(1, 3), (4, 1)],
-                    ..Default::default()
-                },
+        let outcome = EpisodeOutcome {
+            success,
+            wall_time_s: wall,
+            vla_calls: 4,
+            profile: TimeProfile {
+                world_s: wall / 2.0,
+                world_step_s: wall / 2.0,
+                observe_s: 0.0,
+                vla_s: wall / 4.0,
+                search_core_s: wall / 4.0,
+                vla_batch_sizes: vec![(1, 3), (4, 1)],
                 ..Default::default()
             },
-        }
+            ..Default::default()
+        };
+        EpisodeRecord::for_test("", variant, mode, outcome)
     }
 
     #[test]
