@@ -264,3 +264,58 @@ fn a_wait_action_that_is_not_finite_is_refused_before_any_episode() {
         &["episode.wait_action holds NaN: the wait steps need finite actions"],
     );
 }
+
+#[test]
+fn oversized_ranges_lists_and_grids_are_refused_before_they_are_expanded() {
+    let dir = scratch("errors-limits");
+    let limit = |key: &str, value: &str, needles: &[&str]| {
+        for command in [&[][..], &["check"][..]] {
+            let (config, set) = (toy_config(), format!("{key}={value}"));
+            let args: Vec<&str> = command.iter().copied().chain(["--config", &config, "--set", &set]).collect();
+            expect_error(&args, 2, needles);
+        }
+    };
+    limit("experiment.init_states", "\"0..4000000000\"", &["experiment.init_states must be a range of at most 100000"]);
+    limit("episode.wait_steps", "4000000000", &["episode.wait_steps must be at most 100000, found 4000000000"]);
+    let long_list = format!("[{}]", (0..100_001).map(|i| i.to_string()).collect::<Vec<_>>().join(","));
+    let config = with_toy(&dir, "seeds.toml", &format!("[experiment]\nseeds = {long_list}\n"));
+    expect_error(&["--config", &config], 2, &["experiment.seeds must have at most 100000 entries, found 100001"]);
+    let grid = with_toy(
+        &dir,
+        "grid.toml",
+        &format!("[sweep]\n\"search.iterations\" = {long_list}\n\"search.candidates\" = [1, 2]\n"),
+    );
+    expect_error(&["--config", &grid], 2, &["[sweep] must make at most 10000 variants, its lists make 200002"]);
+    // Each list is short enough; the plan of all of them together is not.
+    let many_seeds = format!("[experiment]\nseeds = {}\n", long_list.replace(",100000]", "]"));
+    let config = with_toy(&dir, "plan.toml", &many_seeds);
+    expect_error(&["--config", &config], 2, &["plans 8000000 episodes", "at most 1000000 are allowed"]);
+}
+
+#[test]
+fn config_files_are_read_only_when_regular_short_and_text() {
+    let dir = scratch("errors-config-files");
+    let refused = |base: &str, needles: &[&str]| {
+        let config = write(&dir, "exp.toml", &format!("extends = \"{base}\"\n"));
+        let result = host(&["--config", &config]);
+        assert_eq!(result.code, 2, "{base}: {}", result.stderr);
+        for needle in needles {
+            assert!(result.stderr.contains(needle), "{base}: missing {needle:?} in:\n{}", result.stderr);
+        }
+        result.stderr
+    };
+    refused("/dev/zero", &["/dev/zero: cannot read config: not a regular file"]);
+    let fifo = dir.join("fifo.toml");
+    let _ = std::fs::remove_file(&fifo);
+    assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    refused(fifo.to_str().unwrap(), &["fifo.toml: cannot read config: not a regular file"]);
+    let stderr = refused("/proc/self/environ", &["not a text file (a NUL byte at byte"]);
+    assert!(!stderr.contains("PATH="), "the environment is echoed:\n{stderr}");
+    let big = write(&dir, "big.toml", &format!("# {}\n", "x".repeat(1 << 20)));
+    refused(&big, &["big.toml: cannot read config: larger than 1048576 bytes"]);
+    // A file that is not TOML is quoted by at most a short excerpt of its line.
+    let line = format!("secret = {}", "s".repeat(10_000));
+    let junk = write(&dir, "junk.toml", &line);
+    let stderr = refused(&junk, &["junk.toml: line 1, column 10", "(in `secret = sss"]);
+    assert!(stderr.len() < 1_000, "{} bytes of error:\n{stderr}", stderr.len());
+}

@@ -442,7 +442,8 @@ fn replay_steps_the_world_alone_and_reports_every_step() {
 #[test]
 fn a_closed_stderr_does_not_stop_the_run() {
     // As `vlaps-host ... 2>&1 >/dev/null | head -c1` leaves it: the progress
-    // lines meet a closed pipe (it used to kill the worker and hang the run).
+    // lines meet a closed pipe, and a panic there would kill a worker the
+    // supervisor still waits for.
     let out = scratch("closed-stderr");
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_vlaps-host"))
         .args(["--config", &toy_config(), "--out", out.to_str().unwrap(), "--set", "experiment.init_states=\"0..3\""])

@@ -11,8 +11,9 @@
 
 use std::collections::HashMap;
 
+use anyhow::{bail, Result};
 use serde_json::{json, Value};
-use vlaps_config::{ExperimentConfig, LibrarySpec, PluginSpec};
+use vlaps_config::{limits, ExperimentConfig, InitStates, LibrarySpec, PluginSpec};
 use vlaps_search::{BudgetSpent, EpisodeSettings, Mode, ProposalSampling, SearchSettings};
 
 use crate::prepare::Prepared;
@@ -39,8 +40,26 @@ pub struct Planned {
     pub fingerprint: String,
 }
 
-/// The episodes of all variants, in a fixed order.
-pub fn plan(prepared: &[Prepared]) -> Vec<Planned> {
+/// The episodes of all variants, in a fixed order; refused before anything is
+/// built when there would be more than [`limits::MAX_PLANNED_EPISODES`].
+pub fn plan(prepared: &[Prepared]) -> Result<Vec<Planned>> {
+    let count = prepared.iter().try_fold(0usize, |total, p| {
+        let c = &p.config;
+        let mut init_states = p.tasks.iter().map(|(_, task)| match &c.init_states {
+            InitStates::All => task.num_init_states as usize,
+            InitStates::List(list) => list.len(),
+        });
+        let per_mode = init_states.try_fold(0usize, |sum, n| sum.checked_add(n.checked_mul(c.seeds.len())?))?;
+        total.checked_add(per_mode.checked_mul(c.modes.len())?)
+    });
+    match count {
+        Some(n) if n <= limits::MAX_PLANNED_EPISODES => {}
+        _ => bail!(
+            "the experiment plans {} episodes (variants x modes x tasks x initial states x seeds), at most {} are allowed",
+            count.map_or("more than 2^64".into(), |n| n.to_string()),
+            limits::MAX_PLANNED_EPISODES
+        ),
+    }
     let mut planned = Vec::new();
     for (v, p) in prepared.iter().enumerate() {
         let c = &p.config;
@@ -69,7 +88,7 @@ pub fn plan(prepared: &[Prepared]) -> Vec<Planned> {
             }
         }
     }
-    planned
+    Ok(planned)
 }
 
 /// The records of planned episodes whose fingerprint is not the plan's for

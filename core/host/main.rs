@@ -102,7 +102,7 @@ fn resolve(args: &Args) -> Result<Experiment, Failure> {
         .map(prepare::prepare)
         .collect::<Result<Vec<_>>>()
         .map_err(|e| bad_input(e.context(config_path.display().to_string())))?;
-    let plan = identity::plan(&prepared);
+    let plan = identity::plan(&prepared).map_err(|e| bad_input(e.context(config_path.display().to_string())))?;
     let first = &prepared[0].config;
     let out_dir =
         args.out.clone().or_else(|| first.out.clone()).unwrap_or_else(|| PathBuf::from("runs").join(&first.name));

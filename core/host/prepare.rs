@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
-use vlaps_config::{ExperimentConfig, InitStates, RunOrder, Variant, Videos};
+use vlaps_config::{limits, ExperimentConfig, InitStates, RunOrder, Variant, Videos};
 use vlaps_plugin_api::{
     ChunkDistance, ChunkShape, PluginKind, SelectionRule, TaskInfo, Vla, VlaSpec, WorldInfo, WorldModel,
 };
@@ -117,7 +117,7 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         vla_digest: String::new(),
         tasks: Vec::new(),
         search_tasks: Vec::new(),
-        chunk_shape: ChunkShape { steps: 0, action_dim: 0 },
+        chunk_shape: ChunkShape { chunk_len: 0, action_dim: 0 },
     };
     // One instance of each, to check that they start and fit together.
     let instances = prepared.instances(&Arc::new(CallWatch::default())).map_err(|e| with_table_origin(config, e))?;
@@ -128,7 +128,7 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
         None => (search_info.clone(), &prepared.world),
     };
     let spec = instances.vla.spec()?;
-    prepared.chunk_shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
+    prepared.chunk_shape = ChunkShape { chunk_len: spec.chunk_len, action_dim: spec.action_dim };
     prepared.vla_digest = spec.digest.clone();
     check_fit(&prepared, &spec, &info, executing, &search_info)?;
     if config.videos != Videos::None {
@@ -272,6 +272,14 @@ fn check_tasks(prepared: &Prepared, action_dim: usize) -> Result<()> {
         }
         if let Some(bad) = limits.wait_action.iter().find(|x| !x.is_finite()) {
             bail!("{whose} holds {bad}: the wait steps need finite actions");
+        }
+        if limits.wait_steps > limits::MAX_WAIT_STEPS {
+            bail!(
+                "task \"{}\" waits {} steps, at most {} are allowed",
+                task.name,
+                limits.wait_steps,
+                limits::MAX_WAIT_STEPS
+            );
         }
         if limits.max_steps == 0 {
             bail!("task \"{}\": max_steps is 0; set episode.max_steps", task.name);

@@ -138,7 +138,7 @@ impl Shared {
 
 pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary, RunStop> {
     let failed = RunStop::Failed;
-    let planned = plan(&prepared);
+    let planned = plan(&prepared).map_err(RunStop::Refused)?;
     let experiment_fingerprint = experiment_fingerprint(&planned);
     let (planned, shard) = match options.shard {
         Some(shard) => {

@@ -5,8 +5,10 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use std::io::Read;
+
 use crate::raw::RawConfig;
-use crate::{ConfigError, ErrorKind};
+use crate::{excerpt, limits, ConfigError, ErrorKind};
 
 /// Sections whose tables go to a plugin, with the directory its paths are relative to.
 pub const PLUGIN_SECTIONS: [&str; 5] = ["world", "real_world", "vla", "distance", "selection"];
@@ -27,9 +29,50 @@ pub fn load_layers(path: &Path) -> Result<Layered, ConfigError> {
     load_layer(path, &mut Vec::new())
 }
 
+/// A config file's text: a regular file (never a device or a FIFO, which would
+/// block or never end) of at most [`limits::MAX_CONFIG_BYTES`], in UTF-8.
+fn read_config(path: &Path) -> Result<String, String> {
+    let meta = std::fs::metadata(path).map_err(|e| e.to_string())?;
+    if !meta.is_file() {
+        return Err("not a regular file".into());
+    }
+    let file = std::fs::File::open(path).map_err(|e| e.to_string())?;
+    let mut bytes = Vec::new();
+    file.take(limits::MAX_CONFIG_BYTES + 1).read_to_end(&mut bytes).map_err(|e| e.to_string())?;
+    if bytes.len() as u64 > limits::MAX_CONFIG_BYTES {
+        return Err(format!("larger than {} bytes, the most a config may hold", limits::MAX_CONFIG_BYTES));
+    }
+    // TOML text holds no NUL; a file that does (/proc/self/environ) is not
+    // quoted back at all.
+    if let Some(at) = bytes.iter().position(|&b| b == 0) {
+        return Err(format!("not a text file (a NUL byte at byte {at})"));
+    }
+    String::from_utf8(bytes).map_err(|e| format!("not UTF-8 text (byte {})", e.utf8_error().valid_up_to()))
+}
+
+/// toml's message with the line and column, quoting at most a short excerpt of
+/// the line (toml's own display quotes the whole line, which may be the whole
+/// file).
+fn toml_error(e: &toml::de::Error, text: &str) -> String {
+    let message = excerpt_lines(e.message().trim());
+    let Some(span) = e.span() else { return message };
+    let before = &text[..span.start.min(text.len())];
+    let line_start = before.rfind('\n').map_or(0, |at| at + 1);
+    let line = before.matches('\n').count() + 1;
+    let column = before[line_start..].chars().count() + 1;
+    let line_text = text[line_start..].split('\n').next().unwrap_or("");
+    format!("line {line}, column {column}: {message} (in `{}`)", excerpt(line_text.trim_end(), 80))
+}
+
+/// Each line of a multi-line message shortened, joined with "; ".
+fn excerpt_lines(message: &str) -> String {
+    // Room for toml's list of the expected keys; a key itself may be huge.
+    message.lines().map(|line| excerpt(line, 600)).collect::<Vec<_>>().join("; ")
+}
+
 fn load_layer(path: &Path, chain: &mut Vec<PathBuf>) -> Result<Layered, ConfigError> {
     let error = |kind, message: String| ConfigError { path: path.to_path_buf(), kind, message };
-    let text = std::fs::read_to_string(path).map_err(|e| error(ErrorKind::Io, format!("cannot read config: {e}")))?;
+    let text = read_config(path).map_err(|e| error(ErrorKind::Io, format!("cannot read config: {e}")))?;
     let canonical = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
     if chain.contains(&canonical) {
         let cycle: Vec<String> = chain.iter().chain([&canonical]).map(|p| p.display().to_string()).collect();
@@ -37,8 +80,9 @@ fn load_layer(path: &Path, chain: &mut Vec<PathBuf>) -> Result<Layered, ConfigEr
     }
     chain.push(canonical);
 
-    let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| error(ErrorKind::Syntax, e.to_string()))?;
-    toml::from_str::<RawConfig>(&text).map_err(|e| error(ErrorKind::Schema, e.to_string()))?;
+    let mut table: toml::Table =
+        text.parse().map_err(|e: toml::de::Error| error(ErrorKind::Syntax, toml_error(&e, &text)))?;
+    toml::from_str::<RawConfig>(&text).map_err(|e| error(ErrorKind::Schema, toml_error(&e, &text)))?;
 
     let dir = parent_dir(path);
     absolutize_paths(&mut table, &dir);
@@ -199,6 +243,14 @@ pub fn sweep_grid(table: &mut toml::Table) -> Result<Vec<SweepCombination>, Stri
     let Some(toml::Value::Table(sweep)) = table.remove("sweep") else {
         return Ok(vec![Vec::new()]);
     };
+    let variants = sweep.values().map(|v| v.as_array().map_or(1, Vec::len)).try_fold(1usize, usize::checked_mul);
+    if variants.is_none_or(|n| n > limits::MAX_VARIANTS) {
+        return Err(format!(
+            "[sweep] must make at most {} variants, its lists make {}",
+            limits::MAX_VARIANTS,
+            variants.map_or("more than 2^64".into(), |n| n.to_string())
+        ));
+    }
     let mut grid: Vec<SweepCombination> = vec![Vec::new()];
     for (key, values) in sweep {
         let values = match values {

@@ -59,6 +59,38 @@ pub struct PluginSpec {
 /// step, render or batched forward pass, short enough to notice a hang.
 pub const DEFAULT_PLUGIN_TIMEOUT: Duration = Duration::from_secs(600);
 
+/// Bounds checked before anything is read whole or expanded, so that a typo
+/// (or a hostile file) ends in an error instead of exhausting memory.
+pub mod limits {
+    /// A config file, `extends` layers included one by one.
+    pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+    /// Entries of `experiment.seeds`, `experiment.init_states` or `experiment.tasks`,
+    /// a range such as `"0..50"` included.
+    pub const MAX_LIST_LEN: usize = 100_000;
+    /// Variants of a `[sweep]` grid (the product of its lists' lengths).
+    pub const MAX_VARIANTS: usize = 10_000;
+    /// `episode.wait_steps` (LIBERO waits 10).
+    pub const MAX_WAIT_STEPS: u32 = 100_000;
+    /// Episodes of one run's plan, all variants and modes together.
+    pub const MAX_PLANNED_EPISODES: usize = 1_000_000;
+}
+
+/// At most `max_chars` characters of `text` for an error message, with control
+/// characters escaped, so that a binary or huge file cannot flood a terminal.
+pub fn excerpt(text: &str, max_chars: usize) -> String {
+    let mut short = String::new();
+    for c in text.chars().take(max_chars) {
+        match c.is_control() {
+            true => short.extend(c.escape_default()),
+            false => short.push(c),
+        }
+    }
+    if text.chars().nth(max_chars).is_some() {
+        short.push_str("...");
+    }
+    short
+}
+
 /// What a run does when an episode fails with a plugin error.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum OnEpisodeError {

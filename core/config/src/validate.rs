@@ -12,6 +12,7 @@ use vlaps_search::{
 
 use crate::layers::{parent_dir, Layered};
 use crate::raw::{RawConfig, RawInitStates, RawPlugin};
+use crate::{excerpt, limits};
 use crate::{
     ConfigError, ErrorKind, ExperimentConfig, InitStates, LibrarySpec, OnEpisodeError, PluginSpec, RunOrder, Videos,
     DEFAULT_PLUGIN_TIMEOUT,
@@ -27,12 +28,18 @@ impl Problems {
         }
     }
 
-    fn require_distinct<T: PartialEq + std::fmt::Display>(&mut self, key: &str, values: &[T]) {
-        if let Some((i, v)) = values.iter().enumerate().find(|(i, v)| values[..*i].contains(v)) {
-            self.0.push(format!(
-                "{key} must not repeat a value, found {v} twice (at positions {} and {i})",
-                values.iter().position(|x| x == v).unwrap_or(0)
-            ));
+    /// A list is short enough and holds no value twice.
+    fn require_list<T: Eq + std::hash::Hash + std::fmt::Display>(&mut self, key: &str, values: &[T]) {
+        if values.len() > limits::MAX_LIST_LEN {
+            self.0.push(format!("{key} must have at most {} entries, found {}", limits::MAX_LIST_LEN, values.len()));
+            return;
+        }
+        let mut first_at = std::collections::HashMap::with_capacity(values.len());
+        for (i, v) in values.iter().enumerate() {
+            if let Some(first) = first_at.insert(v, i) {
+                self.0.push(format!("{key} must not repeat a value, found {v} twice (at positions {first} and {i})"));
+                return;
+            }
         }
     }
 }
@@ -64,7 +71,7 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
     let seeds = experiment.seeds.unwrap_or_else(|| vec![0]);
     problems.require(!seeds.is_empty(), "experiment.seeds", "a non-empty list", "[]");
     // A repeated value would plan the same episodes twice and count them twice.
-    problems.require_distinct("experiment.seeds", &seeds);
+    problems.require_list("experiment.seeds", &seeds);
     let workers = experiment.workers.unwrap_or(1);
     problems.require(workers >= 1, "experiment.workers", "at least 1", workers);
     let init_states = init_states(experiment.init_states, problems);
@@ -91,6 +98,9 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
     let search = search_settings(raw_search, problems);
     let episode = episode_settings(raw.episode.unwrap_or_default(), dump_trees, problems);
     let name = experiment_name(experiment.name.unwrap_or(default_name), problems);
+    if let Some(tasks) = &experiment.tasks {
+        problems.require_list("experiment.tasks", tasks);
+    }
 
     Some(ExperimentConfig {
         name,
@@ -157,13 +167,11 @@ fn init_states(raw: Option<RawInitStates>, problems: &mut Problems) -> InitState
         None => InitStates::All,
         Some(RawInitStates::List(list)) => {
             problems.require(!list.is_empty(), "experiment.init_states", "a non-empty list", "[]");
-            problems.require_distinct("experiment.init_states", &list);
+            problems.require_list("experiment.init_states", &list);
             InitStates::List(list)
         }
-        Some(RawInitStates::Text(text)) => parse_init_states(&text).unwrap_or_else(|| {
-            problems.0.push(format!(
-                "experiment.init_states must be a list of indices, \"all\" or a range like \"0..20\", found \"{text}\""
-            ));
+        Some(RawInitStates::Text(text)) => parse_init_states(&text).unwrap_or_else(|expected| {
+            problems.0.push(format!("experiment.init_states must be {expected}, found \"{}\"", excerpt(&text, 80)));
             InitStates::All
         }),
     }
@@ -220,13 +228,23 @@ fn experiment_name(name: String, problems: &mut Problems) -> String {
     name
 }
 
-fn parse_init_states(text: &str) -> Option<InitStates> {
+/// `"all"` or a range `"a..b"`, its length checked before it is expanded; the
+/// error says what was expected.
+fn parse_init_states(text: &str) -> Result<InitStates, String> {
+    let form = "a list of indices, \"all\" or a range like \"0..20\"";
     if text == "all" {
-        return Some(InitStates::All);
+        return Ok(InitStates::All);
     }
-    let (start, end) = text.split_once("..")?;
-    let (start, end): (u32, u32) = (start.trim().parse().ok()?, end.trim().parse().ok()?);
-    (start < end).then(|| InitStates::List((start..end).collect()))
+    let (start, end) = text.split_once("..").ok_or(form)?;
+    let parse = |s: &str| s.trim().parse::<u32>().map_err(|_| form.to_string());
+    let (start, end) = (parse(start)?, parse(end)?);
+    if start >= end {
+        return Err(format!("{form} with its start below its end"));
+    }
+    if (end - start) as usize > limits::MAX_LIST_LEN {
+        return Err(format!("a range of at most {} initial states", limits::MAX_LIST_LEN));
+    }
+    Ok(InitStates::List((start..end).collect()))
 }
 
 fn choice<T: Copy>(key: &str, value: Option<String>, default: T, options: &[(&str, T)], problems: &mut Problems) -> T {
@@ -396,6 +414,14 @@ fn episode_settings(raw: crate::raw::RawEpisode, dump_trees: TreeDumps, problems
     };
     if let Some(m) = e.max_steps {
         problems.require(m >= 1, "episode.max_steps", "at least 1", m);
+    }
+    if let Some(w) = e.wait_steps {
+        problems.require(
+            w <= limits::MAX_WAIT_STEPS,
+            "episode.wait_steps",
+            &format!("at most {}", limits::MAX_WAIT_STEPS),
+            w,
+        );
     }
     if let Some(r) = e.replan_steps {
         problems.require(r >= 1, "episode.replan_steps", "at least 1", r);

@@ -46,7 +46,7 @@ pub fn describe_run<'a>(
                 "plugins": p.plugin_records(),
                 "vla_digest": p.vla_digest,
                 "library": p.library.as_ref().map(|l| json!({
-                    "path": l.source, "sha256": p.library_sha256, "chunks": l.len(), "steps": l.shape.steps, "action_dim": l.shape.action_dim,
+                    "path": l.source, "sha256": p.library_sha256, "chunks": l.len(), "steps": l.shape.chunk_len, "action_dim": l.shape.action_dim,
                     "normalization": l.normalization,
                 })),
                 "seeds": p.config.seeds,

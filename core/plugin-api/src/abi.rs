@@ -684,7 +684,7 @@ mod tests {
         assert_eq!(err(vla.predict(RSlice::from_slice(&[]), RStr::from_str(""), 0)), "panicked: predict broke");
 
         let PluginInstance::ChunkDistance(distance) = PluginInstance::distance(Faulty) else { unreachable!() };
-        let shape = ChunkShape { steps: 1, action_dim: 1 };
+        let shape = ChunkShape { chunk_len: 1, action_dim: 1 };
         assert_eq!(
             err(distance.distances(RSlice::from_slice(&[]), RSlice::from_slice(&[]), shape)),
             "panicked: distances broke"

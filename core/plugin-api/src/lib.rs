@@ -147,7 +147,7 @@ pub trait Vla: Send {
 /// A distance between action chunks.
 pub trait ChunkDistance: Send + Sync {
     /// The distance from `query` (one chunk) to each chunk in `chunks`
-    /// (row-major `[n, shape.steps, shape.action_dim]`).
+    /// (row-major `[n, shape.chunk_len, shape.action_dim]`).
     fn distances(&self, query: &[f32], chunks: &[f32], shape: ChunkShape) -> Result<Vec<f64>>;
 }
 

@@ -187,12 +187,12 @@ pub struct VlaSpec {
     pub digest: String,
 }
 
-/// The shape of one action chunk: `steps` actions of `action_dim` floats.
+/// The shape of one action chunk: `chunk_len` actions of `action_dim` floats.
 #[repr(C)]
 #[derive(StableAbi, Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ChunkShape {
     /// Actions per chunk (H).
-    pub steps: u32,
+    pub chunk_len: u32,
     /// Floats per action (A).
     pub action_dim: u32,
 }
@@ -200,7 +200,7 @@ pub struct ChunkShape {
 impl ChunkShape {
     /// Floats per chunk.
     pub fn len(self) -> usize {
-        self.steps as usize * self.action_dim as usize
+        self.chunk_len as usize * self.action_dim as usize
     }
 
     /// Whether a chunk holds no floats.

@@ -148,72 +148,10 @@ pub fn probe_world(world: &mut dyn WorldModel, probe: &Probe) -> Result<WorldRep
     for step in 0..probe.steps {
         let at = Some(step);
         let action = actions.action(info.action_dim);
-        let before = call("save_state", at, world.save_state())?;
-        state_bytes = before.len();
-        let outcome = call("step", at, world.step(&action))?;
-        let after = call("save_state", at, world.save_state())?;
-        let seen = call("observe", at, world.observe(&[]))?;
-        // The same step from the restored state.
-        call("restore_state", at, world.restore_state(&before))?;
-        let again = call("step", at, world.step(&action))?;
-        let after_again = call("save_state", at, world.save_state())?;
-        if after_again != after {
-            return Err(violation(
-                "restore_state",
-                at,
-                format!(
-                    "stepping on from the restored state gave another state than stepping from the saved one ({}): \
-                     save_state and restore_state must keep everything the next step depends on",
-                    first_difference(&after, &after_again)
-                ),
-            ));
-        }
-        if !same_outcome(&outcome, &again) {
-            return Err(violation(
-                "restore_state",
-                at,
-                format!("the same step from the restored state had another outcome ({outcome:?} against {again:?})"),
-            ));
-        }
-        let seen_again = call("observe", at, world.observe(&[]))?;
-        if let Some(what) = observation_difference(&seen, &seen_again) {
-            return Err(violation(
-                "restore_state",
-                at,
-                format!("the same step from the restored state observed otherwise: {what}"),
-            ));
-        }
-        // A restored state saves as what was restored, and observes as what
-        // was stepped into.
-        call("restore_state", at, world.restore_state(&after))?;
-        let resaved = call("save_state", at, world.save_state())?;
-        if resaved != after {
-            return Err(violation(
-                "restore_state",
-                at,
-                format!(
-                    "save_state right after restore_state gives other bytes ({})",
-                    first_difference(&after, &resaved)
-                ),
-            ));
-        }
-        let restored = call("observe", at, world.observe(&[]))?;
-        if let Some(what) = observation_difference(&seen, &restored) {
-            return Err(violation(
-                "observe",
-                at,
-                format!("after restore_state it differs from the state stepped into: {what}"),
-            ));
-        }
-        // A fork is a copy: stepping it leaves this world where it is.
+        let (outcome, after) = check_restore(world, at, &action)?;
+        state_bytes = after.len();
         if step % 20 == 0 {
-            let mut copy = call("fork", at, world.fork())?;
-            let stepped = call("step", at, copy.step(&actions.action(info.action_dim)));
-            let unmoved = call("save_state", at, world.save_state())?;
-            if unmoved != after {
-                return Err(violation("fork", at, "stepping the fork moved the original"));
-            }
-            stepped?;
+            check_fork(world, at, &actions.action(info.action_dim), &after)?;
         }
         if outcome.terminal {
             call("reset", at, world.reset(probe.task, probe.init_state))?;
@@ -221,6 +159,80 @@ pub fn probe_world(world: &mut dyn WorldModel, probe: &Probe) -> Result<WorldRep
         }
     }
     Ok(WorldReport { steps: probe.steps, resets, state_bytes })
+}
+
+/// Steps once, then steps again from the restored state before it, and
+/// requires the same state, outcome and observation; then restores the state
+/// stepped into and requires that it saves and observes as it was. Leaves the
+/// world in the state stepped into, and returns that step's outcome and state.
+fn check_restore(
+    world: &mut dyn WorldModel,
+    at: Option<u32>,
+    action: &[f32],
+) -> Result<(StepOutcome, Vec<u8>), Violation> {
+    let before = call("save_state", at, world.save_state())?;
+    let outcome = call("step", at, world.step(action))?;
+    let after = call("save_state", at, world.save_state())?;
+    let seen = call("observe", at, world.observe(&[]))?;
+    call("restore_state", at, world.restore_state(&before))?;
+    let again = call("step", at, world.step(action))?;
+    let after_again = call("save_state", at, world.save_state())?;
+    if after_again != after {
+        return Err(violation(
+            "restore_state",
+            at,
+            format!(
+                "stepping on from the restored state gave another state than stepping from the saved one ({}): \
+                 save_state and restore_state must keep everything the next step depends on",
+                first_difference(&after, &after_again)
+            ),
+        ));
+    }
+    if !same_outcome(&outcome, &again) {
+        return Err(violation(
+            "restore_state",
+            at,
+            format!("the same step from the restored state had another outcome ({outcome:?} against {again:?})"),
+        ));
+    }
+    let seen_again = call("observe", at, world.observe(&[]))?;
+    if let Some(what) = observation_difference(&seen, &seen_again) {
+        return Err(violation(
+            "restore_state",
+            at,
+            format!("the same step from the restored state observed otherwise: {what}"),
+        ));
+    }
+    call("restore_state", at, world.restore_state(&after))?;
+    let resaved = call("save_state", at, world.save_state())?;
+    if resaved != after {
+        return Err(violation(
+            "restore_state",
+            at,
+            format!("save_state right after restore_state gives other bytes ({})", first_difference(&after, &resaved)),
+        ));
+    }
+    let restored = call("observe", at, world.observe(&[]))?;
+    if let Some(what) = observation_difference(&seen, &restored) {
+        return Err(violation(
+            "observe",
+            at,
+            format!("after restore_state it differs from the state stepped into: {what}"),
+        ));
+    }
+    Ok((outcome, after))
+}
+
+/// A fork is a copy: stepping it leaves the original (in state `current`)
+/// where it is.
+fn check_fork(world: &mut dyn WorldModel, at: Option<u32>, action: &[f32], current: &[u8]) -> Result<(), Violation> {
+    let mut copy = call("fork", at, world.fork())?;
+    let stepped = call("step", at, copy.step(action));
+    let unmoved = call("save_state", at, world.save_state())?;
+    if unmoved != current {
+        return Err(violation("fork", at, "stepping the fork moved the original"));
+    }
+    stepped.map(|_| ())
 }
 
 /// What a policy's probe went through.

@@ -13,7 +13,7 @@ use vlaps_search::{
 
 fn bench_search(c: &mut Criterion) {
     // The paper's sizes: |Phi| = 2000 chunks of H = 4 steps of 7-D actions, k = 10.
-    let shape = ChunkShape { steps: 4, action_dim: 7 };
+    let shape = ChunkShape { chunk_len: 4, action_dim: 7 };
     let mut rng = Rng::new(0);
     let data: Vec<f32> = (0..2000 * shape.len()).map(|_| rng.next_f64() as f32 * 2.0 - 1.0).collect();
     let library = ChunkLibrary::new(shape, data, Normalization::Identity, "bench".into()).unwrap();

@@ -142,7 +142,7 @@ impl<'a> Policy<'a> {
     /// VLA that declares itself deterministic gets.
     pub fn new(vla: &'a mut dyn Vla, cache: bool) -> Result<Self, SearchError> {
         let spec = vla.spec().map_err(vla_error)?;
-        let shape = ChunkShape { steps: spec.chunk_len, action_dim: spec.action_dim };
+        let shape = ChunkShape { chunk_len: spec.chunk_len, action_dim: spec.action_dim };
         Ok(Policy {
             vla,
             shape,
@@ -217,7 +217,7 @@ impl<'a> Policy<'a> {
                 "returned {} values for a batch of {} chunks of {} x {} (expected {})",
                 flat.len(),
                 observations.len(),
-                self.shape.steps,
+                self.shape.chunk_len,
                 self.shape.action_dim,
                 observations.len() * len
             )));

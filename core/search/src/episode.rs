@@ -801,7 +801,7 @@ mod tests {
     }
 
     fn vla_only(world: &mut dyn WorldModel, settings: &EpisodeSettings) -> EpisodeOutcome {
-        let shape = ChunkShape { steps: 2, action_dim: 1 };
+        let shape = ChunkShape { chunk_len: 2, action_dim: 1 };
         let mut vla = ConstantVla { chunk: vec![0.5, 0.5], shape };
         let parts =
             EpisodeParts { real: world, model: None, vla: &mut vla, distance: None, selection: None, library: None };

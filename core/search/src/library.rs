@@ -31,7 +31,7 @@ impl ChunkLibrary {
             return Err(format!(
                 "{}: a library needs at least one chunk of {} x {} values, found {} values",
                 source.display(),
-                shape.steps,
+                shape.chunk_len,
                 shape.action_dim,
                 normalized.len()
             ));
@@ -72,7 +72,7 @@ impl ChunkLibrary {
                 })?
             }
         };
-        let shape = ChunkShape { steps: steps as u32, action_dim: action_dim as u32 };
+        let shape = ChunkShape { chunk_len: steps as u32, action_dim: action_dim as u32 };
         let data: Vec<f32> = array.data.iter().map(|&x| x as f32).collect();
         debug_assert_eq!(data.len(), n * shape.len());
         Self::new(shape, data, normalization, path.to_path_buf())
@@ -108,9 +108,9 @@ impl ChunkLibrary {
             return Err(format!(
                 "{}: library chunks are {} steps x {} action dims, but the VLA produces {} x {}",
                 self.source.display(),
-                self.shape.steps,
+                self.shape.chunk_len,
                 self.shape.action_dim,
-                vla_shape.steps,
+                vla_shape.chunk_len,
                 vla_shape.action_dim
             ));
         }
@@ -141,7 +141,7 @@ mod tests {
         assert!(nan.check(1).unwrap_err().contains("non-finite"));
         assert!(Normalization::Identity.check(7).is_ok());
         let chunks = vec![0.0f32; 4];
-        let shape = ChunkShape { steps: 2, action_dim: 2 };
+        let shape = ChunkShape { chunk_len: 2, action_dim: 2 };
         let err = ChunkLibrary::new(shape, chunks, short, "lib.npy".into()).unwrap_err();
         assert!(err.starts_with("lib.npy: normalization `high`"), "{err}");
     }
@@ -157,7 +157,7 @@ mod tests {
         assert_eq!(lib.len(), 2);
         assert_eq!(lib.actions(1), &[-1.0, 0.5]);
         assert_eq!(lib.actions(0), &[1.0, 1.0]);
-        let err = lib.check_matches(ChunkShape { steps: 4, action_dim: 2 }).unwrap_err();
+        let err = lib.check_matches(ChunkShape { chunk_len: 4, action_dim: 2 }).unwrap_err();
         assert!(err.contains("phi.npy") && err.contains("1 steps x 2") && err.contains("4 x 2"), "{err}");
         vlaps_npy::write(&path, &[4, 2], &[0.0; 8], vlaps_npy::Dtype::F32).unwrap();
         let err = ChunkLibrary::load(&path, None).unwrap_err();

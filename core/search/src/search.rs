@@ -327,6 +327,23 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
     /// VLA for all of them in one query, rolls them out in lockstep, and backs
     /// them up in batch order.
     fn expand(&mut self, leaves: &[(usize, Vec<usize>)], instruction: &str) -> Result<(), SearchError> {
+        let (mut children, observations) = self.simulate_edges(leaves)?;
+        if !self.solved() {
+            self.start_rollouts(&mut children, observations, instruction)?;
+            self.rollouts(&mut children, instruction)?;
+        }
+        self.back_up(&children);
+        Ok(())
+    }
+
+    /// Steps every chosen candidate's chunk from its parent's state, all at
+    /// once, and adds the children to the tree; a simulated success is offered
+    /// as a solution. Returns the children and the observations of those that
+    /// are not terminal.
+    fn simulate_edges(
+        &mut self,
+        leaves: &[(usize, Vec<usize>)],
+    ) -> Result<(Vec<NewChild>, Vec<Observation>), SearchError> {
         let take = self.settings.steps_per_edge as usize * self.action_dim();
         let mut jobs = Vec::new();
         for (parent, candidates) in leaves {
@@ -361,41 +378,51 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
             observations.extend(result.observation.filter(|_| !self.tree.nodes[id].terminal));
             children.push(NewChild { id, slot, rollout: None });
         }
+        Ok((children, observations))
+    }
 
-        if !self.solved() {
-            // One batched VLA query for every new non-terminal child.
-            let first = children.iter().find(|c| !self.tree.nodes[c.id].terminal);
-            let mut vla_chunks = match first {
-                None => Vec::new(),
-                Some(first) => {
-                    let seed = stream(self.tree.nodes[first.id].seed, Stream::Vla).next_u64();
-                    self.vla_chunks(observations, instruction, seed)?
-                }
+    /// Asks the VLA, in one batch, for a chunk at every new non-terminal child;
+    /// the chunk draws the child's candidates and starts its rollout.
+    fn start_rollouts(
+        &mut self,
+        children: &mut [NewChild],
+        observations: Vec<Observation>,
+        instruction: &str,
+    ) -> Result<(), SearchError> {
+        let first = children.iter().find(|c| !self.tree.nodes[c.id].terminal);
+        let mut vla_chunks = match first {
+            None => Vec::new(),
+            Some(first) => {
+                let seed = stream(self.tree.nodes[first.id].seed, Stream::Vla).next_u64();
+                self.vla_chunks(observations, instruction, seed)?
             }
-            .into_iter();
-            for child in children.iter_mut() {
-                if self.tree.nodes[child.id].terminal {
-                    continue;
-                }
-                let chunk = vla_chunks.next().expect("one chunk per observation");
-                self.set_candidates(child.id, chunk.clone())?;
-                let limit = self.rollout_limit(child.id);
-                child.rollout = Some(Rollout {
-                    rng: stream(self.tree.nodes[child.id].seed, Stream::Rollout),
-                    state: self.tree.nodes[child.id].state.clone(),
-                    chunk: Some(chunk),
-                    executed: Vec::new(),
-                    value: 0.0,
-                    discount: 1.0,
-                    steps: 0,
-                    limit,
-                    finished: self.settings.rollout == RolloutPolicy::None || limit == 0,
-                });
-            }
-            self.rollouts(&mut children, instruction)?;
         }
+        .into_iter();
+        for child in children.iter_mut() {
+            if self.tree.nodes[child.id].terminal {
+                continue;
+            }
+            let chunk = vla_chunks.next().expect("one chunk per observation");
+            self.set_candidates(child.id, chunk.clone())?;
+            let limit = self.rollout_limit(child.id);
+            child.rollout = Some(Rollout {
+                rng: stream(self.tree.nodes[child.id].seed, Stream::Rollout),
+                state: self.tree.nodes[child.id].state.clone(),
+                chunk: Some(chunk),
+                executed: Vec::new(),
+                value: 0.0,
+                discount: 1.0,
+                steps: 0,
+                limit,
+                finished: self.settings.rollout == RolloutPolicy::None || limit == 0,
+            });
+        }
+        Ok(())
+    }
 
-        for child in &children {
+    /// Backs up what each child's rollout found.
+    fn back_up(&mut self, children: &[NewChild]) {
+        for child in children {
             match &child.rollout {
                 None if self.tree.nodes[child.id].terminal => self.tree.backup(child.id, 0.0, self.settings.gamma),
                 Some(rollout) if rollout.finished => {
@@ -407,7 +434,6 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
                 _ => {}
             }
         }
-        Ok(())
     }
 
     /// Plays the rollout policy from every new child at once: each round steps
@@ -563,7 +589,7 @@ mod tests {
     use vlaps_plugin_api::Normalization;
     use vlaps_plugin_api::WorldModel;
 
-    const SHAPE: ChunkShape = ChunkShape { steps: 2, action_dim: 1 };
+    const SHAPE: ChunkShape = ChunkShape { chunk_len: 2, action_dim: 1 };
 
     /// Library chunks move by 0.1, 0.2, ..., 0.8 per step.
     fn library() -> ChunkLibrary {

@@ -70,7 +70,7 @@ pub struct ConstantVla {
 impl Vla for ConstantVla {
     fn spec(&self) -> Result<VlaSpec> {
         Ok(VlaSpec {
-            chunk_len: self.shape.steps,
+            chunk_len: self.shape.chunk_len,
             action_dim: self.shape.action_dim,
             images: Vec::new(),
             deterministic: true,

@@ -39,7 +39,7 @@ mod tests {
     fn band_from_config_reaches_the_distance() {
         let context = PluginContext { config_toml: "band = 0\n".into(), ..Default::default() };
         let d = create(&context).unwrap();
-        let shape = ChunkShape { steps: 4, action_dim: 1 };
+        let shape = ChunkShape { chunk_len: 4, action_dim: 1 };
         let query = [0.0f32, 0.0, 5.0, 5.0];
         let chunks = [0.0f32, 5.0, 5.0, 5.0];
         // Band 0 is the diagonal only; unconstrained the distance would be 0.

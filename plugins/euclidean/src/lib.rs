@@ -29,7 +29,7 @@ mod tests {
 
     #[test]
     fn distances_to_many_chunks() {
-        let shape = ChunkShape { steps: 2, action_dim: 2 };
+        let shape = ChunkShape { chunk_len: 2, action_dim: 2 };
         let query = [0.0f32, 0.0, 0.0, 0.0];
         let chunks = [3.0f32, 4.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0];
         assert_eq!(Euclidean.distances(&query, &chunks, shape).unwrap(), vec![5.0, 2.0]);

@@ -51,8 +51,8 @@ mod tests {
     #[test]
     fn weighted_l1() {
         let m = Manhattan { weights: Some(vec![1.0, 10.0]) };
-        let shape = ChunkShape { steps: 1, action_dim: 2 };
+        let shape = ChunkShape { chunk_len: 1, action_dim: 2 };
         assert_eq!(m.distances(&[0.0, 0.0], &[1.0, -1.0, 0.5, 0.0], shape).unwrap(), vec![11.0, 0.5]);
-        assert!(m.distances(&[0.0], &[1.0], ChunkShape { steps: 1, action_dim: 1 }).is_err());
+        assert!(m.distances(&[0.0], &[1.0], ChunkShape { chunk_len: 1, action_dim: 1 }).is_err());
     }
 }

@@ -534,7 +534,7 @@ mod tests {
             .iter()
             .flat_map(|d| d.repeat(2))
             .collect();
-        let shape = vlaps_plugin_api::ChunkShape { steps: 2, action_dim: 2 };
+        let shape = vlaps_plugin_api::ChunkShape { chunk_len: 2, action_dim: 2 };
         let library = ChunkLibrary::new(shape, directions, Normalization::Identity, "test".into()).unwrap();
         let mut vla = Homing;
         let mut copy = w.clone();

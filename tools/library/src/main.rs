@@ -272,7 +272,7 @@ fn inspect(args: &[String]) -> Result<()> {
     let [path] = &flags.positional[..] else { bail!("inspect takes one library file\n\n{USAGE}") };
     let path = PathBuf::from(path);
     let library = ChunkLibrary::load(&path, None).map_err(anyhow::Error::msg)?;
-    let (h, a) = (library.shape.steps as usize, library.shape.action_dim as usize);
+    let (h, a) = (library.shape.chunk_len as usize, library.shape.action_dim as usize);
     println!("{}: {} chunks of {h} steps x {a} action dims", path.display(), library.len());
     println!("normalization: {}", serde_json::to_string(&library.normalization)?);
     let meta: Option<serde_json::Value> =
