@@ -94,6 +94,25 @@ fn plugin_errors_name_the_file_and_what_was_expected() {
         2,
         &["is a selection-rule plugin", "[world] needs a world-model plugin"],
     );
+    // A plugin cut short (a copy that stopped) is refused before the loader
+    // maps it (which died of SIGBUS with no message).
+    let whole =
+        std::fs::read(Path::new(env!("CARGO_BIN_EXE_vlaps-host")).with_file_name("libvlaps_plugin_toy_world.so"))
+            .expect("the toy world is built beside the host");
+    let cut = dir.join("libcut.so");
+    std::fs::write(&cut, &whole[..whole.len() / 2]).unwrap();
+    let cut = cut.display().to_string();
+    for command in ["check", "run"] {
+        expect_error(
+            &[command, "--config", &config, "--set", &format!("world.plugin={cut}")],
+            2,
+            &[
+                "[world] plugin = ",
+                "libcut.so is cut short",
+                &format!("{} bytes, and its ELF headers need", whole.len() / 2),
+            ],
+        );
+    }
 }
 
 #[test]

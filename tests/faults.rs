@@ -96,19 +96,21 @@ fn a_panic_in_a_vla_is_recorded_and_the_run_goes_on_with_continue() {
 }
 
 #[test]
-fn a_plugin_that_aborts_the_process_loses_no_finished_episode() {
+fn with_thread_isolation_a_plugin_that_aborts_the_process_loses_no_finished_episode() {
     let out = scratch("faults-abort");
-    let result = run(&out, &["experiment.workers=1", &format!("world.config.abort_at_step={TARGET}")]);
+    let sets =
+        ["experiment.isolation=\"thread\"", "experiment.workers=1", &format!("world.config.abort_at_step={TARGET}")];
+    let result = run(&out, &sets);
     assert!(![0, 1, 2].contains(&result.code), "the abort ends the process by signal: {}", result.code);
     assert_names(&result, &["injected abort at step 2 of task corridor initial state 3"]);
     assert_eq!(kept(&out).0, BTreeSet::from([0, 1, 2]));
 }
 
 #[test]
-fn a_hung_plugin_is_abandoned_after_its_timeout() {
+fn with_thread_isolation_a_hung_plugin_is_abandoned_after_its_timeout() {
     let out = scratch("faults-hang-world");
-    let result =
-        run(&out, &["experiment.workers=2", "world.timeout_s=1", &format!("world.config.hang_at_step={TARGET}")]);
+    let hang = ["experiment.workers=2", "world.timeout_s=1", &format!("world.config.hang_at_step={TARGET}")];
+    let result = run(&out, &[&["experiment.isolation=\"thread\""][..], &hang].concat());
     assert_eq!(result.code, 1, "{}", result.stderr);
     assert_names(
         &result,
@@ -119,6 +121,7 @@ fn a_hung_plugin_is_abandoned_after_its_timeout() {
     // With continue, the hung episode is recorded and a new worker takes its place.
     let out = scratch("faults-hang-vla");
     let hang = [
+        "experiment.isolation=\"thread\"",
         "experiment.workers=1",
         "experiment.on_episode_error=\"continue\"",
         "vla.timeout_s=1",
@@ -315,7 +318,8 @@ fn an_interrupted_run_of_native_plugins_exits_130_while_a_worker_is_inside_them(
     // destructors while the other worker is still stepping or predicting.
     let out = scratch("faults-interrupt-native");
     let config = repo().join("configs/panda.toml").display().to_string();
-    let sets = ["experiment.modes=[\"vla_only\"]", "experiment.init_states=\"0..50\""];
+    let sets =
+        ["experiment.isolation=\"thread\"", "experiment.modes=[\"vla_only\"]", "experiment.init_states=\"0..50\""];
     let output = signalled_after(&config, &out, &sets, 2, "-TERM");
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert_eq!(output.status.code(), Some(130), "{stderr}");
@@ -362,4 +366,115 @@ fn a_run_terminated_between_episodes_is_interrupted_not_finished() {
     assert!(!out.join("summary.json").exists(), "an interrupted run wrote a summary as if it were complete");
     let (kept, _) = kept(&out);
     assert!(kept.len() >= 3 && kept.len() < 40, "{kept:?}");
+}
+
+/// The six episodes in worker processes (the default isolation), going on after errors.
+const ISOLATED: [&str; 2] = ["experiment.on_episode_error=\"continue\"", "experiment.workers=2"];
+
+/// The error recorded for the faulted episode, after checking that all six
+/// episodes are kept and only it has an error.
+fn recorded_error(out: &Path) -> String {
+    assert_eq!(kept(out), (BTreeSet::from([0, 1, 2, 3, 4, 5]), BTreeSet::from([3])));
+    let text = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
+    text.lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .find_map(|r| r["error"].as_str().map(str::to_string))
+        .unwrap()
+}
+
+#[test]
+fn with_process_isolation_an_abort_or_a_segfault_ends_only_its_episode() {
+    for (fault, signal, said) in [
+        ("abort_at_step", "died of signal 6 (SIGABRT", "injected abort at step 2"),
+        ("segfault_at_step", "died of signal 11 (SIGSEGV", "injected segmentation fault at step 2"),
+    ] {
+        let out = scratch(&format!("faults-isolated-{fault}"));
+        let result = run(&out, &[&ISOLATED[..], &[&format!("world.config.{fault}={TARGET}")]].concat());
+        assert_eq!(result.code, 1, "{}", result.stderr);
+        assert_names(&result, &["1 episodes ended with a plugin error"]);
+        let error = recorded_error(&out);
+        for needle in [EPISODE, "the worker process (pid ", signal, "its last words: ", said] {
+            assert!(error.contains(needle), "missing {needle:?} in {error}");
+        }
+    }
+    // Under "stop" the crash stops the run as a plugin error does: exit 1, not the signal.
+    let out = scratch("faults-isolated-stop");
+    let result = run(&out, &[&format!("world.config.abort_at_step={TARGET}")]);
+    assert_eq!(result.code, 1, "{}", result.stderr);
+    assert_names(&result, &["SIGABRT", "the run stopped at episode 4 of the 6"]);
+    assert_eq!(kept(&out).0, BTreeSet::from([0, 1, 2]));
+}
+
+#[test]
+fn with_process_isolation_a_hung_worker_is_killed_and_the_run_goes_on() {
+    let out = scratch("faults-isolated-hang");
+    let result =
+        run(&out, &[&ISOLATED[..], &["world.timeout_s=1", &format!("world.config.hang_at_step={TARGET}")]].concat());
+    assert_eq!(result.code, 1, "{}", result.stderr);
+    let error = recorded_error(&out);
+    for needle in [EPISODE, "method `step`", "no answer within 1 s ([world] timeout_s)", "was killed"] {
+        assert!(error.contains(needle), "missing {needle:?} in {error}");
+    }
+}
+
+#[test]
+fn a_worker_over_its_memory_limit_ends_only_its_episode() {
+    let out = scratch("faults-isolated-memory");
+    let limit = ["experiment.worker_memory_mb=400", &format!("world.config.fill_memory_at_step={TARGET}")];
+    let result = run(&out, &[&ISOLATED[..], &limit].concat());
+    assert_eq!(result.code, 1, "{}", result.stderr);
+    let error = recorded_error(&out);
+    for needle in [EPISODE, "SIGABRT", "memory allocation of"] {
+        assert!(error.contains(needle), "missing {needle:?} in {error}");
+    }
+}
+
+#[test]
+fn retry_crashed_runs_a_crashed_episode_once_more_in_a_fresh_worker() {
+    let out = scratch("faults-isolated-retry");
+    let retry = ["experiment.retry_crashed=true", &format!("world.config.abort_at_step={TARGET}")];
+    let result = run(&out, &[&ISOLATED[..], &retry].concat());
+    assert_eq!(result.code, 1, "{}", result.stderr);
+    // The fault strikes every time: the second try aborts as the first did.
+    assert_eq!(result.stderr.matches("injected abort at step 2").count(), 2, "{}", result.stderr);
+    assert!(recorded_error(&out).contains("SIGABRT, an abort); its last words: toy-world: injected abort at step 2"));
+    assert!(recorded_error(&out).ends_with("(on the second try as on the first)"));
+}
+
+#[test]
+fn process_isolation_changes_no_record() {
+    let threads = scratch("isolation-threads");
+    let processes = scratch("isolation-processes");
+    assert_eq!(toy_run(&threads, &[], &["experiment.workers=2", "experiment.isolation=\"thread\""]).code, 0);
+    let result = toy_run(&processes, &[], &["experiment.workers=2", "experiment.isolation=\"process\""]);
+    assert_eq!(result.code, 0, "{}", result.stderr);
+    assert_eq!(common::records(&threads), common::records(&processes));
+}
+
+/// The processes whose command line names `dir` (the workers of a run into it).
+fn processes_naming(dir: &Path) -> Vec<String> {
+    let needle = dir.to_str().unwrap();
+    std::fs::read_dir("/proc")
+        .unwrap()
+        .filter_map(|entry| std::fs::read(entry.ok()?.path().join("cmdline")).ok())
+        .map(|cmdline| String::from_utf8_lossy(&cmdline).replace('\0', " "))
+        .filter(|cmdline| cmdline.contains(needle) && cmdline.contains("worker"))
+        .collect()
+}
+
+#[test]
+fn an_interrupted_run_in_worker_processes_exits_130_and_leaves_no_worker_behind() {
+    let out = scratch("faults-interrupt-workers");
+    let config = repo().join("configs/panda.toml").display().to_string();
+    let sets = ["experiment.modes=[\"vla_only\"]", "experiment.init_states=\"0..50\""];
+    let output = signalled_after(&config, &out, &sets, 3, "-INT");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(130), "{stderr}");
+    assert!(stderr.contains("finished episodes are kept"), "{stderr}");
+    // The workers die with the host (PR_SET_PDEATHSIG); give the kernel a moment.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    while !processes_naming(&out).is_empty() && std::time::Instant::now() < deadline {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    assert_eq!(processes_naming(&out), Vec::<String>::new());
 }

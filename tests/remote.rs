@@ -282,7 +282,8 @@ fn a_misbehaving_server_is_a_clear_error_and_the_finished_episodes_are_kept() {
 
 #[test]
 fn a_frame_header_claiming_2_to_the_62_bytes_is_an_error_not_an_allocation() {
-    misbehaving("huge-frame", 30, "", &["too long"]);
+    misbehaving("huge-frame", 30, "", &["larger than max_message_bytes = 67108864", "too long"]);
+    misbehaving("huge-frame", 30, ", max_message_bytes = 4096", &["larger than max_message_bytes = 4096"]);
 }
 
 #[test]

@@ -79,8 +79,11 @@ EXIT CODES:
     2    bad input: config, plugin library, model or library file, or an --out
          directory that holds another experiment or was made with other plugins
     130  interrupted (Ctrl-C or SIGTERM); finished episodes are kept
-    A plugin that crashes the process (a segfault or abort in native code)
-    ends it with the signal's status (134, 139); finished episodes are kept.";
+    A plugin that crashes (a segfault, an abort or an out-of-memory kill in
+    native code) or hangs ends only its worker process: the episode fails with
+    the signal or the timeout named (exit 1). With experiment.isolation =
+    \"thread\" a crash ends the host with the signal's status (134, 139);
+    finished episodes are kept either way.";
 
 #[derive(Debug, Default, PartialEq)]
 pub enum Command {
@@ -92,6 +95,9 @@ pub enum Command {
     Report,
     Merge,
     Slurm,
+    /// One worker process of a run with `experiment.isolation = "process"`,
+    /// started by the run itself.
+    Worker,
 }
 
 #[derive(Debug, Default)]
@@ -141,6 +147,7 @@ pub fn parse(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             "report" if first => args.command = Command::Report,
             "merge" if first => args.command = Command::Merge,
             "slurm" if first => args.command = Command::Slurm,
+            "worker" if first => args.command = Command::Worker,
             "--shard" => args.shard = Some(value("--shard")?),
             "--shards" => {
                 let text = value("--shards")?;

@@ -17,6 +17,7 @@ mod shard;
 mod slurm;
 mod status;
 mod video;
+mod worker;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -48,6 +49,7 @@ fn main() -> ExitCode {
         Command::Report => report(&args.runs, args.out),
         Command::Merge => merge(&args.runs),
         Command::Slurm => slurm(args),
+        Command::Worker => worker(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -120,12 +122,18 @@ fn run(args: Args) -> Result<(), Failure> {
         None => shard::Shard::from_slurm(|name| std::env::var(name).ok()).map_err(bad_input)?,
     };
     let out_dir = shard.map_or(experiment.out_dir.clone(), |s| s.dir(&experiment.out_dir));
+    let isolation = experiment.prepared[0].config.isolation;
+    let worker = match isolation {
+        vlaps_config::Isolation::Thread => None,
+        vlaps_config::Isolation::Process => Some(worker_command(&args, &experiment.config_path, &out_dir)?),
+    };
     let options = run::RunOptions {
         config_path: &experiment.config_path,
         out_dir: out_dir.clone(),
         quiet: args.quiet,
         allow_changed_plugins: args.allow_changed_plugins,
         shard,
+        worker,
     };
     // A second Ctrl-C while the handler is set cannot be caught twice; the first stops the run.
     ctrlc::set_handler(|| run::INTERRUPTED.store(true, std::sync::atomic::Ordering::SeqCst))
@@ -144,6 +152,42 @@ fn run(args: Args) -> Result<(), Failure> {
         )));
     }
     Ok(())
+}
+
+/// The command line of a run's worker process: the run's config, overrides and
+/// output directory.
+fn worker_command(
+    args: &Args,
+    config_path: &std::path::Path,
+    out_dir: &std::path::Path,
+) -> Result<worker::WorkerCommand, Failure> {
+    // The running binary itself, even if a build has replaced the file since.
+    let exe = PathBuf::from("/proc/self/exe");
+    if !exe.exists() {
+        return Err(failed(anyhow!("experiment.isolation = \"process\" needs /proc/self/exe (Linux)")));
+    }
+    let mut worker_args = vec!["worker".to_string(), "--config".into(), config_path.display().to_string()];
+    worker_args.extend(["--out".into(), out_dir.display().to_string()]);
+    worker_args.extend(args.overrides.iter().flat_map(|o| ["--set".to_string(), o.clone()]));
+    if args.allow_changed_plugins {
+        worker_args.push("--allow-changed-plugins".into());
+    }
+    Ok(worker::WorkerCommand { exe, args: worker_args })
+}
+
+/// A run's worker process: loads what the run loaded, checks that it is what
+/// run.json records (a worker started after a crash must not load a library
+/// replaced since), then plays the episodes the run sends it.
+fn worker(args: Args) -> Result<(), Failure> {
+    let Experiment { prepared, plan, out_dir, .. } = resolve(&args)?;
+    let out = results::OutputDir::new(&out_dir);
+    let earlier = out.run_info().map_err(bad_input)?.ok_or_else(|| {
+        bad_input(anyhow!("{}: no run.json; a worker serves a run that wrote one", out_dir.display()))
+    })?;
+    let fingerprint = identity::experiment_fingerprint(&plan);
+    results::check_resumable(&prepared, &earlier, &fingerprint, &out_dir, args.allow_changed_plugins)
+        .map_err(bad_input)?;
+    worker::serve(&prepared, &plan, &out).map_err(failed)
 }
 
 fn check(args: Args) -> Result<(), Failure> {

@@ -185,11 +185,49 @@ pub fn load_module(path: &Path) -> Result<VlapsPluginRef> {
     if let Some(module) = loaded.get_or_insert_with(HashMap::new).get(&key) {
         return Ok(*module);
     }
+    check_complete_elf(path)?;
     let header = lib_header_from_path(path).map_err(|e| describe_load_error(path, e))?;
     check_interface_version(path, header.version_strings())?;
     let module = header.init_root_module::<VlapsPluginRef>().map_err(|e| describe_load_error(path, e))?;
     loaded.get_or_insert_with(HashMap::new).insert(key, module);
     Ok(module)
+}
+
+/// A shared library cut short (a copy or download that stopped, a file being
+/// rewritten) would be mapped past its end, and the dynamic loader dies of
+/// SIGBUS on the first page that is not there. The ELF headers say how long
+/// the file must be: its segments and, at its end, the section header table.
+fn check_complete_elf(path: &Path) -> Result<()> {
+    let bytes = std::fs::read(path).map_err(|e| anyhow!("cannot read plugin library {}: {e}", path.display()))?;
+    let cut_short = |needed: u64| {
+        anyhow!(
+            "{} is cut short: {} bytes, and its ELF headers need {needed}; rebuild or copy it again",
+            path.display(),
+            bytes.len()
+        )
+    };
+    // 64-bit little-endian ELF (what this host runs on); anything else is left to the loader.
+    if bytes.len() < 64 || &bytes[..4] != b"\x7fELF" || bytes[4] != 2 || bytes[5] != 1 {
+        return Ok(());
+    }
+    let u16_at = |at: usize| u16::from_le_bytes([bytes[at], bytes[at + 1]]) as u64;
+    let u64_at = |at: usize| bytes.get(at..at + 8).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")));
+    let (program_headers, entry_size, entries) = (u64_at(0x20).unwrap_or(0), u16_at(0x36), u16_at(0x38));
+    let (section_headers, section_size, sections) = (u64_at(0x28).unwrap_or(0), u16_at(0x3a), u16_at(0x3c));
+    let mut needed = section_headers.saturating_add(section_size * sections);
+    needed = needed.max(program_headers.saturating_add(entry_size * entries));
+    if needed > bytes.len() as u64 {
+        return Err(cut_short(needed));
+    }
+    for i in 0..entries {
+        let at = (program_headers + i * entry_size) as usize;
+        let (Some(offset), Some(size)) = (u64_at(at + 8), u64_at(at + 32)) else { continue };
+        needed = needed.max(offset.saturating_add(size));
+    }
+    if needed > bytes.len() as u64 {
+        return Err(cut_short(needed));
+    }
+    Ok(())
 }
 
 /// The rule the README states: the same major version, and for `0.x` the same `x`.

@@ -27,12 +27,13 @@ use crate::progress::Progress;
 use crate::results::{check_resumable, describe_run, summarize, Claim, EpisodeRecord, OutputDir, Summary};
 use crate::shard::{Shard, ShardInfo};
 use crate::video;
+use crate::worker::{Ended, WorkerCommand, WorkerProcess};
 
 /// Set by Ctrl-C or SIGTERM: no episode starts after it.
 pub static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
 /// How often the watchdog looks at the workers' open calls.
-const WATCH_PERIOD: Duration = Duration::from_millis(50);
+pub const WATCH_PERIOD: Duration = Duration::from_millis(50);
 pub struct RunOptions<'a> {
     pub config_path: &'a Path,
     pub out_dir: PathBuf,
@@ -41,6 +42,8 @@ pub struct RunOptions<'a> {
     pub allow_changed_plugins: bool,
     /// Run only this shard's episodes (`out_dir` is then the shard's own).
     pub shard: Option<Shard>,
+    /// With `experiment.isolation = "process"`: how to start a worker process.
+    pub worker: Option<WorkerCommand>,
 }
 
 /// Why a run ended early; each has its own exit code.
@@ -64,6 +67,7 @@ struct Shared {
     stop_at: AtomicUsize,
     sink: Mutex<Sink>,
     out: OutputDir,
+    worker: Option<WorkerCommand>,
 }
 
 /// Where finished episodes go; one lock guards the file and the bookkeeping.
@@ -117,12 +121,7 @@ impl Shared {
         for (i, p) in self.jobs[job].iter().enumerate() {
             let mut record = to_record(&self.prepared, p, outcome.clone(), i > 0);
             record.error = error.clone();
-            let action_dim = self.prepared[p.variant].chunk_shape.action_dim as usize;
-            let written = self
-                .out
-                .save_actions(&record, action_dim)
-                .and_then(|()| self.out.save_trees(&record))
-                .and_then(|()| self.out.append(&record));
+            let written = save_files(&self.out, &self.prepared, p, &record).and_then(|()| self.out.append(&record));
             if let Err(e) = written {
                 self.stop_at.fetch_min(job, Ordering::SeqCst);
                 sink.failures.entry(job).or_insert(e);
@@ -189,6 +188,7 @@ pub fn run(prepared: Arc<Vec<Prepared>>, options: &RunOptions) -> Result<Summary
             workers: HashMap::new(),
         }),
         out,
+        worker: options.worker.clone(),
     });
     let interrupted = supervise(&shared, workers);
     finish(&shared, &planned, interrupted)
@@ -352,7 +352,10 @@ fn supervise(shared: &Arc<Shared>, workers: usize) -> bool {
 }
 
 fn work(shared: &Shared, id: usize, watch: &Arc<CallWatch>) {
-    let mut instances: HashMap<usize, Instances> = HashMap::new();
+    let mut runner = match shared.worker {
+        None => Runner::Thread(HashMap::new()),
+        Some(_) => Runner::Process(None),
+    };
     loop {
         if INTERRUPTED.load(Ordering::SeqCst) {
             break;
@@ -368,18 +371,8 @@ fn work(shared: &Shared, id: usize, watch: &Arc<CallWatch>) {
             }
             sink.workers.insert(id, Worker::Busy(job));
         }
-        let p = &shared.jobs[job][0];
-        // The plugins' own panics come back as errors; this catches one of the host's.
-        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            run_planned(&shared.prepared, p, &mut instances, watch)
-        }))
-        .unwrap_or_else(|panic| Err(anyhow!("vlaps-host panicked: {}", vlaps_plugin_api::abi::panic_message(&*panic))))
-        .and_then(|outcome| film(shared, p, outcome))
-        .map_err(|e| anyhow!("{}: {e:#}", describe(shared, job)));
-        if result.is_err() {
-            // The plugin objects may be in any state after an error or a panic.
-            instances.remove(&p.variant);
-        }
+        let result =
+            runner.run(shared, &shared.jobs[job][0], watch).map_err(|e| anyhow!("{}: {e:#}", describe(shared, job)));
         let mut sink = shared.sink();
         if sink.workers.get(&id) != Some(&Worker::Busy(job)) {
             return; // abandoned by the watchdog, or the run was interrupted
@@ -390,6 +383,57 @@ fn work(shared: &Shared, id: usize, watch: &Arc<CallWatch>) {
     let mut sink = shared.sink();
     if sink.workers.get(&id) == Some(&Worker::Idle) {
         sink.workers.insert(id, Worker::Done);
+    }
+}
+
+/// Where a worker plays its episodes (`experiment.isolation`).
+enum Runner {
+    /// In the worker's thread, with the plugin objects of one variant at a time.
+    Thread(HashMap<usize, Instances>),
+    /// In a child process, started when first needed and again after a crash.
+    Process(Option<WorkerProcess>),
+}
+
+impl Runner {
+    fn run(&mut self, shared: &Shared, p: &Planned, watch: &Arc<CallWatch>) -> Result<EpisodeOutcome> {
+        match self {
+            Runner::Thread(instances) => {
+                // The plugins' own panics come back as errors; this catches one of the host's.
+                let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    run_planned(&shared.prepared, p, instances, watch)
+                }))
+                .unwrap_or_else(|panic| {
+                    Err(anyhow!("vlaps-host panicked: {}", vlaps_plugin_api::abi::panic_message(&*panic)))
+                })
+                .and_then(|outcome| film(&shared.out, &shared.prepared[p.variant], p, outcome));
+                if result.is_err() {
+                    // The plugin objects may be in any state after an error or a panic.
+                    instances.remove(&p.variant);
+                }
+                result
+            }
+            Runner::Process(process) => {
+                let command = shared.worker.as_ref().expect("process isolation has a worker command");
+                let tries = if shared.prepared[p.variant].config.retry_crashed { 2 } else { 1 };
+                let mut crash = None;
+                for attempt in 1..=tries {
+                    let worker = match process {
+                        Some(worker) => worker,
+                        None => process.insert(WorkerProcess::spawn(command)?),
+                    };
+                    match worker.run(&p.key) {
+                        Ok(outcome) => return Ok(outcome),
+                        Err(Ended::Failed(error)) => return Err(error),
+                        Err(Ended::Crashed(error)) => {
+                            *process = None;
+                            let retried = if attempt > 1 { " (on the second try as on the first)" } else { "" };
+                            crash = Some(anyhow!("{error:#}{retried}"));
+                        }
+                    }
+                }
+                Err(crash.expect("at least one try"))
+            }
+        }
     }
 }
 
@@ -414,7 +458,7 @@ fn drop_after(out: &OutputDir, sink: &mut Sink, stop_at: usize) -> Result<()> {
     Ok(())
 }
 
-fn run_planned(
+pub(crate) fn run_planned(
     prepared: &[Prepared],
     p: &Planned,
     cache: &mut HashMap<usize, Instances>,
@@ -467,7 +511,7 @@ fn run_planned(
         })
 }
 
-fn to_record(prepared: &[Prepared], p: &Planned, outcome: EpisodeOutcome, reused: bool) -> EpisodeRecord {
+pub(crate) fn to_record(prepared: &[Prepared], p: &Planned, outcome: EpisodeOutcome, reused: bool) -> EpisodeRecord {
     let variant = &prepared[p.variant];
     let actions_file =
         (variant.config.save_actions && !outcome.actions.is_empty()).then(|| format!("actions/{}.npy", p.fingerprint));
@@ -501,11 +545,22 @@ fn video_file(variant: &Prepared, p: &Planned, outcome: &EpisodeOutcome) -> Opti
 
 /// Encodes the episode's frames where `video_file` says (outside the sink's
 /// lock: encoding takes a while), and lets the frames go.
-fn film(shared: &Shared, p: &Planned, mut outcome: EpisodeOutcome) -> Result<EpisodeOutcome> {
+pub(crate) fn film(
+    out: &OutputDir,
+    variant: &Prepared,
+    p: &Planned,
+    mut outcome: EpisodeOutcome,
+) -> Result<EpisodeOutcome> {
     let frames = std::mem::take(&mut outcome.frames);
-    let variant = &shared.prepared[p.variant];
     if let Some(file) = video_file(variant, p, &outcome) {
-        video::write_mp4(&shared.out.file(&file), &frames, variant.config.video_fps)?;
+        video::write_mp4(&out.file(&file), &frames, variant.config.video_fps)?;
     }
     Ok(outcome)
+}
+
+/// Writes an episode's action and tree files where its record names them
+/// (once: a file already there is kept).
+pub(crate) fn save_files(out: &OutputDir, prepared: &[Prepared], p: &Planned, record: &EpisodeRecord) -> Result<()> {
+    let action_dim = prepared[p.variant].chunk_shape.action_dim as usize;
+    out.save_actions(record, action_dim).and_then(|()| out.save_trees(record))
 }

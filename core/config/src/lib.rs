@@ -113,6 +113,21 @@ pub enum RunOrder {
     Rounds,
 }
 
+/// Where a run's workers play their episodes (`experiment.isolation`). It
+/// changes no result, only what a crashing plugin can take down.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Isolation {
+    /// Threads of the host: a plugin that aborts or segfaults ends the run
+    /// (finished episodes are kept), a hung call's thread is abandoned.
+    Thread,
+    /// One child process per worker, supervised by the host: an abort, a
+    /// segfault, an out-of-memory kill or a hang ends only that episode, and
+    /// a hung process is killed. The default: it costs a worker's start once
+    /// (benches/isolation.rs), nothing per episode to speak of.
+    #[default]
+    Process,
+}
+
 /// Which executed episodes `experiment.videos` films.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Videos {
@@ -164,6 +179,14 @@ pub struct ExperimentConfig {
     pub video_camera: Option<String>,
     pub video_fps: u32,
     pub on_episode_error: OnEpisodeError,
+    /// Where the workers run their episodes.
+    pub isolation: Isolation,
+    /// With process isolation: an episode whose worker process crashed or
+    /// hung is run once more, in a fresh process, before its error counts.
+    pub retry_crashed: bool,
+    /// With process isolation: each worker process's address space limit
+    /// (RLIMIT_AS), in MiB.
+    pub worker_memory_mb: Option<u64>,
     /// The search world; also the world episodes execute in unless `real_world` is given.
     pub world: PluginSpec,
     /// The world episodes execute in (LIBERO's own env, a robot): at every

@@ -40,6 +40,9 @@ pub struct RawExperiment {
     pub video_camera: Option<String>,
     pub video_fps: Option<u32>,
     pub on_episode_error: Option<String>,
+    pub isolation: Option<String>,
+    pub retry_crashed: Option<bool>,
+    pub worker_memory_mb: Option<u64>,
 }
 
 #[derive(Debug, Clone, Deserialize)]

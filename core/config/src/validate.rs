@@ -14,8 +14,8 @@ use crate::layers::{parent_dir, Layered};
 use crate::raw::{RawConfig, RawInitStates, RawPlugin};
 use crate::{excerpt, limits};
 use crate::{
-    ConfigError, ErrorKind, ExperimentConfig, InitStates, LibrarySpec, OnEpisodeError, PluginSpec, RunOrder, Videos,
-    DEFAULT_PLUGIN_TIMEOUT,
+    ConfigError, ErrorKind, ExperimentConfig, InitStates, Isolation, LibrarySpec, OnEpisodeError, PluginSpec, RunOrder,
+    Videos, DEFAULT_PLUGIN_TIMEOUT,
 };
 
 /// Collects every semantic problem, so one run of `check` reports them all.
@@ -101,6 +101,21 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
     if let Some(tasks) = &experiment.tasks {
         problems.require_list("experiment.tasks", tasks);
     }
+    let isolation = choice(
+        "experiment.isolation",
+        experiment.isolation,
+        Isolation::default(),
+        &[("thread", Isolation::Thread), ("process", Isolation::Process)],
+        problems,
+    );
+    let processes = isolation == Isolation::Process;
+    if let Some(mb) = experiment.worker_memory_mb {
+        problems.require(mb >= 64, "experiment.worker_memory_mb", "at least 64", mb);
+        problems.require(processes, "experiment.worker_memory_mb", "set with isolation = \"process\"", "it without");
+    }
+    if experiment.retry_crashed == Some(true) {
+        problems.require(processes, "experiment.retry_crashed", "set with isolation = \"process\"", "it without");
+    }
 
     Some(ExperimentConfig {
         name,
@@ -134,6 +149,9 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
             &[("stop", OnEpisodeError::Stop), ("continue", OnEpisodeError::Continue)],
             problems,
         ),
+        isolation,
+        retry_crashed: experiment.retry_crashed.unwrap_or(false),
+        worker_memory_mb: experiment.worker_memory_mb,
         world: world?,
         real_world,
         vla,

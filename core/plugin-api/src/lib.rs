@@ -38,6 +38,7 @@
 #![warn(missing_docs)]
 
 #[allow(missing_docs)] // mirrors of the documented plain types
+#[doc(hidden)] // used by `export_plugin!` and the host, never by an author
 pub mod abi;
 mod config;
 mod normalization;

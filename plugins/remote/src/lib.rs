@@ -55,6 +55,10 @@ pub struct Config {
     /// Seconds before the first retry, doubled before each next one.
     #[serde(default = "default_backoff")]
     pub backoff_s: f64,
+    /// The largest frame or message accepted from the server (default 64 MiB):
+    /// a frame header claiming more is an error, not an allocation.
+    #[serde(default = "default_max_message_bytes")]
+    pub max_message_bytes: usize,
     /// Rows of the returned actions that make the chunk (the first ones).
     pub chunk_len: u32,
     /// Floats per action for the world.
@@ -109,6 +113,9 @@ fn default_retries() -> u32 {
 fn default_backoff() -> f64 {
     0.5
 }
+fn default_max_message_bytes() -> usize {
+    64 << 20
+}
 fn default_prompt() -> String {
     "prompt".into()
 }
@@ -141,7 +148,9 @@ impl RemoteVla {
             connect_timeout: seconds("connect_timeout_s", config.connect_timeout_s)?.max(Duration::from_millis(1)),
             retries: config.retries,
             backoff: seconds("backoff_s", config.backoff_s)?,
+            max_message_bytes: config.max_message_bytes,
         };
+        ensure!(config.max_message_bytes >= 1 << 10, "max_message_bytes must be at least 1024");
         let dims = config.action_dims.clone().unwrap_or_else(|| (0..config.action_dim as usize).collect());
         ensure!(
             dims.len() == config.action_dim as usize,

@@ -16,9 +16,6 @@ use vlaps_wire::Value;
 
 use vlaps_wire as wire;
 
-/// The largest frame or message read from a policy server: 64 MiB.
-const MAX_MESSAGE_BYTES: usize = 64 << 20;
-
 /// One request's answer: the URL that answered and the response, or the error.
 type Answer = Result<(String, Value), String>;
 
@@ -33,6 +30,8 @@ pub struct Settings {
     pub retries: u32,
     /// Waited before the first retry, doubled before each next one.
     pub backoff: Duration,
+    /// The largest frame or message read from the server.
+    pub max_message_bytes: usize,
 }
 
 /// Why one attempt failed.
@@ -90,8 +89,8 @@ impl Connection {
         // must not make the host allocate what it claims. What a server sends
         // back (chunks, metadata) is far below these.
         let config = WebSocketConfig::default()
-            .max_message_size(Some(MAX_MESSAGE_BYTES))
-            .max_frame_size(Some(MAX_MESSAGE_BYTES));
+            .max_message_size(Some(settings.max_message_bytes))
+            .max_frame_size(Some(settings.max_message_bytes));
         // timeout_s bounds the handshake as a whole too.
         let stream = Deadline { stream, until: Some(Instant::now() + settings.timeout) };
         let (socket, _) = tungstenite::client::client_with_config(request, stream, Some(config))
@@ -142,6 +141,13 @@ impl Connection {
                     return Err(Failure::Transport(format!(
                         "no answer within timeout_s = {}",
                         settings.timeout.as_secs_f64()
+                    )));
+                }
+                Err(tungstenite::Error::Capacity(e)) => {
+                    self.socket = None;
+                    return Err(Failure::Server(format!(
+                        "the server sent a frame or message larger than max_message_bytes = {} ({e})",
+                        settings.max_message_bytes
                     )));
                 }
                 Err(e) => {

@@ -95,10 +95,13 @@ pub struct Config {
     pub image_size: u32,
     /// Fault injection for tests: the simulation "goes unstable" at this step of an episode.
     pub unstable_at_step: Option<u32>,
-    /// Fault injection for tests: `step` panics, aborts the process, or never
-    /// returns when a copy of the world reaches step `at` of one episode.
+    /// Fault injection for tests: `step` panics, aborts the process, dies of
+    /// a segmentation fault, fills memory (1 GiB, touched) or never returns
+    /// when a copy of the world reaches step `at` of one episode.
     pub panic_at_step: Option<Fault>,
     pub abort_at_step: Option<Fault>,
+    pub segfault_at_step: Option<Fault>,
+    pub fill_memory_at_step: Option<Fault>,
     pub hang_at_step: Option<Fault>,
     /// Fault injection for tests: `restore_state` keeps the position only to
     /// float32 precision, as a world that saves its state lossily would.
@@ -273,6 +276,15 @@ impl ToyWorld {
         if self.strikes(&self.config.abort_at_step) {
             eprintln!("toy-world: injected abort at {}", at());
             std::process::abort();
+        }
+        if self.strikes(&self.config.segfault_at_step) {
+            eprintln!("toy-world: injected segmentation fault at {}", at());
+            // SAFETY: none; writing through a null pointer is the fault asked for.
+            unsafe { std::ptr::null_mut::<u8>().write_volatile(1) };
+        }
+        if self.strikes(&self.config.fill_memory_at_step) {
+            let pieces: Vec<Vec<u8>> = (0..64).map(|_| std::hint::black_box(vec![1u8; 16 << 20])).collect();
+            eprintln!("toy-world: filled {} MiB at {}", pieces.len() * 16, at());
         }
         if self.strikes(&self.config.hang_at_step) {
             loop {
