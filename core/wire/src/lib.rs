@@ -139,8 +139,15 @@ pub fn read_frame(input: &mut impl Read) -> std::io::Result<Option<Vec<u8>>> {
             "a frame announces {len} bytes, more than the {MAX_FRAME_BYTES} allowed"
         )));
     }
-    let mut frame = vec![0; len];
-    input.read_exact(&mut frame)?;
+    // Grown as the bytes arrive, so that a length alone allocates nothing.
+    let mut frame = Vec::new();
+    input.take(len as u64).read_to_end(&mut frame)?;
+    if frame.len() < len {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::UnexpectedEof,
+            format!("a frame of {len} bytes ended after {}", frame.len()),
+        ));
+    }
     Ok(Some(frame))
 }
 
