@@ -278,6 +278,31 @@ fn a_misbehaving_server_is_a_clear_error_and_the_finished_episodes_are_kept() {
     // timeout_s bounds the response, not each read: pings do not hold a call.
     misbehaving("ping", 30, ", timeout_s = 0.5", &["no answer within timeout_s = 0.5 (after 2 attempts)"]);
     misbehaving("exit", 30, "", &["cannot connect", "(after 2 attempts)"]);
+    // A whole frame dripped one byte every 0.2 s is no answer within 0.5 s either.
+    misbehaving("drip", 30, ", timeout_s = 0.5", &["no answer within timeout_s = 0.5 (after 2 attempts)"]);
+    // Shapes whose product overflows, one of them wrapping around to the data's size.
+    misbehaving("huge-shape", 30, "", &["shape [4, 4611686018427387906] is too large to be held (32 bytes of data)"]);
+    misbehaving(
+        "wrapping-shape",
+        30,
+        "",
+        &["shape [4611686018427387908, 2] is too large to be held (32 bytes of data)"],
+    );
+}
+
+#[test]
+fn a_server_that_never_completes_its_handshake_is_refused_within_timeout_s() {
+    let dir = scratch("misbehaving-slow-handshake");
+    let server = Server::start("tests/servers/openpi_minimal.py", &["--mode", "slow-handshake"], &dir);
+    let vla = format!(
+        "vla.config={{ url = \"{}\", chunk_len = 4, action_dim = 2, prompt = \"\", retries = 0, timeout_s = 0.5, \
+         state = [{{ key = \"agent_pos\", vectors = [\"agent_pos\"] }}] }}",
+        server.url()
+    );
+    // The server would hold the metadata for an hour: the deadline ends the wait.
+    let out = common::host(&["check", "--config", &toy_config(), "--set", "vla.plugin=\"remote\"", "--set", &vla]);
+    assert_eq!(out.code, 2, "{}", out.stderr);
+    assert!(out.stderr.contains("no answer within timeout_s = 0.5"), "{}", out.stderr);
 }
 
 #[test]

@@ -20,6 +20,7 @@ import os
 import sys
 import traceback
 
+import msgpack
 import numpy as np
 import websockets.asyncio.server as ws_server
 from openpi_client import msgpack_numpy
@@ -47,6 +48,9 @@ def main():
     async def handler(websocket):
         nonlocal served
         packer = msgpack_numpy.Packer()
+        if args.mode == "slow-handshake":
+            # Connected, but the metadata frame that completes the handshake never comes.
+            await asyncio.sleep(3600)
         await websocket.send(packer.pack([1, 2] if args.mode == "list-metadata" else {}))
         while True:
             try:
@@ -75,6 +79,13 @@ def main():
                     raise RuntimeError("\x1b[31m" + "x" * (10 << 20) + "\x1b[0m the end")
                 if misbehave == "traceback":
                     raise RuntimeError("injected failure in the policy")
+                if misbehave in ("huge-shape", "wrapping-shape"):
+                    # Shapes whose product overflows: [4, 2^62 + 2] (huge), and
+                    # [2^62 + 4, 2], whose product wraps around to 32 bytes (the data's size).
+                    shape = [4, (1 << 62) + 2] if misbehave == "huge-shape" else [(1 << 62) + 4, 2]
+                    array = {b"__ndarray__": True, b"data": bytes(32), b"dtype": "<f4", b"shape": shape}
+                    await websocket.send(msgpack.packb({"actions": array}))
+                    continue
                 actions = toy_policy(obs, args.chunk_len)
                 if misbehave == "wrong-shape":
                     actions = actions[:, :1]
@@ -83,6 +94,14 @@ def main():
                 response = {"actions": actions, "server_timing": {"infer_ms": 0.0}}
                 if misbehave == "no-actions":
                     response = {"action": actions}
+                if misbehave == "drip":
+                    # A whole valid frame, one byte every 0.2 s.
+                    frame = packer.pack(response)
+                    header = b"\x82" + (bytes([len(frame)]) if len(frame) < 126 else b"\x7e" + len(frame).to_bytes(2, "big"))
+                    for byte in header + frame:
+                        websocket.transport.write(bytes([byte]))
+                        await asyncio.sleep(0.2)
+                    continue
                 await websocket.send(packer.pack(response))
             except websockets_closed():
                 break
