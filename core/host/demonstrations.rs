@@ -104,9 +104,10 @@ fn write_demo(demo: &hdf5::Group, recording: &Recording, action_dim: usize) -> R
     let first = &recording.observations[0];
     for image in first.images.iter() {
         let (h, w) = (image.height as usize, image.width as usize);
-        let mut pixels = Vec::with_capacity(steps * h * w * 3);
+        let mut pixels = Vec::with_capacity(steps.saturating_mul(image.pixels.len()));
         for o in &recording.observations {
-            let frame = o.image(&image.name).filter(|f| f.pixels.len() == h * w * 3);
+            let frame =
+                o.image(&image.name).filter(|f| (f.height, f.width) == (image.height, image.width) && f.is_whole());
             pixels.extend_from_slice(
                 &frame.with_context(|| format!("camera '{}' missing or resized mid-episode", image.name))?.pixels,
             );

@@ -23,10 +23,7 @@ pub fn check_encoder() -> Result<()> {
 pub fn write_mp4(path: &Path, frames: &[Image], fps: u32) -> Result<()> {
     let Some(first) = frames.first() else { bail!("{}: no frames to encode", path.display()) };
     let (width, height) = (first.width, first.height);
-    if let Some(odd) = frames
-        .iter()
-        .find(|f| (f.width, f.height) != (width, height) || f.pixels.len() != (f.width * f.height * 3) as usize)
-    {
+    if let Some(odd) = frames.iter().find(|f| (f.width, f.height) != (width, height) || !f.is_whole()) {
         bail!(
             "{}: frames of camera \"{}\" change size ({}x{}, then {}x{} with {} bytes)",
             path.display(),

@@ -138,6 +138,15 @@ pub struct Image {
     pub pixels: Vec<u8>,
 }
 
+impl Image {
+    /// Whether `pixels` holds exactly `height x width x 3` bytes (checked:
+    /// a plugin's sizes may be anything).
+    pub fn is_whole(&self) -> bool {
+        let expected = (self.height as usize).checked_mul(self.width as usize).and_then(|n| n.checked_mul(3));
+        expected == Some(self.pixels.len())
+    }
+}
+
 /// A named float vector of an observation (`eef_pos`, `gripper_qpos`, ...).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct NamedVector {
@@ -336,4 +345,19 @@ pub struct Counter {
     pub name: String,
     /// The total so far.
     pub value: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_image_is_whole_only_with_exactly_its_bytes_whatever_sizes_it_claims() {
+        let image = |height, width, bytes| Image { name: "c".into(), height, width, pixels: vec![0; bytes] };
+        assert!(image(2, 3, 18).is_whole());
+        assert!(!image(2, 3, 17).is_whole());
+        // u32::MAX^2 * 3 overflows 64 bits: no wrap-around may pass for a small size.
+        assert!(!image(u32::MAX, u32::MAX, 0).is_whole());
+        assert!(!image(1 << 31, 1 << 31, 0).is_whole());
+    }
 }

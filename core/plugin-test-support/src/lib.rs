@@ -264,7 +264,7 @@ pub fn probe_vla(
             ),
         ));
     }
-    let size = (spec.chunk_len * spec.action_dim) as usize;
+    let size = spec.chunk_len as usize * spec.action_dim as usize;
     if size == 0 {
         return Err(violation("spec", None, "an empty chunk (chunk_len or action_dim is 0)"));
     }

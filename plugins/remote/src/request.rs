@@ -146,7 +146,7 @@ impl Layout {
             format!("the observation has no image of camera \"{}\" (for \"{}\")", input.camera, input.key)
         })?;
         let mut rgb = Rgb { height: image.height as usize, width: image.width as usize, pixels: image.pixels.clone() };
-        if rgb.pixels.len() != rgb.height * rgb.width * 3 {
+        if !image.is_whole() {
             return Err(format!(
                 "camera \"{}\": {} bytes for {}x{} RGB",
                 input.camera,

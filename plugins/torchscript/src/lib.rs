@@ -177,7 +177,7 @@ impl TorchVla {
     fn inputs(&self, batch: &[&Observation]) -> Result<(Vec<Tensor>, Tensor), String> {
         let mut images = Vec::new();
         for camera in &self.contract.cameras {
-            let mut pixels = Vec::with_capacity(batch.len() * (camera.height * camera.width * 3) as usize);
+            let mut pixels = Vec::with_capacity(batch.len() * camera.height as usize * camera.width as usize * 3);
             for observation in batch {
                 let image = observation.image(&camera.name).ok_or_else(|| {
                     format!("the model reads camera '{}', which the observation does not have", camera.name)
