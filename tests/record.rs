@@ -83,3 +83,56 @@ fn noise_on_dimensions_the_actions_lack_is_refused() {
     assert!(output.stderr.contains("--noise-dims needs --execution-noise"), "{}", output.stderr);
     assert!(!Path::new(&dir.join("demos.hdf5")).exists(), "a refused recording wrote a file");
 }
+
+#[test]
+fn vlaps_demonstrations_are_the_executed_actions_of_the_runs_successes_with_their_provenance() {
+    let dir = scratch("record-vlaps");
+    let (config, demos_path) = (toy_config(), dir.join("vlaps.hdf5"));
+    // A search of one iteration from a noisy policy: it solves most episodes, not all.
+    let settings = ["experiment.init_states=\"0..6\"", "vla.config.noise=0.6", "search.iterations=1"];
+    let sets: Vec<&str> = settings.iter().flat_map(|s| ["--set", s]).collect();
+    let mut args = vec!["record", "--config", &config, "--mode", "vlaps", "--quiet"];
+    let out = demos_path.display().to_string();
+    args.extend(["--out", &out]);
+    args.extend(sets);
+    let output = host(&args);
+    assert_eq!(output.code, 0, "{}", output.stderr);
+
+    // The same episodes run by `run`, their executed actions saved.
+    let run_dir = dir.join("run");
+    let run_sets = [&settings[..], &["experiment.modes=[\"vlaps\"]", "experiment.save_actions=true"]].concat();
+    let run = common::run(&config, &run_dir, &["--quiet"], &run_sets);
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let records = common::records(&run_dir);
+    let successes: Vec<&serde_json::Value> = records.iter().filter(|r| r["success"] == true).collect();
+    assert!(!successes.is_empty() && successes.len() < records.len(), "the toy should both solve and fail some");
+
+    let file = hdf5::File::open(&demos_path).unwrap();
+    let data = file.group("data").unwrap();
+    let attr = |group: &hdf5::Group, name: &str| -> String {
+        group.attr(name).unwrap().read_scalar::<hdf5::types::VarLenUnicode>().unwrap().as_str().to_string()
+    };
+    assert_eq!(attr(&data, "mode"), "vlaps");
+    assert!(attr(&data, "vla").starts_with("vlaps-plugin-toy-vla "), "{}", attr(&data, "vla"));
+    assert!(!attr(&data, "git_revision").is_empty());
+    let names = data.member_names().unwrap();
+    // Only what worked: one demonstration per successful episode.
+    assert_eq!(names.len(), successes.len());
+    for name in names {
+        let demo = data.group(&name).unwrap();
+        let key = attr(&demo, "episode");
+        let record =
+            successes.iter().find(|r| r["key"] == key.as_str()).unwrap_or_else(|| panic!("{key} is no success"));
+        assert_eq!(demo.attr("success").unwrap().read_scalar::<u8>().unwrap(), 1);
+        assert_eq!(demo.attr("seed").unwrap().read_scalar::<u64>().unwrap(), record["seed"].as_u64().unwrap());
+        let decisions = demo.attr("decisions").unwrap().read_scalar::<u32>().unwrap();
+        assert_eq!(decisions as u64, record["decisions"].as_u64().unwrap());
+        let executed = vlaps_npy::read(&run_dir.join(record["actions_file"].as_str().unwrap())).unwrap();
+        let actions = demo.dataset("actions").unwrap().read_raw::<f32>().unwrap();
+        let executed: Vec<f32> = executed.data.iter().map(|&x| x as f32).collect();
+        assert_eq!(actions, executed, "{key}: the demonstration is not what the episode executed");
+        // One observation before each action.
+        let positions = demo.dataset("obs/agent_pos").unwrap().read_raw::<f32>().unwrap();
+        assert_eq!(positions.len() / 2, actions.len() / 2);
+    }
+}

@@ -10,8 +10,8 @@ vlaps-host: test-time search for VLA policies with a world model (VLAPS)
 USAGE:
     vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet] [--allow-changed-plugins] [--shard I/N]
     vlaps-host check --config FILE [--out DIR] [--probe] [--set KEY=VALUE]...
-    vlaps-host record --config FILE --out DEMOS.hdf5 [--cameras A,B] [--all] [--execution-noise SIGMA [--noise-dims A..B]]
-                      [--set KEY=VALUE]...
+    vlaps-host record --config FILE --out DEMOS.hdf5 [--mode vla_only|vlaps] [--cameras A,B] [--all]
+                      [--execution-noise SIGMA [--noise-dims A..B]] [--set KEY=VALUE]...
     vlaps-host replay --config FILE --actions A.npy --out TRACE.jsonl [--task NAME] [--init-state N] [--video OUT.mp4]
                       [--cameras A,B] [--images DIR] [--set KEY=VALUE]...
     vlaps-host report RUN_DIR... [--out DIR]
@@ -27,8 +27,10 @@ COMMANDS:
              --probe also tests the plugins' contract: 200 random steps, each
              replayed from its restored state and compared byte for byte, forks,
              observations after restores, the VLA's chunks (exit 1 if broken)
-    record   run the VLA alone (e.g. a scripted expert) and write its successful
-             episodes as robomimic-style HDF5 demonstrations
+    record   run the VLA alone (e.g. a scripted expert; --mode vla_only, the default)
+             or VLAPS (--mode vlaps: its executed actions, replayed to record what
+             the policy saw) and write the successful episodes as robomimic-style
+             HDF5 demonstrations, each with its episode key and provenance
     replay   step the world model (no VLA needed) through the actions of a .npy file
              and write what it observes after each step, with timings, as JSON lines
     report   one self-contained HTML page with figures (SVG beside it) from run
@@ -127,6 +129,8 @@ pub struct Args {
     pub mem: Option<String>,
     pub submit: bool,
     pub probe: bool,
+    /// (record) whose episodes: the VLA alone, or VLAPS.
+    pub mode: Option<vlaps_search::Mode>,
 }
 
 pub enum Parsed {
@@ -162,6 +166,13 @@ pub fn parse(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             "--mem" => args.mem = Some(value("--mem")?),
             "--submit" => args.submit = true,
             "--probe" => args.probe = true,
+            "--mode" => {
+                args.mode = Some(match value("--mode")?.as_str() {
+                    "vla_only" => vlaps_search::Mode::VlaOnly,
+                    "vlaps" => vlaps_search::Mode::Vlaps,
+                    other => bail!("--mode: '{other}' is not a mode (vla_only or vlaps)"),
+                })
+            }
             "--actions" => args.actions = Some(PathBuf::from(value("--actions")?)),
             "--images" => args.images = Some(PathBuf::from(value("--images")?)),
             "--video" => args.video = Some(PathBuf::from(value("--video")?)),

@@ -4,7 +4,9 @@
 //! ```text
 //! data                       attrs: total (samples), env_args (JSON: the resolved config),
 //!                            execution_noise (with --execution-noise: "sigma S on action dimensions A..B")
-//! data/demo_<i>              attrs: num_samples, instruction, task, init_state, seed
+//! data                       attrs: mode (vla_only or vlaps), vla (plugin, version, library), vla_digest, git_revision
+//! data/demo_<i>              attrs: num_samples, instruction, task, init_state, seed, episode (its key),
+//!                            success; VLAPS: decisions, solved_decisions
 //! data/demo_<i>/actions      float32 (T, A)
 //! data/demo_<i>/rewards      float32 (T,)
 //! data/demo_<i>/dones        uint8 (T,)
@@ -17,13 +19,18 @@ use std::path::Path;
 use anyhow::{anyhow, bail, Context, Result};
 use hdf5::types::VarLenUnicode;
 use vlaps_search::rng::Rng;
-use vlaps_search::{record_episode, RecordSettings, Recording};
+use vlaps_search::{record_episode, ActionSource, Mode, RecordSettings, Recording};
 
+use crate::identity::{self, Planned};
 use crate::prepare::Prepared;
+use crate::run::run_planned;
 
 pub struct RecordOptions<'a> {
     pub out: &'a Path,
     pub settings: RecordSettings,
+    /// `vla_only`: the VLA alone (a scripted expert, say); `vlaps`: VLAPS
+    /// episodes, their executed actions replayed to record what was seen.
+    pub mode: Mode,
     /// Keep failed episodes too.
     pub all: bool,
     pub quiet: bool,
@@ -33,63 +40,172 @@ fn text(value: &str) -> Result<VarLenUnicode> {
     value.parse::<VarLenUnicode>().map_err(|e| anyhow!("{e}"))
 }
 
+/// One episode's demonstration, with where it came from.
+struct Demonstration {
+    recording: Recording,
+    key: String,
+    task: String,
+    instruction: String,
+    init_state: u32,
+    seed: u64,
+    /// VLAPS episodes: decisions searched and those a simulated success ended.
+    decisions: Option<(u32, u32)>,
+}
+
 pub fn record(prepared: &Prepared, options: &RecordOptions) -> Result<(usize, usize)> {
     let file = hdf5::File::create(options.out).with_context(|| format!("creating {}", options.out.display()))?;
     let data = file.group("/").and_then(|g| g.create_group("data"))?;
     data.new_attr::<VarLenUnicode>()
         .create("env_args")?
         .write_scalar(&text(&serde_json::to_string(&prepared.resolved)?)?)?;
+    let vla = &prepared.vla.record;
+    for (name, value) in [
+        ("mode", options.mode.name().to_string()),
+        ("vla", format!("{} {} ({})", vla.name, vla.version, vla.path.display())),
+        ("vla_digest", prepared.vla_digest.clone()),
+        ("git_revision", env!("VLAPS_GIT_REVISION").to_string()),
+    ] {
+        data.new_attr::<VarLenUnicode>().create(name)?.write_scalar(&text(&value)?)?;
+    }
     if let Some(noise) = &options.settings.execution_noise {
         let described = format!("sigma {} on action dimensions {}..{}", noise.sigma, noise.dims.start, noise.dims.end);
         data.new_attr::<VarLenUnicode>().create("execution_noise")?.write_scalar(&text(&described)?)?;
     }
-    let mut instances = prepared.instances(&std::sync::Arc::new(crate::boundary::CallWatch::default()))?;
     let (mut kept, mut tried, mut samples) = (0usize, 0usize, 0usize);
-    for (task_index, task) in &prepared.tasks {
-        for init_state in prepared.init_states(task) {
-            for &seed in &prepared.config.seeds {
+    let mut keep = |demonstration: Demonstration, tried: usize| -> Result<()> {
+        let recording = &demonstration.recording;
+        if !options.quiet {
+            eprintln!(
+                "[{tried}] {}#{} seed {}: {} in {} steps",
+                demonstration.task,
+                demonstration.init_state,
+                demonstration.seed,
+                if recording.success { "success" } else { "failure" },
+                recording.rewards.len()
+            );
+        }
+        if recording.rewards.is_empty() || !(recording.success || options.all) {
+            return Ok(());
+        }
+        let demo = data.create_group(&format!("demo_{kept}"))?;
+        write_demo(&demo, recording, prepared.chunk_shape.action_dim as usize)?;
+        write_provenance(&demo, &demonstration)?;
+        samples += recording.rewards.len();
+        kept += 1;
+        Ok(())
+    };
+    let watch = std::sync::Arc::new(crate::boundary::CallWatch::default());
+    match options.mode {
+        Mode::VlaOnly => {
+            let mut instances = prepared.instances(&watch)?;
+            for (task_index, task) in &prepared.tasks {
+                for init_state in prepared.init_states(task) {
+                    for &seed in &prepared.config.seeds {
+                        tried += 1;
+                        let stream = (*task_index as u64) << 32 | init_state as u64;
+                        let recording = record_episode(
+                            instances.world.as_mut(),
+                            instances.vla.as_mut(),
+                            &prepared.config.search,
+                            &prepared.config.episode,
+                            &options.settings,
+                            *task_index,
+                            init_state,
+                            ActionSource::Policy { seed: Rng::derive(seed, stream).next_u64() },
+                        )
+                        .map_err(|e| {
+                            anyhow!("recording task \"{}\" init state {init_state} seed {seed}: {e}", task.name)
+                        })?;
+                        let key = identity::episode_key(&prepared.name, Mode::VlaOnly, &task.name, init_state, seed);
+                        let demonstration = Demonstration {
+                            recording,
+                            key,
+                            task: task.name.to_string(),
+                            instruction: task.instruction.to_string(),
+                            init_state,
+                            seed,
+                            decisions: None,
+                        };
+                        keep(demonstration, tried)?;
+                    }
+                }
+            }
+        }
+        Mode::Vlaps => {
+            let variants = std::slice::from_ref(prepared);
+            let mut cache = std::collections::HashMap::new();
+            for p in identity::plan(variants)?.iter().filter(|p| p.mode == Mode::Vlaps) {
                 tried += 1;
-                let stream = (*task_index as u64) << 32 | init_state as u64;
+                let outcome = run_planned(variants, p, &mut cache, &watch)
+                    .with_context(|| format!("episode {} (recording VLAPS demonstrations)", p.key))?;
+                let instances = cache.get_mut(&p.variant).expect("run_planned keeps the variant's instances");
+                let world = instances.real_world.as_mut().unwrap_or(&mut instances.world);
                 let recording = record_episode(
-                    instances.world.as_mut(),
+                    world.as_mut(),
                     instances.vla.as_mut(),
                     &prepared.config.search,
                     &prepared.config.episode,
                     &options.settings,
-                    *task_index,
-                    init_state,
-                    Rng::derive(seed, stream).next_u64(),
+                    p.task_index,
+                    p.init_state,
+                    ActionSource::Executed(&outcome.actions),
                 )
-                .map_err(|e| anyhow!("recording task \"{}\" init state {init_state} seed {seed}: {e}", task.name))?;
-                if !options.quiet {
-                    eprintln!(
-                        "[{tried}] {}#{init_state} seed {seed}: {} in {} steps",
-                        task.name,
-                        if recording.success { "success" } else { "failure" },
-                        recording.rewards.len()
+                .with_context(|| format!("replaying episode {} to record it", p.key))?;
+                // A world that does not replay its own executed actions to the
+                // same end gives no demonstration of what VLAPS did.
+                if recording.success != outcome.success {
+                    bail!(
+                        "episode {}: VLAPS's executed actions replayed from the initial state {} where the episode {}; \
+                         the world is not deterministic (check --probe tells why)",
+                        p.key,
+                        if recording.success { "succeeded" } else { "failed" },
+                        if outcome.success { "succeeded" } else { "failed" }
                     );
                 }
-                if recording.rewards.is_empty() || !(recording.success || options.all) {
-                    continue;
-                }
-                let demo = data.create_group(&format!("demo_{kept}"))?;
-                write_demo(&demo, &recording, prepared.chunk_shape.action_dim as usize)?;
-                for (name, value) in [("instruction", task.instruction.as_str()), ("task", task.name.as_str())] {
-                    demo.new_attr::<VarLenUnicode>().create(name)?.write_scalar(&text(value)?)?;
-                }
-                for (name, value) in
-                    [("num_samples", recording.rewards.len() as u64), ("init_state", init_state as u64), ("seed", seed)]
-                {
-                    demo.new_attr::<u64>().create(name)?.write_scalar(&value)?;
-                }
-                demo.new_attr::<u8>().create("success")?.write_scalar(&(recording.success as u8))?;
-                samples += recording.rewards.len();
-                kept += 1;
+                let decisions = Some((outcome.decisions, outcome.solved_decisions));
+                keep(Demonstration { recording, ..demonstration_of(prepared, p, decisions) }, tried)?;
+            }
+            if tried == 0 {
+                bail!("the experiment plans no VLAPS episode to record (experiment.modes)");
             }
         }
     }
     data.new_attr::<u64>().create("total")?.write_scalar(&(samples as u64))?;
     Ok((kept, tried))
+}
+
+/// A planned episode's provenance, its recording to be filled in.
+fn demonstration_of(prepared: &Prepared, p: &Planned, decisions: Option<(u32, u32)>) -> Demonstration {
+    let task = &prepared.tasks.iter().find(|(i, _)| *i == p.task_index).expect("planned tasks are selected").1;
+    Demonstration {
+        recording: Recording::default(),
+        key: p.key.clone(),
+        task: p.task.clone(),
+        instruction: task.instruction.to_string(),
+        init_state: p.init_state,
+        seed: p.seed,
+        decisions,
+    }
+}
+
+fn write_provenance(demo: &hdf5::Group, d: &Demonstration) -> Result<()> {
+    for (name, value) in
+        [("instruction", d.instruction.as_str()), ("task", d.task.as_str()), ("episode", d.key.as_str())]
+    {
+        demo.new_attr::<VarLenUnicode>().create(name)?.write_scalar(&text(value)?)?;
+    }
+    let numbers =
+        [("num_samples", d.recording.rewards.len() as u64), ("init_state", d.init_state as u64), ("seed", d.seed)];
+    for (name, value) in numbers {
+        demo.new_attr::<u64>().create(name)?.write_scalar(&value)?;
+    }
+    if let Some((decisions, solved)) = d.decisions {
+        for (name, value) in [("decisions", decisions), ("solved_decisions", solved)] {
+            demo.new_attr::<u32>().create(name)?.write_scalar(&value)?;
+        }
+    }
+    demo.new_attr::<u8>().create("success")?.write_scalar(&(d.recording.success as u8))?;
+    Ok(())
 }
 
 fn write_demo(demo: &hdf5::Group, recording: &Recording, action_dim: usize) -> Result<()> {

@@ -80,7 +80,7 @@ pub fn plan(prepared: &[Prepared]) -> Result<Vec<Planned>> {
                             init_state,
                             seed,
                             round: i * c.seeds.len() + j,
-                            key: format!("{}|{}|{}|{init_state}|{seed}", p.name, mode.name(), task.name),
+                            key: episode_key(&p.name, mode, &task.name, init_state, seed),
                             fingerprint: fingerprint(&json!({"identity": episode, "config": depends_on}).to_string()),
                         });
                     }
@@ -89,6 +89,11 @@ pub fn plan(prepared: &[Prepared]) -> Result<Vec<Planned>> {
         }
     }
     Ok(planned)
+}
+
+/// An episode's key in records and demonstrations: variant, mode, task, initial state, seed.
+pub fn episode_key(variant: &str, mode: Mode, task: &str, init_state: u32, seed: u64) -> String {
+    format!("{variant}|{}|{task}|{init_state}|{seed}", mode.name())
 }
 
 /// The records of planned episodes whose fingerprint is not the plan's for

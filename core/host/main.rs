@@ -217,8 +217,16 @@ fn check(args: Args) -> Result<(), Failure> {
     Ok(())
 }
 
-fn record(args: Args) -> Result<(), Failure> {
+fn record(mut args: Args) -> Result<(), Failure> {
     let out = args.out.clone().ok_or_else(|| bad_input(anyhow!("record needs --out DEMOS.hdf5")))?;
+    let mode = args.mode.unwrap_or(vlaps_search::Mode::VlaOnly);
+    if mode == vlaps_search::Mode::Vlaps {
+        if args.execution_noise.is_some() {
+            return Err(bad_input(anyhow!("--execution-noise is for the VLA's own episodes (--mode vla_only)")));
+        }
+        // What VLAPS plays is what `run` plans for mode vlaps.
+        args.overrides.push("experiment.modes=[\"vlaps\"]".into());
+    }
     let experiment = resolve(&args)?;
     let prepared = &experiment.prepared[0];
     let action_dim = prepared.chunk_shape.action_dim as usize;
@@ -235,7 +243,7 @@ fn record(args: Args) -> Result<(), Failure> {
         (Some(sigma), dims) => Some(vlaps_search::ExecutionNoise { sigma, dims: dims.unwrap_or(0..action_dim) }),
     };
     let settings = vlaps_search::RecordSettings { cameras: args.cameras, execution_noise };
-    let options = demonstrations::RecordOptions { out: &out, settings, all: args.all, quiet: args.quiet };
+    let options = demonstrations::RecordOptions { out: &out, settings, mode, all: args.all, quiet: args.quiet };
     let (kept, tried) = demonstrations::record(prepared, &options).map_err(failed)?;
     println!("{}: {kept} demonstrations of {tried} episodes", out.display());
     Ok(())

@@ -611,8 +611,18 @@ pub struct RecordSettings {
     pub execution_noise: Option<ExecutionNoise>,
 }
 
-/// Runs the VLA alone as `run_episode` does in mode `vla_only`, but one action at
-/// a time, recording the observation (with the cameras rendered) before each.
+/// Where a recording's actions come from.
+#[derive(Debug, Clone, Copy)]
+pub enum ActionSource<'a> {
+    /// The VLA alone, as `run_episode` runs it in mode `vla_only`, with its seed.
+    Policy { seed: u64 },
+    /// Actions an episode executed (a VLAPS episode's, row-major), replayed
+    /// from the same initial state; the VLA only names the cameras it reads.
+    Executed(&'a [f32]),
+}
+
+/// Plays an episode one action at a time, recording the observation (with the
+/// cameras rendered) before each.
 #[allow(clippy::too_many_arguments)] // run_episode's arguments and the recording's
 pub fn record_episode(
     real: &mut dyn WorldModel,
@@ -622,9 +632,16 @@ pub fn record_episode(
     record: &RecordSettings,
     task: u32,
     init_state: u32,
-    seed: u64,
+    source: ActionSource<'_>,
 ) -> Result<Recording, SearchError> {
     real.reset(task, init_state).map_err(world_error)?;
+    let seed = match source {
+        ActionSource::Policy { seed } => seed,
+        ActionSource::Executed(_) => 0,
+    };
+    if let (ActionSource::Executed(_), Some(_)) = (source, &record.execution_noise) {
+        return Err(SearchError::Setup("execution noise is for the policy's own episodes, not replayed ones".into()));
+    }
     let mut rng = Rng::new(seed);
     // Its own stream, so that the policy's seeds are those of a run without noise.
     let mut noise_rng = Rng::derive(seed, 1);
@@ -649,8 +666,14 @@ pub fn record_episode(
         return Ok(Recording::default());
     }
     let mut recording = Recording::default();
-    let mut plan: Vec<f32> = Vec::new();
+    let mut plan: Vec<f32> = match source {
+        ActionSource::Policy { .. } => Vec::new(),
+        ActionSource::Executed(actions) => actions.to_vec(),
+    };
     while recording.rewards.len() < limits.max_steps as usize {
+        if plan.is_empty() && matches!(source, ActionSource::Executed(_)) {
+            break;
+        }
         let observation = real.observe(&images)?;
         if plan.is_empty() {
             let chunk = policy.chunks(std::slice::from_ref(&observation), &instruction, rng.next_u64())?.remove(0);

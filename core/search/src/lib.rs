@@ -19,7 +19,7 @@ mod worlds;
 
 pub use components::{Policy, SearchError, Sim};
 pub use episode::{
-    record_episode, run_episode, BudgetSpent, DecisionTree, EpisodeLimits, EpisodeOutcome, EpisodeParts,
+    record_episode, run_episode, ActionSource, BudgetSpent, DecisionTree, EpisodeLimits, EpisodeOutcome, EpisodeParts,
     EpisodeSettings, ExecutionNoise, Mode, ModelWorld, RecordSettings, Recording, TimeProfile, TreeDumps,
     DEFAULT_MAX_STEPS,
 };
