@@ -6,6 +6,11 @@ TorchScript checkpoints with the contract the `torchscript` plugin reads.
     .deps/torch-venv/bin/python tools/train/train.py --demos runs/panda-demos.hdf5 \
         --out runs/policy --steps 3000 --checkpoints 1000,2000,3000
 
+`--init CHECKPOINT_DIR` continues training from an exported checkpoint (its
+weights, vocabulary, state statistics and action bounds) on the given
+demonstrations; several `--demos` files are mixed (VLAPS's demonstrations
+with the original ones, say), each sample drawn uniformly from all of them.
+
 The policy: one small conv encoder per camera, the state vectors, and a
 bag-of-words embedding of the instruction, into an MLP that outputs a chunk of
 `chunk_len` actions in [-1, 1] (per-dimension 1st/99th-percentile normalized;
@@ -13,8 +18,10 @@ the plugin maps them back). Each checkpoint directory holds `policy.pt`,
 `policy.json` (the contract) and the training log.
 """
 import argparse
+import hashlib
 import json
 import os
+import subprocess
 import time
 from typing import Dict, List
 
@@ -84,25 +91,70 @@ class Policy(nn.Module):
         return actions * self.varying
 
 
-def load(path: str, cameras: List[str], state_keys: List[str], chunk_len: int):
-    """Samples (images per camera, state, instruction, action chunk) from every demo."""
+def load(paths: List[str], cameras: List[str], state_keys: List[str], chunk_len: int):
+    """Samples (images per camera, state, instruction, action chunk) from every demo of every file."""
     images = {c: [] for c in cameras}
     states, chunks, instructions = [], [], []
-    with h5py.File(path, "r") as f:
-        demos = sorted(f["data"].keys(), key=lambda k: int(k.split("_")[1]))
-        for name in demos:
-            demo = f["data"][name]
-            actions = demo["actions"][()]
-            steps = actions.shape[0]
-            # The chunk starting at t; past the end, the last action repeats.
-            padded = np.concatenate([actions, np.repeat(actions[-1:], chunk_len - 1, axis=0)])
-            chunks.append(np.stack([padded[t:t + chunk_len] for t in range(steps)]))
-            for c in cameras:
-                images[c].append(demo["obs"][f"{c}_image"][()])
-            states.append(np.concatenate([demo["obs"][k.replace("/", "__")][()] for k in state_keys], axis=1))
-            instructions += [demo.attrs["instruction"]] * steps
+    count = 0
+    for path in paths:
+        with h5py.File(path, "r") as f:
+            demos = sorted(f["data"].keys(), key=lambda k: int(k.split("_")[1]))
+            count += len(demos)
+            for name in demos:
+                add_demo(f["data"][name], cameras, state_keys, chunk_len, images, states, chunks, instructions)
     return ({c: np.concatenate(v) for c, v in images.items()}, np.concatenate(states).astype(np.float32),
-            instructions, np.concatenate(chunks).astype(np.float32), len(demos))
+            instructions, np.concatenate(chunks).astype(np.float32), count)
+
+
+def add_demo(demo, cameras, state_keys, chunk_len, images, states, chunks, instructions):
+    """Appends one demo's samples to the lists."""
+    actions = demo["actions"][()]
+    steps = actions.shape[0]
+    # The chunk starting at t; past the end, the last action repeats.
+    padded = np.concatenate([actions, np.repeat(actions[-1:], chunk_len - 1, axis=0)])
+    chunks.append(np.stack([padded[t:t + chunk_len] for t in range(steps)]))
+    for c in cameras:
+        images[c].append(demo["obs"][f"{c}_image"][()])
+    states.append(np.concatenate([demo["obs"][k.replace("/", "__")][()] for k in state_keys], axis=1))
+    instructions += [demo.attrs["instruction"]] * steps
+
+
+def resume(directory: str, cameras: List[str], state_keys: List[str], chunk_len: int, action_dim: int,
+           state_dim: int):
+    """The checkpoint in `directory` as a trainable Policy, with its action bounds and provenance."""
+    with open(os.path.join(directory, "policy.json")) as f:
+        contract = json.load(f)
+    theirs = ([c["name"] for c in contract["cameras"]], [s["name"] for s in contract["state"]],
+              contract["chunk_len"], contract["action_dim"])
+    if theirs != (cameras, state_keys, chunk_len, action_dim):
+        raise SystemExit(f"--init {directory}: it reads cameras {theirs[0]}, state {theirs[1]} and gives chunks of "
+                         f"{theirs[2]} x {theirs[3]}; these demonstrations and flags give {cameras}, {state_keys}, "
+                         f"{chunk_len} x {action_dim}")
+    scripted = torch.jit.load(os.path.join(directory, "policy.pt"))
+    varying = scripted.state_dict()["varying"].numpy()
+    model = Policy(len(cameras), state_dim, dict(scripted.vocab), chunk_len, action_dim,
+                   np.zeros(state_dim), np.ones(state_dim), varying)
+    model.load_state_dict(scripted.state_dict())
+    bounds = contract["action_normalization"]
+    parent = dict(provenance(os.path.join(directory, "policy.pt")), training=contract.get("training"))
+    return model, np.array(bounds["low"]), np.array(bounds["high"]), parent
+
+
+def provenance(path: str) -> dict:
+    """A file by path and SHA-256."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return {"path": os.path.abspath(path), "sha256": digest.hexdigest()}
+
+
+def git_revision() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=os.path.dirname(os.path.abspath(__file__))).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
 
 
 def export(model: Policy, directory: str, contract: dict):
@@ -116,7 +168,8 @@ def export(model: Policy, directory: str, contract: dict):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--demos", required=True, help="robomimic-style HDF5 from vlaps-host record")
+    p.add_argument("--demos", required=True, nargs="+", help="robomimic-style HDF5 from vlaps-host record (several: mixed)")
+    p.add_argument("--init", help="a checkpoint directory (policy.pt, policy.json) to continue training from")
     p.add_argument("--out", required=True, help="directory for step_<n>/ checkpoints")
     p.add_argument("--cameras", default="agentview,robot0_eye_in_hand")
     p.add_argument("--state", default="eef_pos,eef_axis_angle,gripper_qpos",
@@ -138,17 +191,26 @@ def main():
     images, states, instructions, chunks, demos = load(args.demos, cameras, state_keys, args.chunk_len)
     n, action_dim = chunks.shape[0], chunks.shape[2]
 
-    # Per-dimension 1st/99th percentile to [-1, 1]; a constant dimension gets a unit scale.
-    flat = chunks.reshape(-1, action_dim).astype(np.float64)
-    low, high = np.percentile(flat, 1, axis=0), np.percentile(flat, 99, axis=0)
-    constant = high - low < 1e-6
-    low, high = np.where(constant, (low + high) / 2 - 1, low), np.where(constant, (low + high) / 2 + 1, high)
+    if args.init:
+        model, low, high, parent = resume(args.init, cameras, state_keys, args.chunk_len, action_dim, states.shape[1])
+    else:
+        # Per-dimension 1st/99th percentile to [-1, 1]; a constant dimension gets a unit scale.
+        flat = chunks.reshape(-1, action_dim).astype(np.float64)
+        low, high = np.percentile(flat, 1, axis=0), np.percentile(flat, 99, axis=0)
+        constant = high - low < 1e-6
+        low, high = np.where(constant, (low + high) / 2 - 1, low), np.where(constant, (low + high) / 2 + 1, high)
+        state_mean, state_std = states.mean(0), np.maximum(states.std(0), 1e-3)
+        vocab = {w: i + 1 for i, w in enumerate(sorted({w for s in instructions for w in s.lower().split()}))}
+        model = Policy(len(cameras), states.shape[1], vocab, args.chunk_len, action_dim, state_mean, state_std,
+                       (~constant).astype(np.float32))
+        parent = None
     targets = torch.tensor(2 * (chunks - low) / (high - low) - 1, dtype=torch.float32)
-    state_mean, state_std = states.mean(0), np.maximum(states.std(0), 1e-3)
-    vocab = {w: i + 1 for i, w in enumerate(sorted({w for s in instructions for w in s.lower().split()}))}
-
-    model = Policy(len(cameras), states.shape[1], vocab, args.chunk_len, action_dim, state_mean, state_std,
-                   (~constant).astype(np.float32))
+    if args.init:
+        # The parent's bounds are its contract: an action beyond them (a library
+        # chunk's, say) is taught as the nearest one the policy can give.
+        outside = (targets.abs() > 1).float().mean().item()
+        print(f"{100 * outside:.1f}% of the action values lie outside the parent's bounds: clipped", flush=True)
+        targets = targets.clamp(-1, 1)
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
     checkpoints = sorted({int(s) for s in args.checkpoints.split(",") if s} | {args.steps})
     image_tensors = [torch.from_numpy(images[c]).permute(0, 3, 1, 2).contiguous() for c in cameras]
@@ -161,7 +223,7 @@ def main():
         "action_normalization": {"scheme": "bounds", "low": low.tolist(), "high": high.tolist()},
         "stochastic": False,
     }
-    with h5py.File(args.demos, "r") as f:
+    with h5py.File(args.demos[0], "r") as f:
         first = f["data"][sorted(f["data"].keys())[0]]["obs"]
         contract["state"] = [{"name": k, "dim": int(first[k.replace("/", "__")].shape[1])} for k in state_keys]
     parameters = sum(p.numel() for p in model.parameters())
@@ -186,7 +248,8 @@ def main():
         if step % 250 == 0 or step == 1:
             print(f"step {step}: loss {running:.5f} ({time.time() - began:.0f} s)", flush=True)
         if step in checkpoints:
-            training = {"demos": args.demos, "step": step, "loss": running, "args": vars(args)}
+            training = {"demos": [provenance(d) for d in args.demos], "init": parent, "step": step,
+                        "loss": running, "args": vars(args), "git_revision": git_revision()}
             export(model, os.path.join(args.out, f"step_{step}"), dict(contract, training=training))
             print(f"exported {os.path.join(args.out, f'step_{step}', 'policy.pt')}", flush=True)
     log.close()
