@@ -94,7 +94,7 @@ fn vlaps_demonstrations_are_the_executed_actions_of_the_runs_successes_with_thei
     let mut args = vec!["record", "--config", &config, "--mode", "vlaps", "--quiet"];
     let out = demos_path.display().to_string();
     args.extend(["--out", &out]);
-    args.extend(sets);
+    args.extend(sets.iter().copied());
     let output = host(&args);
     assert_eq!(output.code, 0, "{}", output.stderr);
 
@@ -135,4 +135,36 @@ fn vlaps_demonstrations_are_the_executed_actions_of_the_runs_successes_with_thei
         let positions = demo.dataset("obs/agent_pos").unwrap().read_raw::<f32>().unwrap();
         assert_eq!(positions.len() / 2, actions.len() / 2);
     }
+
+    // The same demonstrations from the run's saved episodes, without playing them again.
+    let replayed_path = dir.join("from-run.hdf5");
+    let (replayed_out, run_arg) = (replayed_path.display().to_string(), run_dir.display().to_string());
+    let mut args = vec!["record", "--config", &config, "--mode", "vlaps", "--from", &run_arg, "--quiet"];
+    args.extend(["--out", &replayed_out]);
+    args.extend(sets.iter().copied());
+    let output = host(&args);
+    assert_eq!(output.code, 0, "{}", output.stderr);
+    let by_episode = |path: &Path| -> Vec<(String, Vec<f32>, Vec<f32>)> {
+        let file = hdf5::File::open(path).unwrap();
+        let data = file.group("data").unwrap();
+        let mut demos: Vec<_> = data
+            .member_names()
+            .unwrap()
+            .iter()
+            .map(|name| {
+                let demo = data.group(name).unwrap();
+                let read = |set: &str| demo.dataset(set).unwrap().read_raw::<f32>().unwrap();
+                (attr(&demo, "episode"), read("actions"), read("obs/agent_pos"))
+            })
+            .collect();
+        demos.sort_by(|a, b| a.0.cmp(&b.0));
+        demos
+    };
+    assert_eq!(by_episode(&replayed_path), by_episode(&demos_path));
+    // A run of another config is refused.
+    let mut other = args.clone();
+    other.extend(["--set", "search.iterations=2"]);
+    let refused = host(&other);
+    assert_eq!(refused.code, 1, "{}", refused.stderr);
+    assert!(refused.stderr.contains("is another experiment's"), "{}", refused.stderr);
 }

@@ -10,7 +10,7 @@ vlaps-host: test-time search for VLA policies with a world model (VLAPS)
 USAGE:
     vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet] [--allow-changed-plugins] [--shard I/N]
     vlaps-host check --config FILE [--out DIR] [--probe] [--set KEY=VALUE]...
-    vlaps-host record --config FILE --out DEMOS.hdf5 [--mode vla_only|vlaps] [--cameras A,B] [--all]
+    vlaps-host record --config FILE --out DEMOS.hdf5 [--mode vla_only|vlaps [--from RUN_DIR]] [--cameras A,B] [--all]
                       [--execution-noise SIGMA [--noise-dims A..B]] [--set KEY=VALUE]...
     vlaps-host replay --config FILE --actions A.npy --out TRACE.jsonl [--task NAME] [--init-state N] [--video OUT.mp4]
                       [--cameras A,B] [--images DIR] [--set KEY=VALUE]...
@@ -30,7 +30,9 @@ COMMANDS:
     record   run the VLA alone (e.g. a scripted expert; --mode vla_only, the default)
              or VLAPS (--mode vlaps: its executed actions, replayed to record what
              the policy saw) and write the successful episodes as robomimic-style
-             HDF5 demonstrations, each with its episode key and provenance
+             HDF5 demonstrations, each with its episode key and provenance;
+             --from RUN_DIR replays the VLAPS episodes a run of the same config
+             played (with experiment.save_actions = true) instead
     replay   step the world model (no VLA needed) through the actions of a .npy file
              and write what it observes after each step, with timings, as JSON lines
     report   one self-contained HTML page with figures (SVG beside it) from run
@@ -131,6 +133,8 @@ pub struct Args {
     pub probe: bool,
     /// (record) whose episodes: the VLA alone, or VLAPS.
     pub mode: Option<vlaps_search::Mode>,
+    /// (record) a run directory whose VLAPS episodes are replayed.
+    pub from: Option<PathBuf>,
 }
 
 pub enum Parsed {
@@ -166,6 +170,7 @@ pub fn parse(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
             "--mem" => args.mem = Some(value("--mem")?),
             "--submit" => args.submit = true,
             "--probe" => args.probe = true,
+            "--from" => args.from = Some(PathBuf::from(value("--from")?)),
             "--mode" => {
                 args.mode = Some(match value("--mode")?.as_str() {
                     "vla_only" => vlaps_search::Mode::VlaOnly,

@@ -31,6 +31,9 @@ pub struct RecordOptions<'a> {
     /// `vla_only`: the VLA alone (a scripted expert, say); `vlaps`: VLAPS
     /// episodes, their executed actions replayed to record what was seen.
     pub mode: Mode,
+    /// With `mode` vlaps: replay the episodes this run directory already
+    /// played (saved with `experiment.save_actions`) instead of playing them.
+    pub from: Option<&'a Path>,
     /// Keep failed episodes too.
     pub all: bool,
     pub quiet: bool,
@@ -133,45 +136,122 @@ pub fn record(prepared: &Prepared, options: &RecordOptions) -> Result<(usize, us
         }
         Mode::Vlaps => {
             let variants = std::slice::from_ref(prepared);
+            let planned = identity::plan(variants)?;
             let mut cache = std::collections::HashMap::new();
-            for p in identity::plan(variants)?.iter().filter(|p| p.mode == Mode::Vlaps) {
-                tried += 1;
-                let outcome = run_planned(variants, p, &mut cache, &watch)
-                    .with_context(|| format!("episode {} (recording VLAPS demonstrations)", p.key))?;
-                let instances = cache.get_mut(&p.variant).expect("run_planned keeps the variant's instances");
-                let world = instances.real_world.as_mut().unwrap_or(&mut instances.world);
-                let recording = record_episode(
-                    world.as_mut(),
-                    instances.vla.as_mut(),
-                    &prepared.config.search,
-                    &prepared.config.episode,
-                    &options.settings,
-                    p.task_index,
-                    p.init_state,
-                    ActionSource::Executed(&outcome.actions),
-                )
-                .with_context(|| format!("replaying episode {} to record it", p.key))?;
-                // A world that does not replay its own executed actions to the
-                // same end gives no demonstration of what VLAPS did.
-                if recording.success != outcome.success {
-                    bail!(
-                        "episode {}: VLAPS's executed actions replayed from the initial state {} where the episode {}; \
-                         the world is not deterministic (check --probe tells why)",
-                        p.key,
-                        if recording.success { "succeeded" } else { "failed" },
-                        if outcome.success { "succeeded" } else { "failed" }
-                    );
+            match options.from {
+                // VLAPS played here, as `run` would.
+                None => {
+                    for p in planned.iter().filter(|p| p.mode == Mode::Vlaps) {
+                        tried += 1;
+                        let outcome = run_planned(variants, p, &mut cache, &watch)
+                            .with_context(|| format!("episode {} (recording VLAPS demonstrations)", p.key))?;
+                        let executed = Executed {
+                            success: outcome.success,
+                            actions: outcome.actions,
+                            decisions: (outcome.decisions, outcome.solved_decisions),
+                        };
+                        keep(replay(prepared, p, &executed, &mut cache, &watch, &options.settings)?, tried)?;
+                    }
                 }
-                let decisions = Some((outcome.decisions, outcome.solved_decisions));
-                keep(Demonstration { recording, ..demonstration_of(prepared, p, decisions) }, tried)?;
+                // The episodes a run (resumable, in parallel) already played.
+                Some(run) => {
+                    for (p, executed) in executed_in(run, &planned, options.all)? {
+                        tried += 1;
+                        keep(replay(prepared, p, &executed, &mut cache, &watch, &options.settings)?, tried)?;
+                    }
+                }
             }
             if tried == 0 {
-                bail!("the experiment plans no VLAPS episode to record (experiment.modes)");
+                bail!("no VLAPS episode to record (experiment.modes, or the run's records)");
             }
         }
     }
     data.new_attr::<u64>().create("total")?.write_scalar(&(samples as u64))?;
     Ok((kept, tried))
+}
+
+/// What an episode executed, to be replayed.
+struct Executed {
+    success: bool,
+    /// Row-major `[steps, action_dim]`.
+    actions: Vec<f32>,
+    /// Decisions searched, and those a simulated success ended.
+    decisions: (u32, u32),
+}
+
+/// Replays `executed` from the episode's initial state, one action at a time,
+/// recording what the policy saw before each.
+fn replay(
+    prepared: &Prepared,
+    p: &Planned,
+    executed: &Executed,
+    cache: &mut std::collections::HashMap<usize, crate::prepare::Instances>,
+    watch: &std::sync::Arc<crate::boundary::CallWatch>,
+    settings: &RecordSettings,
+) -> Result<Demonstration> {
+    if !cache.contains_key(&p.variant) {
+        cache.insert(p.variant, prepared.instances(watch)?);
+    }
+    let instances = cache.get_mut(&p.variant).expect("just made");
+    let world = instances.real_world.as_mut().unwrap_or(&mut instances.world);
+    let recording = record_episode(
+        world.as_mut(),
+        instances.vla.as_mut(),
+        &prepared.config.search,
+        &prepared.config.episode,
+        settings,
+        p.task_index,
+        p.init_state,
+        ActionSource::Executed(&executed.actions),
+    )
+    .with_context(|| format!("replaying episode {} to record it", p.key))?;
+    // A world that does not replay its own executed actions to the same end
+    // gives no demonstration of what VLAPS did.
+    if recording.success != executed.success {
+        bail!(
+            "episode {}: VLAPS's executed actions replayed from the initial state {} where the episode {}; \
+             the world is not deterministic (check --probe tells why)",
+            p.key,
+            if recording.success { "succeeded" } else { "failed" },
+            if executed.success { "succeeded" } else { "failed" }
+        );
+    }
+    Ok(Demonstration { recording, ..demonstration_of(prepared, p, Some(executed.decisions)) })
+}
+
+/// The VLAPS episodes of the run in `dir` (successes only unless `all`), in
+/// plan order, with their saved actions; refused if its records are another
+/// experiment's or lack their actions.
+fn executed_in<'p>(dir: &Path, planned: &'p [Planned], all: bool) -> Result<Vec<(&'p Planned, Executed)>> {
+    let out = crate::results::OutputDir::new(dir);
+    let records = out.read_finished()?;
+    if let Some(first) = identity::foreign(planned, &records).first() {
+        bail!(
+            "{}: episode {} is another experiment's (record --from needs the run's own config)",
+            dir.display(),
+            first.key
+        );
+    }
+    let by_key: std::collections::HashMap<&str, &crate::results::EpisodeRecord> =
+        records.iter().map(|r| (r.key.as_str(), r)).collect();
+    let mut episodes = Vec::new();
+    for p in planned.iter().filter(|p| p.mode == Mode::Vlaps) {
+        let Some(record) = by_key.get(p.key.as_str()).filter(|r| r.error.is_none()) else { continue };
+        if !(record.outcome.success || all) {
+            continue;
+        }
+        let file = record.actions_file.as_ref().with_context(|| {
+            format!(
+                "{}: episode {} has no saved actions (run it with experiment.save_actions = true)",
+                dir.display(),
+                p.key
+            )
+        })?;
+        let actions = vlaps_npy::read(&out.file(file))?.data.iter().map(|&x| x as f32).collect();
+        let decisions = (record.outcome.decisions, record.outcome.solved_decisions);
+        episodes.push((p, Executed { success: record.outcome.success, actions, decisions }));
+    }
+    Ok(episodes)
 }
 
 /// A planned episode's provenance, its recording to be filled in.

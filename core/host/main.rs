@@ -243,7 +243,17 @@ fn record(mut args: Args) -> Result<(), Failure> {
         (Some(sigma), dims) => Some(vlaps_search::ExecutionNoise { sigma, dims: dims.unwrap_or(0..action_dim) }),
     };
     let settings = vlaps_search::RecordSettings { cameras: args.cameras, execution_noise };
-    let options = demonstrations::RecordOptions { out: &out, settings, mode, all: args.all, quiet: args.quiet };
+    if args.from.is_some() && mode != vlaps_search::Mode::Vlaps {
+        return Err(bad_input(anyhow!("--from RUN_DIR replays a run's VLAPS episodes: it needs --mode vlaps")));
+    }
+    let options = demonstrations::RecordOptions {
+        out: &out,
+        settings,
+        mode,
+        from: args.from.as_deref(),
+        all: args.all,
+        quiet: args.quiet,
+    };
     let (kept, tried) = demonstrations::record(prepared, &options).map_err(failed)?;
     println!("{}: {kept} demonstrations of {tried} episodes", out.display());
     Ok(())
