@@ -189,10 +189,10 @@ fn replay(
     watch: &std::sync::Arc<crate::boundary::CallWatch>,
     settings: &RecordSettings,
 ) -> Result<Demonstration> {
-    if !cache.contains_key(&p.variant) {
-        cache.insert(p.variant, prepared.instances(watch)?);
-    }
-    let instances = cache.get_mut(&p.variant).expect("just made");
+    let instances = match cache.entry(p.variant) {
+        std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+        std::collections::hash_map::Entry::Vacant(e) => e.insert(prepared.instances(watch)?),
+    };
     let world = instances.real_world.as_mut().unwrap_or(&mut instances.world);
     let recording = record_episode(
         world.as_mut(),
