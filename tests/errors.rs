@@ -96,9 +96,12 @@ fn plugin_errors_name_the_file_and_what_was_expected() {
     );
     // A plugin cut short (a copy that stopped) is refused before the loader
     // maps it (which died of SIGBUS with no message).
-    let whole =
-        std::fs::read(Path::new(env!("CARGO_BIN_EXE_vlaps-host")).with_file_name("libvlaps_plugin_toy_world.so"))
-            .expect("the toy world is built beside the host");
+    // Where cargo put the built-in plugin: beside the host, or in deps/ when only the tests built it.
+    let host_dir = Path::new(env!("CARGO_BIN_EXE_vlaps-host")).parent().unwrap().to_path_buf();
+    let whole = [host_dir.join("deps"), host_dir]
+        .iter()
+        .find_map(|dir| std::fs::read(dir.join("libvlaps_plugin_toy_world.so")).ok())
+        .expect("the toy world is built beside the host or in its deps/");
     let cut = dir.join("libcut.so");
     std::fs::write(&cut, &whole[..whole.len() / 2]).unwrap();
     let cut = cut.display().to_string();
