@@ -258,7 +258,8 @@ const SLOW_VLA_ONLY: [&str; 4] = [
     "experiment.workers=1",
     "experiment.modes=[\"vla_only\"]",
     "experiment.init_states=\"0..10\"",
-    "vla.config.latency={ per_call_ms = 15.0 }",
+    // About 0.3 s an episode: the run outlasts a second host's and a check's start on a loaded machine.
+    "vla.config.latency={ per_call_ms = 50.0 }",
 ];
 
 /// Runs the toy experiment with `sets`, sends `signal` once `episodes` have

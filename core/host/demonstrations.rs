@@ -58,6 +58,19 @@ struct Demonstration {
 pub fn record(prepared: &Prepared, options: &RecordOptions) -> Result<(usize, usize)> {
     let file = hdf5::File::create(options.out).with_context(|| format!("creating {}", options.out.display()))?;
     let data = file.group("/").and_then(|g| g.create_group("data"))?;
+    describe_file(&data, prepared, options)?;
+    let mut writer =
+        Writer { data, options, action_dim: prepared.chunk_shape.action_dim as usize, kept: 0, tried: 0, samples: 0 };
+    match options.mode {
+        Mode::VlaOnly => policy_demonstrations(prepared, &mut writer)?,
+        Mode::Vlaps => vlaps_demonstrations(prepared, &mut writer)?,
+    }
+    writer.data.new_attr::<u64>().create("total")?.write_scalar(&(writer.samples as u64))?;
+    Ok((writer.kept, writer.tried))
+}
+
+/// The file's provenance: the resolved config, the mode, the VLA, the revision.
+fn describe_file(data: &hdf5::Group, prepared: &Prepared, options: &RecordOptions) -> Result<()> {
     data.new_attr::<VarLenUnicode>()
         .create("env_args")?
         .write_scalar(&text(&serde_json::to_string(&prepared.resolved)?)?)?;
@@ -74,12 +87,28 @@ pub fn record(prepared: &Prepared, options: &RecordOptions) -> Result<(usize, us
         let described = format!("sigma {} on action dimensions {}..{}", noise.sigma, noise.dims.start, noise.dims.end);
         data.new_attr::<VarLenUnicode>().create("execution_noise")?.write_scalar(&text(&described)?)?;
     }
-    let (mut kept, mut tried, mut samples) = (0usize, 0usize, 0usize);
-    let mut keep = |demonstration: Demonstration, tried: usize| -> Result<()> {
+    Ok(())
+}
+
+/// Writes the demonstrations worth keeping, and counts.
+struct Writer<'a> {
+    data: hdf5::Group,
+    options: &'a RecordOptions<'a>,
+    action_dim: usize,
+    kept: usize,
+    tried: usize,
+    samples: usize,
+}
+
+impl Writer<'_> {
+    /// Says how the episode went, and keeps it if it succeeded (any, with `--all`).
+    fn offer(&mut self, demonstration: Demonstration) -> Result<()> {
+        self.tried += 1;
         let recording = &demonstration.recording;
-        if !options.quiet {
+        if !self.options.quiet {
             eprintln!(
-                "[{tried}] {}#{} seed {}: {} in {} steps",
+                "[{}] {}#{} seed {}: {} in {} steps",
+                self.tried,
                 demonstration.task,
                 demonstration.init_state,
                 demonstration.seed,
@@ -87,87 +116,82 @@ pub fn record(prepared: &Prepared, options: &RecordOptions) -> Result<(usize, us
                 recording.rewards.len()
             );
         }
-        if recording.rewards.is_empty() || !(recording.success || options.all) {
+        if recording.rewards.is_empty() || !(recording.success || self.options.all) {
             return Ok(());
         }
-        let demo = data.create_group(&format!("demo_{kept}"))?;
-        write_demo(&demo, recording, prepared.chunk_shape.action_dim as usize)?;
+        let demo = self.data.create_group(&format!("demo_{}", self.kept))?;
+        write_demo(&demo, recording, self.action_dim)?;
         write_provenance(&demo, &demonstration)?;
-        samples += recording.rewards.len();
-        kept += 1;
+        self.samples += recording.rewards.len();
+        self.kept += 1;
         Ok(())
-    };
-    let watch = std::sync::Arc::new(crate::boundary::CallWatch::default());
-    match options.mode {
-        Mode::VlaOnly => {
-            let mut instances = prepared.instances(&watch)?;
-            for (task_index, task) in &prepared.tasks {
-                for init_state in prepared.init_states(task) {
-                    for &seed in &prepared.config.seeds {
-                        tried += 1;
-                        let stream = (*task_index as u64) << 32 | init_state as u64;
-                        let recording = record_episode(
-                            instances.world.as_mut(),
-                            instances.vla.as_mut(),
-                            &prepared.config.search,
-                            &prepared.config.episode,
-                            &options.settings,
-                            *task_index,
-                            init_state,
-                            ActionSource::Policy { seed: Rng::derive(seed, stream).next_u64() },
-                        )
-                        .map_err(|e| {
-                            anyhow!("recording task \"{}\" init state {init_state} seed {seed}: {e}", task.name)
-                        })?;
-                        let key = identity::episode_key(&prepared.name, Mode::VlaOnly, &task.name, init_state, seed);
-                        let demonstration = Demonstration {
-                            recording,
-                            key,
-                            task: task.name.to_string(),
-                            instruction: task.instruction.to_string(),
-                            init_state,
-                            seed,
-                            decisions: None,
-                        };
-                        keep(demonstration, tried)?;
-                    }
-                }
-            }
-        }
-        Mode::Vlaps => {
-            let variants = std::slice::from_ref(prepared);
-            let planned = identity::plan(variants)?;
-            let mut cache = std::collections::HashMap::new();
-            match options.from {
-                // VLAPS played here, as `run` would.
-                None => {
-                    for p in planned.iter().filter(|p| p.mode == Mode::Vlaps) {
-                        tried += 1;
-                        let outcome = run_planned(variants, p, &mut cache, &watch)
-                            .with_context(|| format!("episode {} (recording VLAPS demonstrations)", p.key))?;
-                        let executed = Executed {
-                            success: outcome.success,
-                            actions: outcome.actions,
-                            decisions: (outcome.decisions, outcome.solved_decisions),
-                        };
-                        keep(replay(prepared, p, &executed, &mut cache, &watch, &options.settings)?, tried)?;
-                    }
-                }
-                // The episodes a run (resumable, in parallel) already played.
-                Some(run) => {
-                    for (p, executed) in executed_in(run, &planned, options.all)? {
-                        tried += 1;
-                        keep(replay(prepared, p, &executed, &mut cache, &watch, &options.settings)?, tried)?;
-                    }
-                }
-            }
-            if tried == 0 {
-                bail!("no VLAPS episode to record (experiment.modes, or the run's records)");
+    }
+}
+
+/// The VLA alone, one action at a time.
+fn policy_demonstrations(prepared: &Prepared, writer: &mut Writer) -> Result<()> {
+    let mut instances = prepared.instances(&std::sync::Arc::new(crate::boundary::CallWatch::default()))?;
+    for (task_index, task) in &prepared.tasks {
+        for init_state in prepared.init_states(task) {
+            for &seed in &prepared.config.seeds {
+                let stream = (*task_index as u64) << 32 | init_state as u64;
+                let recording = record_episode(
+                    instances.world.as_mut(),
+                    instances.vla.as_mut(),
+                    &prepared.config.search,
+                    &prepared.config.episode,
+                    &writer.options.settings,
+                    *task_index,
+                    init_state,
+                    ActionSource::Policy { seed: Rng::derive(seed, stream).next_u64() },
+                )
+                .map_err(|e| anyhow!("recording task \"{}\" init state {init_state} seed {seed}: {e}", task.name))?;
+                writer.offer(Demonstration {
+                    recording,
+                    key: identity::episode_key(&prepared.name, Mode::VlaOnly, &task.name, init_state, seed),
+                    task: task.name.to_string(),
+                    instruction: task.instruction.to_string(),
+                    init_state,
+                    seed,
+                    decisions: None,
+                })?;
             }
         }
     }
-    data.new_attr::<u64>().create("total")?.write_scalar(&(samples as u64))?;
-    Ok((kept, tried))
+    Ok(())
+}
+
+/// VLAPS's executed episodes, played here as `run` would or read from a run
+/// that played them (`--from`), each replayed to record what the policy saw.
+fn vlaps_demonstrations(prepared: &Prepared, writer: &mut Writer) -> Result<()> {
+    let variants = std::slice::from_ref(prepared);
+    let planned = identity::plan(variants)?;
+    let watch = std::sync::Arc::new(crate::boundary::CallWatch::default());
+    let mut cache = std::collections::HashMap::new();
+    let settings = &writer.options.settings;
+    match writer.options.from {
+        None => {
+            for p in planned.iter().filter(|p| p.mode == Mode::Vlaps) {
+                let outcome = run_planned(variants, p, &mut cache, &watch)
+                    .with_context(|| format!("episode {} (recording VLAPS demonstrations)", p.key))?;
+                let executed = Executed {
+                    success: outcome.success,
+                    actions: outcome.actions,
+                    decisions: (outcome.decisions, outcome.solved_decisions),
+                };
+                writer.offer(replay(prepared, p, &executed, &mut cache, &watch, settings)?)?;
+            }
+        }
+        Some(run) => {
+            for (p, executed) in executed_in(run, &planned, writer.options.all)? {
+                writer.offer(replay(prepared, p, &executed, &mut cache, &watch, settings)?)?;
+            }
+        }
+    }
+    if writer.tried == 0 {
+        bail!("no VLAPS episode to record (experiment.modes, or the run's records)");
+    }
+    Ok(())
 }
 
 /// What an episode executed, to be replayed.

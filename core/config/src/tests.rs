@@ -371,3 +371,23 @@ fn repeated_values_and_names_that_leave_runs_are_refused() {
     refused(&["extends=\"other.toml\""], "`extends` is read from the config file before any --set");
     assert!(load(&path, &["experiment.seeds=[0, 1]".to_string(), "experiment.name=\"ok-name\"".to_string()]).is_ok());
 }
+
+#[test]
+fn isolation_defaults_to_processes_and_its_keys_need_it() {
+    let dir = Dir::new("isolation");
+    let path = dir.file("exp.toml", MINIMAL);
+    let config = load(&path, &[]).unwrap().variants.remove(0).config;
+    assert_eq!((config.isolation, config.retry_crashed, config.worker_memory_mb), (Isolation::Process, false, None));
+    let threads = ["experiment.isolation=\"thread\"".to_string()];
+    assert_eq!(load(&path, &threads).unwrap().variants[0].config.isolation, Isolation::Thread);
+    let err = load(
+        &path,
+        &[threads[0].clone(), "experiment.worker_memory_mb=512".into(), "experiment.retry_crashed=true".into()],
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("experiment.worker_memory_mb must be set with isolation = \"process\""), "{err}");
+    assert!(err.contains("experiment.retry_crashed must be set with isolation = \"process\""), "{err}");
+    let err = load(&path, &["experiment.worker_memory_mb=8".into()]).unwrap_err().to_string();
+    assert!(err.contains("experiment.worker_memory_mb must be at least 64, found 8"), "{err}");
+}

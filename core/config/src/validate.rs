@@ -101,21 +101,7 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
     if let Some(tasks) = &experiment.tasks {
         problems.require_list("experiment.tasks", tasks);
     }
-    let isolation = choice(
-        "experiment.isolation",
-        experiment.isolation,
-        Isolation::default(),
-        &[("thread", Isolation::Thread), ("process", Isolation::Process)],
-        problems,
-    );
-    let processes = isolation == Isolation::Process;
-    if let Some(mb) = experiment.worker_memory_mb {
-        problems.require(mb >= 64, "experiment.worker_memory_mb", "at least 64", mb);
-        problems.require(processes, "experiment.worker_memory_mb", "set with isolation = \"process\"", "it without");
-    }
-    if experiment.retry_crashed == Some(true) {
-        problems.require(processes, "experiment.retry_crashed", "set with isolation = \"process\"", "it without");
-    }
+    let isolation = isolation(experiment.isolation, experiment.worker_memory_mb, experiment.retry_crashed, problems);
 
     Some(ExperimentConfig {
         name,
@@ -162,6 +148,31 @@ fn build(raw: RawConfig, layered: &Layered, source: &Path, problems: &mut Proble
         episode,
         set_on_command_line: Vec::new(),
     })
+}
+
+/// `experiment.isolation`, and the keys that only process isolation reads.
+fn isolation(
+    raw: Option<String>,
+    worker_memory_mb: Option<u64>,
+    retry_crashed: Option<bool>,
+    problems: &mut Problems,
+) -> Isolation {
+    let isolation = choice(
+        "experiment.isolation",
+        raw,
+        Isolation::default(),
+        &[("thread", Isolation::Thread), ("process", Isolation::Process)],
+        problems,
+    );
+    let processes = isolation == Isolation::Process;
+    if let Some(mb) = worker_memory_mb {
+        problems.require(mb >= 64, "experiment.worker_memory_mb", "at least 64", mb);
+        problems.require(processes, "experiment.worker_memory_mb", "set with isolation = \"process\"", "it without");
+    }
+    if retry_crashed == Some(true) {
+        problems.require(processes, "experiment.retry_crashed", "set with isolation = \"process\"", "it without");
+    }
+    isolation
 }
 
 fn modes(raw: Option<Vec<String>>, problems: &mut Problems) -> Vec<Mode> {

@@ -60,10 +60,11 @@ fn a_dying_child_is_named_with_its_status_and_stderr_and_the_next_reset_starts_a
 
 #[test]
 fn a_hanging_child_is_stopped_after_timeout_s() {
-    let mut world = fixture("hang", 1.0).unwrap();
+    // Long enough for a Python child to start on a loaded machine (its `hello` has the same bound).
+    let mut world = fixture("hang", 3.0).unwrap();
     world.reset(0, 1).unwrap();
     let message = error(world.step(&[1.0, 0.0]));
-    assert!(message.contains("did not answer `step` within 1 s (timeout_s) and was stopped"), "{message}");
+    assert!(message.contains("did not answer `step` within 3 s (timeout_s) and was stopped"), "{message}");
     world.reset(0, 2).unwrap();
     assert!(world.step(&[1.0, 0.0]).is_ok());
 }
