@@ -257,9 +257,10 @@ fn started(config: &str, out: &Path, sets: &[&str], episodes: usize) -> std::pro
 const SLOW_VLA_ONLY: [&str; 4] = [
     "experiment.workers=1",
     "experiment.modes=[\"vla_only\"]",
-    "experiment.init_states=\"0..10\"",
-    // About 0.3 s an episode: the run outlasts a second host's and a check's start on a loaded machine.
-    "vla.config.latency={ per_call_ms = 50.0 }",
+    "experiment.init_states=\"0..20\"",
+    // About 0.5 s an episode, 40 of them: the run outlasts a second host's
+    // and a check's start on a loaded machine.
+    "vla.config.latency={ per_call_ms = 80.0 }",
 ];
 
 /// Runs the toy experiment with `sets`, sends `signal` once `episodes` have
