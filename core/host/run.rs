@@ -397,21 +397,7 @@ enum Runner {
 impl Runner {
     fn run(&mut self, shared: &Shared, p: &Planned, watch: &Arc<CallWatch>) -> Result<EpisodeOutcome> {
         match self {
-            Runner::Thread(instances) => {
-                // The plugins' own panics come back as errors; this catches one of the host's.
-                let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    run_planned(&shared.prepared, p, instances, watch)
-                }))
-                .unwrap_or_else(|panic| {
-                    Err(anyhow!("vlaps-host panicked: {}", vlaps_plugin_api::abi::panic_message(&*panic)))
-                })
-                .and_then(|outcome| film(&shared.out, &shared.prepared[p.variant], p, outcome));
-                if result.is_err() {
-                    // The plugin objects may be in any state after an error or a panic.
-                    instances.remove(&p.variant);
-                }
-                result
-            }
+            Runner::Thread(instances) => play(&shared.out, &shared.prepared, p, instances, watch),
             Runner::Process(process) => {
                 let command = shared.worker.as_ref().expect("process isolation has a worker command");
                 let tries = if shared.prepared[p.variant].config.retry_crashed { 2 } else { 1 };
@@ -456,6 +442,26 @@ fn drop_after(out: &OutputDir, sink: &mut Sink, stop_at: usize) -> Result<()> {
     out.drop_records(&late)?;
     sink.records.retain(|r| !late.contains(&r.key));
     Ok(())
+}
+
+/// Plays one planned episode with this process's plugin instances and films
+/// it; the host's own panic comes back as an error (the plugins' are caught at
+/// their boundary), and after any error the variant's instances are dropped.
+pub(crate) fn play(
+    out: &OutputDir,
+    prepared: &[Prepared],
+    p: &Planned,
+    instances: &mut HashMap<usize, Instances>,
+    watch: &Arc<CallWatch>,
+) -> Result<EpisodeOutcome> {
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_planned(prepared, p, instances, watch)))
+        .unwrap_or_else(|panic| Err(anyhow!("vlaps-host panicked: {}", vlaps_plugin_api::abi::panic_message(&*panic))))
+        .and_then(|outcome| film(out, &prepared[p.variant], p, outcome));
+    if result.is_err() {
+        // The plugin objects may be in any state after an error or a panic.
+        instances.remove(&p.variant);
+    }
+    result
 }
 
 pub(crate) fn run_planned(
@@ -545,12 +551,7 @@ fn video_file(variant: &Prepared, p: &Planned, outcome: &EpisodeOutcome) -> Opti
 
 /// Encodes the episode's frames where `video_file` says (outside the sink's
 /// lock: encoding takes a while), and lets the frames go.
-pub(crate) fn film(
-    out: &OutputDir,
-    variant: &Prepared,
-    p: &Planned,
-    mut outcome: EpisodeOutcome,
-) -> Result<EpisodeOutcome> {
+fn film(out: &OutputDir, variant: &Prepared, p: &Planned, mut outcome: EpisodeOutcome) -> Result<EpisodeOutcome> {
     let frames = std::mem::take(&mut outcome.frames);
     if let Some(file) = video_file(variant, p, &outcome) {
         video::write_mp4(&out.file(&file), &frames, variant.config.video_fps)?;

@@ -27,7 +27,7 @@ use crate::boundary::CallWatch;
 use crate::identity::Planned;
 use crate::prepare::{Instances, Prepared};
 use crate::results::OutputDir;
-use crate::run::{film, run_planned, save_files, to_record, WATCH_PERIOD};
+use crate::run::{play, save_files, to_record, WATCH_PERIOD};
 
 /// How to start a worker process: the host binary and its arguments.
 #[derive(Debug, Clone)]
@@ -205,37 +205,20 @@ pub fn serve(prepared: &[Prepared], plan: &[Planned], out: &OutputDir) -> Result
         let line = line.context("reading the host's request")?;
         let request: Request = serde_json::from_str(&line).context("the host's request")?;
         let Some(&p) = planned.get(request.key.as_str()) else { bail!("no planned episode {}", request.key) };
-        let reply = match play(prepared, p, out, &mut instances, &watch) {
+        let played = play(out, prepared, p, &mut instances, &watch).and_then(|outcome| {
+            save_files(out, prepared, p, &to_record(prepared, p, outcome.clone(), false)).map(|()| outcome)
+        });
+        let reply = match played {
             Ok(mut outcome) => Reply::Finished {
                 actions: std::mem::take(&mut outcome.actions),
                 trees: std::mem::take(&mut outcome.trees),
                 outcome: Box::new(outcome),
             },
-            Err(e) => {
-                // The plugin objects may be in any state after an error or a panic.
-                instances.remove(&p.variant);
-                Reply::Failed { error: format!("{e:#}") }
-            }
+            Err(e) => Reply::Failed { error: format!("{e:#}") },
         };
         send(&channel, &reply)?;
     }
     Ok(())
-}
-
-fn play(
-    prepared: &[Prepared],
-    p: &Planned,
-    out: &OutputDir,
-    instances: &mut HashMap<usize, Instances>,
-    watch: &Arc<CallWatch>,
-) -> Result<EpisodeOutcome> {
-    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_planned(prepared, p, instances, watch)))
-        .unwrap_or_else(|panic| {
-            Err(anyhow!("vlaps-host panicked: {}", vlaps_plugin_api::abi::panic_message(&*panic)))
-        })?;
-    let outcome = film(out, &prepared[p.variant], p, outcome)?;
-    save_files(out, prepared, p, &to_record(prepared, p, outcome.clone(), false))?;
-    Ok(outcome)
 }
 
 fn send(channel: &Mutex<std::fs::File>, reply: &Reply) -> Result<()> {
