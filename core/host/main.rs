@@ -220,6 +220,9 @@ fn check(args: Args) -> Result<(), Failure> {
 fn record(mut args: Args) -> Result<(), Failure> {
     let out = args.out.clone().ok_or_else(|| bad_input(anyhow!("record needs --out DEMOS.hdf5")))?;
     let mode = args.mode.unwrap_or(vlaps_search::Mode::VlaOnly);
+    if args.from.is_some() && mode != vlaps_search::Mode::Vlaps {
+        return Err(bad_input(anyhow!("--from RUN_DIR replays a run's VLAPS episodes: it needs --mode vlaps")));
+    }
     if mode == vlaps_search::Mode::Vlaps {
         if args.execution_noise.is_some() {
             return Err(bad_input(anyhow!("--execution-noise is for the VLA's own episodes (--mode vla_only)")));
@@ -243,9 +246,6 @@ fn record(mut args: Args) -> Result<(), Failure> {
         (Some(sigma), dims) => Some(vlaps_search::ExecutionNoise { sigma, dims: dims.unwrap_or(0..action_dim) }),
     };
     let settings = vlaps_search::RecordSettings { cameras: args.cameras, execution_noise };
-    if args.from.is_some() && mode != vlaps_search::Mode::Vlaps {
-        return Err(bad_input(anyhow!("--from RUN_DIR replays a run's VLAPS episodes: it needs --mode vlaps")));
-    }
     let options = demonstrations::RecordOptions {
         out: &out,
         settings,
