@@ -198,34 +198,35 @@ pub fn load_module(path: &Path) -> Result<VlapsPluginRef> {
 /// SIGBUS on the first page that is not there. The ELF headers say how long
 /// the file must be: its segments and, at its end, the section header table.
 fn check_complete_elf(path: &Path) -> Result<()> {
-    let bytes = std::fs::read(path).map_err(|e| anyhow!("cannot read plugin library {}: {e}", path.display()))?;
-    let cut_short = |needed: u64| {
-        anyhow!(
-            "{} is cut short: {} bytes, and its ELF headers need {needed}; rebuild or copy it again",
-            path.display(),
-            bytes.len()
-        )
-    };
+    use std::io::{Read, Seek, SeekFrom};
+    let unreadable = |e: std::io::Error| anyhow!("cannot read plugin library {}: {e}", path.display());
+    let mut file = std::fs::File::open(path).map_err(unreadable)?;
+    let length = file.metadata().map_err(unreadable)?.len();
+    let mut header = [0u8; 64];
     // 64-bit little-endian ELF (what this host runs on); anything else is left to the loader.
-    if bytes.len() < 64 || &bytes[..4] != b"\x7fELF" || bytes[4] != 2 || bytes[5] != 1 {
+    if length < 64 || file.read_exact(&mut header).is_err() || &header[..4] != b"\x7fELF" || header[4..6] != [2, 1] {
         return Ok(());
     }
-    let u16_at = |at: usize| u16::from_le_bytes([bytes[at], bytes[at + 1]]) as u64;
-    let u64_at = |at: usize| bytes.get(at..at + 8).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")));
-    let (program_headers, entry_size, entries) = (u64_at(0x20).unwrap_or(0), u16_at(0x36), u16_at(0x38));
-    let (section_headers, section_size, sections) = (u64_at(0x28).unwrap_or(0), u16_at(0x3a), u16_at(0x3c));
-    let mut needed = section_headers.saturating_add(section_size * sections);
-    needed = needed.max(program_headers.saturating_add(entry_size * entries));
-    if needed > bytes.len() as u64 {
-        return Err(cut_short(needed));
+    let u16_at = |bytes: &[u8], at: usize| u16::from_le_bytes([bytes[at], bytes[at + 1]]) as u64;
+    let u64_at = |bytes: &[u8], at: usize| u64::from_le_bytes(bytes[at..at + 8].try_into().expect("8 bytes"));
+    let (program_headers, entry_size, entries) = (u64_at(&header, 0x20), u16_at(&header, 0x36), u16_at(&header, 0x38));
+    let (section_headers, section_size, sections) =
+        (u64_at(&header, 0x28), u16_at(&header, 0x3a), u16_at(&header, 0x3c));
+    let table_end = program_headers.saturating_add(entry_size * entries);
+    let mut needed = section_headers.saturating_add(section_size * sections).max(table_end);
+    if needed <= length && entry_size >= 40 {
+        // Each segment's file range (p_offset at 8, p_filesz at 32 of its entry).
+        let mut table = vec![0u8; (entry_size * entries) as usize];
+        file.seek(SeekFrom::Start(program_headers)).and_then(|_| file.read_exact(&mut table)).map_err(unreadable)?;
+        for entry in table.chunks_exact(entry_size as usize) {
+            needed = needed.max(u64_at(entry, 8).saturating_add(u64_at(entry, 32)));
+        }
     }
-    for i in 0..entries {
-        let at = (program_headers + i * entry_size) as usize;
-        let (Some(offset), Some(size)) = (u64_at(at + 8), u64_at(at + 32)) else { continue };
-        needed = needed.max(offset.saturating_add(size));
-    }
-    if needed > bytes.len() as u64 {
-        return Err(cut_short(needed));
+    if needed > length {
+        bail!(
+            "{} is cut short: {length} bytes, and its ELF headers need {needed}; rebuild or copy it again",
+            path.display()
+        );
     }
     Ok(())
 }
