@@ -373,6 +373,14 @@ fn a_run_terminated_between_episodes_is_interrupted_not_finished() {
 /// The six episodes in worker processes (the default isolation), going on after errors.
 const ISOLATED: [&str; 2] = ["experiment.on_episode_error=\"continue\"", "experiment.workers=2"];
 
+/// Checks that the error recorded for the faulted episode names every needle.
+fn assert_recorded_error_names(out: &Path, needles: &[&str]) {
+    let error = recorded_error(out);
+    for needle in needles {
+        assert!(error.contains(needle), "missing {needle:?} in {error}");
+    }
+}
+
 /// The error recorded for the faulted episode, after checking that all six
 /// episodes are kept and only it has an error.
 fn recorded_error(out: &Path) -> String {
@@ -394,10 +402,7 @@ fn with_process_isolation_an_abort_or_a_segfault_ends_only_its_episode() {
         let result = run(&out, &[&ISOLATED[..], &[&format!("world.config.{fault}={TARGET}")]].concat());
         assert_eq!(result.code, 1, "{}", result.stderr);
         assert_names(&result, &["1 episodes ended with a plugin error"]);
-        let error = recorded_error(&out);
-        for needle in [EPISODE, "the worker process (pid ", signal, "its last words: ", said] {
-            assert!(error.contains(needle), "missing {needle:?} in {error}");
-        }
+        assert_recorded_error_names(&out, &[EPISODE, "the worker process (pid ", signal, "its last words: ", said]);
     }
     // Under "stop" the crash stops the run as a plugin error does: exit 1, not the signal.
     let out = scratch("faults-isolated-stop");
@@ -413,10 +418,10 @@ fn with_process_isolation_a_hung_worker_is_killed_and_the_run_goes_on() {
     let result =
         run(&out, &[&ISOLATED[..], &["world.timeout_s=1", &format!("world.config.hang_at_step={TARGET}")]].concat());
     assert_eq!(result.code, 1, "{}", result.stderr);
-    let error = recorded_error(&out);
-    for needle in [EPISODE, "method `step`", "no answer within 1 s ([world] timeout_s)", "was killed"] {
-        assert!(error.contains(needle), "missing {needle:?} in {error}");
-    }
+    assert_recorded_error_names(
+        &out,
+        &[EPISODE, "method `step`", "no answer within 1 s ([world] timeout_s)", "was killed"],
+    );
 }
 
 #[test]
@@ -425,10 +430,7 @@ fn a_worker_over_its_memory_limit_ends_only_its_episode() {
     let limit = ["experiment.worker_memory_mb=400", &format!("world.config.fill_memory_at_step={TARGET}")];
     let result = run(&out, &[&ISOLATED[..], &limit].concat());
     assert_eq!(result.code, 1, "{}", result.stderr);
-    let error = recorded_error(&out);
-    for needle in [EPISODE, "SIGABRT", "memory allocation of"] {
-        assert!(error.contains(needle), "missing {needle:?} in {error}");
-    }
+    assert_recorded_error_names(&out, &[EPISODE, "SIGABRT", "memory allocation of"]);
 }
 
 #[test]

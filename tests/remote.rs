@@ -290,19 +290,24 @@ fn a_misbehaving_server_is_a_clear_error_and_the_finished_episodes_are_kept() {
     );
 }
 
-#[test]
-fn a_server_that_never_completes_its_handshake_is_refused_within_timeout_s() {
-    let dir = scratch("misbehaving-slow-handshake");
-    let server = Server::start("tests/servers/openpi_minimal.py", &["--mode", "slow-handshake"], &dir);
+/// `check` against the server fixture in `mode` fails at start-up (exit 2) with `needle`.
+fn refused_at_start_up(mode: &str, extra: &str, needle: &str) {
+    let dir = scratch(&format!("misbehaving-{mode}"));
+    let server = Server::start("tests/servers/openpi_minimal.py", &["--mode", mode], &dir);
     let vla = format!(
-        "vla.config={{ url = \"{}\", chunk_len = 4, action_dim = 2, prompt = \"\", retries = 0, timeout_s = 0.5, \
+        "vla.config={{ url = \"{}\", chunk_len = 4, action_dim = 2, prompt = \"\", retries = 0{extra}, \
          state = [{{ key = \"agent_pos\", vectors = [\"agent_pos\"] }}] }}",
         server.url()
     );
-    // The server would hold the metadata for an hour: the deadline ends the wait.
     let out = common::host(&["check", "--config", &toy_config(), "--set", "vla.plugin=\"remote\"", "--set", &vla]);
-    assert_eq!(out.code, 2, "{}", out.stderr);
-    assert!(out.stderr.contains("no answer within timeout_s = 0.5"), "{}", out.stderr);
+    assert_eq!(out.code, 2, "{mode}: {}", out.stderr);
+    assert!(out.stderr.contains(needle), "{mode}: no '{needle}' in:\n{}", out.stderr);
+}
+
+#[test]
+fn a_server_that_never_completes_its_handshake_is_refused_within_timeout_s() {
+    // The server would hold the metadata for an hour: the deadline ends the wait.
+    refused_at_start_up("slow-handshake", ", timeout_s = 0.5", "no answer within timeout_s = 0.5");
 }
 
 #[test]
@@ -318,16 +323,7 @@ fn a_huge_traceback_is_cut_to_its_end_without_escapes_and_metadata_must_be_a_map
     assert!(stderr.len() < 64 << 10, "{} bytes of stderr", stderr.len());
     assert!(records.len() < 1 << 20, "{} bytes of episodes.jsonl", records.len());
 
-    let dir = scratch("misbehaving-list-metadata");
-    let server = Server::start("tests/servers/openpi_minimal.py", &["--mode", "list-metadata"], &dir);
-    let vla = format!(
-        "vla.config={{ url = \"{}\", chunk_len = 4, action_dim = 2, prompt = \"\", retries = 0, \
-         state = [{{ key = \"agent_pos\", vectors = [\"agent_pos\"] }}] }}",
-        server.url()
-    );
-    let out = common::host(&["check", "--config", &toy_config(), "--set", "vla.plugin=\"remote\"", "--set", &vla]);
-    assert_eq!(out.code, 2, "{}", out.stderr);
-    assert!(out.stderr.contains("the server's metadata frame is a list, expected a map"), "{}", out.stderr);
+    refused_at_start_up("list-metadata", "", "the server's metadata frame is a list, expected a map");
 }
 
 #[test]
