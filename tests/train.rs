@@ -84,24 +84,8 @@ fn a_fine_tuned_checkpoint_starts_from_its_parent_and_names_its_parent_and_demon
 #[test]
 fn the_distillation_loop_teaches_each_round_from_its_own_searches_on_held_out_free_states() {
     let dir = scratch("train-distill");
-    let demos = dir.join("original.hdf5");
-    record(&demos, &["--set", "experiment.init_states=\"0..10\"", "--set", "vla.config.noise=0.0"]);
-    let start = dir.join("start");
+    let (demos, start) = toy_policy(&dir);
     let path = |p: &Path| p.display().to_string();
-    train(&[
-        "--demos",
-        &path(&demos),
-        "--out",
-        &path(&start),
-        "--steps",
-        "40",
-        "--cameras",
-        "",
-        "--state",
-        "agent_pos,goal_pos",
-        "--chunk-len",
-        "4",
-    ]);
     // The toy experiment with the trained TorchScript policy (the loop names its checkpoint).
     let config = dir.join("distill-toy.toml");
     std::fs::write(
@@ -114,7 +98,7 @@ fn the_distillation_loop_teaches_each_round_from_its_own_searches_on_held_out_fr
         Command::new(repo().join("tools/libero/distill"))
             .args(["toy", "1"])
             .env("DISTILL_CONFIG", &config)
-            .env("DISTILL_START", start.join("step_40"))
+            .env("DISTILL_START", &start)
             .env("DISTILL_OUT", &out)
             .env("DISTILL_TRAIN_STATES", "10..16")
             .env("DISTILL_EVAL_STATES", "0..4")
@@ -148,4 +132,115 @@ fn the_distillation_loop_teaches_each_round_from_its_own_searches_on_held_out_fr
     let again = distill();
     assert!(again.status.success(), "{}", String::from_utf8_lossy(&again.stderr));
     assert!(!String::from_utf8_lossy(&again.stdout).contains("fine-tuning"), "a finished round ran again");
+}
+
+/// A toy policy trained for 40 steps on expert demonstrations of initial states 0-9.
+fn toy_policy(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let demos = dir.join("original.hdf5");
+    record(&demos, &["--set", "experiment.init_states=\"0..10\"", "--set", "vla.config.noise=0.0"]);
+    let start = dir.join("start");
+    let path = |p: &Path| p.display().to_string();
+    train(
+        &[
+            &["--demos", &path(&demos), "--out", &path(&start), "--steps", "40", "--cameras", ""][..],
+            &["--state", "agent_pos,goal_pos", "--chunk-len", "4"],
+        ]
+        .concat(),
+    );
+    (demos, start.join("step_40"))
+}
+
+#[test]
+fn a_value_learned_from_dumped_trees_values_leaves_without_rollouts_and_leaves_the_chunks_alone() {
+    let dir = scratch("train-value");
+    let (_, policy) = toy_policy(&dir);
+    let config = dir.join("toy-torchscript.toml");
+    let write_config = |model: &Path| {
+        let text = format!(
+            "extends = \"{}\"\n[experiment]\nworkers = 1\n[vla]\nplugin = \"torchscript\"\n[vla.config]\nmodel = \"{}\"\n",
+            toy_config(),
+            model.join("policy.pt").display()
+        );
+        std::fs::write(&config, text).unwrap();
+    };
+    let run = |out: &Path, sets: &[&str]| {
+        let output = common::run(&config.display().to_string(), out, &["--quiet"], sets);
+        assert_eq!(output.code, 0, "{}", output.stderr);
+        common::records(out)
+    };
+    write_config(&policy);
+    let searched = dir.join("searched");
+    let small = ["search.iterations=20", "experiment.modes=[\"vlaps\"]"];
+    run(
+        &searched,
+        &[
+            &small[..],
+            &["experiment.init_states=\"10..13\"", "search.dump_trees=\"all\"", "search.stop_on_success=false"],
+        ]
+        .concat(),
+    );
+
+    // And the noisy toy policy's own episodes, failures kept.
+    let episodes = dir.join("episodes.hdf5");
+    record(&episodes, &["--all", "--set", "experiment.init_states=\"13..16\""]);
+
+    let valued = dir.join("valued");
+    let output = Command::new(python())
+        .arg("tools/train/train_value.py")
+        .args(["--trees", &searched.display().to_string(), "--episodes", &episodes.display().to_string()])
+        .args(["--policy", &policy.display().to_string()])
+        .args(["--out", &valued.display().to_string(), "--steps", "200"])
+        .current_dir(repo())
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let contract: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(valued.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(contract["value"], true);
+    let parent_sha = format!("{:x}", Sha256::digest(std::fs::read(policy.join("policy.pt")).unwrap()));
+    assert_eq!(contract["training"]["policy"]["sha256"], parent_sha.as_str());
+    assert_eq!(contract["training"]["value"]["trees"][0], searched.display().to_string().as_str());
+    let value = &contract["training"]["value"];
+    assert!(value["fit"]["train"]["samples"].as_u64().unwrap() > 50, "{contract}");
+    let trees =
+        std::fs::read_dir(searched.join("trees")).unwrap().flat_map(|d| std::fs::read_dir(d.unwrap().path()).unwrap());
+    assert_eq!(value["files"].as_u64().unwrap() as usize, trees.count() + 1, "every tree file and the episodes");
+    assert_eq!(value["episodes"][0]["path"], episodes.display().to_string().as_str());
+
+    // The policy alone acts exactly as before; only the VLA's digest differs.
+    let evaluation = ["experiment.init_states=\"0..4\""];
+    let alone = |out: &Path| {
+        let mut records = run(out, &[&evaluation[..], &["experiment.modes=[\"vla_only\"]"]].concat());
+        let acted = ["key", "success", "steps", "decisions", "failure"];
+        records.iter_mut().for_each(|r| r.as_object_mut().unwrap().retain(|k, _| acted.contains(&k.as_str())));
+        records
+    };
+    let before = alone(&dir.join("alone-before"));
+    write_config(&valued);
+    assert_eq!(alone(&dir.join("alone-after")), before);
+
+    // Model leaves: values asked for, and nothing simulated but the tree's
+    // edges, one chunk of 4 steps per iteration at most.
+    let model = run(&dir.join("model"), &[&small[..], &evaluation, &["search.leaf_value=\"model\""]].concat());
+    for r in &model {
+        assert!(r["value_calls"].as_u64().unwrap() > 0, "{r}");
+        assert!(r["sim_steps"].as_u64().unwrap() <= 4 * r["iterations"].as_u64().unwrap(), "{r}");
+    }
+    let rollouts = run(&dir.join("rollouts"), &[&small[..], &evaluation].concat());
+    assert!(rollouts.iter().all(|r| r.get("value_calls").is_none()));
+
+    // The same search with a policy that has no value is refused before it starts.
+    write_config(&policy);
+    let output = common::run(
+        &config.display().to_string(),
+        &dir.join("refused"),
+        &["--quiet"],
+        &[&small[..], &["search.leaf_value=\"mixed\""]].concat(),
+    );
+    assert_ne!(output.code, 0);
+    assert!(
+        output.stderr.contains("search.leaf_value = \"mixed\"") && output.stderr.contains("has none"),
+        "{}",
+        output.stderr
+    );
 }

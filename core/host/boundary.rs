@@ -158,6 +158,13 @@ impl Vla for HostVla {
             .call("predict", || inner.predict(RSlice::from_slice(&batch), RStr::from_str(instruction), seed))
             .map(RVec::into_vec)
     }
+    fn values(&mut self, observations: &[Observation], instruction: &str) -> Result<Vec<f32>> {
+        let batch: Vec<AbiObservation> = observations.iter().map(AbiObservation::from).collect();
+        let inner = &mut self.inner;
+        self.boundary
+            .call("values", || inner.values(RSlice::from_slice(&batch), RStr::from_str(instruction)))
+            .map(RVec::into_vec)
+    }
 }
 
 pub struct HostDistance {

@@ -14,7 +14,7 @@ use std::collections::HashMap;
 use anyhow::{bail, Result};
 use serde_json::{json, Value};
 use vlaps_config::{limits, ExperimentConfig, InitStates, LibrarySpec, PluginSpec};
-use vlaps_search::{BudgetSpent, EpisodeSettings, Mode, ProposalSampling, SearchSettings};
+use vlaps_search::{BudgetSpent, EpisodeSettings, LeafValue, Mode, ProposalSampling, SearchSettings};
 
 use crate::prepare::Prepared;
 use crate::results::EpisodeRecord;
@@ -166,6 +166,7 @@ fn search(s: &SearchSettings) -> Value {
         proposal_sampling,
         prior,
         rollout,
+        leaf_value,
         gamma,
         stop_on_success,
         temperature,
@@ -193,6 +194,9 @@ fn search(s: &SearchSettings) -> Value {
     }
     if let Some(verify) = verify {
         identity["verify"] = json!(verify);
+    }
+    if *leaf_value != LeafValue::Rollout {
+        identity["leaf_value"] = json!(leaf_value);
     }
     identity
 }

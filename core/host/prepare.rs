@@ -141,6 +141,14 @@ fn prepare_inner(variant: &Variant, config: &ExperimentConfig) -> Result<Prepare
             spec.chunk_len
         );
     }
+    if config.modes.contains(&Mode::Vlaps) && config.search.leaf_value.needs_values() && !spec.value {
+        bail!(
+            "search.leaf_value = \"{}\" values leaves with the VLA's value output, but the VLA ({}) has none \
+             (its spec says value = false; for torchscript, a model with a `value` method and \"value\": true in its contract)",
+            config.search.leaf_value.name(),
+            prepared.vla.record.name
+        );
+    }
     if config.modes.contains(&Mode::Vlaps) {
         let (library, sha256) = load_library(config, prepared.chunk_shape)?;
         (prepared.library, prepared.library_sha256) = (Some(library), Some(sha256));

@@ -43,11 +43,12 @@ pub fn probe(prepared: &Prepared) -> Result<String> {
     let report = probe_vla(instances.vla.as_mut(), &observation, &instruction, &cameras)
         .with_context(|| format!("[vla] plugin {}: the contract probe failed", prepared.vla.record.name))?;
     lines.push(format!(
-        "probe: [vla] {}: chunks of {} x {}, finite, for one observation and for a batch{}",
+        "probe: [vla] {}: chunks of {} x {}, finite, for one observation and for a batch{}{}",
         prepared.vla.record.name,
         report.chunk_len,
         report.action_dim,
-        if report.deterministic { ", the same again (declared deterministic)" } else { "" }
+        if report.deterministic { ", the same again (declared deterministic)" } else { "" },
+        report.value.map_or(String::new(), |v| format!("; value {v:.3} in [0, 1], the same in a batch"))
     ));
     Ok(lines.join("\n") + "\n")
 }

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Writes tiny TorchScript models for the torchscript plugin's tests: a good
-one (tensor output and dict output), a stochastic one, and ones that break the contract in each
-way the plugin must report (NaN actions, wrong output shape, wrong inputs,
-a file that is not TorchScript).
+one (tensor output and dict output), a stochastic one, one with a value output, and ones that
+break the contract in each way the plugin must report (NaN actions, wrong output shape, wrong
+inputs, a file that is not TorchScript, a value of the wrong shape or none at all).
 
     .deps/torch-venv/bin/python tools/train/make_fixtures.py DIR
 """
@@ -61,6 +61,25 @@ class Stochastic(Good):
         return torch.clamp(actions + 0.1 * torch.randn_like(actions), -1.0, 1.0)
 
 
+class Valued(Good):
+    """A value in [0, 1] from the state and the image, as `search.leaf_value` reads it."""
+
+    def __init__(self):
+        super().__init__()
+        self.critic = nn.Linear(4, 1)
+
+    @torch.jit.export
+    def value(self, images: List[torch.Tensor], state: torch.Tensor, instruction: List[str]) -> torch.Tensor:
+        brightness = images[0].float().mean(dim=(1, 2, 3)).unsqueeze(1) / 255.0
+        return torch.sigmoid(self.critic(torch.cat([state, brightness], dim=1))).squeeze(1)
+
+
+class ValueWrongShape(Good):
+    @torch.jit.export
+    def value(self, images: List[torch.Tensor], state: torch.Tensor, instruction: List[str]) -> torch.Tensor:
+        return torch.zeros(state.shape[0], 1)
+
+
 class WrongShape(nn.Module):
     def forward(self, images: List[torch.Tensor], state: torch.Tensor, instruction: List[str]) -> torch.Tensor:
         return torch.zeros(state.shape[0], 3, 7)
@@ -73,11 +92,11 @@ class WrongInputs(nn.Module):
         return (images[0].float() + images[1].float()).mean() * torch.zeros(state.shape[0], 4, 7)
 
 
-def save(directory: str, name: str, model: nn.Module):
+def save(directory: str, name: str, model: nn.Module, value: bool = False):
     torch.manual_seed(0)
     torch.jit.script(model.eval()).save(os.path.join(directory, f"{name}.pt"))
     with open(os.path.join(directory, f"{name}.json"), "w") as f:
-        json.dump(dict(CONTRACT, stochastic=isinstance(model, Stochastic)), f)
+        json.dump(dict(CONTRACT, stochastic=isinstance(model, Stochastic), value=value), f)
 
 
 def main():
@@ -87,6 +106,9 @@ def main():
     for name, model in [("good", Good()), ("dict", DictOut()), ("nan", Nan()), ("wrong_shape", WrongShape()),
                         ("wrong_inputs", WrongInputs()), ("stochastic", Stochastic())]:
         save(directory, name, model)
+    # "value": true on a model without a value method is a contract breach too.
+    for name, model in [("valued", Valued()), ("value_wrong_shape", ValueWrongShape()), ("value_missing", Good())]:
+        save(directory, name, model, value=True)
     with open(os.path.join(directory, "corrupt.pt"), "wb") as f:
         f.write(b"PK\x03\x04 this is not a TorchScript archive")
     with open(os.path.join(directory, "corrupt.json"), "w") as f:

@@ -23,7 +23,7 @@ import json
 import os
 import subprocess
 import time
-from typing import Dict, List
+from typing import Dict, List, Tuple
 
 import h5py
 import numpy as np
@@ -44,6 +44,19 @@ class Encoder(nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         return self.net(image.float() / 255.0)
+
+
+def bag_of_words(vocab: Dict[str, int], instruction: List[str]) -> Tuple[torch.Tensor, torch.Tensor]:
+    """EmbeddingBag's ids and offsets for each instruction's words (0: unknown, or none)."""
+    ids: List[int] = []
+    offsets: List[int] = []
+    for text in instruction:
+        offsets.append(len(ids))
+        for word in text.lower().split():
+            ids.append(vocab.get(word, 0))
+        if len(ids) == offsets[-1]:
+            ids.append(0)
+    return torch.tensor(ids, dtype=torch.long), torch.tensor(offsets, dtype=torch.long)
 
 
 class Policy(nn.Module):
@@ -69,16 +82,8 @@ class Policy(nn.Module):
             nn.Linear(256, 256), nn.ReLU(),
             nn.Linear(256, chunk_len * action_dim))
 
-    def tokens(self, instruction: List[str]):
-        ids: List[int] = []
-        offsets: List[int] = []
-        for text in instruction:
-            offsets.append(len(ids))
-            for word in text.lower().split():
-                ids.append(self.vocab.get(word, 0))
-            if len(ids) == offsets[-1]:
-                ids.append(0)
-        return torch.tensor(ids, dtype=torch.long), torch.tensor(offsets, dtype=torch.long)
+    def tokens(self, instruction: List[str]) -> Tuple[torch.Tensor, torch.Tensor]:
+        return bag_of_words(self.vocab, instruction)
 
     def forward(self, images: List[torch.Tensor], state: torch.Tensor, instruction: List[str]) -> torch.Tensor:
         features: List[torch.Tensor] = []

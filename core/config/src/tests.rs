@@ -1,6 +1,7 @@
 use std::path::PathBuf;
 
 use super::*;
+use vlaps_search::LeafValue;
 
 struct Dir(PathBuf);
 
@@ -390,4 +391,31 @@ fn isolation_defaults_to_processes_and_its_keys_need_it() {
     assert!(err.contains("experiment.retry_crashed must be set with isolation = \"process\""), "{err}");
     let err = load(&path, &["experiment.worker_memory_mb=8".into()]).unwrap_err().to_string();
     assert!(err.contains("experiment.worker_memory_mb must be at least 64, found 8"), "{err}");
+}
+
+#[test]
+fn leaf_values_and_the_mixed_keys_that_only_they_read() {
+    let dir = Dir::new("leaf-value");
+    let path = dir.file("exp.toml", MINIMAL);
+    let leaf = |sets: &[&str]| {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        load(&path, &sets).map(|mut c| c.variants.remove(0).config.search.leaf_value)
+    };
+    assert_eq!(leaf(&[]).unwrap(), LeafValue::Rollout);
+    assert_eq!(leaf(&["search.leaf_value=\"model\""]).unwrap(), LeafValue::Model);
+    assert_eq!(leaf(&["search.leaf_value=\"mixed\""]).unwrap(), LeafValue::Mixed { rollout_steps: 60, weight: 1.0 });
+    assert_eq!(
+        leaf(&["search.leaf_value=\"mixed\"", "search.mixed_rollout_steps=20", "search.mixed_weight=0.5"]).unwrap(),
+        LeafValue::Mixed { rollout_steps: 20, weight: 0.5 }
+    );
+    let err = |sets: &[&str]| leaf(sets).unwrap_err().to_string();
+    let e = err(&["search.leaf_value=\"learned\""]);
+    assert!(e.contains("search.leaf_value must be one of \"rollout\", \"model\", \"mixed\", found \"learned\""), "{e}");
+    let e = err(&["search.mixed_weight=0.5"]);
+    assert!(e.contains("search.mixed_weight is read only with search.leaf_value = \"mixed\""), "{e}");
+    let e = err(&["search.leaf_value=\"mixed\"", "search.mixed_weight=2", "search.mixed_rollout_steps=0"]);
+    assert!(e.contains("search.mixed_weight must be in [0, 1], found 2"), "{e}");
+    assert!(e.contains("search.mixed_rollout_steps must be at least 1, found 0"), "{e}");
+    let e = err(&["search.leaf_value=\"mixed\"", "search.rollout=\"none\""]);
+    assert!(e.contains("cuts a rollout, but search.rollout is \"none\""), "{e}");
 }

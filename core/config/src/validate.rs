@@ -6,8 +6,8 @@ use std::time::Duration;
 
 use vlaps_plugin_api::Perturbation;
 use vlaps_search::{
-    BudgetSpent, EpisodeSettings, Mode, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchSettings, TreeDumps,
-    VerifySettings,
+    BudgetSpent, EpisodeSettings, LeafValue, Mode, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchSettings,
+    TreeDumps, VerifySettings,
 };
 
 use crate::layers::{parent_dir, Layered};
@@ -301,6 +301,7 @@ fn seconds(key: &str, value: Option<f64>, default: Option<Duration>, problems: &
 
 fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> SearchSettings {
     let d = SearchSettings::default();
+    let leaf_value = leaf_value(&raw, problems);
     let s = SearchSettings {
         iterations: raw.iterations.unwrap_or(d.iterations),
         candidates: raw.candidates.unwrap_or(d.candidates),
@@ -341,6 +342,7 @@ fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> Searc
             &[("vla", RolloutPolicy::Vla), ("uniform", RolloutPolicy::Uniform), ("none", RolloutPolicy::None)],
             problems,
         ),
+        leaf_value,
         gamma: raw.gamma.unwrap_or(d.gamma),
         stop_on_success: raw.stop_on_success.unwrap_or(d.stop_on_success),
         temperature: raw.temperature.unwrap_or(d.temperature),
@@ -371,6 +373,39 @@ fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> Searc
     }
     problems.require(s.gamma > 0.0 && s.gamma <= 1.0, "search.gamma", "in (0, 1]", s.gamma);
     s
+}
+
+/// Mixed values cut a rollout this long by default: a fifth of the paper's 300 steps.
+const DEFAULT_MIXED_ROLLOUT_STEPS: u32 = 60;
+
+fn leaf_value(raw: &crate::raw::RawSearch, problems: &mut Problems) -> LeafValue {
+    let mixed = LeafValue::Mixed { rollout_steps: DEFAULT_MIXED_ROLLOUT_STEPS, weight: 1.0 };
+    let chosen = choice(
+        "search.leaf_value",
+        raw.leaf_value.clone(),
+        LeafValue::Rollout,
+        &[("rollout", LeafValue::Rollout), ("model", LeafValue::Model), ("mixed", mixed)],
+        problems,
+    );
+    let LeafValue::Mixed { .. } = chosen else {
+        for (key, given) in [
+            ("search.mixed_rollout_steps", raw.mixed_rollout_steps.is_some()),
+            ("search.mixed_weight", raw.mixed_weight.is_some()),
+        ] {
+            if given {
+                problems.0.push(format!("{key} is read only with search.leaf_value = \"mixed\""));
+            }
+        }
+        return chosen;
+    };
+    let rollout_steps = raw.mixed_rollout_steps.unwrap_or(DEFAULT_MIXED_ROLLOUT_STEPS);
+    let weight = raw.mixed_weight.unwrap_or(1.0);
+    problems.require(rollout_steps >= 1, "search.mixed_rollout_steps", "at least 1", rollout_steps);
+    problems.require((0.0..=1.0).contains(&weight), "search.mixed_weight", "in [0, 1]", weight);
+    if raw.rollout.as_deref() == Some("none") {
+        problems.0.push("search.leaf_value = \"mixed\" cuts a rollout, but search.rollout is \"none\"".into());
+    }
+    LeafValue::Mixed { rollout_steps, weight }
 }
 
 fn verify_settings(raw: crate::raw::RawVerify, problems: &mut Problems) -> VerifySettings {

@@ -104,6 +104,7 @@ pub struct AbiVlaSpec {
     pub images: RVec<RString>,
     pub deterministic: bool,
     pub digest: RString,
+    pub value: bool,
 }
 
 #[repr(C)]
@@ -318,6 +319,7 @@ impl From<VlaSpec> for AbiVlaSpec {
             images: strings(&s.images),
             deterministic: s.deterministic,
             digest: s.digest.into(),
+            value: s.value,
         }
     }
 }
@@ -330,6 +332,7 @@ impl From<AbiVlaSpec> for VlaSpec {
             images: plain_strings(&s.images),
             deterministic: s.deterministic,
             digest: s.digest.into(),
+            value: s.value,
         }
     }
 }
@@ -354,12 +357,17 @@ pub trait AbiWorldModel: Send {
 pub trait AbiVla: Send {
     fn spec(&self) -> RResult<AbiVlaSpec, RString>;
     fn counters(&self) -> RResult<RVec<AbiCounter>, RString>;
-    #[sabi(last_prefix_field)]
     fn predict(
         &mut self,
         observations: RSlice<'_, AbiObservation>,
         instruction: RStr<'_>,
         seed: u64,
+    ) -> RResult<RVec<f32>, RString>;
+    #[sabi(last_prefix_field)]
+    fn values(
+        &mut self,
+        observations: RSlice<'_, AbiObservation>,
+        instruction: RStr<'_>,
     ) -> RResult<RVec<f32>, RString>;
 }
 
@@ -574,6 +582,16 @@ impl<T: Vla + 'static> AbiVla for Guarded<T> {
         guard(|| {
             let observations: Vec<Observation> = observations.iter().map(Observation::from).collect();
             self.0.predict(&observations, instruction.as_str(), seed).map(Into::into)
+        })
+    }
+    fn values(
+        &mut self,
+        observations: RSlice<'_, AbiObservation>,
+        instruction: RStr<'_>,
+    ) -> RResult<RVec<f32>, RString> {
+        guard(|| {
+            let observations: Vec<Observation> = observations.iter().map(Observation::from).collect();
+            self.0.values(&observations, instruction.as_str()).map(Into::into)
         })
     }
 }

@@ -143,6 +143,13 @@ pub trait Vla: Send {
     /// One chunk per observation, row-major `[batch, chunk_len, action_dim]`.
     /// `seed` makes a stochastic policy reproducible; a batch shares one seed.
     fn predict(&mut self, observations: &[Observation], instruction: &str, seed: u64) -> Result<Vec<f32>>;
+
+    /// With [`VlaSpec::value`]: V(s) in [0, 1] per observation, the chance
+    /// that the task succeeds from there, on the same inputs as `predict`.
+    fn values(&mut self, observations: &[Observation], instruction: &str) -> Result<Vec<f32>> {
+        let _ = (observations, instruction);
+        Err(anyhow::anyhow!("this VLA has no value output (VlaSpec::value is false)"))
+    }
 }
 
 /// A distance between action chunks.

@@ -194,6 +194,9 @@ pub struct VlaSpec {
     /// normalization), recorded with results so that a retrained model is not
     /// mistaken for the old one; may be empty.
     pub digest: String,
+    /// It also estimates values ([`crate::Vla::values`]), which
+    /// `search.leaf_value = "model"` and `"mixed"` need.
+    pub value: bool,
 }
 
 /// The shape of one action chunk: `chunk_len` actions of `action_dim` floats.

@@ -241,12 +241,15 @@ pub struct VlaReport {
     pub chunk_len: u32,
     pub action_dim: u32,
     pub deterministic: bool,
+    /// The value it gave the observation, where it declares one.
+    pub value: Option<f32>,
 }
 
 /// Probes a policy on `observation` (a world's, with the cameras the policy
 /// reads): a chunk of the declared shape, finite, the same again for the same
 /// observation and seed where `deterministic` is declared, and a batch of two
-/// that is the chunk twice. `cameras` are the cameras the world renders.
+/// that is the chunk twice; where a value is declared, one value in [0, 1]
+/// per observation, the same in a batch. `cameras` are the cameras the world renders.
 pub fn probe_vla(
     vla: &mut dyn Vla,
     observation: &Observation,
@@ -297,13 +300,36 @@ pub fn probe_vla(
             ));
         }
     }
-    Ok(VlaReport { chunk_len: spec.chunk_len, action_dim: spec.action_dim, deterministic: spec.deterministic })
+    let value = match spec.value {
+        false => None,
+        true => Some(probe_value(vla, observation, instruction)?),
+    };
+    Ok(VlaReport { chunk_len: spec.chunk_len, action_dim: spec.action_dim, deterministic: spec.deterministic, value })
+}
+
+fn probe_value(vla: &mut dyn Vla, observation: &Observation, instruction: &str) -> Result<f32, Violation> {
+    let pair = call("values", None, vla.values(&[observation.clone(), observation.clone()], instruction))?;
+    if pair.len() != 2 {
+        return Err(violation("values", None, format!("{} values for two observations, 2 expected", pair.len())));
+    }
+    if let Some(v) = pair.iter().find(|v| !(0.0..=1.0).contains(*v)) {
+        return Err(violation("values", None, format!("the value {v}, outside [0, 1]")));
+    }
+    let one = call("values", None, vla.values(std::slice::from_ref(observation), instruction))?;
+    if one != [pair[0]] || pair[1] != pair[0] {
+        return Err(violation(
+            "values",
+            None,
+            format!("the same observation got values {one:?} alone and {pair:?} in a batch"),
+        ));
+    }
+    Ok(pair[0])
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use vlaps_plugin_api::{NamedVector, Result, TaskInfo};
+    use vlaps_plugin_api::{NamedVector, Result, TaskInfo, VlaSpec};
 
     /// A point with a velocity: `restore_state` may forget the velocity.
     #[derive(Clone)]
@@ -358,5 +384,35 @@ mod tests {
         let err = probe_world(&mut lossy, &Probe::default()).unwrap_err();
         assert_eq!((err.method, err.step), ("restore_state", Some(0)), "{err}");
         assert!(err.to_string().contains("save_state right after restore_state gives other bytes"), "{err}");
+    }
+
+    /// One-step chunks of x; a value of `value(x, batch size)`.
+    struct Valued {
+        value: fn(f32, usize) -> f32,
+    }
+
+    impl Vla for Valued {
+        fn spec(&self) -> Result<VlaSpec> {
+            Ok(VlaSpec { chunk_len: 1, action_dim: 1, deterministic: true, value: true, ..Default::default() })
+        }
+        fn predict(&mut self, observations: &[Observation], _: &str, _: u64) -> Result<Vec<f32>> {
+            Ok(observations.iter().map(|o| o.vector("x").unwrap()[0]).collect())
+        }
+        fn values(&mut self, observations: &[Observation], _: &str) -> Result<Vec<f32>> {
+            Ok(observations.iter().map(|o| (self.value)(o.vector("x").unwrap()[0], observations.len())).collect())
+        }
+    }
+
+    #[test]
+    fn a_declared_value_is_probed_for_its_range_and_for_batching() {
+        let at =
+            Observation { images: Vec::new(), vectors: vec![NamedVector { name: "x".into(), values: vec![0.25] }] };
+        let probe = |value| probe_vla(&mut Valued { value }, &at, "go", &[]);
+        assert_eq!(probe(|x, _| x).unwrap().value, Some(0.25));
+        let err = probe(|x, _| 4.0 * x + 0.5).unwrap_err();
+        assert_eq!(err.method, "values");
+        assert!(err.to_string().contains("the value 1.5, outside [0, 1]"), "{err}");
+        let err = probe(|x, batch| x / batch as f32).unwrap_err();
+        assert!(err.to_string().contains("got values [0.25] alone and [0.125, 0.125] in a batch"), "{err}");
     }
 }

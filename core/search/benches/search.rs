@@ -28,7 +28,7 @@ fn bench_search(c: &mut Criterion) {
         group.throughput(Throughput::Elements(settings.iterations as u64));
         group.bench_with_input(BenchmarkId::new("300_iterations", label), &settings, |b, settings| {
             let mut world = LineWorld::new(None, 7);
-            let mut vla = ConstantVla { chunk: vec![0.01; shape.len()], shape };
+            let mut vla = ConstantVla { chunk: vec![0.01; shape.len()], shape, value: None };
             b.iter(|| {
                 let mut worlds = Worlds::new(vec![&mut world], Vec::new()).unwrap();
                 let mut policy = Policy::new(&mut vla, false).unwrap();

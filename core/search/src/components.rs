@@ -126,8 +126,14 @@ pub struct Policy<'a> {
     /// the VLA computed.
     pub chunks_requested: u64,
     pub cache_hits: u64,
+    /// Whether the VLA estimates values ([`Policy::values`]).
+    pub has_value: bool,
+    /// Value queries made (a batch counts once).
+    pub value_calls: u64,
     /// `None` when off (`episode.vla_cache = false`) or when the VLA is not deterministic.
     cache: Option<HashMap<u64, Vec<f32>>>,
+    /// The same for values, under the same keys.
+    value_cache: Option<HashMap<u64, f32>>,
     /// Wall time inside `predict`.
     pub predict_time: Duration,
     /// How many `predict` calls had each batch size (cache hits not included).
@@ -150,7 +156,10 @@ impl<'a> Policy<'a> {
             calls: 0,
             chunks_requested: 0,
             cache_hits: 0,
+            has_value: spec.value,
+            value_calls: 0,
             cache: (cache && spec.deterministic).then(HashMap::new),
+            value_cache: (cache && spec.deterministic).then(HashMap::new),
             predict_time: Duration::ZERO,
             batch_sizes: BTreeMap::new(),
             batch_wait: Duration::ZERO,
@@ -198,6 +207,45 @@ impl<'a> Policy<'a> {
             }
         }
         Ok(chunks.into_iter().map(|c| c.expect("every chunk was cached or computed")).collect())
+    }
+
+    /// V(s) in [0, 1] per observation: cached values where the cache has
+    /// them, one `values` call for all the others.
+    pub fn values(&mut self, observations: &[Observation], instruction: &str) -> Result<Vec<f64>, SearchError> {
+        let keys: Vec<u64> = observations.iter().map(|o| cache_key(o, instruction)).collect();
+        let mut values: Vec<Option<f32>> = match &self.value_cache {
+            Some(cache) => keys.iter().map(|k| cache.get(k).copied()).collect(),
+            None => vec![None; observations.len()],
+        };
+        let missing: Vec<usize> = (0..values.len()).filter(|&i| values[i].is_none()).collect();
+        if !missing.is_empty() {
+            self.value_calls += 1;
+            let batch: Vec<Observation> = missing.iter().map(|&i| observations[i].clone()).collect();
+            let start = Instant::now();
+            let computed = self.vla.values(&batch, instruction).map_err(vla_error);
+            self.predict_time += start.elapsed();
+            let computed = computed?;
+            if computed.len() != batch.len() {
+                return Err(SearchError::Vla(format!(
+                    "returned {} values for a batch of {} observations",
+                    computed.len(),
+                    batch.len()
+                )));
+            }
+            if let Some(i) = computed.iter().position(|v| !(0.0..=1.0).contains(v)) {
+                return Err(SearchError::Vla(format!(
+                    "returned the value {} for observation {i} of the batch, outside [0, 1]",
+                    computed[i]
+                )));
+            }
+            for (&i, value) in missing.iter().zip(computed) {
+                if let Some(cache) = &mut self.value_cache {
+                    cache.insert(keys[i], value);
+                }
+                values[i] = Some(value);
+            }
+        }
+        Ok(values.into_iter().map(|v| v.expect("every value was cached or computed") as f64).collect())
     }
 
     fn predict(
@@ -270,6 +318,7 @@ mod tests {
                 images: Vec::new(),
                 deterministic: self.deterministic,
                 digest: String::new(),
+                value: false,
             })
         }
         fn predict(&mut self, observations: &[Observation], _: &str, _: u64) -> Result<Vec<f32>> {

@@ -196,6 +196,9 @@ pub struct EpisodeOutcome {
     pub vla_chunks: u64,
     #[serde(default)]
     pub vla_cache_hits: u64,
+    /// With `search.leaf_value = "model"` or `"mixed"`: value queries (a batch counts once).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub value_calls: u64,
     /// Actions simulated in the search world.
     pub sim_steps: u64,
     pub nodes: u64,
@@ -562,6 +565,7 @@ impl<'a, 's> Episode<'a, 's> {
         result.vla_calls = policy.calls;
         result.vla_chunks = policy.chunks_requested;
         result.vla_cache_hits = policy.cache_hits;
+        result.value_calls = policy.value_calls;
         result.vla_counters = policy
             .counters()?
             .into_iter()
@@ -825,7 +829,7 @@ mod tests {
 
     fn vla_only(world: &mut dyn WorldModel, settings: &EpisodeSettings) -> EpisodeOutcome {
         let shape = ChunkShape { chunk_len: 2, action_dim: 1 };
-        let mut vla = ConstantVla { chunk: vec![0.5, 0.5], shape };
+        let mut vla = ConstantVla { chunk: vec![0.5, 0.5], shape, value: None };
         let parts =
             EpisodeParts { real: world, model: None, vla: &mut vla, distance: None, selection: None, library: None };
         let search = SearchSettings { steps_per_edge: 2, ..SearchSettings::default() };

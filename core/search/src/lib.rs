@@ -25,7 +25,7 @@ pub use episode::{
 };
 pub use library::ChunkLibrary;
 pub use search::{search, Decision, DecisionBudget, SearchParts, SearchStats};
-pub use settings::{Prior, Proposal, ProposalSampling, RolloutPolicy, SearchSettings, VerifySettings};
+pub use settings::{LeafValue, Prior, Proposal, ProposalSampling, RolloutPolicy, SearchSettings, VerifySettings};
 pub use tree::{DumpedNode, Tree, TreeDump};
 pub use vlaps_plugin_api::Normalization;
 pub use worlds::{Observe, WorldJob, WorldResult, Worlds};

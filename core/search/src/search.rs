@@ -11,8 +11,8 @@ use crate::components::{Policy, SearchError};
 use crate::library::ChunkLibrary;
 use crate::rng::Rng;
 use crate::sampling;
-use crate::settings::{RolloutPolicy, SearchSettings};
-use crate::tree::{stream, Node, Stream, Tree, TreeDump};
+use crate::settings::{LeafValue, RolloutPolicy, SearchSettings};
+use crate::tree::{stream, Node, Stream, Tree, TreeDump, ValueMeaning};
 use crate::worlds::{Observe, WorldJob, Worlds};
 
 /// The plugins one search runs on.
@@ -92,6 +92,7 @@ pub fn search(
     let instruction = parts.worlds.instruction()?;
     let sim_step_cap = budget.sim_steps_left.map(|left| sim_steps_before + left);
     let mut search = Search::new(parts, settings, rng, decision_deadline, sim_step_cap, budget.steps_left);
+    search.keep_observations = dump_tree;
     let mut stats = SearchStats::default();
     match carried {
         Some(carried) if carried.nodes[0].state == root_state => {
@@ -102,9 +103,13 @@ pub fn search(
             stats.reuse_rejected = carried.is_some();
             let seed = search.rng.next_u64();
             let observation = search.parts.worlds.observe_at(&root_state)?;
+            let mut root = Node::new(root_state, 0, None, seed);
+            if dump_tree {
+                root.observed = observation.vectors.clone();
+            }
             let vla_seed = stream(seed, Stream::Vla).next_u64();
             let vla_chunk = search.vla_chunks(vec![observation], &instruction, vla_seed)?.remove(0);
-            search.tree.nodes.push(Node::new(root_state, 0, None, seed));
+            search.tree.nodes.push(root);
             search.set_candidates(0, vla_chunk)?;
         }
     }
@@ -132,7 +137,8 @@ pub fn search(
             (actions, false, carry, chosen)
         }
     };
-    let tree = dump_tree.then(|| search.tree.dump(chosen, search.solution_node, a));
+    let meaning = ValueMeaning { instruction, gamma: settings.gamma };
+    let tree = dump_tree.then(|| search.tree.dump(chosen, search.solution_node, a, meaning));
     Ok(Decision { actions, solved, stats, carry, tree })
 }
 
@@ -190,6 +196,8 @@ struct Search<'p, 'a, 'b> {
     steps_left: Option<u32>,
     /// `plans_verified`, `plans_refused` and `verify_steps` so far.
     verification: SearchStats,
+    /// Nodes keep their observations' state vectors, for the dumped tree.
+    keep_observations: bool,
 }
 
 impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
@@ -213,6 +221,7 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
             sim_step_cap,
             steps_left,
             verification,
+            keep_observations: false,
         }
     }
 
@@ -375,20 +384,33 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
             if result.outcome.success {
                 self.offer_solution(id, self.tree.plan_to(id, self.action_dim()))?;
             }
-            observations.extend(result.observation.filter(|_| !self.tree.nodes[id].terminal));
+            if let Some(observation) = result.observation.filter(|_| !self.tree.nodes[id].terminal) {
+                if self.keep_observations {
+                    self.tree.nodes[id].observed = observation.vectors.clone();
+                }
+                observations.push(observation);
+            }
             children.push(NewChild { id, slot, rollout: None });
         }
         Ok((children, observations))
     }
 
     /// Asks the VLA, in one batch, for a chunk at every new non-terminal child;
-    /// the chunk draws the child's candidates and starts its rollout.
+    /// the chunk draws the child's candidates and starts its rollout. With
+    /// `leaf_value = "model"`, one value query values them all instead, and
+    /// no rollout plays.
     fn start_rollouts(
         &mut self,
         children: &mut [NewChild],
         observations: Vec<Observation>,
         instruction: &str,
     ) -> Result<(), SearchError> {
+        let mut model_values = match self.settings.leaf_value {
+            LeafValue::Model if !observations.is_empty() => {
+                Some(self.parts.policy.values(&observations, instruction)?.into_iter())
+            }
+            _ => None,
+        };
         let first = children.iter().find(|c| !self.tree.nodes[c.id].terminal);
         let mut vla_chunks = match first {
             None => Vec::new(),
@@ -405,7 +427,7 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
             let chunk = vla_chunks.next().expect("one chunk per observation");
             self.set_candidates(child.id, chunk.clone())?;
             let limit = self.rollout_limit(child.id);
-            child.rollout = Some(Rollout {
+            let mut rollout = Rollout {
                 rng: stream(self.tree.nodes[child.id].seed, Stream::Rollout),
                 state: self.tree.nodes[child.id].state.clone(),
                 chunk: Some(chunk),
@@ -415,7 +437,14 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
                 steps: 0,
                 limit,
                 finished: self.settings.rollout == RolloutPolicy::None || limit == 0,
-            });
+            };
+            if let Some(values) = &mut model_values {
+                let value = values.next().expect("one value per observation");
+                // A leaf with no episode steps left can reach nothing.
+                rollout.value = if limit > 0 { value } else { 0.0 };
+                rollout.finished = true;
+            }
+            child.rollout = Some(rollout);
         }
         Ok(())
     }
@@ -457,8 +486,12 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
                     _ => self.parts.library.actions(rollout.rng.below(self.parts.library.len())).to_vec(),
                 };
                 let n = (s.steps_per_edge.min(rollout.limit - rollout.steps) as usize * a).min(chunk.len());
-                let observe = match s.rollout {
-                    RolloutPolicy::Vla => Observe::Below(rollout.limit - rollout.steps),
+                let left = rollout.limit - rollout.steps;
+                // With mixed values the state at the cut is valued too.
+                let observe = match (s.leaf_value, s.rollout) {
+                    (LeafValue::Mixed { .. }, RolloutPolicy::Vla) => Observe::Always,
+                    (LeafValue::Mixed { .. }, _) => Observe::Reaching(left),
+                    (_, RolloutPolicy::Vla) => Observe::Below(left),
                     _ => Observe::Never,
                 };
                 let job = WorldJob {
@@ -472,7 +505,7 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
             }
             let results = self.parts.worlds.run(jobs)?;
 
-            let mut waiting = Vec::new();
+            let (mut waiting, mut cut) = (Vec::new(), Vec::new());
             for ((&i, result), chunk) in playing.iter().zip(results).zip(played) {
                 let id = children[i].id;
                 let rollout = children[i].rollout.as_mut().expect("playing rollouts exist");
@@ -492,12 +525,20 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
                     plan.extend_from_slice(&rollout.executed);
                     self.offer_solution(id, plan)?;
                 }
+                let at_cut = rollout.steps >= rollout.limit
+                    && !(outcome.success || outcome.terminal || outcome.steps_executed == 0);
                 if ended {
                     rollout.finished = true;
-                } else if let Some(observation) = result.observation {
-                    waiting.push((i, observation, result.finished));
+                }
+                match result.observation {
+                    Some(observation) if !ended => waiting.push((i, observation, result.finished)),
+                    Some(observation) if at_cut && self.episode_goes_on(id, rollout.steps) => {
+                        cut.push((i, observation))
+                    }
+                    _ => {}
                 }
             }
+            self.bootstrap(children, cut, instruction)?;
             if self.solved() || waiting.is_empty() {
                 continue;
             }
@@ -517,12 +558,42 @@ impl<'p, 'a, 'b> Search<'p, 'a, 'b> {
         }
     }
 
-    /// The steps a rollout from `id` may play: `search.max_rollout_steps`,
-    /// cut to the steps the episode has left after the edges to `id`, since a
-    /// success further away would be refused (`offer_solution`).
+    /// With `leaf_value = "mixed"`: adds `weight * V` at each cut, discounted
+    /// as the rollout's own rewards, to the rollouts cut in `cut`.
+    fn bootstrap(
+        &mut self,
+        children: &mut [NewChild],
+        cut: Vec<(usize, Observation)>,
+        instruction: &str,
+    ) -> Result<(), SearchError> {
+        let LeafValue::Mixed { weight, .. } = self.settings.leaf_value else { return Ok(()) };
+        if cut.is_empty() {
+            return Ok(());
+        }
+        let (slots, observations): (Vec<usize>, Vec<Observation>) = cut.into_iter().unzip();
+        for (i, value) in slots.into_iter().zip(self.parts.policy.values(&observations, instruction)?) {
+            let rollout = children[i].rollout.as_mut().expect("cut rollouts exist");
+            rollout.value += rollout.discount * weight * value;
+        }
+        Ok(())
+    }
+
+    /// The steps a rollout from `id` may play (`search.max_rollout_steps`, the
+    /// mixed value's `rollout_steps`, unbounded for model values), cut to the
+    /// steps the episode has left after the edges to `id`, since a success
+    /// further away would be refused (`offer_solution`).
     fn rollout_limit(&self, id: usize) -> u32 {
-        let max = self.settings.max_rollout_steps;
+        let max = match self.settings.leaf_value {
+            LeafValue::Rollout => self.settings.max_rollout_steps,
+            LeafValue::Mixed { rollout_steps, .. } => rollout_steps,
+            LeafValue::Model => u32::MAX,
+        };
         self.steps_left.map_or(max, |left| max.min(left.saturating_sub(self.tree.steps_to(id))))
+    }
+
+    /// Whether the episode has steps left after the edges to `id` and `played` more.
+    fn episode_goes_on(&self, id: usize, played: u32) -> bool {
+        self.steps_left.is_none_or(|left| self.tree.steps_to(id) + played < left)
     }
 
     /// Takes `plan` (from the root, reaching success on `node`'s edge or in its
@@ -619,7 +690,7 @@ mod tests {
     fn fixture(goal: Option<f64>) -> Fixture {
         Fixture {
             world: LineWorld::new(goal, 1),
-            vla: ConstantVla { chunk: vec![0.3, 0.3], shape: SHAPE },
+            vla: ConstantVla { chunk: vec![0.3, 0.3], shape: SHAPE, value: None },
             distance: L2,
             selection: Puct,
             library: library(),
@@ -841,6 +912,17 @@ mod tests {
                 // The LineWorld moves by each action: the edge's actions are the candidate's chunk.
                 assert_eq!(node.edge_actions.len(), 2 * tree.action_dim);
             }
+            // What a value is learned from: each node's observation and what its returns mean.
+            assert_eq!((tree.instruction.as_str(), tree.gamma), ("go right", 1.0));
+            let path_position = |id: usize| -> f32 {
+                tree.path(id).iter().map(|&n| tree.nodes[n].edge_actions.iter().sum::<f32>()).sum()
+            };
+            for node in &tree.nodes {
+                match node.terminal {
+                    true => assert!(node.observation.is_empty()),
+                    false => assert!((node.observation["position"][0] - path_position(node.id)).abs() < 1e-5),
+                }
+            }
             for node in &tree.nodes {
                 let children: Vec<&DumpedNode> = tree.nodes.iter().filter(|c| c.parent == Some(node.id)).collect();
                 assert!(children.iter().map(|c| c.visits).sum::<u32>() <= node.visits);
@@ -980,5 +1062,81 @@ mod tests {
                 }
             }
         });
+    }
+
+    /// V = position / 2, clamped to [0, 1].
+    fn half_position(o: &Observation) -> f32 {
+        (o.vector("position").unwrap()[0] / 2.0).clamp(0.0, 1.0)
+    }
+
+    fn valued_fixture(goal: Option<f64>) -> Fixture {
+        let mut f = fixture(goal);
+        f.vla.value = Some(half_position);
+        f
+    }
+
+    #[test]
+    fn model_leaves_simulate_their_edges_and_no_rollout_step() {
+        let s = SearchSettings { max_rollout_steps: 6, leaf_value: LeafValue::Model, ..settings() };
+        let model = search_within(&mut valued_fixture(None), &s, 3, true, DecisionBudget::default());
+        let tree = model.tree.unwrap();
+        let edges: usize = tree.nodes.iter().map(|n| n.edge_actions.len()).sum();
+        assert_eq!(model.stats.sim_steps, edges as u64, "every simulated step is on an edge");
+        assert!(tree.nodes.len() > 20);
+        // Each new child's value is V at its own state: position / 2 along its path.
+        for node in tree.nodes.iter().skip(1).filter(|n| !n.terminal) {
+            let position: f32 =
+                tree.path(node.id).iter().map(|&n| tree.nodes[n].edge_actions.iter().sum::<f32>()).sum();
+            assert!((node.rollout_value - (position / 2.0).clamp(0.0, 1.0) as f64).abs() < 1e-6);
+        }
+        let rollouts = search_within(
+            &mut fixture(None),
+            &SearchSettings { max_rollout_steps: 6, ..settings() },
+            3,
+            false,
+            DecisionBudget::default(),
+        );
+        assert!(rollouts.stats.sim_steps > model.stats.sim_steps);
+    }
+
+    #[test]
+    fn a_mixed_value_bootstraps_the_cut_rollout_with_the_weighted_value_there() {
+        // One iteration: the root's VLA chunk moves the child to 0.6 in 2 steps, and
+        // a rollout cut after 2 more steps (at 1.2) is valued 0 + 0.9^2 * 0.5 * V(1.2).
+        let s =
+            SearchSettings { leaf_value: LeafValue::Mixed { rollout_steps: 2, weight: 0.5 }, gamma: 0.9, ..settings() };
+        let mut f = valued_fixture(None);
+        with_search(&mut f, &s, 1, |search| {
+            let child = &search.tree.nodes[1];
+            assert!((position(&child.state) - 0.6).abs() < 1e-6);
+            let leaf = 0.9f64.powi(2) * 0.5 * 0.6;
+            assert!((child.leaf_value - leaf).abs() < 1e-6, "{} vs {leaf}", child.leaf_value);
+            // Backed up through the child's 2-step edge to the root.
+            let backed = 0.9f64.powi(2) * leaf;
+            assert!((child.value_sum - backed).abs() < 1e-6, "{} vs {backed}", child.value_sum);
+            assert!((search.tree.nodes[0].value_sum - backed).abs() < 1e-6);
+            assert_eq!(search.parts.policy.value_calls, 1);
+        });
+        // A rollout that succeeds before the cut keeps its own return, unbootstrapped.
+        let mut f = valued_fixture(Some(1.0));
+        with_search(&mut f, &SearchSettings { stop_on_success: false, ..s }, 1, |search| {
+            let child = &search.tree.nodes[1];
+            // 0.6 -> 0.9 -> 1.2: the success comes in the rollout's first chunk,
+            // whose reward is discounted from the chunk's start.
+            assert!((child.leaf_value - 1.0).abs() < 1e-6, "{}", child.leaf_value);
+            assert_eq!(search.parts.policy.value_calls, 0);
+        });
+    }
+
+    #[test]
+    fn values_outside_0_1_are_refused() {
+        let mut f = fixture(None);
+        f.vla.value = Some(|_| 1.5);
+        let s = SearchSettings { leaf_value: LeafValue::Model, ..settings() };
+        let e = f.with_parts(1, |parts| {
+            search(parts, &s, 0.0f64.to_le_bytes().to_vec(), None, &mut Rng::new(1), DecisionBudget::default(), false)
+                .unwrap_err()
+        });
+        assert!(e.to_string().contains("value 1.5") && e.to_string().contains("outside [0, 1]"), "{e}");
     }
 }

@@ -49,6 +49,35 @@ pub enum RolloutPolicy {
     None,
 }
 
+/// How a new leaf is valued (`search.leaf_value`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LeafValue {
+    /// The return of a rollout of up to `max_rollout_steps` (the paper).
+    Rollout,
+    /// The VLA's value V(s) at the leaf: no rollout, no simulated steps.
+    Model,
+    /// A rollout of at most `rollout_steps`; where it is cut before ending,
+    /// `weight * V(s)` at the cut, discounted, stands for the rest of it.
+    Mixed { rollout_steps: u32, weight: f64 },
+}
+
+impl LeafValue {
+    /// Whether it asks the VLA for values.
+    pub fn needs_values(&self) -> bool {
+        !matches!(self, LeafValue::Rollout)
+    }
+
+    /// Its name in `search.leaf_value`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            LeafValue::Rollout => "rollout",
+            LeafValue::Model => "model",
+            LeafValue::Mixed { .. } => "mixed",
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct SearchSettings {
     /// MCTS iterations per decision.
@@ -72,6 +101,7 @@ pub struct SearchSettings {
     pub proposal_sampling: ProposalSampling,
     pub prior: Prior,
     pub rollout: RolloutPolicy,
+    pub leaf_value: LeafValue,
     /// Discount per action step.
     pub gamma: f64,
     /// End the search at the first simulated success and return its plan.
@@ -129,6 +159,7 @@ impl Default for SearchSettings {
             proposal_sampling: ProposalSampling::Mixture,
             prior: Prior::Softmax,
             rollout: RolloutPolicy::Vla,
+            leaf_value: LeafValue::Rollout,
             gamma: 1.0,
             stop_on_success: true,
             temperature: 0.0,

@@ -61,10 +61,11 @@ impl WorldModel for LineWorld {
     }
 }
 
-/// Always proposes the same chunk.
+/// Always proposes the same chunk; with `value`, values an observation by it.
 pub struct ConstantVla {
     pub chunk: Vec<f32>,
     pub shape: ChunkShape,
+    pub value: Option<fn(&Observation) -> f32>,
 }
 
 impl Vla for ConstantVla {
@@ -75,10 +76,15 @@ impl Vla for ConstantVla {
             images: Vec::new(),
             deterministic: true,
             digest: String::new(),
+            value: self.value.is_some(),
         })
     }
     fn predict(&mut self, observations: &[Observation], _: &str, _: u64) -> Result<Vec<f32>> {
         Ok(self.chunk.iter().copied().cycle().take(self.chunk.len() * observations.len()).collect())
+    }
+    fn values(&mut self, observations: &[Observation], _: &str) -> Result<Vec<f32>> {
+        let value = self.value.ok_or_else(|| vlaps_plugin_api::anyhow!("no value"))?;
+        Ok(observations.iter().map(value).collect())
     }
 }
 

@@ -1,7 +1,10 @@
 //! The search tree as plain data (as mctx keeps it): nodes, their candidates,
 //! backup, paths, subtrees and the dump, with no plugin in sight.
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
+use vlaps_plugin_api::NamedVector;
 
 use crate::rng::Rng;
 
@@ -95,7 +98,13 @@ impl Tree {
 
     /// The tree for `search.dump_trees`: `chosen` is the root candidate
     /// executed without a solution, `solution` the node that reached the one found.
-    pub(crate) fn dump(&self, chosen: Option<usize>, solution: Option<usize>, a: usize) -> TreeDump {
+    pub(crate) fn dump(
+        &self,
+        chosen: Option<usize>,
+        solution: Option<usize>,
+        a: usize,
+        meaning: ValueMeaning,
+    ) -> TreeDump {
         let nodes = self
             .nodes
             .iter()
@@ -115,7 +124,9 @@ impl Tree {
                     terminal: node.terminal,
                     success: node.reached_success,
                     edge_actions: edge.map_or(Vec::new(), |e| e.actions[..node.edge_steps as usize * a].to_vec()),
+                    edge_reward: node.edge_reward,
                     unexpanded: node.candidates.iter().filter(|c| c.child.is_none()).count(),
+                    observation: node.observed.iter().map(|v| (v.name.clone(), v.values.clone())).collect(),
                 }
             })
             .collect();
@@ -126,6 +137,8 @@ impl Tree {
             executed,
             root_vla_chunk: self.nodes[0].vla_chunk.clone(),
             action_dim: a,
+            instruction: meaning.instruction,
+            gamma: meaning.gamma,
         }
     }
 
@@ -213,6 +226,8 @@ pub(crate) struct Node {
     /// taken (their children exist, or are being made in the current batch).
     pub(crate) expansion_order: Vec<usize>,
     pub(crate) expanded: usize,
+    /// The state vectors observed here, kept only for a dumped tree.
+    pub(crate) observed: Vec<NamedVector>,
 }
 
 impl Node {
@@ -234,6 +249,7 @@ impl Node {
             candidates: Vec::new(),
             expansion_order: Vec::new(),
             expanded: 0,
+            observed: Vec::new(),
         }
     }
 }
@@ -252,6 +268,34 @@ pub struct TreeDump {
     pub root_vla_chunk: Vec<f32>,
     /// The columns of every row-major action list here.
     pub action_dim: usize,
+    /// What the values were earned for, and their discount per action step:
+    /// with the nodes' observations, samples to learn V(s) from.
+    #[serde(default)]
+    pub instruction: String,
+    #[serde(default = "no_discount")]
+    pub gamma: f64,
+}
+
+impl TreeDump {
+    /// The node ids from the root to `id`.
+    pub fn path(&self, id: usize) -> Vec<usize> {
+        let mut path = vec![id];
+        while let Some(parent) = self.nodes[path[path.len() - 1]].parent {
+            path.push(parent);
+        }
+        path.reverse();
+        path
+    }
+}
+
+fn no_discount() -> f64 {
+    1.0
+}
+
+/// What a dump says its values mean.
+pub(crate) struct ValueMeaning {
+    pub(crate) instruction: String,
+    pub(crate) gamma: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -275,8 +319,14 @@ pub struct DumpedNode {
     pub success: bool,
     /// The actions executed on the edge into it, row-major.
     pub edge_actions: Vec<f32>,
+    /// The reward earned on that edge (`value_sum` counts it once per visit).
+    #[serde(default)]
+    pub edge_reward: f64,
     /// Its candidates that have no node yet.
     pub unexpanded: usize,
+    /// The state vectors the VLA was given here (none for terminal nodes).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub observation: BTreeMap<String, Vec<f32>>,
 }
 
 /// What a node's random draws are for. Each purpose has its own stream per

@@ -29,6 +29,8 @@ pub enum Observe {
     /// If the step executed fewer than this many actions: a rollout that has
     /// steps left after it asks the VLA for its next chunk.
     Below(u32),
+    /// If the step executed this many actions: a rollout cut there is valued.
+    Reaching(u32),
 }
 
 #[derive(Debug, Clone)]
@@ -210,6 +212,7 @@ fn run_job(
         Observe::Never => false,
         Observe::Always => true,
         Observe::Below(limit) => outcome.steps_executed < limit,
+        Observe::Reaching(limit) => outcome.steps_executed >= limit,
     };
     let observation = if ongoing && wanted { Some(sim.observe(images)?) } else { None };
     Ok(WorldResult { outcome, state, observation, finished: Instant::now() })

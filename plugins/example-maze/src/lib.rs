@@ -146,7 +146,14 @@ pub struct Greedy {
 
 impl Vla for Greedy {
     fn spec(&self) -> Result<VlaSpec> {
-        Ok(VlaSpec { chunk_len: 4, action_dim: 2, images: Vec::new(), deterministic: false, digest: String::new() })
+        Ok(VlaSpec {
+            chunk_len: 4,
+            action_dim: 2,
+            images: Vec::new(),
+            deterministic: false,
+            digest: String::new(),
+            value: false,
+        })
     }
 
     fn predict(&mut self, observations: &[Observation], _instruction: &str, seed: u64) -> Result<Vec<f32>> {

@@ -265,6 +265,7 @@ impl Vla for RemoteVla {
             deterministic: !self.config.stochastic,
             // The served weights are not visible through the protocol.
             digest: String::new(),
+            value: false,
         })
     }
 

@@ -375,6 +375,7 @@ impl Vla for ScriptedPickPlace {
             deterministic: self.config.noise == 0.0 && self.config.drop_probability == 0.0,
             // The expert is its code and config, which the host records.
             digest: String::new(),
+            value: false,
         })
     }
 

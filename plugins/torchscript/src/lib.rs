@@ -18,6 +18,11 @@
 //! row; it returns `float32 [B, chunk_len, action_dim]` actions in the normalized
 //! space (or a dict holding them under `"actions"`), which the plugin maps back
 //! to the world's action space with `action_normalization`.
+//!
+//! With `"value": true` in the contract the module also has
+//! `value(images, state, instruction)` on the same inputs, returning `float32 [B]`
+//! in [0, 1]: the chance that the task succeeds from each observation, which
+//! `search.leaf_value = "model"` or `"mixed"` values leaves with.
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -68,6 +73,9 @@ pub struct Contract {
     pub action_normalization: Option<Normalization>,
     #[serde(default)]
     pub stochastic: bool,
+    /// The module has a `value` method.
+    #[serde(default)]
+    pub value: bool,
     /// Anything the exporter wants to keep (training config, step): not read.
     #[serde(default)]
     pub training: Option<serde_json::Value>,
@@ -121,14 +129,8 @@ impl TorchVla {
 
     /// One forward on a zero batch, to check inputs and output shape at start-up.
     fn probe(&mut self) -> Result<(), String> {
-        let images: Vec<Tensor> = self
-            .contract
-            .cameras
-            .iter()
-            .map(|c| Tensor::zeros([2, 3, c.height as i64, c.width as i64], (Kind::Uint8, tch::Device::Cpu)))
-            .collect();
-        let state_dim: usize = self.contract.state.iter().map(|s| s.dim).sum();
-        let state = Tensor::zeros([2, state_dim as i64], (Kind::Float, tch::Device::Cpu));
+        let (images, state) = self.zero_inputs();
+        let state_dim = state.size()[1];
         let out = self.forward(images, state, vec![String::new(); 2]).map_err(|e| {
             format!(
                 "{}: the model rejected a probe batch shaped by its contract \
@@ -150,7 +152,31 @@ impl TorchVla {
                 expected
             ));
         }
+        if self.contract.value {
+            let (images, state) = self.zero_inputs();
+            let values = self
+                .value(images, state, vec![String::new(); 2])
+                .map_err(|e| format!("{}: the contract says \"value\": true, but {e}", self.model_path.display()))?;
+            if values.size() != [2] {
+                return Err(format!(
+                    "{}: the model's value returns shape {:?} for a batch of 2, expected [2]",
+                    self.model_path.display(),
+                    values.size()
+                ));
+            }
+        }
         Ok(())
+    }
+
+    fn zero_inputs(&self) -> (Vec<Tensor>, Tensor) {
+        let images = self
+            .contract
+            .cameras
+            .iter()
+            .map(|c| Tensor::zeros([2, 3, c.height as i64, c.width as i64], (Kind::Uint8, tch::Device::Cpu)))
+            .collect();
+        let state_dim: usize = self.contract.state.iter().map(|s| s.dim).sum();
+        (images, Tensor::zeros([2, state_dim as i64], (Kind::Float, tch::Device::Cpu)))
     }
 
     fn forward(&mut self, images: Vec<Tensor>, state: Tensor, instructions: Vec<String>) -> Result<Tensor, String> {
@@ -172,6 +198,31 @@ impl TorchVla {
                 .ok_or_else(|| "the model returned a dict without an \"actions\" tensor".to_string()),
             other => Err(format!("the model returned {other:?}, expected a tensor or a dict with \"actions\"")),
         }
+    }
+
+    fn value(&mut self, images: Vec<Tensor>, state: Tensor, instructions: Vec<String>) -> Result<Tensor, String> {
+        let inputs = [IValue::TensorList(images), IValue::Tensor(state), IValue::StringList(instructions)];
+        tch::jit::set_graph_executor_optimize(false);
+        let output =
+            tch::no_grad(|| self.module.method_is("value", &inputs)).map_err(|e| first_line(&e.to_string()))?;
+        match output {
+            IValue::Tensor(t) => Ok(t),
+            other => Err(format!("its value method returned {other:?}, expected a tensor")),
+        }
+    }
+
+    /// V(s) for `batch`, one call of the module's `value` for all of it.
+    fn run_value(&mut self, batch: &[Observation], instruction: &str) -> Result<Vec<f32>, String> {
+        if !self.contract.value {
+            return Err("the model's contract declares no value (\"value\": true)".into());
+        }
+        let batch: Vec<&Observation> = batch.iter().collect();
+        let (images, state) = self.inputs(&batch)?;
+        let output = self.value(images, state, vec![instruction.to_string(); batch.len()])?;
+        if output.size() != [batch.len() as i64] {
+            return Err(format!("the model's value returned shape {:?}, expected [{}]", output.size(), batch.len()));
+        }
+        Vec::<f32>::try_from(output.to_kind(Kind::Float)).map_err(|e| format!("reading the model's value: {e}"))
     }
 
     fn inputs(&self, batch: &[&Observation]) -> Result<(Vec<Tensor>, Tensor), String> {
@@ -260,6 +311,7 @@ impl Vla for TorchVla {
             images: self.contract.cameras.iter().map(|c| c.name.clone()).collect(),
             deterministic: !self.contract.stochastic,
             digest: self.digest.clone(),
+            value: self.contract.value,
         })
     }
 
@@ -271,6 +323,10 @@ impl Vla for TorchVla {
     ) -> vlaps_plugin_api::Result<Vec<f32>> {
         let batch: Vec<&Observation> = observations.iter().collect();
         self.run(&batch, instruction, seed).map_err(|e| anyhow!("{}: {e}", self.model_path.display()))
+    }
+
+    fn values(&mut self, observations: &[Observation], instruction: &str) -> vlaps_plugin_api::Result<Vec<f32>> {
+        self.run_value(observations, instruction).map_err(|e| anyhow!("{}: {e}", self.model_path.display()))
     }
 }
 

@@ -105,3 +105,31 @@ fn nan_outputs_come_back_for_the_host_to_refuse() {
     let mut vla = load("nan", "").unwrap();
     assert!(predict(&mut vla, &[observation(1, [0.0; 3])], "go").iter().all(|x| x.is_nan()));
 }
+
+#[test]
+fn a_value_output_is_one_number_in_0_1_per_observation_batched_or_not() {
+    assert!(!load("good", "").unwrap().spec().unwrap().value, "no value unless the contract says so");
+    let e = load("good", "").unwrap().values(&[observation(1, [0.0; 3])], "go").unwrap_err().to_string();
+    assert!(e.contains("declares no value"), "{e}");
+    let mut vla = load("valued", "").unwrap();
+    assert!(vla.spec().unwrap().value);
+    let batch = [observation(10, [0.1, 0.2, 0.3]), observation(200, [-0.5, 0.0, 0.9]), observation(90, [3.0; 3])];
+    let together = vla.values(&batch, "go").unwrap();
+    assert_eq!(together.len(), 3);
+    assert!(together.iter().all(|v| (0.0..=1.0).contains(v)), "{together:?}");
+    assert!(together.windows(2).any(|w| w[0] != w[1]), "the value depends on the observation: {together:?}");
+    for (i, o) in batch.iter().enumerate() {
+        let alone = vla.values(std::slice::from_ref(o), "go").unwrap();
+        assert!((alone[0] - together[i]).abs() < 1e-6, "row {i}: {} vs {}", alone[0], together[i]);
+    }
+    // The chunks are the same model's as without a value.
+    assert_eq!(vla.predict(&batch, "go", 0).unwrap().len(), 3 * 28);
+}
+
+#[test]
+fn a_declared_value_that_breaks_the_contract_is_refused_at_load() {
+    let e = load("value_wrong_shape", "").err().unwrap();
+    assert!(e.contains("value returns shape [2, 1]") && e.contains("expected [2]"), "{e}");
+    let e = load("value_missing", "").err().unwrap();
+    assert!(e.contains("\"value\": true") && e.contains("value"), "{e}");
+}

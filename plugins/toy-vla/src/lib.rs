@@ -127,6 +127,7 @@ impl Vla for ToyVla {
                 && self.config.panic_at_call.is_none()
                 && self.config.hang_at_call.is_none(),
             digest: String::new(),
+            value: false,
         })
     }
 

@@ -520,6 +520,7 @@ mod tests {
                 images: Vec::new(),
                 deterministic: true,
                 digest: String::new(),
+                value: false,
             })
         }
         fn predict(&mut self, observations: &[Observation], _: &str, _: u64) -> Result<Vec<f32>> {
