@@ -467,3 +467,36 @@ fn a_closed_stderr_does_not_stop_the_run() {
     assert!(status.success(), "{status}");
     assert_eq!(records(&out).len(), 12);
 }
+
+#[test]
+fn a_terminal_gets_a_bar_with_successes_rate_and_eta_and_a_pipe_gets_a_line_per_episode() {
+    // `script` gives the run a pseudo-terminal and copies what it drew to stdout.
+    let out = scratch("progress-bar");
+    let command = format!(
+        "{} --config {} --out {} --set 'experiment.init_states=\"0..3\"'",
+        env!("CARGO_BIN_EXE_vlaps-host"),
+        toy_config(),
+        out.display()
+    );
+    let terminal = std::process::Command::new("script")
+        .args(["-qec", &command, "/dev/null"])
+        .current_dir(repo())
+        .output()
+        .expect("script (util-linux) runs");
+    assert!(terminal.status.success(), "{}", String::from_utf8_lossy(&terminal.stderr));
+    let drawn = String::from_utf8_lossy(&terminal.stdout);
+    assert!(drawn.contains("12/12 episodes"), "{drawn}");
+    assert!(drawn.contains("vla_only ") && drawn.contains("vlaps "), "successes per mode: {drawn}");
+    assert!(drawn.contains("episodes/h") && drawn.contains("ETA"), "{drawn}");
+    assert!(!drawn.contains("[1/12]"), "no line per episode on a terminal: {drawn}");
+
+    let piped = run(&toy_config(), &scratch("progress-lines"), &[], &["experiment.init_states=\"0..3\""]);
+    assert_eq!(piped.code, 0, "{}", piped.stderr);
+    assert_eq!(
+        piped.stderr.lines().filter(|l| l.starts_with('[') && l.contains("/12]")).count(),
+        12,
+        "{}",
+        piped.stderr
+    );
+    assert!(!piped.stderr.contains("ETA"), "{}", piped.stderr);
+}
