@@ -341,3 +341,52 @@ fn a_server_that_is_not_there_is_refused_at_start_up() {
         assert!(output.stderr.contains(needle), "no '{needle}' in:\n{}", output.stderr);
     }
 }
+
+#[test]
+fn wss_is_refused_without_the_private_ca_and_accepted_with_it() {
+    let dir = scratch("remote-tls");
+    // A CA, and the server's certificate for 127.0.0.1 signed by it.
+    let ca_key = rcgen::KeyPair::generate().unwrap();
+    let mut ca_params = rcgen::CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca_params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+    let ca = ca_params.self_signed(&ca_key).unwrap();
+    let server_key = rcgen::KeyPair::generate().unwrap();
+    let server_params = rcgen::CertificateParams::new(vec!["127.0.0.1".to_string()]).unwrap();
+    let issuer = rcgen::Issuer::new(ca_params, ca_key);
+    let server_cert = server_params.signed_by(&server_key, &issuer).unwrap();
+    let (ca_file, cert_file, key_file) = (dir.join("ca.pem"), dir.join("server.pem"), dir.join("server-key.pem"));
+    std::fs::write(&ca_file, ca.pem()).unwrap();
+    std::fs::write(&cert_file, server_cert.pem()).unwrap();
+    std::fs::write(&key_file, server_key.serialize_pem()).unwrap();
+    let tls = [cert_file.to_str().unwrap(), key_file.to_str().unwrap()];
+    let server = Server::start("tests/servers/openpi_minimal.py", &[&["--tls"][..], &tls].concat(), &dir);
+    let url = format!("wss://127.0.0.1:{}", server.port);
+    let vla = |extra: &str| {
+        format!(
+            "vla.config={{ url = \"{url}\", chunk_len = 4, action_dim = 2, prompt = \"\", retries = 0{extra}, \
+             state = [{{ key = \"agent_pos\", vectors = [\"agent_pos\"] }}, {{ key = \"goal_pos\", vectors = [\"goal_pos\"] }}] }}"
+        )
+    };
+    let check = |table: String| {
+        common::host(&["check", "--config", &toy_config(), "--set", "vla.plugin=\"remote\"", "--set", &table])
+    };
+    // Mozilla's roots do not vouch for a private CA: refused at start-up, not retried.
+    let refused = check(vla(""));
+    assert_eq!(refused.code, 2, "{}", refused.stderr);
+    assert!(
+        refused.stderr.contains("the TLS handshake failed") && refused.stderr.contains("ca_file"),
+        "{}",
+        refused.stderr
+    );
+    let missing = check(vla(", ca_file = \"no-such-ca.pem\""));
+    assert!(
+        missing.code == 2 && missing.stderr.contains("ca_file") && missing.stderr.contains("no-such-ca.pem"),
+        "{}",
+        missing.stderr
+    );
+    // With the CA, the same episodes as in process.
+    let with_ca = vla(&format!(", ca_file = \"{}\"", ca_file.display()));
+    let sets =
+        ["vla.config.noise=0.0", "experiment.init_states=\"0..2\"", "search.iterations=20", "experiment.workers=1"];
+    assert_same_episodes("remote-tls", &toy_config(), &sets, &["vla.plugin=\"remote\"".to_string(), with_ca]);
+}

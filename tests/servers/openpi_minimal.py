@@ -5,7 +5,9 @@
 traceback as a text frame then close 1011, /healthz), serving the toy world's
 noise-free goal-seeking policy, which can misbehave on purpose after some requests.
 
-    python tests/servers/openpi_minimal.py --port-file F [--mode M --after N] [--record DIR]
+    python tests/servers/openpi_minimal.py --port-file F [--mode M --after N] [--record DIR] [--tls CERT KEY]
+
+With `--tls`, it serves wss:// with that PEM certificate and key.
 
 Its policy is toy-vla's with noise 0, in float32 as toy-vla computes it: a chunk
 of `--chunk-len` unit steps from `agent_pos` toward `goal_pos`. Modes, from
@@ -17,6 +19,7 @@ import argparse
 import asyncio
 import http
 import os
+import ssl
 import sys
 import traceback
 
@@ -42,6 +45,7 @@ def main():
     parser.add_argument("--after", type=int, default=0)
     parser.add_argument("--chunk-len", type=int, default=4)
     parser.add_argument("--record", help="save every request's arrays here as .npy files")
+    parser.add_argument("--tls", nargs=2, metavar=("CERT", "KEY"), help="serve wss:// with this certificate")
     args = parser.parse_args()
     served = 0
 
@@ -115,9 +119,14 @@ def main():
             return connection.respond(http.HTTPStatus.OK, "OK\n")
         return None
 
+    tls = None
+    if args.tls:
+        tls = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+        tls.load_cert_chain(*args.tls)
+
     async def serve():
         async with ws_server.serve(handler, "127.0.0.1", 0, compression=None, max_size=None,
-                                   process_request=health_check) as server:
+                                   process_request=health_check, ssl=tls) as server:
             port = server.sockets[0].getsockname()[1]
             with open(args.port_file + ".tmp", "w") as f:
                 f.write(str(port))

@@ -17,6 +17,7 @@ pub mod image;
 pub mod pool;
 pub mod request;
 
+use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
@@ -35,7 +36,7 @@ use vlaps_wire::{self as wire, Field};
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
-    /// The server, or a list of replicas: `ws://host:port`.
+    /// The server, or a list of replicas: `ws://host:port`, or `wss://host:port` (TLS).
     #[serde(default = "default_url")]
     pub url: Urls,
     /// Connections per worker, assigned to the URLs in turn; a batch of
@@ -44,6 +45,9 @@ pub struct Config {
     pub connections: usize,
     /// Sent as `Authorization: Api-Key <key>`.
     pub api_key: Option<String>,
+    /// For wss://: the PEM certificates of a private CA, trusted instead of
+    /// Mozilla's public roots (relative to the config file).
+    pub ca_file: Option<PathBuf>,
     /// Seconds to wait for one response.
     #[serde(default = "default_timeout")]
     pub timeout_s: f64,
@@ -130,7 +134,8 @@ pub struct RemoteVla {
 }
 
 impl RemoteVla {
-    pub fn connect(config: Config) -> Result<RemoteVla> {
+    /// Connects to the servers; `base_dir` is where `ca_file` is relative to.
+    pub fn connect(config: Config, base_dir: &Path) -> Result<RemoteVla> {
         let urls = match &config.url {
             Urls::One(url) => vec![url.clone()],
             Urls::Replicas(urls) => urls.clone(),
@@ -142,8 +147,16 @@ impl RemoteVla {
             ensure!(s.is_finite() && s >= 0.0, "{name} must be a finite number of seconds >= 0, found {s}");
             Ok(Duration::from_secs_f64(s))
         };
+        let tls = match urls.iter().any(|u| u.starts_with("wss://")) {
+            true => Some(
+                pool::tls_config(config.ca_file.as_ref().map(|f| base_dir.join(f)).as_deref())
+                    .map_err(|e| anyhow!(e))?,
+            ),
+            false => None,
+        };
         let settings = Settings {
             api_key: config.api_key.clone(),
+            tls,
             timeout: seconds("timeout_s", config.timeout_s)?.max(Duration::from_millis(1)),
             connect_timeout: seconds("connect_timeout_s", config.connect_timeout_s)?.max(Duration::from_millis(1)),
             retries: config.retries,
@@ -294,7 +307,7 @@ impl Vla for RemoteVla {
 }
 
 fn create(context: &PluginContext) -> Result<RemoteVla> {
-    RemoteVla::connect(parse_plugin_config(&context.config_toml)?)
+    RemoteVla::connect(parse_plugin_config(&context.config_toml)?, &context.base_dir)
 }
 
 export_plugin!(Vla, create);

@@ -5,8 +5,14 @@
 
 use std::io::{Read, Write};
 use std::net::{TcpStream, ToSocketAddrs};
+use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
+
+use rustls::{ClientConfig, ClientConnection, RootCertStore, StreamOwned};
+use rustls_pki_types::pem::PemObject;
+use rustls_pki_types::{CertificateDer, ServerName};
 
 use tungstenite::client::IntoClientRequest;
 use tungstenite::http::HeaderValue;
@@ -23,6 +29,8 @@ type Answer = Result<(String, Value), String>;
 #[derive(Debug, Clone)]
 pub struct Settings {
     pub api_key: Option<String>,
+    /// For wss:// URLs ([`tls_config`]).
+    pub tls: Option<Arc<ClientConfig>>,
     /// For one response (and for the metadata frame after connecting).
     pub timeout: Duration,
     pub connect_timeout: Duration,
@@ -51,21 +59,22 @@ struct Connection {
 impl Connection {
     fn open(&mut self, settings: &Settings) -> Result<Value, Failure> {
         self.socket = None;
-        let mut request = self
-            .url
-            .as_str()
-            .into_client_request()
-            .map_err(|e| Failure::Server(format!("not a websocket URL (expected ws://host:port): {e}")))?;
-        if request.uri().scheme_str() != Some("ws") {
-            return Err(Failure::Server("only ws:// URLs are supported (put a TLS proxy in front for wss://)".into()));
-        }
+        let mut request =
+            self.url.as_str().into_client_request().map_err(|e| {
+                Failure::Server(format!("not a websocket URL (expected ws://host:port or wss://): {e}"))
+            })?;
+        let secure = match request.uri().scheme_str() {
+            Some("ws") => false,
+            Some("wss") => true,
+            other => return Err(Failure::Server(format!("a {other:?} URL: expected ws:// or wss://"))),
+        };
         if let Some(key) = &settings.api_key {
             let value = HeaderValue::from_str(&format!("Api-Key {key}"))
                 .map_err(|_| Failure::Server("api_key holds characters a header cannot carry".into()))?;
             request.headers_mut().insert("Authorization", value);
         }
         let host = request.uri().host().unwrap_or("").trim_matches(['[', ']']).to_string();
-        let port = request.uri().port_u16().unwrap_or(80);
+        let port = request.uri().port_u16().unwrap_or(if secure { 443 } else { 80 });
         let addresses: Vec<_> = (host.as_str(), port)
             .to_socket_addrs()
             .map_err(|e| Failure::Transport(format!("cannot resolve {host}:{port}: {e}")))?
@@ -85,6 +94,10 @@ impl Connection {
         stream.set_nodelay(true).map_err(io_failure)?;
         stream.set_read_timeout(Some(settings.timeout)).map_err(io_failure)?;
         stream.set_write_timeout(Some(settings.timeout)).map_err(io_failure)?;
+        let stream = match secure {
+            false => Transport::Plain(stream),
+            true => Transport::Tls(Box::new(tls_handshake(stream, &host, settings)?)),
+        };
         // openpi's client sets no size limits; here a server's frame header
         // must not make the host allocate what it claims. What a server sends
         // back (chunks, metadata) is far below these.
@@ -166,6 +179,60 @@ impl Connection {
         }
         self.receive(settings)
     }
+}
+
+/// Trusts the PEM certificates of `ca_file`, or else Mozilla's roots.
+pub fn tls_config(ca_file: Option<&Path>) -> Result<Arc<ClientConfig>, String> {
+    let mut roots = RootCertStore::empty();
+    match ca_file {
+        None => roots.extend(webpki_roots::TLS_SERVER_ROOTS.iter().cloned()),
+        Some(path) => {
+            let shown = path.display();
+            let certificates = CertificateDer::pem_file_iter(path).map_err(|e| format!("ca_file {shown}: {e}"))?;
+            for certificate in certificates {
+                let certificate = certificate.map_err(|e| format!("ca_file {shown}: {e}"))?;
+                roots.add(certificate).map_err(|e| format!("ca_file {shown}: a certificate it holds: {e}"))?;
+            }
+            if roots.is_empty() {
+                return Err(format!("ca_file {shown}: no PEM certificate in it"));
+            }
+        }
+    }
+    // ring, not aws-lc-rs (which would need cmake to build); ring has no
+    // post-quantum key exchange, hence its deprecation.
+    #[allow(deprecated)]
+    let provider = Arc::new(rustls::crypto::ring::default_provider());
+    let config = ClientConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .map_err(|e| format!("TLS: {e}"))?
+        .with_root_certificates(roots)
+        .with_no_client_auth();
+    Ok(Arc::new(config))
+}
+
+/// TLS over `stream`, its handshake done: a certificate the roots do not
+/// vouch for is final, not retried.
+fn tls_handshake(
+    mut stream: TcpStream,
+    host: &str,
+    settings: &Settings,
+) -> Result<StreamOwned<ClientConnection, TcpStream>, Failure> {
+    let config = settings.tls.clone().expect("a wss:// URL comes with a TLS config");
+    let name = ServerName::try_from(host.to_string())
+        .map_err(|e| Failure::Server(format!("'{host}' is not a TLS server name: {e}")))?;
+    let mut connection =
+        ClientConnection::new(config, name).map_err(|e| Failure::Server(format!("TLS to {host}: {e}")))?;
+    while connection.is_handshaking() {
+        if let Err(e) = connection.complete_io(&mut stream) {
+            return Err(match e.get_ref().and_then(|inner| inner.downcast_ref::<rustls::Error>()) {
+                Some(tls) => Failure::Server(format!(
+                    "the TLS handshake failed: {tls} (a private CA's certificate goes in ca_file)"
+                )),
+                None => Failure::Transport(format!("the TLS handshake failed: {e}")),
+            });
+        }
+    }
+    Ok(StreamOwned::new(connection, stream))
 }
 
 fn io_failure(e: std::io::Error) -> Failure {
@@ -323,10 +390,50 @@ fn kind_of(value: &Value) -> &'static str {
     }
 }
 
+/// The bytes under the websocket: TCP, or TLS over it for wss://.
+enum Transport {
+    Plain(TcpStream),
+    Tls(Box<StreamOwned<ClientConnection, TcpStream>>),
+}
+
+impl Transport {
+    fn tcp(&self) -> &TcpStream {
+        match self {
+            Transport::Plain(tcp) => tcp,
+            Transport::Tls(tls) => &tls.sock,
+        }
+    }
+}
+
+impl Read for Transport {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        match self {
+            Transport::Plain(tcp) => tcp.read(buf),
+            Transport::Tls(tls) => tls.read(buf),
+        }
+    }
+}
+
+impl Write for Transport {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        match self {
+            Transport::Plain(tcp) => tcp.write(buf),
+            Transport::Tls(tls) => tls.write(buf),
+        }
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        match self {
+            Transport::Plain(tcp) => tcp.flush(),
+            Transport::Tls(tls) => tls.flush(),
+        }
+    }
+}
+
 /// The socket under the websocket: each read gives up at `until`, so that
 /// `timeout_s` bounds a whole response (or handshake), not each read.
 struct Deadline {
-    stream: TcpStream,
+    stream: Transport,
     until: Option<Instant>,
 }
 
@@ -337,7 +444,7 @@ impl Read for Deadline {
             if left.is_zero() {
                 return Err(std::io::Error::new(std::io::ErrorKind::TimedOut, "the response's deadline passed"));
             }
-            self.stream.set_read_timeout(Some(left))?;
+            self.stream.tcp().set_read_timeout(Some(left))?;
         }
         self.stream.read(buf)
     }
