@@ -92,14 +92,13 @@ impl Progress {
 /// The bar starts at the episodes a resumed run already has, and its rate and
 /// ETA count only the episodes this run finishes.
 fn bar(total: usize, finished: usize) -> ProgressBar {
-    let style = ProgressStyle::with_template(
-        "[{bar:20}] {pos}/{len} episodes  {msg}  {per_hour} episodes/h  ETA {eta}",
-    )
-    .expect("the template is valid")
-    .with_key("per_hour", |state: &indicatif::ProgressState, out: &mut dyn std::fmt::Write| {
-        let _ = write!(out, "{:.1}", state.per_sec() * 3600.0);
-    })
-    .progress_chars("#>-");
+    let style =
+        ProgressStyle::with_template("[{bar:20}] {pos}/{len} episodes  {msg}  {per_hour} episodes/h  ETA {eta}")
+            .expect("the template is valid")
+            .with_key("per_hour", |state: &indicatif::ProgressState, out: &mut dyn std::fmt::Write| {
+                let _ = write!(out, "{:.1}", state.per_sec() * 3600.0);
+            })
+            .progress_chars("#>-");
     let bar = ProgressBar::with_draw_target(Some(total as u64), ProgressDrawTarget::stderr())
         .with_style(style)
         .with_position(finished as u64);
