@@ -8,8 +8,9 @@ The first run is configs/value-object.toml (its base and ablations: leaf
 values and selection rules); the second holds the paper's row, the VLAPS cell
 of the same checkpoint with rollouts and Q = 0, and the policy alone. Per row:
 success with N, the episodes gained and lost against the paper's row (exact
-sign test), simulated steps and value queries per episode, the steps' ratio
-to the paper's row, and the simulated steps on the episodes both solved.
+sign test), simulated steps and value queries per episode, the paper's row's
+simulated steps on the same episodes per step here, and the simulated steps
+on the episodes both solved.
 Read from episodes.jsonl, so a run still going shows its finished episodes,
 each row on the episodes it finished.
 """
@@ -19,7 +20,8 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from table1 import both_solved_cost, changes, mean, number, paired, rate, read_cells, step_of, variant_order  # noqa: E402
+from table1 import (both_solved_cost, changes, episode_id, mean, number, paired, rate, read_cells,  # noqa: E402
+                    step_of, variant_order)
 
 
 def paper_cells(run, step):
@@ -35,7 +37,10 @@ def row(name, leaf, selection, episodes, paper):
     wins = sum(e["success"] for e in episodes)
     gained, lost, pairs = paired(episodes, paper) if episodes is not paper else (0, 0, 0)
     steps = mean([e["sim_steps"] for e in episodes])
-    ratio = mean([e["sim_steps"] for e in paper]) / steps if episodes and steps else float("nan")
+    # On the same episodes: a row still running is compared on those it finished.
+    played = {episode_id(e) for e in episodes}
+    paper_steps = mean([e["sim_steps"] for e in paper if episode_id(e) in played])
+    ratio = paper_steps / steps if episodes and steps else float("nan")
     values = mean([e.get("value_calls", 0) for e in episodes])
     versus = changes(gained, lost, pairs) if pairs else "-"
     both = both_solved_cost(episodes, paper) if episodes is not paper else "-"
@@ -53,7 +58,7 @@ def main():
     cells, _ = read_cells(args.value_run)
     print(f"Policy alone (step {args.step}): {rate(sum(e['success'] for e in alone), len(alone))}.\n")
     print("| row | leaf value | selection | VLAPS | gained / lost against the paper's row | sim steps per episode "
-          "| fewer than the paper's | value queries per episode | sim steps where both solved, here / paper's (cheaper here) |")
+          "| the paper's on the same episodes, per step here | value queries per episode | sim steps where both solved, here / paper's (cheaper here) |")
     print("|---|---|---|---|---|---|---|---|---|")
     print(row("paper", "rollout", "puct-prior (Q = 0)", paper, paper))
     for variant in json.loads((Path(args.value_run) / "run.json").read_text())["variants"]:
