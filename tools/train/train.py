@@ -111,6 +111,11 @@ def load(paths: List[str], cameras: List[str], state_keys: List[str], chunk_len:
             instructions, np.concatenate(chunks).astype(np.float32), count)
 
 
+def hdf5_key(vector: str) -> str:
+    """An observation vector's dataset name in a demonstration ('/' is a group separator in HDF5)."""
+    return vector.replace("/", "__")
+
+
 def add_demo(demo, cameras, state_keys, chunk_len, images, states, chunks, instructions):
     """Appends one demo's samples to the lists."""
     actions = demo["actions"][()]
@@ -120,7 +125,7 @@ def add_demo(demo, cameras, state_keys, chunk_len, images, states, chunks, instr
     chunks.append(np.stack([padded[t:t + chunk_len] for t in range(steps)]))
     for c in cameras:
         images[c].append(demo["obs"][f"{c}_image"][()])
-    states.append(np.concatenate([demo["obs"][k.replace("/", "__")][()] for k in state_keys], axis=1))
+    states.append(np.concatenate([demo["obs"][hdf5_key(k)][()] for k in state_keys], axis=1))
     instructions += [demo.attrs["instruction"]] * steps
 
 
@@ -230,7 +235,7 @@ def main():
     }
     with h5py.File(args.demos[0], "r") as f:
         first = f["data"][sorted(f["data"].keys())[0]]["obs"]
-        contract["state"] = [{"name": k, "dim": int(first[k.replace("/", "__")].shape[1])} for k in state_keys]
+        contract["state"] = [{"name": k, "dim": int(first[hdf5_key(k)].shape[1])} for k in state_keys]
     parameters = sum(p.numel() for p in model.parameters())
     print(f"{demos} demos, {n} samples, {parameters} parameters", flush=True)
 

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from train import bag_of_words, git_revision, provenance
+from train import bag_of_words, git_revision, hdf5_key, provenance
 
 
 class Critic(nn.Module):
@@ -104,10 +104,10 @@ def episode_samples(paths: List[str], state: List[dict], gamma: float, out: Samp
         with h5py.File(path, "r") as f:
             for name, demo in f["data"].items():
                 obs = demo["obs"]
-                missing = [s["name"] for s in state if s["name"].replace("/", "__") not in obs]
+                missing = [s["name"] for s in state if hdf5_key(s["name"]) not in obs]
                 if missing:
                     raise SystemExit(f"{path}: {name} has no {missing} (it has {sorted(obs)})")
-                rows = np.concatenate([obs[s["name"].replace("/", "__")][()] for s in state], axis=1)
+                rows = np.concatenate([obs[hdf5_key(s["name"])][()] for s in state], axis=1)
                 steps, success = rows.shape[0], bool(demo.attrs["success"])
                 test = held_out(f"{os.path.basename(path)}/{demo.attrs['episode']}")
                 for t in range(steps):

@@ -372,6 +372,9 @@ fn search_settings(raw: crate::raw::RawSearch, problems: &mut Problems) -> Searc
         problems.require((0.0..=1.0).contains(&value), key, "in [0, 1]", value);
     }
     problems.require(s.gamma > 0.0 && s.gamma <= 1.0, "search.gamma", "in (0, 1]", s.gamma);
+    if matches!(s.leaf_value, LeafValue::Mixed { .. }) && s.rollout == RolloutPolicy::None {
+        problems.0.push("search.leaf_value = \"mixed\" cuts a rollout, but search.rollout is \"none\"".into());
+    }
     s
 }
 
@@ -402,9 +405,6 @@ fn leaf_value(raw: &crate::raw::RawSearch, problems: &mut Problems) -> LeafValue
     let weight = raw.mixed_weight.unwrap_or(1.0);
     problems.require(rollout_steps >= 1, "search.mixed_rollout_steps", "at least 1", rollout_steps);
     problems.require((0.0..=1.0).contains(&weight), "search.mixed_weight", "in [0, 1]", weight);
-    if raw.rollout.as_deref() == Some("none") {
-        problems.0.push("search.leaf_value = \"mixed\" cuts a rollout, but search.rollout is \"none\"".into());
-    }
     LeafValue::Mixed { rollout_steps, weight }
 }
 

@@ -126,15 +126,14 @@ pub struct Policy<'a> {
     /// the VLA computed.
     pub chunks_requested: u64,
     pub cache_hits: u64,
-    /// Whether the VLA estimates values ([`Policy::values`]).
-    pub has_value: bool,
-    /// Value queries made (a batch counts once).
+    /// Value queries the VLA answered (a batch counts once; those the cache
+    /// answered whole are not counted).
     pub value_calls: u64,
     /// `None` when off (`episode.vla_cache = false`) or when the VLA is not deterministic.
     cache: Option<HashMap<u64, Vec<f32>>>,
     /// The same for values, under the same keys.
     value_cache: Option<HashMap<u64, f32>>,
-    /// Wall time inside `predict`.
+    /// Wall time inside `predict` and `values`.
     pub predict_time: Duration,
     /// How many `predict` calls had each batch size (cache hits not included).
     pub batch_sizes: BTreeMap<usize, u64>,
@@ -156,7 +155,6 @@ impl<'a> Policy<'a> {
             calls: 0,
             chunks_requested: 0,
             cache_hits: 0,
-            has_value: spec.value,
             value_calls: 0,
             cache: (cache && spec.deterministic).then(HashMap::new),
             value_cache: (cache && spec.deterministic).then(HashMap::new),
@@ -181,71 +179,45 @@ impl<'a> Policy<'a> {
     ) -> Result<Vec<Vec<f32>>, SearchError> {
         self.calls += 1;
         self.chunks_requested += observations.len() as u64;
-        let (keys, mut chunks): (Vec<u64>, Vec<Option<Vec<f32>>>) = match &self.cache {
-            Some(cache) => observations
-                .iter()
-                .map(|o| {
-                    let key = cache_key(o, instruction);
-                    (key, cache.get(&key).cloned())
-                })
-                .unzip(),
-            None => (Vec::new(), vec![None; observations.len()]),
-        };
-        let missing: Vec<usize> = (0..chunks.len()).filter(|&i| chunks[i].is_none()).collect();
-        self.cache_hits += (observations.len() - missing.len()) as u64;
-        if !missing.is_empty() {
-            let batch: Vec<Observation> = match missing.len() == observations.len() {
-                true => observations.to_vec(),
-                false => missing.iter().map(|&i| observations[i].clone()).collect(),
-            };
-            let computed = self.predict(&batch, instruction, seed)?;
-            for (&i, chunk) in missing.iter().zip(computed) {
-                if let Some(cache) = &mut self.cache {
-                    cache.insert(keys[i], chunk.clone());
-                }
-                chunks[i] = Some(chunk);
-            }
-        }
-        Ok(chunks.into_iter().map(|c| c.expect("every chunk was cached or computed")).collect())
+        let mut cache = self.cache.take();
+        let answered =
+            through_cache(&mut cache, observations, instruction, |batch| self.predict(batch, instruction, seed));
+        self.cache = cache;
+        let (chunks, hits) = answered?;
+        self.cache_hits += hits as u64;
+        Ok(chunks)
     }
 
     /// V(s) in [0, 1] per observation: cached values where the cache has
     /// them, one `values` call for all the others.
     pub fn values(&mut self, observations: &[Observation], instruction: &str) -> Result<Vec<f64>, SearchError> {
-        let keys: Vec<u64> = observations.iter().map(|o| cache_key(o, instruction)).collect();
-        let mut values: Vec<Option<f32>> = match &self.value_cache {
-            Some(cache) => keys.iter().map(|k| cache.get(k).copied()).collect(),
-            None => vec![None; observations.len()],
-        };
-        let missing: Vec<usize> = (0..values.len()).filter(|&i| values[i].is_none()).collect();
-        if !missing.is_empty() {
-            self.value_calls += 1;
-            let batch: Vec<Observation> = missing.iter().map(|&i| observations[i].clone()).collect();
-            let start = Instant::now();
-            let computed = self.vla.values(&batch, instruction).map_err(vla_error);
-            self.predict_time += start.elapsed();
-            let computed = computed?;
-            if computed.len() != batch.len() {
-                return Err(SearchError::Vla(format!(
-                    "returned {} values for a batch of {} observations",
-                    computed.len(),
-                    batch.len()
-                )));
-            }
-            if let Some(i) = computed.iter().position(|v| !(0.0..=1.0).contains(v)) {
-                return Err(SearchError::Vla(format!(
-                    "returned the value {} for observation {i} of the batch, outside [0, 1]",
-                    computed[i]
-                )));
-            }
-            for (&i, value) in missing.iter().zip(computed) {
-                if let Some(cache) = &mut self.value_cache {
-                    cache.insert(keys[i], value);
-                }
-                values[i] = Some(value);
-            }
+        let mut cache = self.value_cache.take();
+        let answered =
+            through_cache(&mut cache, observations, instruction, |batch| self.compute_values(batch, instruction));
+        self.value_cache = cache;
+        Ok(answered?.0.into_iter().map(f64::from).collect())
+    }
+
+    fn compute_values(&mut self, batch: &[Observation], instruction: &str) -> Result<Vec<f32>, SearchError> {
+        self.value_calls += 1;
+        let start = Instant::now();
+        let computed = self.vla.values(batch, instruction).map_err(vla_error);
+        self.predict_time += start.elapsed();
+        let computed = computed?;
+        if computed.len() != batch.len() {
+            return Err(SearchError::Vla(format!(
+                "returned {} values for a batch of {} observations",
+                computed.len(),
+                batch.len()
+            )));
         }
-        Ok(values.into_iter().map(|v| v.expect("every value was cached or computed") as f64).collect())
+        if let Some(i) = computed.iter().position(|v| !(0.0..=1.0).contains(v)) {
+            return Err(SearchError::Vla(format!(
+                "returned the value {} for observation {i} of the batch, outside [0, 1]",
+                computed[i]
+            )));
+        }
+        Ok(computed)
     }
 
     fn predict(
@@ -282,6 +254,43 @@ impl<'a> Policy<'a> {
         }
         Ok(flat.chunks(len).map(<[f32]>::to_vec).collect())
     }
+}
+
+/// One answer per observation: `cache`'s where it has them (`None`: no
+/// cache), one `compute` for all the others, which are then cached. Returns
+/// the answers and how many the cache gave. Observations are hashed only
+/// when there is a cache.
+fn through_cache<T: Clone>(
+    cache: &mut Option<HashMap<u64, T>>,
+    observations: &[Observation],
+    instruction: &str,
+    compute: impl FnOnce(&[Observation]) -> Result<Vec<T>, SearchError>,
+) -> Result<(Vec<T>, usize), SearchError> {
+    let (keys, mut answers): (Vec<u64>, Vec<Option<T>>) = match cache {
+        Some(cache) => observations
+            .iter()
+            .map(|o| {
+                let key = cache_key(o, instruction);
+                (key, cache.get(&key).cloned())
+            })
+            .unzip(),
+        None => (Vec::new(), vec![None; observations.len()]),
+    };
+    let missing: Vec<usize> = (0..answers.len()).filter(|&i| answers[i].is_none()).collect();
+    let hits = observations.len() - missing.len();
+    if !missing.is_empty() {
+        let computed = match hits {
+            0 => compute(observations)?,
+            _ => compute(&missing.iter().map(|&i| observations[i].clone()).collect::<Vec<_>>())?,
+        };
+        for (&i, answer) in missing.iter().zip(computed) {
+            if let Some(cache) = cache {
+                cache.insert(keys[i], answer.clone());
+            }
+            answers[i] = Some(answer);
+        }
+    }
+    Ok((answers.into_iter().map(|a| a.expect("every answer was cached or computed")).collect(), hits))
 }
 
 /// A hash of exactly what the VLA is given for one chunk.

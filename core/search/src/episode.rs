@@ -196,7 +196,8 @@ pub struct EpisodeOutcome {
     pub vla_chunks: u64,
     #[serde(default)]
     pub vla_cache_hits: u64,
-    /// With `search.leaf_value = "model"` or `"mixed"`: value queries (a batch counts once).
+    /// With `search.leaf_value = "model"` or `"mixed"`: value queries the VLA
+    /// answered (a batch counts once; one the cache answered whole does not).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub value_calls: u64,
     /// Actions simulated in the search world.

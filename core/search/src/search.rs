@@ -914,13 +914,10 @@ mod tests {
             }
             // What a value is learned from: each node's observation and what its returns mean.
             assert_eq!((tree.instruction.as_str(), tree.gamma), ("go right", 1.0));
-            let path_position = |id: usize| -> f32 {
-                tree.path(id).iter().map(|&n| tree.nodes[n].edge_actions.iter().sum::<f32>()).sum()
-            };
             for node in &tree.nodes {
                 match node.terminal {
                     true => assert!(node.observation.is_empty()),
-                    false => assert!((node.observation["position"][0] - path_position(node.id)).abs() < 1e-5),
+                    false => assert!((node.observation["position"][0] - line_position(&tree, node.id)).abs() < 1e-5),
                 }
             }
             for node in &tree.nodes {
@@ -1064,6 +1061,17 @@ mod tests {
         });
     }
 
+    /// Where the LineWorld is at dumped node `id`: the sum of the edge actions from the root.
+    fn line_position(tree: &TreeDump, id: usize) -> f32 {
+        let mut position = 0.0;
+        let mut at = Some(id);
+        while let Some(node) = at.map(|i| &tree.nodes[i]) {
+            position += node.edge_actions.iter().sum::<f32>();
+            at = node.parent;
+        }
+        position
+    }
+
     /// V = position / 2, clamped to [0, 1].
     fn half_position(o: &Observation) -> f32 {
         (o.vector("position").unwrap()[0] / 2.0).clamp(0.0, 1.0)
@@ -1085,8 +1093,7 @@ mod tests {
         assert!(tree.nodes.len() > 20);
         // Each new child's value is V at its own state: position / 2 along its path.
         for node in tree.nodes.iter().skip(1).filter(|n| !n.terminal) {
-            let position: f32 =
-                tree.path(node.id).iter().map(|&n| tree.nodes[n].edge_actions.iter().sum::<f32>()).sum();
+            let position = line_position(&tree, node.id);
             assert!((node.rollout_value - (position / 2.0).clamp(0.0, 1.0) as f64).abs() < 1e-6);
         }
         let rollouts = search_within(

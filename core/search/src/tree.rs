@@ -276,18 +276,6 @@ pub struct TreeDump {
     pub gamma: f64,
 }
 
-impl TreeDump {
-    /// The node ids from the root to `id`.
-    pub fn path(&self, id: usize) -> Vec<usize> {
-        let mut path = vec![id];
-        while let Some(parent) = self.nodes[path[path.len() - 1]].parent {
-            path.push(parent);
-        }
-        path.reverse();
-        path
-    }
-}
-
 fn no_discount() -> f64 {
     1.0
 }

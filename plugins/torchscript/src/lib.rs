@@ -179,15 +179,25 @@ impl TorchVla {
         (images, Tensor::zeros([2, state_dim as i64], (Kind::Float, tch::Device::Cpu)))
     }
 
-    fn forward(&mut self, images: Vec<Tensor>, state: Tensor, instructions: Vec<String>) -> Result<Tensor, String> {
+    /// One call of the module's `method` on the contract's inputs.
+    fn call(
+        &mut self,
+        method: &str,
+        images: Vec<Tensor>,
+        state: Tensor,
+        instructions: Vec<String>,
+    ) -> Result<IValue, String> {
         let inputs = [IValue::TensorList(images), IValue::Tensor(state), IValue::StringList(instructions)];
         // The graph executor's optimizations depend on the shapes of earlier calls (the
         // probe's batch of 2, the search's batches), and an optimized graph may round
         // differently on some CPUs: off, a call's result depends on its inputs alone, as
         // tools/serve computes it. The switch is per thread, so it is set on every call.
         tch::jit::set_graph_executor_optimize(false);
-        let output = tch::no_grad(|| self.module.forward_is(&inputs)).map_err(|e| first_line(&e.to_string()))?;
-        match output {
+        tch::no_grad(|| self.module.method_is(method, &inputs)).map_err(|e| first_line(&e.to_string()))
+    }
+
+    fn forward(&mut self, images: Vec<Tensor>, state: Tensor, instructions: Vec<String>) -> Result<Tensor, String> {
+        match self.call("forward", images, state, instructions)? {
             IValue::Tensor(t) => Ok(t),
             IValue::GenericDict(entries) => entries
                 .into_iter()
@@ -201,11 +211,7 @@ impl TorchVla {
     }
 
     fn value(&mut self, images: Vec<Tensor>, state: Tensor, instructions: Vec<String>) -> Result<Tensor, String> {
-        let inputs = [IValue::TensorList(images), IValue::Tensor(state), IValue::StringList(instructions)];
-        tch::jit::set_graph_executor_optimize(false);
-        let output =
-            tch::no_grad(|| self.module.method_is("value", &inputs)).map_err(|e| first_line(&e.to_string()))?;
-        match output {
+        match self.call("value", images, state, instructions)? {
             IValue::Tensor(t) => Ok(t),
             other => Err(format!("its value method returned {other:?}, expected a tensor")),
         }
