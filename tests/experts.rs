@@ -44,3 +44,9 @@ fn the_expert_places_onto_a_raised_surface() {
 fn the_expert_chains_the_subgoals_of_a_two_part_goal() {
     assert_eq!(solved("expert-two-part", "libero_10/0"), [true; 3], "both the alphabet soup and the tomato sauce");
 }
+
+#[test]
+#[ignore = "needs LIBERO's export: tools/libero/setup libero_10/5"]
+fn the_expert_turns_a_held_object_to_fit_a_narrow_region() {
+    assert_eq!(solved("expert-narrow-region", "libero_10/5"), [true; 3], "the book into the caddy's back compartment");
+}

@@ -20,7 +20,7 @@ mod sampling;
 mod scene;
 
 use std::path::PathBuf;
-use std::sync::{Arc, OnceLock};
+use std::sync::{Arc, Mutex, PoisonError};
 
 use mujoco_rs::mujoco_c::mju_mat2Quat;
 use mujoco_rs::prelude::*;
@@ -41,8 +41,8 @@ const LIBERO_IMAGE_SUFFIX: &str = "_image";
 
 type Data = MjData<Arc<MjModel>>;
 
-/// Everything all copies of the world share: the config and each task's scene,
-/// compiled on first use.
+/// Everything all copies of the world share: the config and the scenes of the
+/// tasks last used, compiled on first use.
 struct Shared {
     config: Config,
     controller: config::ControllerConfig,
@@ -50,17 +50,35 @@ struct Shared {
     digests: Vec<String>,
     base_dir: PathBuf,
     init_states: Vec<InitStates>,
-    scenes: Vec<OnceLock<Result<Arc<Scene>, String>>>,
+    /// Compiled scenes, the most recently used last. Only `SCENES_KEPT` stay:
+    /// a worker that goes through a whole suite or four would otherwise hold
+    /// every task's meshes (about 150 MB a LIBERO scene). Copies that still
+    /// simulate a dropped scene keep it alive through their `Arc`.
+    scenes: Mutex<Vec<(usize, Arc<Scene>)>>,
 }
+
+const SCENES_KEPT: usize = 4;
 
 impl Shared {
     fn scene(&self, task: usize) -> Result<Arc<Scene>, String> {
-        self.scenes[task]
-            .get_or_init(|| {
-                Scene::load(&self.config, &self.config.tasks[task], &self.base_dir, self.init_states[task].clone())
-                    .map(Arc::new)
-            })
-            .clone()
+        let mut kept = self.scenes.lock().unwrap_or_else(PoisonError::into_inner);
+        if let Some(at) = kept.iter().position(|(t, _)| *t == task) {
+            let entry = kept.remove(at);
+            let scene = entry.1.clone();
+            kept.push(entry);
+            return Ok(scene);
+        }
+        let scene = Arc::new(Scene::load(
+            &self.config,
+            &self.config.tasks[task],
+            &self.base_dir,
+            self.init_states[task].clone(),
+        )?);
+        if kept.len() == SCENES_KEPT {
+            kept.remove(0);
+        }
+        kept.push((task, scene.clone()));
+        Ok(scene)
     }
 }
 
@@ -176,7 +194,7 @@ impl MujocoWorld {
                 return Err(format!("task '{}': scene file not found: {}", task.name, scene.display()));
             }
         }
-        let scenes = config.tasks.iter().map(|_| OnceLock::new()).collect();
+        let scenes = Mutex::new(Vec::with_capacity(SCENES_KEPT));
         let controller = config.controller.clone().unwrap_or_default();
         let digests = config.tasks.iter().map(|t| task_digest(t, &base_dir)).collect::<Result<_, _>>()?;
         let shared = Arc::new(Shared { config, controller, digests, base_dir, init_states, scenes });

@@ -874,3 +874,35 @@ fn the_articulated_fields_follow_the_joint() {
     let turn = yaw(&turned["goal/handle_quat"]) - yaw(&knob["goal/handle_quat"]);
     assert!((turn - 0.3).abs() < 1e-9, "the ridge turns with q: {turn}");
 }
+
+#[test]
+fn a_world_that_goes_through_many_tasks_keeps_only_the_last_scenes_and_recompiles_the_same() {
+    let task = |i: usize| {
+        format!(
+            "[[tasks]]\nname = \"t{i}\"\nscene = \"configs/panda/scene.xml\"\nkeyframe = \"home\"\ninstruction = \"\"\n\
+             goal = [{{ predicate = \"on\", object = \"cube\", target = \"plate\" }}]\n"
+        )
+    };
+    let text: String = (0..SCENES_KEPT + 2).map(task).collect();
+    let mut world = MujocoWorld::new(parse_plugin_config(&text).unwrap(), repo()).unwrap();
+    let actions = random_actions(3, 20);
+    let mut first = Vec::new();
+    for t in 0..SCENES_KEPT + 2 {
+        world.reset(t as u32, 0).unwrap();
+        for action in actions.chunks(7) {
+            step(&mut world, action);
+        }
+        if t == 0 {
+            first = qpos_bits(&world);
+        }
+        assert!(world.shared.scenes.lock().unwrap().len() <= SCENES_KEPT);
+    }
+    let kept: Vec<usize> = world.shared.scenes.lock().unwrap().iter().map(|(t, _)| *t).collect();
+    assert_eq!(kept, (2..SCENES_KEPT + 2).collect::<Vec<_>>(), "the most recently used, oldest first");
+    // Task 0's scene was dropped; compiled again, it simulates bit for bit as before.
+    world.reset(0, 0).unwrap();
+    for action in actions.chunks(7) {
+        step(&mut world, action);
+    }
+    assert_eq!(qpos_bits(&world), first);
+}

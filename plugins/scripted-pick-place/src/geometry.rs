@@ -208,6 +208,33 @@ pub fn yaw_of(frame: &Mat3) -> f64 {
     frame[1][0].atan2(frame[0][0])
 }
 
+/// The turn of the held object (about world z, in radians) that lets its
+/// footprint fit a narrow region (`target`, an `in` goal) it does not fit
+/// now: of the quarter turns that line its box up with the region's, the
+/// nearest one that fits, else the nearest one. Zero where it
+/// already fits within `tolerance`, so that a roomy region (a basket) keeps
+/// the carry as it was.
+pub fn fitting_turn(object: &Solid, target: &Solid, tolerance: f64) -> f64 {
+    let relative = yaw_of(&object.frame) - yaw_of(&target.frame);
+    let overflow = |angle: f64| {
+        let (c, s) = (angle.cos().abs(), angle.sin().abs());
+        let along_x = object.half[0] * c + object.half[1] * s - target.half[0];
+        let along_y = object.half[0] * s + object.half[1] * c - target.half[1];
+        along_x.max(along_y).max(0.0)
+    };
+    if overflow(relative) <= tolerance {
+        return 0.0;
+    }
+    let wrap = |a: f64| (a + PI).rem_euclid(2.0 * PI) - PI;
+    (0..4)
+        .map(|quarter| wrap(quarter as f64 * PI / 2.0 - relative))
+        .min_by(|a, b| {
+            let key = |turn: f64| (overflow(relative + turn) > 1e-9, turn.abs());
+            key(*a).partial_cmp(&key(*b)).unwrap_or(std::cmp::Ordering::Equal)
+        })
+        .unwrap_or(0.0)
+}
+
 /// Of `yaw` and `yaw + pi` (the same grasp), the one nearest `current`.
 pub fn nearest_equivalent(yaw: f64, current: f64) -> f64 {
     let d = (yaw - current + PI / 2.0).rem_euclid(PI) - PI / 2.0;

@@ -20,7 +20,9 @@ mod skills;
 
 use std::f64::consts::FRAC_PI_2;
 
-use geometry::{hand_frame, nearest_equivalent, plan_grasp, rotation_between, xy_distance, yaw_of, Hand, Solid, View};
+use geometry::{
+    fitting_turn, hand_frame, nearest_equivalent, plan_grasp, rotation_between, xy_distance, yaw_of, Hand, Solid, View,
+};
 use serde::Deserialize;
 use skills::{back_away, push_object, work_joint, Command, HandView, JointView};
 use vlaps_plugin_api::rng::Rng;
@@ -142,6 +144,10 @@ pub struct ScriptedPickPlace {
     config: Config,
     hand: Hand,
 }
+
+/// How far a held object's footprint may overflow an `in` region before the
+/// hand turns it to fit.
+const FIT_TOLERANCE: f64 = 0.01;
 
 /// How far from pointing down the hand may be before it backs away from
 /// whatever it held sideways (a drawer's handle).
@@ -305,16 +311,19 @@ impl ScriptedPickPlace {
             let aim = v.target.world_center();
             // Steer by the held object, not the hand.
             let over = [aim[0] + eef[0] - object[0], aim[1] + eef[1] - object[1]];
-            if xy_distance(object, aim) > 0.015 {
+            // Into a narrow region (a caddy's compartment), turned to fit it.
+            let turn = if inside { fitting_turn(&v.object, &v.target, FIT_TOLERANCE) } else { 0.0 };
+            let rotation = level(current_yaw + turn);
+            if xy_distance(object, aim) > 0.015 || turn.abs() > 0.1 {
                 // Above the target and above what the object is lifted from.
                 let carry_z = target_top.max(floor).max(v.support) + c.carry_clearance + hold;
-                return Command { goal: travel(over, carry_z), rotation: level(current_yaw), grip: 1.0 };
+                return Command { goal: travel(over, carry_z), rotation, grip: 1.0 };
             }
             let release = bottom - floor < c.release_gap + 0.005;
             // Aim 2 cm below the release height: a P-controlled arm with a load
             // stops short of its goal.
             let goal = [over[0], over[1], floor + c.release_gap + hold - 0.02];
-            return Command { goal, rotation: level(current_yaw), grip: if release { -1.0 } else { 1.0 } };
+            return Command { goal, rotation, grip: if release { -1.0 } else { 1.0 } };
         }
         let yaw = nearest_equivalent(grasp.yaw, current_yaw);
         let rotation = level(yaw);
@@ -413,6 +422,13 @@ mod tests {
         plate: [f32; 3],
         neighbours: Vec<[f32; 3]>,
         clearance: Vec<f32>,
+        /// The target's half-extents, and whether the object goes in it.
+        target_half: [f32; 3],
+        inside: bool,
+        /// The object's yaw (about world z), radians.
+        object_yaw: f32,
+        /// Height of what the object stands on.
+        support: f32,
     }
 
     impl Scene {
@@ -425,25 +441,31 @@ mod tests {
                 plate: [0.0, 0.2, 0.8],
                 neighbours: Vec::new(),
                 clearance: vec![0.3; 16],
+                target_half: [0.06, 0.06, 0.005],
+                inside: false,
+                object_yaw: 0.0,
+                support: object[2] - 0.02,
             }
         }
 
         fn observation(&self) -> Observation {
             let v = |name: &str, values: &[f32]| NamedVector { name: name.into(), values: values.to_vec() };
             let [hx, hy, hz] = self.half;
+            let [tx, ty, tz] = self.target_half;
+            let object_quat = [0.0, 0.0, (self.object_yaw / 2.0).sin(), (self.object_yaw / 2.0).cos()];
             let mut vectors = vec![
                 v("eef_pos", &self.eef),
                 v("eef_quat", &HAND_AT_REST),
                 v("gripper_qpos", &[self.opening / 2.0, -self.opening / 2.0]),
                 v("goal/object_pos", &self.object),
-                v("goal/object_quat", &UP),
+                v("goal/object_quat", &object_quat),
                 v("goal/object_box", &[0.0, 0.0, 0.0, hx, hy, hz]),
                 v("goal/target_pos", &self.plate),
                 v("goal/target_quat", &UP),
-                v("goal/target_box", &[0.0, 0.0, 0.0, 0.06, 0.06, 0.005]),
-                v("goal/target_inside", &[0.0]),
+                v("goal/target_box", &[0.0, 0.0, 0.0, tx, ty, tz]),
+                v("goal/target_inside", &[if self.inside { 1.0 } else { 0.0 }]),
                 v("goal/object_clearance", &self.clearance),
-                v("goal/object_support", &[self.object[2] - self.half[2]]),
+                v("goal/object_support", &[self.support]),
                 v("goal/subgoal", &[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
             ];
             for (i, n) in self.neighbours.iter().enumerate() {
@@ -538,6 +560,36 @@ mod tests {
         let grasp = walled.grasp();
         let direction = grasp.point[1].atan2(grasp.point[0]).rem_euclid(std::f64::consts::TAU);
         assert!((direction - 10.0 * std::f64::consts::TAU / 16.0).abs() < 0.2, "{grasp:?} at {direction}");
+    }
+
+    #[test]
+    fn a_held_object_is_turned_to_fit_a_narrow_region_before_it_goes_down() {
+        // A book (2.8 x 11 cm) held 40 degrees off a compartment's long axis (5.6 x 12.4 cm), above it.
+        let book = |yaw: f32| Scene {
+            half: [0.014, 0.055, 0.067],
+            target_half: [0.028, 0.062, 0.06],
+            inside: true,
+            object_yaw: yaw,
+            support: 0.7,
+            plate: [0.0, 0.2, 0.8],
+            ..Scene::new([0.0, 0.2, 1.0], 0.028, [0.0, 0.2, 1.0])
+        };
+        let turned = book(50f32.to_radians());
+        let Subgoal::Place { view, .. } =
+            ScriptedPickPlace::new(parse_plugin_config("").unwrap()).unwrap().view(&turned.observation()).unwrap()
+        else {
+            panic!("a placement subgoal")
+        };
+        let turn = fitting_turn(&view.object, &view.target, FIT_TOLERANCE);
+        assert!((turn + 50f64.to_radians()).abs() < 1e-6, "the nearest quarter turn that fits: {turn}");
+        let a = turned.first_action();
+        assert!(a[5] < -0.1 && a[2] > 0.0 && a[6] == 1.0, "turn about z at the carry height, still holding: {a:?}");
+        // Lined up: down it goes.
+        let a = book(0.0).first_action();
+        assert!(a[2] < -0.1 && a[5].abs() < 0.05, "{a:?}");
+        // A basket it fits at any yaw: never turned.
+        let roomy = Scene { target_half: [0.1, 0.1, 0.06], ..book(50f32.to_radians()) };
+        assert!(roomy.first_action()[5].abs() < 0.05);
     }
 
     #[test]
