@@ -11,7 +11,7 @@ USAGE:
     vlaps-host [run] --config FILE [--out DIR] [--set KEY=VALUE]... [--quiet] [--allow-changed-plugins] [--shard I/N]
     vlaps-host check --config FILE [--out DIR] [--probe] [--set KEY=VALUE]...
     vlaps-host record --config FILE --out DEMOS.hdf5 [--mode vla_only|vlaps [--from RUN_DIR]] [--cameras A,B] [--all]
-                      [--execution-noise SIGMA [--noise-dims A..B]] [--set KEY=VALUE]...
+                      [--execution-noise SIGMA [--noise-dims A..B]] [--format hdf5|lerobot] [--set KEY=VALUE]...
     vlaps-host replay --config FILE --actions A.npy --out TRACE.jsonl [--task NAME] [--init-state N] [--video OUT.mp4]
                       [--cameras A,B] [--images DIR] [--set KEY=VALUE]...
     vlaps-host report RUN_DIR... [--out DIR]
@@ -32,7 +32,8 @@ COMMANDS:
              the policy saw) and write the successful episodes as robomimic-style
              HDF5 demonstrations, each with its episode key and provenance;
              --from RUN_DIR replays the VLAPS episodes a run of the same config
-             played (with experiment.save_actions = true) instead
+             played (with experiment.save_actions = true) instead; --format lerobot
+             writes a LeRobotDataset (v3) folder through LeRobot's own writer
     replay   step the world model (no VLA needed) through the actions of a .npy file
              and write what it observes after each step, with timings, as JSON lines
     report   one self-contained HTML page with figures (SVG beside it) from run
@@ -63,6 +64,9 @@ OPTIONS:
                        (record) DART: execute each action plus Gaussian noise of this standard
                        deviation, record the VLA's own action
     --noise-dims A..B  (record) the action dimensions the noise goes on (default: all)
+    --format F         (record) hdf5 (the default) or lerobot: --out DIR becomes a LeRobotDataset,
+                       written by .deps/lerobot-venv's Python (tools/setup lerobot; another
+                       with VLAPS_LEROBOT_PYTHON)
     --quiet            no progress output
     --allow-changed-plugins
                        resume although a plugin library changed since the run started
@@ -135,6 +139,18 @@ pub struct Args {
     pub mode: Option<vlaps_search::Mode>,
     /// (record) a run directory whose VLAPS episodes are replayed.
     pub from: Option<PathBuf>,
+    /// (record) what `--out` becomes.
+    pub format: DemoFormat,
+}
+
+/// What `record` writes.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub enum DemoFormat {
+    /// robomimic-style HDF5, one file.
+    #[default]
+    Hdf5,
+    /// A LeRobotDataset (v3) folder, converted from the HDF5 by LeRobot's writer.
+    LeRobot,
 }
 
 pub enum Parsed {
@@ -192,6 +208,13 @@ pub fn parse(mut raw: impl Iterator<Item = String>) -> Result<Parsed> {
                     value("--cameras")?.split(',').map(|c| c.trim().to_string()).filter(|c| !c.is_empty()).collect()
             }
             "--all" => args.all = true,
+            "--format" => {
+                args.format = match value("--format")?.as_str() {
+                    "hdf5" => DemoFormat::Hdf5,
+                    "lerobot" => DemoFormat::LeRobot,
+                    other => bail!("--format: '{other}' is not a demonstration format (hdf5 or lerobot)"),
+                }
+            }
             "--execution-noise" => {
                 let text = value("--execution-noise")?;
                 match text.parse::<f32>() {

@@ -6,6 +6,7 @@ mod args;
 mod boundary;
 mod demonstrations;
 mod identity;
+mod lerobot;
 mod plugins;
 mod prepare;
 mod probe;
@@ -219,6 +220,19 @@ fn check(args: Args) -> Result<(), Failure> {
 
 fn record(mut args: Args) -> Result<(), Failure> {
     let out = args.out.clone().ok_or_else(|| bad_input(anyhow!("record needs --out DEMOS.hdf5")))?;
+    let lerobot_python = match args.format {
+        args::DemoFormat::Hdf5 => None,
+        args::DemoFormat::LeRobot => {
+            if out.exists() {
+                return Err(bad_input(anyhow!(
+                    "--format lerobot: {} already exists (LeRobot writes a new dataset folder)",
+                    out.display()
+                )));
+            }
+            let config = config_path(&args)?;
+            Some(lerobot::python(config.parent().unwrap_or(std::path::Path::new("."))).map_err(bad_input)?)
+        }
+    };
     let mode = args.mode.unwrap_or(vlaps_search::Mode::VlaOnly);
     if args.from.is_some() && mode != vlaps_search::Mode::Vlaps {
         return Err(bad_input(anyhow!("--from RUN_DIR replays a run's VLAPS episodes: it needs --mode vlaps")));
@@ -246,8 +260,9 @@ fn record(mut args: Args) -> Result<(), Failure> {
         (Some(sigma), dims) => Some(vlaps_search::ExecutionNoise { sigma, dims: dims.unwrap_or(0..action_dim) }),
     };
     let settings = vlaps_search::RecordSettings { cameras: args.cameras, execution_noise };
+    let hdf5 = if lerobot_python.is_some() { lerobot::staging(&out) } else { out.clone() };
     let options = demonstrations::RecordOptions {
-        out: &out,
+        out: &hdf5,
         settings,
         mode,
         from: args.from.as_deref(),
@@ -255,6 +270,9 @@ fn record(mut args: Args) -> Result<(), Failure> {
         quiet: args.quiet,
     };
     let (kept, tried) = demonstrations::record(prepared, &options).map_err(failed)?;
+    if let Some(python) = &lerobot_python {
+        lerobot::convert(python, &hdf5, &out, prepared.config.video_fps).map_err(failed)?;
+    }
     println!("{}: {kept} demonstrations of {tried} episodes", out.display());
     Ok(())
 }

@@ -1,6 +1,7 @@
 //! A policy server started from the torch venv (tools/serve/serve.py or a
 //! test server) on a free port, stopped when dropped. Shared by tests/remote.rs
-//! and benches/remote.rs.
+//! tests/lerobot.rs and benches/remote.rs.
+#![allow(dead_code)] // each user takes its own subset
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -20,9 +21,14 @@ impl Server {
     /// Runs `script` (relative to the repository) with `args`; it writes its
     /// port to the `--port-file` given here once listening.
     pub fn start(script: &str, args: &[&str], dir: &Path) -> Server {
+        Server::start_with(&python(), script, args, dir)
+    }
+
+    /// The same with another venv's `python` (the lerobot venv's, say).
+    pub fn start_with(python: &Path, script: &str, args: &[&str], dir: &Path) -> Server {
         let port_file = dir.join(format!("port-{}", std::process::id()));
         let _ = std::fs::remove_file(&port_file);
-        let mut command = Command::new(python());
+        let mut command = Command::new(python);
         command.arg(Path::new(env!("CARGO_MANIFEST_DIR")).join(script)).args(args).arg("--port-file").arg(&port_file);
         if script.ends_with("serve.py") {
             command.args(["--port", "0"]);
@@ -31,7 +37,7 @@ impl Server {
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
-            .expect("the torch venv's python runs (tools/setup)");
+            .unwrap_or_else(|e| panic!("{} runs (tools/setup): {e}", python.display()));
         let mut server = Server { child, port: 0 };
         let start = Instant::now();
         while server.port == 0 {
