@@ -70,7 +70,8 @@ def main():
                         worst = max(worst, difference)
                         if difference > args.pixel_tolerance:
                             fail(f"frame {index} {key}: mean absolute difference {difference:.2f} levels")
-                    elif not np.array_equal(got.astype(np.float32), column[t]):
+                    # LeRobot hands a feature of shape (1,) back as a scalar.
+                    elif not np.array_equal(got.astype(np.float32).reshape(column[t].shape), column[t]):
                         fail(f"frame {index} {key}: {got} != {column[t]}")
                 index += 1
     print(f"{args.dataset}: {len(demos)} episodes and {index} frames equal {args.hdf5}'s "
